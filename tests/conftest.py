@@ -1,0 +1,19 @@
+import pytest
+import torch
+
+torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture
+def gen():
+    return torch.Generator().manual_seed(1234)
+
+
+def random_quaternions(n, generator, dtype=torch.float64):
+    q = torch.randn(n, 4, generator=generator, dtype=dtype)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def random_spd(n, d, generator, scale=1.0):
+    A = torch.randn(n, d, d, generator=generator)
+    return scale * (A @ A.transpose(-1, -2) / d + 0.1 * torch.eye(d))

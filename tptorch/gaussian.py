@@ -1,0 +1,329 @@
+"""Gaussians on Riemannian manifolds.
+
+A :class:`Gaussian` is a mean point on a manifold and a covariance in the tangent space at that
+mean. Its density at ``x`` is the Euclidean normal density of ``log(mean, x)``:
+
+    log N(x | μ, Σ) = -½ log(μ, x)ᵀ Σ⁻¹ log(μ, x) - ½ log det(2π Σ).
+
+Everything is batched: ``mean (..., A)``, ``cov (..., D, D)`` with A the ambient size and D the
+tangent size of the manifold. Linear algebra goes through Cholesky factors and triangular solves.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence, Union
+
+import torch
+from torch import Tensor
+
+from .manifolds import Manifold
+from .manifolds.base import check_trailing
+from .settings import NUMERICS, warn
+
+Ridge = Union[float, Tensor, None]
+
+
+def _check_cov(cov: Tensor, dim: int, name: str) -> None:
+    if not isinstance(cov, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(cov).__name__}")
+    if cov.dim() < 2 or cov.shape[-2:] != (dim, dim):
+        raise ValueError(f"{name}: expected shape (..., {dim}, {dim}), got {tuple(cov.shape)}")
+    if not bool(torch.isfinite(cov).all()):
+        raise ValueError(f"{name}: contains NaN or inf")
+    asym = (cov - cov.transpose(-1, -2)).abs().amax() if cov.numel() else 0.0
+    scale = cov.abs().amax() if cov.numel() else 1.0
+    if float(asym) > 1e-8 * max(float(scale), 1e-300):
+        raise ValueError(f"{name}: must be symmetric; max |cov - covᵀ| = {float(asym):.3g}")
+    _, info = torch.linalg.cholesky_ex(cov)
+    if bool((info > 0).any()):
+        raise ValueError(
+            f"{name}: must be positive definite; {int((info > 0).sum())} of the batch are not "
+            "(add a ridge to the diagonal, e.g. Gaussian.fit(..., ridge=1e-6))"
+        )
+
+
+class Gaussian:
+    """A batch of Gaussians on ``manifold``.
+
+    Parameters
+    ----------
+    manifold : Manifold
+    mean : Tensor, shape (..., A) — points on the manifold.
+    cov : Tensor, shape (..., D, D) — symmetric positive definite, in the tangent space at ``mean``.
+    precision : Tensor, shape (..., D, D), optional — ``cov⁻¹`` if already known (saves a solve).
+    validate : bool — check the arguments (default). Internal callers that built them pass False.
+    """
+
+    def __init__(
+        self,
+        manifold: Manifold,
+        mean: Tensor,
+        cov: Tensor,
+        *,
+        precision: Optional[Tensor] = None,
+        validate: bool = True,
+    ):
+        if validate:
+            if not isinstance(manifold, Manifold):
+                raise TypeError(f"manifold: expected a tptorch Manifold, got {type(manifold).__name__}")
+            manifold.check_point(mean, "mean")
+            _check_cov(cov, manifold.dim, "cov")
+            try:
+                torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+            except RuntimeError:
+                raise ValueError(
+                    f"mean {tuple(mean.shape)} and cov {tuple(cov.shape)}: batch shapes do not broadcast"
+                ) from None
+        self.manifold = manifold
+        self.mean = mean
+        self.cov = cov
+        self._precision = precision
+        self._scale_tril: Optional[Tensor] = None
+
+    # -- basic properties ---------------------------------------------------------------------
+    @property
+    def batch_shape(self) -> torch.Size:
+        return torch.broadcast_shapes(self.mean.shape[:-1], self.cov.shape[:-2])
+
+    @property
+    def scale_tril(self) -> Tensor:
+        """Lower Cholesky factor of ``cov``, ``(..., D, D)`` (cached)."""
+        if self._scale_tril is None:
+            self._scale_tril = torch.linalg.cholesky(self.cov)
+        return self._scale_tril
+
+    @property
+    def precision(self) -> Tensor:
+        """``cov⁻¹``, ``(..., D, D)`` (cached), from the Cholesky factor."""
+        if self._precision is None:
+            self._precision = torch.cholesky_inverse(self.scale_tril)
+        return self._precision
+
+    def __getitem__(self, index) -> "Gaussian":
+        batch = self.batch_shape
+        mean = self.mean.expand(*batch, self.mean.shape[-1])[index]
+        cov = self.cov.expand(*batch, *self.cov.shape[-2:])[index]
+        return Gaussian(self.manifold, mean, cov, validate=False)
+
+    def __repr__(self) -> str:
+        return f"Gaussian({self.manifold}, batch_shape={tuple(self.batch_shape)})"
+
+    # -- density ------------------------------------------------------------------------------
+    def log_prob(self, x: Tensor) -> Tensor:
+        """Log-density at points ``x (..., A)`` (broadcast against the batch) → ``(...)``."""
+        check_trailing(x, self.manifold.ambient_dim, "x", f"points of {self.manifold}")
+        v = self.manifold.log(self.mean, x)
+        L = self.scale_tril
+        L = L.expand(*torch.broadcast_shapes(L.shape[:-2], v.shape[:-1]), *L.shape[-2:])
+        z = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)
+        D = self.manifold.dim
+        half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+        return -0.5 * (z * z).sum(-1) - half_logdet - 0.5 * D * math.log(2 * math.pi)
+
+    def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Tensor:
+        """``n`` samples per batch entry, ``(n, ..., A)``: exp(mean, L z) with z ~ N(0, I)."""
+        batch = self.batch_shape
+        z = torch.randn(n, *batch, self.manifold.dim, dtype=self.cov.dtype, device=self.cov.device,
+                        generator=generator)
+        v = (self.scale_tril @ z.unsqueeze(-1)).squeeze(-1)
+        return self.manifold.exp(self.mean.expand(n, *batch, self.mean.shape[-1]), v)
+
+    # -- frames -------------------------------------------------------------------------------
+    def transform(self, frame) -> "Gaussian":
+        """This Gaussian, given in ``frame``'s local coordinates, expressed in the world."""
+        return frame.apply_gaussian(self)
+
+    # -- estimation ---------------------------------------------------------------------------
+    @staticmethod
+    def fit(
+        manifold: Manifold,
+        x: Tensor,
+        weights: Optional[Tensor] = None,
+        *,
+        ridge: Ridge = None,
+        max_iter: Optional[int] = None,
+        tol: Optional[float] = None,
+        validate: bool = True,
+    ) -> "Gaussian":
+        """Weighted maximum-likelihood Gaussian of samples ``x (..., N, A)``.
+
+        ``weights (..., N)`` are non-negative (normalised internally; default uniform). The mean is
+        the weighted Fréchet (Karcher) mean, found by iterating ``μ ← exp(μ, Σ w log(μ, x))`` from a
+        closed-form start until the step is below ``tol``; on flat manifolds it is the weighted
+        average. The covariance is ``Σ w log(μ, x) log(μ, x)ᵀ`` (the MLE, not the unbiased estimate)
+        plus ``ridge`` on the diagonal — a float or a tensor ``(D,)`` in tangent units squared,
+        default ``NUMERICS.covariance_ridge``. Returns a Gaussian of batch shape ``(...)``.
+        """
+        if validate:
+            if x.dim() < 2:
+                raise ValueError(f"x: expected shape (..., N, {manifold.ambient_dim}), got {tuple(x.shape)}")
+            manifold.check_point(x, "x")
+        N = x.shape[-2]
+        if weights is None:
+            w = x.new_full(x.shape[:-1], 1.0 / N)
+        else:
+            if validate:
+                if weights.shape != x.shape[:-1]:
+                    raise ValueError(
+                        f"weights: expected shape {tuple(x.shape[:-1])} (one per sample), got {tuple(weights.shape)}"
+                    )
+                if not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()):
+                    raise ValueError("weights: must be finite and non-negative")
+            total = weights.sum(-1, keepdim=True)
+            if validate and bool((total <= 0).any()):
+                raise ValueError("weights: every batch entry needs a positive total weight")
+            w = weights / total
+        mean = weighted_mean(manifold, x, w, max_iter=max_iter, tol=tol)
+        v = manifold.log(mean.unsqueeze(-2), x)
+        cov = torch.einsum("...n,...ni,...nj->...ij", w, v, v)
+        ridge = NUMERICS.covariance_ridge if ridge is None else ridge
+        ridge = torch.as_tensor(ridge, dtype=cov.dtype, device=cov.device)
+        cov = cov + torch.diag_embed(ridge.expand(cov.shape[:-1]))
+        cov = 0.5 * (cov + cov.transpose(-1, -2))
+        return Gaussian(manifold, mean, cov, validate=False)
+
+
+def initial_mean(manifold: Manifold, x: Tensor, w: Tensor) -> Tensor:
+    """A closed-form starting point for the Fréchet mean of ``x (..., N, A)`` with weights ``(..., N)``.
+
+    Euclidean factors: the weighted average (already exact). Quaternions: the normalised weighted
+    average after flipping every sample onto the hemisphere of the heaviest sample.
+    """
+    from .manifolds import Product, UnitQuaternion
+
+    if isinstance(manifold, Product):
+        parts = manifold.split_point(x)
+        return torch.cat([initial_mean(f, p, w) for f, p in zip(manifold.factors, parts)], -1)
+    if isinstance(manifold, UnitQuaternion):
+        ref = torch.gather(x, -2, w.argmax(-1)[..., None, None].expand(*x.shape[:-2], 1, 4))
+        sign = torch.where((x * ref).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+        m = (w.unsqueeze(-1) * sign * x).sum(-2)
+        return m / m.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    return (w.unsqueeze(-1) * x).sum(-2)
+
+
+def weighted_mean(
+    manifold: Manifold, x: Tensor, w: Tensor, *, max_iter: Optional[int] = None, tol: Optional[float] = None
+) -> Tensor:
+    """Weighted Fréchet mean of ``x (..., N, A)`` with normalised weights ``w (..., N)`` → ``(..., A)``."""
+    mean = initial_mean(manifold, x, w)
+    if manifold.is_flat:
+        return mean
+    max_iter = NUMERICS.max_iterations if max_iter is None else max_iter
+    tol = NUMERICS.iteration_tolerance if tol is None else tol
+    for _ in range(max_iter):
+        step = (w.unsqueeze(-1) * manifold.log(mean.unsqueeze(-2), x)).sum(-2)
+        mean = manifold.exp(mean, step)
+        if float(step.detach().abs().amax()) < tol:
+            break
+    else:
+        warn(f"weighted_mean on {manifold}: not converged after {max_iter} iterations "
+             f"(last step {float(step.detach().abs().amax()):.2e} > tol {tol:.0e})")
+    return mean
+
+
+def product(
+    *gaussians: Gaussian,
+    iterations: Optional[int] = None,
+    max_iter: Optional[int] = None,
+    tol: Optional[float] = None,
+) -> Gaussian:
+    """The (normalised) product of Gaussians on one manifold, as a Gaussian.
+
+    On a curved manifold there is no closed form: starting from the first factor's mean μ, every
+    factor is moved into the tangent space at μ (its mean by ``log(μ, ·)``, its precision by
+    parallel transport), the Euclidean product is taken there, μ steps by ``exp``, and this
+    repeats until the step is below ``tol`` (default ``NUMERICS.iteration_tolerance``). Entries of
+    the batch that have converged stop iterating. Non-convergence after ``max_iter`` warns, naming
+    how many did not converge. Pass ``iterations`` for a fixed number of steps for the whole batch
+    (a deterministic cost and graph, as for autograd in planning). On flat manifolds one step is
+    exact. The returned covariance is the inverse of the summed transported precisions at the
+    returned mean.
+
+    All factors must share the manifold; their batch shapes broadcast. Returns batch shape = the
+    broadcast batch shape.
+    """
+    if len(gaussians) == 1 and isinstance(gaussians[0], (list, tuple)):
+        gaussians = tuple(gaussians[0])
+    if not gaussians:
+        raise ValueError("gaussians: product() needs at least one Gaussian")
+    M = gaussians[0].manifold
+    for i, g in enumerate(gaussians):
+        if not isinstance(g, Gaussian):
+            raise TypeError(f"gaussians[{i}]: expected a Gaussian, got {type(g).__name__}")
+        if repr(g.manifold) != repr(M):
+            raise ValueError(f"gaussians[{i}]: manifold {g.manifold} differs from {M} of gaussians[0]")
+    batch = torch.broadcast_shapes(*[g.batch_shape for g in gaussians])
+    A, D = M.ambient_dim, M.dim
+    means = [g.mean.expand(*batch, A) for g in gaussians]
+    precisions = [g.precision.expand(*batch, D, D) for g in gaussians]
+
+    def summed_precision(mu, ms, Ps):
+        lam, eta = 0.0, 0.0
+        for m, P in zip(ms, Ps):
+            Pt = M.transport_bilinear(m, mu, P)
+            lam = lam + Pt
+            eta = eta + (Pt @ M.log(mu, m).unsqueeze(-1)).squeeze(-1)
+        return lam, eta
+
+    mu = means[0]
+    if M.is_flat or iterations is not None:
+        for _ in range(1 if M.is_flat else int(iterations)):
+            lam, eta = summed_precision(mu, means, precisions)
+            L = torch.linalg.cholesky(lam)
+            mu = M.exp(mu, torch.cholesky_solve(eta.unsqueeze(-1), L).squeeze(-1))
+        if not M.is_flat:
+            lam, _ = summed_precision(mu, means, precisions)
+            L = torch.linalg.cholesky(lam)
+        return Gaussian(M, mu, torch.cholesky_inverse(L), precision=lam, validate=False)
+
+    max_iter = NUMERICS.max_iterations if max_iter is None else max_iter
+    tol = NUMERICS.iteration_tolerance if tol is None else tol
+    # Work on a flat batch so converged entries can drop out of the iteration.
+    n = math.prod(batch)
+    mu = mu.reshape(n, A)
+    means = [m.reshape(n, A) for m in means]
+    precisions = [P.reshape(n, D, D) for P in precisions]
+    lam_out = mu.new_empty(n, D, D)
+    L_out = mu.new_empty(n, D, D)
+    active = torch.arange(n, device=mu.device)
+    ms, Ps, mu_a = means, precisions, mu
+    for _ in range(max_iter):
+        lam, eta = summed_precision(mu_a, ms, Ps)
+        L = torch.linalg.cholesky(lam)
+        step = torch.cholesky_solve(eta.unsqueeze(-1), L).squeeze(-1)
+        done = step.detach().abs().amax(-1) < tol
+        # Converged entries keep μ (the fixed point, where lam was evaluated).
+        idx_done = active[done]
+        mu = mu.index_copy(0, idx_done, mu_a[done])
+        lam_out = lam_out.index_copy(0, idx_done, lam[done])
+        L_out = L_out.index_copy(0, idx_done, L[done])
+        keep = ~done
+        if not bool(keep.any()):
+            break
+        active = active[keep]
+        mu_a = M.exp(mu_a[keep], step[keep])
+        ms = [m[keep] for m in ms]
+        Ps = [P[keep] for P in Ps]
+    else:
+        lam, _ = summed_precision(mu_a, ms, Ps)
+        L = torch.linalg.cholesky(lam)
+        mu = mu.index_copy(0, active, mu_a)
+        lam_out = lam_out.index_copy(0, active, lam)
+        L_out = L_out.index_copy(0, active, L)
+        warn(f"Gaussian product on {M}: {active.numel()} of {n} not converged after {max_iter} "
+             f"iterations (tol {tol:.0e})")
+    g = Gaussian(M, mu.reshape(*batch, A), torch.cholesky_inverse(L_out).reshape(*batch, D, D),
+                 precision=lam_out.reshape(*batch, D, D), validate=False)
+    g._scale_tril = None
+    return g
+
+
+def stack(gaussians: Sequence[Gaussian], dim: int = 0) -> Gaussian:
+    """Stack Gaussians of equal batch shape along a new batch dimension ``dim``."""
+    M = gaussians[0].manifold
+    b = torch.broadcast_shapes(*[g.batch_shape for g in gaussians])
+    mean = torch.stack([g.mean.expand(*b, M.ambient_dim) for g in gaussians], dim if dim >= 0 else dim - 1)
+    cov = torch.stack([g.cov.expand(*b, M.dim, M.dim) for g in gaussians], dim if dim >= 0 else dim - 2)
+    return Gaussian(M, mean, cov, validate=False)

@@ -1,0 +1,80 @@
+"""The small interface every manifold implements."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class Manifold:
+    """A Riemannian manifold embedded in R^ambient_dim with tangent spaces of size ``dim``.
+
+    Manifolds are stateless. Points are tensors of shape ``(..., ambient_dim)``, tangent vectors
+    ``(..., dim)``; all methods broadcast over leading dimensions. Base point first everywhere.
+    """
+
+    dim: int
+    ambient_dim: int
+    #: True when exp/log are addition/subtraction, so Gaussian products are exact in one step.
+    is_flat: bool = False
+
+    def exp(self, x: Tensor, v: Tensor) -> Tensor:
+        """Point reached from ``x`` along tangent vector ``v``: ``(..., A), (..., D) -> (..., A)``."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement exp")
+
+    def log(self, x: Tensor, y: Tensor) -> Tensor:
+        """Tangent vector at ``x`` pointing to ``y`` (|log| = dist): ``-> (..., D)``."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement log")
+
+    def transport(self, x: Tensor, y: Tensor, v: Tensor) -> Tensor:
+        """Parallel transport of ``v`` (tangent at ``x``) along the geodesic to ``y``."""
+        return (self.transport_matrix(x, y) @ v.unsqueeze(-1)).squeeze(-1)
+
+    def transport_matrix(self, x: Tensor, y: Tensor) -> Tensor:
+        """Matrix of parallel transport from ``x`` to ``y``: ``(..., D, D)`` (orthogonal)."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement transport_matrix")
+
+    def transport_bilinear(self, x: Tensor, y: Tensor, P: Tensor) -> Tensor:
+        """A bilinear form ``P (..., D, D)`` on the tangent space at ``x`` moved to ``y``: ``T P Tᵀ``.
+
+        Used for precisions and covariances (transport is orthogonal, so both move the same way).
+        """
+        T = self.transport_matrix(x, y)
+        return T @ P @ T.transpose(-1, -2)
+
+    def dist(self, x: Tensor, y: Tensor) -> Tensor:
+        """Geodesic distance ``(...,)``, differentiable everywhere (zero gradient at x == y)."""
+        return safe_norm(self.log(x, y))
+
+    def canonicalize(self, x: Tensor) -> Tensor:
+        """A unique representative of each point (identity unless a manifold has a double cover)."""
+        return x
+
+    def check_point(self, x: Tensor, name: str) -> None:
+        """Raise ``ValueError`` naming ``name`` unless ``x`` is a finite batch of points."""
+        check_trailing(x, self.ambient_dim, name, f"points of {self}")
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name}: contains NaN or inf (points of {self})")
+
+    def identity(self, batch_shape=(), dtype=torch.float64, device=None) -> Tensor:
+        """A canonical origin point of shape ``(*batch_shape, ambient_dim)``."""
+        raise NotImplementedError(f"{type(self).__name__} does not implement identity")
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+def check_trailing(x: Tensor, size: int, name: str, what: str) -> None:
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.dim() == 0 or x.shape[-1] != size:
+        raise ValueError(
+            f"{name}: expected shape (..., {size}) for {what}, got {tuple(x.shape)}"
+        )
+
+
+def safe_norm(v: Tensor, dim: int = -1) -> Tensor:
+    """Euclidean norm whose gradient is 0 (not NaN) at v == 0."""
+    sq = (v * v).sum(dim)
+    positive = sq > 0
+    return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))

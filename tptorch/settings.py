@@ -1,0 +1,36 @@
+"""Numerical settings shared by the whole library, in one place.
+
+Every floor or clamp that can change a result is named here; code that applies one warns
+(:class:`NumericalWarning`) when it actually changes something, so nothing is silently patched.
+Change a value for a session with ``tptorch.settings.NUMERICS.<name> = ...``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+
+class NumericalWarning(RuntimeWarning):
+    """A numerical floor or clamp changed a value, or an iteration did not converge."""
+
+
+@dataclass
+class Numerics:
+    #: Largest accepted deviation of a quaternion's norm from 1 at the public boundary.
+    quaternion_tolerance: float = 1e-3
+    #: Log-values are clamped to this before ``exp`` (float64 ``exp`` below ~-708 is denormal/slow).
+    log_floor: float = -700.0
+    #: Tolerance (tangent norm) at which iterative means and Gaussian products stop.
+    iteration_tolerance: float = 1e-10
+    #: Iteration cap for iterative means and Gaussian products.
+    max_iterations: int = 50
+    #: Default ridge added to every fitted covariance's diagonal (tangent units squared).
+    covariance_ridge: float = 1e-8
+
+
+NUMERICS = Numerics()
+
+
+def warn(message: str) -> None:
+    warnings.warn(message, NumericalWarning, stacklevel=3)
