@@ -1,0 +1,719 @@
+"""The simulated Panda scene: reset, observe, track a reference, contacts, success checks.
+
+Robot state (8,) = TCP position (m; the URDF frame ``panda_grasptarget``, 0.105 m from
+``panda_hand`` along its z axis, 7 mm short of the fingertips), hand orientation quaternion
+w-x-y-z, gripper opening (m, distance between the fingers). Object pose (7,) = position of the
+body's frame (the box's centre; b1: centre of its cavity at floor level; b2: centre of the floor's
+underside; platform: its centre) + quaternion w-x-y-z. PyBullet's x-y-z-w order never leaves
+this package.
+
+Every :meth:`SimEnv.reset` rebuilds the PyBullet world, so what happens after a reset depends
+only on the reset's arguments (this is what makes a seed reproduce a demonstration bit for bit).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pybullet as pb
+import pybullet_data
+from pybullet_utils import bullet_client
+
+from . import rotations as rot
+from .assets import write_scene_urdfs
+from .config import load_scene_config
+from .controller import ImpedanceGains, densify, gripper_command, impedance_torques
+from .kinematics import PandaKinematics
+
+ARM_JOINTS = [0, 1, 2, 3, 4, 5, 6]
+FINGER_JOINTS = [9, 10]
+ALL_JOINTS = ARM_JOINTS + FINGER_JOINTS  # the 9 DoF PyBullet's dynamics calls want
+OBJECT_NAMES = ("o", "platform", "b1", "b2")
+STATIC_NAMES = ("platform", "b1", "b2")
+ENVIRONMENT_NAMES = ("table", "platform", "b1", "b2")
+SHOULDER = np.array([0.0, 0.0, 0.333])
+_CONTACT_EVERY = 5  # steps between contact queries (5 ms)
+
+
+@dataclass
+class Contact:
+    """A contact of the robot with something, aggregated over a run."""
+
+    robot_link: str
+    other: str
+    max_force: float
+    first_time: float
+    samples: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "robot_link": self.robot_link,
+            "other": self.other,
+            "max_force": round(self.max_force, 3),
+            "first_time": round(self.first_time, 3),
+            "samples": self.samples,
+        }
+
+
+@dataclass
+class TrackResult:
+    """What happened while tracking a reference; samples at the reference rate.
+
+    times : (T,) s; reference, achieved : (T, 8); objects : name → (T, 7); joints : (T, 9);
+    position_error : (T,) m and orientation_error : (T,) rad between reference and achieved;
+    contacts : robot contacts with the table, platform, b1 and b2 during the run.
+    """
+
+    times: np.ndarray
+    reference: np.ndarray
+    achieved: np.ndarray
+    objects: dict[str, np.ndarray]
+    joints: np.ndarray
+    position_error: np.ndarray
+    orientation_error: np.ndarray
+    contacts: list[Contact] = field(default_factory=list)
+
+    @property
+    def rms_position_error(self) -> float:
+        return float(np.sqrt(np.mean(self.position_error**2)))
+
+    @property
+    def rms_orientation_error(self) -> float:
+        return float(np.sqrt(np.mean(self.orientation_error**2)))
+
+    def environment_contacts(self, others: Sequence[str] = ENVIRONMENT_NAMES) -> list[Contact]:
+        return [c for c in self.contacts if c.other in others]
+
+
+@dataclass
+class Outcome:
+    """Physical verdict on a skill execution."""
+
+    success: bool
+    reason: str
+    contacts: list[Contact] = field(default_factory=list)
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "success": self.success,
+            "reason": self.reason,
+            "contacts": [c.as_dict() for c in self.contacts],
+            "details": self.details,
+        }
+
+
+def _as_array(x, shape_last: Sequence[int], name: str) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected an array of numbers, got {type(x).__name__}") from None
+    if a.ndim == 0 or a.shape[-1] not in shape_last:
+        raise ValueError(f"{name}: expected last dimension in {tuple(shape_last)}, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name}: contains NaN or inf: {a}")
+    return a
+
+
+def pose_from_xyz_yaw(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
+    """(7,) pose from a position and a heading about world z."""
+    return np.concatenate([[x, y, z], rot.from_yaw(yaw)])
+
+
+class SimEnv:
+    """One PyBullet world with the Panda, the box ``o``, the platform, ``b1`` and ``b2``.
+
+    Parameters
+    ----------
+    scene_config : path to a scene YAML, a dict of overrides, or ``None`` for the defaults.
+    gui : open the PyBullet window (references are then played in real time).
+    seed : stored for callers that draw random numbers for this environment (the physics
+        itself is deterministic and uses no randomness).
+    kinematics : ``"numpy"`` (fast single-configuration evaluation of the pytorch-kinematics
+        chain) or ``"torch"`` (pytorch-kinematics' own batched call).
+    """
+
+    def __init__(self, scene_config=None, gui: bool = False, seed: int = 0, kinematics: str = "numpy") -> None:
+        self.config = load_scene_config(scene_config)
+        if kinematics not in ("numpy", "torch"):
+            raise ValueError(f"kinematics: expected 'numpy' or 'torch', got {kinematics!r}")
+        self.kinematics_backend = kinematics
+        self.gui = bool(gui)
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        self._asset_dir = tempfile.TemporaryDirectory(prefix="tptorch_sim_")
+        self._urdfs = write_scene_urdfs(self._asset_dir.name, self.config)
+        self._robot_urdf = str(Path(pybullet_data.getDataPath()) / self.config["robot"]["urdf"])
+        self.kin = PandaKinematics(self._robot_urdf, self.config["robot"]["tcp_link"])
+        self.gains = ImpedanceGains.from_config(self.config)
+        phys = self.config["physics"]
+        self.dt = float(phys["time_step"])
+        self.reference_rate_hz = float(phys["reference_rate_hz"])
+        self.steps_per_sample = int(round(1.0 / (self.dt * self.reference_rate_hz)))
+        g = self.config["gripper"]
+        self._grip_force = float(g["force"])
+        self._grip_vmax = float(g["max_velocity"])
+        self._grip_max = float(g["max_opening"])
+        self._grip_squeeze = float(g["squeeze"])
+        self.box_size = np.asarray(self.config["objects"]["o"]["size"], dtype=np.float64)
+        self._client = bullet_client.BulletClient(connection_mode=pb.GUI if self.gui else pb.DIRECT)
+        self.time = 0.0
+        self._build()
+        self._reset_objects = self.object_poses()
+
+    # ------------------------------------------------------------------------------- building
+    def _build(self) -> None:
+        c = self._client
+        c.resetSimulation()
+        c.setGravity(0.0, 0.0, float(self.config["physics"]["gravity"]))
+        c.setTimeStep(self.dt)
+        c.setPhysicsEngineParameter(numSolverIterations=int(self.config["physics"]["solver_iterations"]), deterministicOverlappingPairs=1)
+        self.table_id = c.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"))
+        # Self-collision is off: it doubles the cost of a step, and the controller keeps the arm
+        # in postures far from touching itself.
+        self.robot_id = c.loadURDF(self._robot_urdf, [0, 0, 0], [0, 0, 0, 1], useFixedBase=True)
+        self.link_names = {-1: c.getBodyInfo(self.robot_id)[0].decode()}
+        for j in range(c.getNumJoints(self.robot_id)):
+            self.link_names[j] = c.getJointInfo(self.robot_id, j)[12].decode()
+        # Torque control needs PyBullet's default velocity motors switched off.
+        c.setJointMotorControlArray(self.robot_id, ARM_JOINTS, pb.VELOCITY_CONTROL, forces=[0.0] * 7)
+        fr = float(self.config["gripper"]["lateral_friction"])
+        for j in FINGER_JOINTS:
+            c.changeDynamics(self.robot_id, j, lateralFriction=fr, spinningFriction=0.001)
+        gear = c.createConstraint(self.robot_id, 9, self.robot_id, 10, pb.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0])
+        c.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50)
+        objs = self.config["objects"]
+        self.body_ids: dict[str, int] = {}
+        for name in STATIC_NAMES:
+            pose = pose_from_xyz_yaw(*objs[name]["pose"])
+            self.body_ids[name] = c.loadURDF(str(self._urdfs[name]), pose[:3], rot.to_pybullet(pose[3:]), useFixedBase=True)
+        pose = pose_from_xyz_yaw(*objs["o"]["pose"])
+        self.body_ids["o"] = c.loadURDF(str(self._urdfs["o"]), pose[:3], rot.to_pybullet(pose[3:]))
+        c.changeDynamics(self.body_ids["o"], -1, lateralFriction=float(objs["o"]["lateral_friction"]), spinningFriction=0.001, rollingFriction=0.0)
+        self.body_names = {v: k for k, v in self.body_ids.items()}
+        self.body_names[self.table_id] = "table"
+        self.body_names[self.robot_id] = "robot"
+        self._grip_target = None
+        self.time = 0.0
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.disconnect()
+            self._client = None
+        self._asset_dir.cleanup()
+
+    def __enter__(self) -> "SimEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------- state
+    def joint_positions(self) -> np.ndarray:
+        """(9,) arm joints (rad) then both finger joints (m)."""
+        return np.array([s[0] for s in self._client.getJointStates(self.robot_id, ALL_JOINTS)])
+
+    def joint_velocities(self) -> np.ndarray:
+        return np.array([s[1] for s in self._client.getJointStates(self.robot_id, ALL_JOINTS)])
+
+    def robot_state(self) -> np.ndarray:
+        """(8,) TCP position, hand quaternion w-x-y-z (w ≥ 0), gripper opening."""
+        q = self.joint_positions()
+        p, quat, _ = self.kin.tcp(q[:7])
+        return np.concatenate([p, quat, [q[7] + q[8]]])
+
+    def object_pose(self, name: str) -> np.ndarray:
+        if name not in self.body_ids:
+            raise ValueError(f"name: unknown object {name!r}; expected one of {sorted(self.body_ids)}")
+        pos, orn = self._client.getBasePositionAndOrientation(self.body_ids[name])
+        return np.concatenate([pos, rot.canonical(rot.from_pybullet(orn))])
+
+    def object_poses(self) -> dict[str, np.ndarray]:
+        return {n: self.object_pose(n) for n in OBJECT_NAMES}
+
+    def observe(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """(robot state (8,), {name: pose (7,)} for o, platform, b1, b2)."""
+        return self.robot_state(), self.object_poses()
+
+    def object_velocity(self, name: str = "o") -> tuple[np.ndarray, np.ndarray]:
+        lin, ang = self._client.getBaseVelocity(self.body_ids[name])
+        return np.asarray(lin), np.asarray(ang)
+
+    def support_height(self, x: float, y: float) -> float:
+        """Height of the surface under (x, y): the platform's top or the table (z = 0)."""
+        px, py, _pz, pyaw = self.config["objects"]["platform"]["pose"]
+        sx, sy, sz = self.config["objects"]["platform"]["size"]
+        c, s = math.cos(-pyaw), math.sin(-pyaw)
+        lx, ly = c * (x - px) - s * (y - py), s * (x - px) + c * (y - py)
+        if abs(lx) <= sx / 2 and abs(ly) <= sy / 2:
+            return float(sz)
+        return 0.0
+
+    def box_pose_on_support(self, x: float, y: float, yaw: float = 0.0) -> np.ndarray:
+        """(7,) pose of the box lying flat at (x, y) on whatever supports it there."""
+        return pose_from_xyz_yaw(x, y, self.support_height(x, y) + self.box_size[2] / 2, yaw)
+
+    # ------------------------------------------------------------------------------- inputs
+    def _parse_object_pose(self, pose, name: str = "object_pose") -> np.ndarray:
+        a = _as_array(pose, (3, 4, 7), name)
+        if a.ndim != 1:
+            raise ValueError(f"{name}: expected shape (7,), (4,) = x, y, z, yaw or (3,) = x, y, yaw; got {a.shape}")
+        if a.shape[0] == 3:
+            return self.box_pose_on_support(a[0], a[1], a[2])
+        if a.shape[0] == 4:
+            return pose_from_xyz_yaw(*a)
+        n = np.linalg.norm(a[3:])
+        if abs(n - 1.0) > 1e-3:
+            raise ValueError(f"{name}: quaternion (w-x-y-z) must have unit norm, got norm {n:.6f}")
+        return np.concatenate([a[:3], a[3:] / n])
+
+    def _parse_robot_state(self, state, name: str = "robot_state") -> np.ndarray:
+        a = _as_array(state, (8,), name)
+        if a.ndim != 1:
+            raise ValueError(f"{name}: expected shape (8,), got {a.shape}")
+        n = np.linalg.norm(a[3:7])
+        if abs(n - 1.0) > 1e-3:
+            raise ValueError(f"{name}: quaternion (columns 3:7, w-x-y-z) must have unit norm, got {n:.6f}")
+        if not 0.0 <= a[7] <= self._grip_max + 1e-9:
+            raise ValueError(f"{name}: gripper opening must be in [0, {self._grip_max}] m, got {a[7]}")
+        a = a.copy()
+        a[3:7] /= n
+        self._check_reachable(a[None, :3], name)
+        return a
+
+    def _check_reachable(self, positions: np.ndarray, name: str) -> None:
+        reach = float(self.config["robot"]["reach"])
+        d = np.linalg.norm(positions - SHOULDER, axis=-1)
+        bad = np.nonzero(d > reach)[0]
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(
+                f"{name}: TCP position {np.round(positions[i], 4).tolist()} (sample {i}) is out of "
+                f"reach: {d[i]:.3f} m from the shoulder, the Panda reaches {reach} m"
+            )
+        low = np.nonzero(positions[:, 2] < -0.01)[0]
+        if low.size:
+            i = int(low[0])
+            raise ValueError(
+                f"{name}: TCP position {np.round(positions[i], 4).tolist()} (sample {i}) is below "
+                "the table (z < -0.01 m); expected z >= 0"
+            )
+
+    # ------------------------------------------------------------------------------- IK
+    def inverse_kinematics(self, position, quaternion, seed: np.ndarray | None = None, iterations: int = 300) -> np.ndarray:
+        """Arm joints (7,) placing the TCP at the pose; raises ``ValueError`` if unreachable."""
+        target_p = np.asarray(position, dtype=np.float64)
+        target_q = rot.normalize(np.asarray(quaternion, dtype=np.float64))
+        lo, hi = self.kin.lower, self.kin.upper
+        rest = self.gains.rest_joints
+        seeds = [rest if seed is None else np.asarray(seed, dtype=np.float64)]
+        rng = np.random.default_rng(12345)  # fixed: IK must not depend on any caller's randomness
+        seeds += [np.clip(rest + rng.normal(0, 0.5, 7), lo, hi) for _ in range(4)]
+        best = (np.inf, None)
+        for q in seeds:
+            q = q.copy()
+            for _ in range(iterations):
+                p, quat, J = self.kin.tcp(q)
+                e = np.concatenate([target_p - p, rot.relative_rotation_vector(quat, target_q)])
+                err = float(np.linalg.norm(e[:3]) + 0.1 * np.linalg.norm(e[3:]))
+                if np.linalg.norm(e[:3]) < 1e-5 and np.linalg.norm(e[3:]) < 1e-4:
+                    break
+                JJt = J @ J.T + 1e-4 * np.eye(6)
+                dq = J.T @ np.linalg.solve(JJt, e)
+                N = np.eye(7) - J.T @ np.linalg.solve(JJt, J)
+                dq += N @ (0.1 * (rest - q))
+                q = np.clip(q + np.clip(dq, -0.3, 0.3), lo + 1e-3, hi - 1e-3)
+            p, quat, _ = self.kin.tcp(q)
+            pe = float(np.linalg.norm(target_p - p))
+            oe = float(rot.angle_between(quat, target_q))
+            if pe < 1e-4 and oe < 1e-3:
+                return q
+            if pe + 0.1 * oe < best[0]:
+                best = (pe + 0.1 * oe, (pe, oe))
+        pe, oe = best[1]
+        raise ValueError(
+            f"robot_state: TCP pose at {np.round(target_p, 4).tolist()} with orientation "
+            f"{np.round(target_q, 4).tolist()} (w-x-y-z) is not reachable within the joint limits "
+            f"(best IK residual {pe * 1000:.1f} mm, {math.degrees(oe):.1f} deg)"
+        )
+
+    # ------------------------------------------------------------------------------- reset
+    def reset(
+        self,
+        object_pose=None,
+        robot_state=None,
+        joints=None,
+        settle_s: float = 0.3,
+        check_overlap: bool = True,
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Rebuild the world and place the robot and the box; returns :meth:`observe`.
+
+        Parameters
+        ----------
+        object_pose : the box's pose: (7,) position + quaternion w-x-y-z, (4,) x, y, z, yaw, or
+            (3,) x, y, yaw (lying flat on the table or platform); default from the config.
+        robot_state : (8,) TCP pose + gripper opening, solved by IK (nearest the rest posture).
+        joints : (9,) or (7,) joint positions, instead of ``robot_state``.
+        settle_s : seconds of holding still afterwards (the box settles, transients decay).
+        """
+        if robot_state is not None and joints is not None:
+            raise ValueError("reset: give robot_state or joints, not both")
+        o_pose = (
+            self._parse_object_pose(object_pose)
+            if object_pose is not None
+            else pose_from_xyz_yaw(*self.config["objects"]["o"]["pose"])
+        )
+        if robot_state is not None:
+            rs = self._parse_robot_state(robot_state)
+            q = np.concatenate([self.inverse_kinematics(rs[:3], rs[3:7]), [rs[7] / 2, rs[7] / 2]])
+        elif joints is not None:
+            j = _as_array(joints, (7, 9), "joints")
+            q = np.concatenate([j, [self._grip_max / 2] * 2]) if j.shape[0] == 7 else j.copy()
+        else:
+            q = np.concatenate([self.gains.rest_joints, [self._grip_max / 2] * 2])
+        self._build()
+        c = self._client
+        for j, v in zip(ALL_JOINTS, q):
+            c.resetJointState(self.robot_id, j, float(v), 0.0)
+        c.resetBasePositionAndOrientation(self.body_ids["o"], o_pose[:3].tolist(), rot.to_pybullet(o_pose[3:]))
+        if check_overlap:
+            self._check_placement(o_pose)
+        self._set_gripper(q[7] + q[8], force=True)
+        if settle_s > 0:
+            self.hold(settle_s)
+        self._reset_objects = self.object_poses()
+        return self.observe()
+
+    def _check_placement(self, o_pose: np.ndarray) -> None:
+        c = self._client
+        o = self.body_ids["o"]
+        if o_pose[2] < self.box_size[2] / 2 - 0.002 - 1e-9 and not self._closest(o, self.table_id) is None:
+            pass
+        for name, bid in [("table", self.table_id)] + [(n, self.body_ids[n]) for n in STATIC_NAMES]:
+            depth = self._penetration(o, bid)
+            if depth > 0.002:
+                raise ValueError(
+                    f"object_pose: box o at {np.round(o_pose[:3], 4).tolist()} penetrates {name} by "
+                    f"{depth * 1000:.1f} mm; objects must not be placed inside each other "
+                    f"(e.g. put it on top: z = {self.support_height(o_pose[0], o_pose[1]) + self.box_size[2] / 2:.3f})"
+                )
+        depth = self._penetration(o, self.robot_id)
+        if depth > 0.002:
+            raise ValueError(
+                f"object_pose: box o at {np.round(o_pose[:3], 4).tolist()} overlaps the robot by "
+                f"{depth * 1000:.1f} mm; move the box or the robot"
+            )
+
+    def _closest(self, a: int, b: int):
+        pts = self._client.getClosestPoints(a, b, 0.0)
+        return pts if pts else None
+
+    def _penetration(self, a: int, b: int) -> float:
+        pts = self._client.getClosestPoints(a, b, 0.0)
+        return max((-p[8] for p in pts), default=0.0)
+
+    def reset_in_hand(self, grasp: str, robot_state, settle_s: float = 0.4) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Rebuild the world with the box held in the hand (set-up for translate/insert/drop).
+
+        Parameters
+        ----------
+        grasp : ``"top"`` or ``"side"`` — how the box sits in the hand (see :func:`box_in_hand`).
+        robot_state : (8,) or (7,) TCP pose; the gripper opening is taken from the box.
+        """
+        if grasp not in GRASPS:
+            raise ValueError(f"grasp: expected one of {sorted(GRASPS)}, got {grasp!r}")
+        a = _as_array(robot_state, (7, 8), "robot_state")
+        width = float(self.box_size[1])
+        rs = self._parse_robot_state(np.concatenate([a[:7], [width]]))
+        box = box_in_hand(rs[:3], rs[3:7], grasp, self.config)
+        q = np.concatenate([self.inverse_kinematics(rs[:3], rs[3:7]), [width / 2 + 0.001] * 2])
+        self._build()
+        c = self._client
+        for j, v in zip(ALL_JOINTS, q):
+            c.resetJointState(self.robot_id, j, float(v), 0.0)
+        c.resetBasePositionAndOrientation(self.body_ids["o"], box[:3].tolist(), rot.to_pybullet(box[3:]))
+        for name in ("table",) + STATIC_NAMES:
+            bid = self.table_id if name == "table" else self.body_ids[name]
+            if self._penetration(self.body_ids["o"], bid) > 0.002 or self._penetration(self.robot_id, bid) > 0.002:
+                raise ValueError(
+                    f"robot_state: holding the box ({grasp} grasp) at {np.round(rs[:3], 4).tolist()} "
+                    f"puts the robot or the box inside {name}"
+                )
+        self._set_gripper(width, force=True)
+        self.hold(settle_s, gripper=width)
+        if not self.fingers_touch("o"):
+            raise RuntimeError(f"reset_in_hand: the {grasp} grasp set-up did not end with both fingers on the box")
+        self._reset_objects = self.object_poses()
+        return self.observe()
+
+    # ------------------------------------------------------------------------------- control
+    def _set_gripper(self, reference_opening: float, force: bool = False) -> None:
+        target = float(gripper_command(reference_opening, self._grip_max, self._grip_squeeze))
+        if not force and self._grip_target is not None and abs(target - self._grip_target) < 1e-6:
+            return
+        self._grip_target = target
+        for j in FINGER_JOINTS:
+            self._client.setJointMotorControl2(
+                self.robot_id, j, pb.POSITION_CONTROL, targetPosition=target / 2,
+                force=self._grip_force, maxVelocity=self._grip_vmax,
+            )
+
+    def hold(self, seconds: float, gripper: float | None = None) -> TrackResult:
+        """Hold the current TCP pose (and gripper, unless given) for ``seconds``."""
+        state = self.robot_state()
+        if gripper is not None:
+            state[7] = gripper
+        n = max(2, int(round(seconds * self.reference_rate_hz)) + 1)
+        return self.track(np.repeat(state[None], n, axis=0), feedforward=False, check=False)
+
+    def track(
+        self,
+        reference,
+        velocity=None,
+        feedforward: bool = True,
+        check: bool = True,
+    ) -> TrackResult:
+        """Track a reference given at the reference rate (50 Hz) with the impedance controller.
+
+        Parameters
+        ----------
+        reference : (T, 8) robot states (TCP position, quaternion w-x-y-z, gripper opening).
+            Sample 0 is the target at the current instant; the run lasts (T - 1) / 50 s.
+        velocity : optional (T, 6) feed-forward twist (linear m/s, angular rad/s, world frame),
+            held over each interval. Without it, ``feedforward`` uses the reference's own
+            finite-difference twist.
+        check : validate the reference (shape, finite, unit quaternions, within reach).
+
+        Returns
+        -------
+        :class:`TrackResult` with one sample per reference sample.
+        """
+        ref = self._check_reference(reference, velocity) if check else np.asarray(reference, dtype=np.float64)
+        vel = None if velocity is None else np.asarray(velocity, dtype=np.float64)
+        dense = densify(ref, self.steps_per_sample, self.dt, vel, feedforward)
+        T = ref.shape[0]
+        s = self.steps_per_sample
+        c = self._client
+        rid = self.robot_id
+        kin = self.kin
+        gains = self.gains
+        zeros9 = [0.0] * 9
+        achieved = np.empty((T, 8))
+        joints = np.empty((T, 9))
+        obj_ids = [(n, self.body_ids[n]) for n in OBJECT_NAMES]
+        objects = {n: np.empty((T, 7)) for n in OBJECT_NAMES}
+        contacts: dict[tuple[str, str], Contact] = {}
+        env_ids = {self.table_id: "table", **{self.body_ids[n]: n for n in OBJECT_NAMES}}
+        n_steps = (T - 1) * s
+        t0 = self.time
+        wall0 = time.perf_counter()
+        torch_backend = self.kinematics_backend == "torch"
+        for k in range(n_steps + 1):
+            states = c.getJointStates(rid, ALL_JOINTS)
+            q = [st[0] for st in states]
+            qa = np.array(q[:7])
+            if torch_backend:
+                p, quat, J = kin.tcp(qa[None], backend="torch")
+                p, quat, J = p[0], quat[0], J[0]
+            else:
+                p, quat, J = kin.tcp(qa)
+            if k % s == 0:
+                i = k // s
+                achieved[i, :3] = p
+                achieved[i, 3:7] = quat
+                achieved[i, 7] = q[7] + q[8]
+                joints[i] = q
+                for n, bid in obj_ids:
+                    pos, orn = c.getBasePositionAndOrientation(bid)
+                    objects[n][i, :3] = pos
+                    objects[n][i, 3:] = (orn[3], orn[0], orn[1], orn[2])
+                if self.gui:
+                    lag = (self.time - t0) - (time.perf_counter() - wall0)
+                    if lag > 0:
+                        time.sleep(lag)
+            if k == n_steps:
+                break
+            qd = [st[1] for st in states]
+            bias = c.calculateInverseDynamics(rid, q, qd, zeros9)
+            tau = impedance_torques(
+                gains, qa[None], np.array(qd[:7])[None], p[None], quat[None], J[None],
+                dense.position[k][None], dense.quaternion[k][None], dense.twist[k][None],
+                np.array(bias[:7])[None],
+            )[0]
+            c.setJointMotorControlArray(rid, ARM_JOINTS, pb.TORQUE_CONTROL, forces=tau.tolist())
+            self._set_gripper(dense.gripper[k])
+            c.stepSimulation()
+            self.time += self.dt
+            if k % _CONTACT_EVERY == 0:
+                self._collect_contacts(contacts, env_ids)
+        return self._finish(ref, achieved, objects, joints, contacts, t0)
+
+    def _collect_contacts(self, contacts: dict, env_ids: dict) -> None:
+        for pt in self._client.getContactPoints(bodyA=self.robot_id):
+            other = env_ids.get(pt[2])
+            # PyBullet also lists points within its contact margin; only touching ones count.
+            if other is None or pt[8] > 0.0:
+                continue
+            key = (self.link_names.get(pt[3], str(pt[3])), other)
+            f = float(pt[9])
+            if key in contacts:
+                ct = contacts[key]
+                ct.max_force = max(ct.max_force, f)
+                ct.samples += 1
+            else:
+                contacts[key] = Contact(key[0], other, f, round(self.time, 6), 1)
+
+    def _finish(self, ref, achieved, objects, joints, contacts, t0) -> TrackResult:
+        achieved[:, 3:7] = continuous_quaternions(achieved[:, 3:7])
+        for n in objects:
+            objects[n][:, 3:] = continuous_quaternions(objects[n][:, 3:])
+        T = ref.shape[0]
+        times = t0 + np.arange(T) / self.reference_rate_hz
+        pos_err = np.linalg.norm(ref[:, :3] - achieved[:, :3], axis=1)
+        ori_err = rot.angle_between(ref[:, 3:7], achieved[:, 3:7])
+        return TrackResult(times, ref, achieved, objects, joints, pos_err, ori_err, list(contacts.values()))
+
+    def _check_reference(self, reference, velocity) -> np.ndarray:
+        ref = _as_array(reference, (8,), "reference")
+        if ref.ndim != 2 or ref.shape[0] < 2:
+            raise ValueError(f"reference: expected shape (T, 8) with T >= 2, got {ref.shape}")
+        n = np.linalg.norm(ref[:, 3:7], axis=1)
+        bad = np.nonzero(np.abs(n - 1.0) > 1e-3)[0]
+        if bad.size:
+            raise ValueError(
+                f"reference: quaternion (columns 3:7, w-x-y-z) must have unit norm; sample "
+                f"{int(bad[0])} has norm {n[bad[0]]:.6f}"
+            )
+        ref = ref.copy()
+        ref[:, 3:7] /= n[:, None]
+        if (ref[:, 7] < -1e-6).any() or (ref[:, 7] > self._grip_max + 1e-6).any():
+            raise ValueError(f"reference: gripper opening (column 7) must be in [0, {self._grip_max}] m")
+        self._check_reachable(ref[:, :3], "reference")
+        if velocity is not None:
+            v = _as_array(velocity, (6,), "velocity")
+            if v.shape != (ref.shape[0], 6):
+                raise ValueError(f"velocity: expected shape ({ref.shape[0]}, 6), got {v.shape}")
+        return ref
+
+    # ------------------------------------------------------------------------------- contacts
+    def fingers_touch(self, name: str = "o") -> bool:
+        """Both fingers are in contact with object ``name``."""
+        bid = self.body_ids[name]
+        c = self._client
+        return all(len(c.getContactPoints(self.robot_id, bid, j, -1)) > 0 for j in FINGER_JOINTS)
+
+    def robot_touches(self, name: str = "o") -> bool:
+        return len(self._client.getContactPoints(self.robot_id, self.body_ids[name])) > 0
+
+    def current_contacts(self) -> list[Contact]:
+        contacts: dict = {}
+        env_ids = {self.table_id: "table", **{self.body_ids[n]: n for n in OBJECT_NAMES}}
+        self._collect_contacts(contacts, env_ids)
+        return list(contacts.values())
+
+    # ------------------------------------------------------------------------------- success
+    def check_success(self, skill: str, result: TrackResult | None = None, start_objects=None, destination=None) -> Outcome:
+        """Judge the skill physically from the current state (see :mod:`tptorch.sim.success`)."""
+        from .success import check_success
+
+        return check_success(self, skill, result=result, start_objects=start_objects, destination=destination)
+
+    # ------------------------------------------------------------------------------- images
+    def snapshot(self, path: str | Path, width: int | None = None, height: int | None = None) -> Path:
+        """Render the scene with the configured camera and save it as PNG."""
+        import matplotlib.image
+
+        cam = self.config["camera"]
+        w = int(width or cam["width"])
+        h = int(height or cam["height"])
+        c = self._client
+        view = c.computeViewMatrixFromYawPitchRoll(cam["target"], cam["distance"], cam["yaw"], cam["pitch"], 0.0, 2)
+        proj = c.computeProjectionMatrixFOV(50.0, w / h, 0.02, 5.0)
+        renderer = pb.ER_BULLET_HARDWARE_OPENGL if self.gui else pb.ER_TINY_RENDERER
+        img = c.getCameraImage(w, h, view, proj, renderer=renderer)
+        rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (h, w, 4))
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        matplotlib.image.imsave(path, rgba[:, :, :3])
+        return path
+
+
+def continuous_quaternions(q: np.ndarray) -> np.ndarray:
+    """Flip signs along a (T, 4) sequence so consecutive samples share a hemisphere (first w ≥ 0)."""
+    q = np.array(q, dtype=np.float64)
+    if q.shape[0] == 0:
+        return q
+    q[0] = rot.canonical(q[0])
+    dots = np.sum(q[1:] * q[:-1], axis=1)
+    # Cumulative sign: a flip at sample i propagates to every later one.
+    raw = np.sum(q[1:] * q[:-1], axis=1)
+    signs = np.ones(q.shape[0])
+    for i in range(1, q.shape[0]):
+        if np.dot(q[i], q[i - 1] * signs[i - 1]) < 0:
+            signs[i] = -1.0
+    del dots, raw
+    return q * signs[:, None]
+
+
+# ----------------------------------------------------------------------------------- grasps
+GRASPS = ("top", "side")
+
+
+def side_hand_orientation(approach_yaw: float, pitch: float) -> np.ndarray:
+    """Hand quaternion for a side grasp: approach along heading ``approach_yaw``, pitched down by
+    ``pitch``, fingers spreading horizontally (hand x pointing down)."""
+    ct, st = math.cos(pitch), math.sin(pitch)
+    z = np.array([ct, 0.0, -st])
+    y = np.array([0.0, 1.0, 0.0])
+    x = np.cross(y, z)
+    R0 = np.stack([x, y, z], axis=1)
+    Rz = rot.to_matrix(rot.from_yaw(approach_yaw))
+    return rot.from_matrix(Rz @ R0)
+
+
+def top_hand_orientation(yaw: float) -> np.ndarray:
+    """Hand quaternion pointing straight down with the hand's x axis at heading ``yaw``."""
+    return rot.multiply(rot.from_yaw(yaw), np.array([0.0, 1.0, 0.0, 0.0]))
+
+
+def box_in_hand(tcp_position, tcp_quaternion, grasp: str, config: Mapping) -> np.ndarray:
+    """World pose (7,) of the box when held with ``grasp`` at the given TCP pose.
+
+    top: box centre at the TCP, box x along hand x, box z against hand z (the fingers pinch the
+    box's narrow sides). side: the fingertips are ``side_grip_depth`` past the box's rear face,
+    box x along the horizontal approach, box bottom 2 mm below the lowest fingertip point.
+    """
+    p = np.asarray(tcp_position, dtype=np.float64)
+    qh = rot.normalize(np.asarray(tcp_quaternion, dtype=np.float64))
+    if grasp == "top":
+        q_box = rot.multiply(qh, np.array([0.0, 1.0, 0.0, 0.0]))
+        return np.concatenate([p, rot.canonical(q_box)])
+    if grasp == "side":
+        size = np.asarray(config["objects"]["o"]["size"], dtype=np.float64)
+        pitch = float(config["demonstrator"]["side_pitch"])
+        depth = float(config["demonstrator"]["side_grip_depth"])
+        # In the hand frame of side_hand_orientation(0, pitch), box axes are world axes.
+        R0 = rot.to_matrix(side_hand_orientation(0.0, pitch))
+        q_rel = rot.from_matrix(R0.T)
+        forward = TIP_OFFSET * math.cos(pitch) - depth + size[0] / 2
+        down = side_tcp_height(pitch) - size[2] / 2
+        p_rel = R0.T @ np.array([forward, 0.0, -down])
+        return np.concatenate([p + rot.rotate(qh, p_rel), rot.canonical(rot.multiply(qh, q_rel))])
+    raise ValueError(f"grasp: expected one of {GRASPS}, got {grasp!r}")
+
+
+#: Distance from the TCP to the fingertips along the hand's z axis (m).
+TIP_OFFSET = 0.007
+#: Half thickness of a finger along the hand's x axis (m).
+FINGER_HALF_THICKNESS = 0.0105
+
+
+def side_tcp_height(pitch: float, clearance: float = 0.002) -> float:
+    """Height of the TCP above the support during a side grasp (lowest finger point at ``clearance``)."""
+    return clearance + TIP_OFFSET * math.sin(pitch) + FINGER_HALF_THICKNESS * math.cos(pitch)

@@ -1,0 +1,128 @@
+"""Physical success checks per skill (DESIGN.md §6): judged by physics, never by a region rule.
+
+- grasp_top / grasp_side: the box is lifted (at least ``success.lift_height`` above where it
+  started) with both fingers in contact with it.
+- translate: the box is at rest at the destination ``d`` (position within
+  ``place_position_tolerance``, heading within ``place_yaw_tolerance`` modulo the box's 180°
+  symmetry) and the robot no longer touches it.
+- insert / drop: the box is at rest inside b1 / b2 and the robot no longer touches it.
+
+Every outcome lists the robot's contacts with table, platform, b1 and b2 seen during the run.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from . import rotations as rot
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .env import Outcome, SimEnv, TrackResult
+
+SKILLS = ("grasp_top", "grasp_side", "translate", "insert", "drop")
+
+
+def _local(env: "SimEnv", name: str, point: np.ndarray) -> np.ndarray:
+    pose = env.object_pose(name)
+    return rot.rotate(rot.conjugate(pose[3:]), point - pose[:3])
+
+
+def _at_rest(env: "SimEnv") -> tuple[bool, float, float]:
+    lin, ang = env.object_velocity("o")
+    v, w = float(np.linalg.norm(lin)), float(np.linalg.norm(ang))
+    limit = float(env.config["success"]["rest_speed"])
+    return (v < limit and w < 10 * limit), v, w
+
+
+def inside_b1(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
+    b1 = env.config["objects"]["b1"]
+    L, W = b1["inner"]
+    local = _local(env, "b1", box_position)
+    h = env.box_size[2] / 2
+    ok = abs(local[0]) < L / 2 and abs(local[1]) < W / 2 and abs(local[2] - h) < 0.006
+    return bool(ok), local
+
+
+def inside_b2(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
+    b2 = env.config["objects"]["b2"]
+    X, Y = b2["inner"]
+    local = _local(env, "b2", box_position)
+    ok = abs(local[0]) < X / 2 and abs(local[1]) < Y / 2 and 0.0 < local[2] < b2["floor_thickness"] + b2["wall_height"]
+    return bool(ok), local
+
+
+def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None, start_objects=None, destination=None) -> "Outcome":
+    """Judge ``skill`` from ``env``'s current state.
+
+    Parameters
+    ----------
+    result : the :class:`TrackResult` of the run (its environment contacts are reported).
+    start_objects : {name: pose (7,)} at the skill's start (default: poses at the last reset).
+    destination : translate's ``d``, pose (7,) or (4,) x, y, z, yaw of the box.
+    """
+    from .env import Outcome
+
+    if skill not in SKILLS:
+        raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
+    contacts = result.environment_contacts() if result is not None else []
+    start = start_objects if start_objects is not None else env._reset_objects
+    box = env.object_pose("o")
+    touched = ", ".join(f"{c.robot_link}-{c.other} ({c.max_force:.0f} N)" for c in contacts)
+    note = f"; robot touched {touched}" if touched else ""
+    details: dict = {"box_pose": box.tolist()}
+
+    if skill in ("grasp_top", "grasp_side"):
+        z0 = float(np.asarray(start["o"])[2])
+        lift = float(box[2] - z0)
+        both = env.fingers_touch("o")
+        need = float(env.config["success"]["lift_height"])
+        details.update(lift=lift, fingers_in_contact=both)
+        if lift >= need and both:
+            return Outcome(True, f"box lifted {lift:.3f} m with both fingers in contact{note}", contacts, details)
+        why = []
+        if lift < need:
+            why.append(f"box lifted only {lift:.3f} m (< {need} m)")
+        if not both:
+            why.append("not both fingers in contact with the box")
+        return Outcome(False, " and ".join(why) + note, contacts, details)
+
+    rest, v, w = _at_rest(env)
+    released = not env.robot_touches("o")
+    details.update(at_rest=rest, speed=v, angular_speed=w, released=released)
+    problems = []
+    if not rest:
+        problems.append(f"box still moving ({v:.3f} m/s, {w:.2f} rad/s)")
+    if not released:
+        problems.append("robot still touches the box")
+
+    if skill == "translate":
+        if destination is None:
+            raise ValueError("destination: translate needs its destination d (pose (7,) or x, y, z, yaw)")
+        d = env._parse_object_pose(destination, "destination")
+        tol_p = float(env.config["success"]["place_position_tolerance"])
+        tol_y = float(env.config["success"]["place_yaw_tolerance"])
+        err_p = float(np.linalg.norm(box[:3] - d[:3]))
+        dyaw = float(rot.yaw_of(box[3:]) - rot.yaw_of(d[3:]))
+        err_y = abs((dyaw + math.pi / 2) % math.pi - math.pi / 2)  # the box looks the same turned by π
+        tilt = float(rot.angle_between(rot.from_yaw(rot.yaw_of(box[3:])), box[3:]))
+        details.update(position_error=err_p, yaw_error=err_y, tilt=tilt)
+        if err_p > tol_p:
+            problems.append(f"box {err_p * 1000:.1f} mm from d (> {tol_p * 1000:.0f} mm)")
+        if err_y > tol_y:
+            problems.append(f"box heading {math.degrees(err_y):.1f} deg off d")
+        if tilt > 0.2:
+            problems.append(f"box not lying flat (tilted {math.degrees(tilt):.0f} deg)")
+        ok_text = f"box at rest {err_p * 1000:.1f} mm from d, released"
+    else:
+        inside, local = (inside_b1 if skill == "insert" else inside_b2)(env, box[:3])
+        target = "b1" if skill == "insert" else "b2"
+        details.update(inside=inside, local_position=local.tolist())
+        if not inside:
+            problems.append(f"box not inside {target} (at {np.round(local, 4).tolist()} in {target}'s frame)")
+        ok_text = f"box at rest inside {target}, released"
+    if problems:
+        return Outcome(False, "; ".join(problems) + note, contacts, details)
+    return Outcome(True, ok_text + note, contacts, details)
