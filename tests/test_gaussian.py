@@ -166,3 +166,28 @@ def test_bad_input_raises(gen):
         Gaussian.fit(Euclidean(2), torch.zeros(5, 2), torch.ones(4))
     with pytest.raises(ValueError, match="differs"):
         product(Gaussian(POSE, POSE.identity(), torch.eye(6)), Gaussian(ROBOT, ROBOT.identity(), torch.eye(7)))
+
+
+def test_product_far_apart_factors_converge_or_warn(gen):
+    """Factors whose orientations disagree by up to π: no NaN; either converged or reported."""
+    import warnings
+
+    from tptorch.settings import NumericalWarning
+
+    n = 300
+    cov = torch.diag(torch.tensor([1e-3, 1e-3, 1e-3, 0.05, 0.05, 0.05, 1e-4]))
+    state = lambda: torch.cat([torch.randn(n, 3, generator=gen) * 0.1, random_quaternions(n, gen), torch.rand(n, 1, generator=gen)], -1)
+    g1, g2 = Gaussian(ROBOT, state(), cov), Gaussian(ROBOT, state(), 2 * cov)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        p = product(g1, g2)
+    assert torch.isfinite(p.mean).all() and torch.isfinite(p.cov).all()
+    eta = 0
+    for g in (g1, g2):
+        Pt = ROBOT.transport_bilinear(g.mean, p.mean, g.precision)
+        eta = eta + (Pt @ ROBOT.log(p.mean, g.mean).unsqueeze(-1)).squeeze(-1)
+    converged = eta.abs().amax(-1) < 1e-6
+    n_reported = sum(int(str(w.message).split(": ")[1].split(" of ")[0]) for w in caught
+                     if issubclass(w.category, NumericalWarning))
+    assert converged.float().mean() > 0.9
+    assert n_reported >= int((~converged).sum())

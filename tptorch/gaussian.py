@@ -231,17 +231,23 @@ def product(
 ) -> Gaussian:
     """The (normalised) product of Gaussians on one manifold, as a Gaussian.
 
-    On a curved manifold there is no closed form: starting from the first factor's mean μ, every
-    factor is moved into the tangent space at μ (its mean by ``log(μ, ·)``, its precision by
-    parallel transport), the Euclidean product is taken there, μ steps by ``exp``, and this
-    repeats until the step is below ``tol`` (default ``NUMERICS.iteration_tolerance``). Entries of
-    the batch that have converged stop iterating. Non-convergence after ``max_iter`` warns, naming
-    how many did not converge. Pass ``iterations`` for a fixed number of steps for the whole batch
-    (a deterministic cost and graph, as for autograd in planning). On flat manifolds one step is
-    exact. The returned covariance is the inverse of the summed transported precisions at the
-    returned mean.
+    On a curved manifold there is no closed form. The product mean μ is the point where the
+    factors, moved into the tangent space at μ (means by ``log(μ, ·)``, precisions Λ_p by parallel
+    transport T_p), multiply to a Gaussian centred at μ itself:
 
-    All factors must share the manifold; their batch shapes broadcast. Returns batch shape = the
+        G(μ) = Σ_p T_p Λ_p log(m_p, μ) = 0,        Σ(μ) = (Σ_p T_p Λ_p T_pᵀ)⁻¹.
+
+    The textbook iteration (multiply in the tangent space at the current estimate, step with
+    ``exp``, repeat) converges linearly and slowly when factors disagree by a large rotation; we
+    solve the same equation by Newton's method with its exact derivative (SO(3) Jacobians of the
+    log map and of the half-angle transport), which converges quadratically from the first
+    factor's mean. Iteration stops per batch entry when the step is below ``tol`` (default
+    ``NUMERICS.iteration_tolerance``); entries whose step stops shrinking (factors near each
+    other's cut locus, where the product is ill-defined) or that reach ``max_iter`` are counted
+    and reported in one warning. ``iterations=k`` runs exactly k steps on the whole batch (a fixed
+    cost and autograd graph, as planning uses). On flat manifolds one step is exact.
+
+    All factors must share the manifold; their batch shapes broadcast. Returns a Gaussian of the
     broadcast batch shape.
     """
     if len(gaussians) == 1 and isinstance(gaussians[0], (list, tuple)):
@@ -259,65 +265,114 @@ def product(
     means = [g.mean.expand(*batch, A) for g in gaussians]
     precisions = [g.precision.expand(*batch, D, D) for g in gaussians]
 
-    def summed_precision(mu, ms, Ps):
-        lam, eta = 0.0, 0.0
-        for m, P in zip(ms, Ps):
-            Pt = M.transport_bilinear(m, mu, P)
-            lam = lam + Pt
-            eta = eta + (Pt @ M.log(mu, m).unsqueeze(-1)).squeeze(-1)
-        return lam, eta
-
-    mu = means[0]
-    if M.is_flat or iterations is not None:
-        for _ in range(1 if M.is_flat else int(iterations)):
-            lam, eta = summed_precision(mu, means, precisions)
-            L = torch.linalg.cholesky(lam)
-            mu = M.exp(mu, torch.cholesky_solve(eta.unsqueeze(-1), L).squeeze(-1))
-        if not M.is_flat:
-            lam, _ = summed_precision(mu, means, precisions)
-            L = torch.linalg.cholesky(lam)
+    if M.is_flat:
+        lam = sum(precisions)
+        eta = sum((P @ (m - means[0]).unsqueeze(-1)).squeeze(-1) for m, P in zip(means, precisions))
+        L = torch.linalg.cholesky(lam)
+        mu = means[0] + torch.cholesky_solve(eta.unsqueeze(-1), L).squeeze(-1)
         return Gaussian(M, mu, torch.cholesky_inverse(L), precision=lam, validate=False)
+
+    # Factors stacked on a leading axis: every operation below runs once for all of them.
+    means = torch.stack(means)  # (F, ..., A)
+    precisions = torch.stack(precisions)  # (F, ..., D, D)
+    mu = means[0]
+    if iterations is not None:
+        for _ in range(int(iterations)):
+            mu = M.exp(mu, _newton_step(M, mu, means, precisions))
+        return _at_point(M, mu, means, precisions)
 
     max_iter = NUMERICS.max_iterations if max_iter is None else max_iter
     tol = NUMERICS.iteration_tolerance if tol is None else tol
-    # Work on a flat batch so converged entries can drop out of the iteration.
+    # A flat batch, so that finished entries drop out of the iteration.
     n = math.prod(batch)
-    mu = mu.reshape(n, A)
-    means = [m.reshape(n, A) for m in means]
-    precisions = [P.reshape(n, D, D) for P in precisions]
-    lam_out = mu.new_empty(n, D, D)
-    L_out = mu.new_empty(n, D, D)
+    mu = mu.reshape(n, A).clone()
+    ms = means.reshape(-1, n, A)
+    Ps = precisions.reshape(-1, n, D, D)
+    best = mu.new_full((n,), float("inf"))
+    stalled = torch.zeros(n, dtype=torch.long, device=mu.device)
+    failed = torch.zeros(n, dtype=torch.bool, device=mu.device)
     active = torch.arange(n, device=mu.device)
-    ms, Ps, mu_a = means, precisions, mu
+    mu_a = mu
     for _ in range(max_iter):
-        lam, eta = summed_precision(mu_a, ms, Ps)
-        L = torch.linalg.cholesky(lam)
-        step = torch.cholesky_solve(eta.unsqueeze(-1), L).squeeze(-1)
-        done = step.detach().abs().amax(-1) < tol
-        # Converged entries keep μ (the fixed point, where lam was evaluated).
-        idx_done = active[done]
-        mu = mu.index_copy(0, idx_done, mu_a[done])
-        lam_out = lam_out.index_copy(0, idx_done, lam[done])
-        L_out = L_out.index_copy(0, idx_done, L[done])
-        keep = ~done
+        step = _newton_step(M, mu_a, ms, Ps)
+        size = step.detach().abs().amax(-1)
+        size = torch.where(torch.isfinite(size), size, torch.full_like(size, float("inf")))
+        # Newton converges quadratically: after a step of size s the error is O(s²), so a step
+        # below 0.1·√tol is taken and the entry is finished (saves the confirming iteration).
+        done = size < 0.1 * math.sqrt(tol)
+        improved = size < 0.5 * best[active]
+        best[active] = torch.where(improved, size, best[active])
+        stalled[active] = torch.where(improved, 0, stalled[active] + 1)
+        give_up = (stalled[active] >= 4) & ~done
+        failed[active[give_up]] = True
+        finished = done | give_up
+        final = torch.where((done & ~give_up).unsqueeze(-1), M.exp(mu_a, step), mu_a)
+        mu.index_copy_(0, active[finished], final[finished])
+        keep = ~finished
         if not bool(keep.any()):
             break
         active = active[keep]
         mu_a = M.exp(mu_a[keep], step[keep])
-        ms = [m[keep] for m in ms]
-        Ps = [P[keep] for P in Ps]
+        ms = ms[:, keep]
+        Ps = Ps[:, keep]
     else:
-        lam, _ = summed_precision(mu_a, ms, Ps)
-        L = torch.linalg.cholesky(lam)
-        mu = mu.index_copy(0, active, mu_a)
-        lam_out = lam_out.index_copy(0, active, lam)
-        L_out = L_out.index_copy(0, active, L)
-        warn(f"Gaussian product on {M}: {active.numel()} of {n} not converged after {max_iter} "
-             f"iterations (tol {tol:.0e})")
-    g = Gaussian(M, mu.reshape(*batch, A), torch.cholesky_inverse(L_out).reshape(*batch, D, D),
-                 precision=lam_out.reshape(*batch, D, D), validate=False)
-    g._scale_tril = None
-    return g
+        mu.index_copy_(0, active, mu_a)
+        failed[active] = True
+    if bool(failed.any()):
+        warn(f"Gaussian product on {M}: {int(failed.sum())} of {n} not converged (tol {tol:.0e}, "
+             f"at most {max_iter} iterations; their factors may be near each other's cut locus)")
+    out = _at_point(M, mu, means.reshape(-1, n, A), precisions.reshape(-1, n, D, D))
+    return Gaussian(M, out.mean.reshape(*batch, A), out.cov.reshape(*batch, D, D),
+                    precision=out._precision.reshape(*batch, D, D), validate=False)
+
+
+def _at_point(M: Manifold, mu: Tensor, means, precisions) -> Gaussian:
+    """The product Gaussian with mean ``mu``: covariance = inverse of the transported precisions."""
+    lam = M.transport_bilinear(means, mu, precisions).sum(0)
+    L = torch.linalg.cholesky(lam)
+    return Gaussian(M, mu, torch.cholesky_inverse(L), precision=lam, validate=False)
+
+
+def _newton_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
+    """Newton step δ (tangent at μ) for G(μ) = Σ_p T_p Λ_p r_p = 0, r_p = log(m_p, μ).
+
+    For an S^3 factor, T_p is the rotation by r_p / 2 and dr_p/dδ = J_l(r_p)⁻¹ (δ a world-frame
+    perturbation μ → Exp(δ) μ); the derivative of T_p applied to w = Λ_p r_p adds
+    -½ [T_p w]× J_l(r_p / 2) J_l(r_p)⁻¹. Flat factors contribute identities. Rotation parts of the
+    step are limited to π/2 (a trust region for factors far apart).
+    """
+    from .manifolds import Product, UnitQuaternion
+    from .manifolds.quaternion import hat, left_jacobian, left_jacobian_inverse, quat_to_matrix, rotvec_to_quat
+
+    factors = M.factors if isinstance(M, Product) else (M,)
+    t_slices = M.tangent_slices if isinstance(M, Product) else [slice(0, M.dim)]
+    # means (F, ..., A) and precisions (F, ..., D, D): all factors at once.
+    r = M.log(means, mu)
+    w = (precisions @ r.unsqueeze(-1)).squeeze(-1)
+    X = precisions.expand(*r.shape[:-1], M.dim, M.dim)
+    Tw = w
+    for f, s in zip(factors, t_slices):
+        if not isinstance(f, UnitQuaternion):
+            continue  # flat factors: T = J = I and no curvature term
+        r_o = r[..., s]
+        R = quat_to_matrix(rotvec_to_quat(0.5 * r_o))
+        Jinv = left_jacobian_inverse(r_o)
+        Rw = (R @ w[..., s].unsqueeze(-1)).squeeze(-1)
+        Tw = torch.cat([Tw[..., : s.start], Rw, Tw[..., s.stop :]], -1)
+        E = -0.5 * hat(Rw) @ (left_jacobian(0.5 * r_o) @ Jinv)
+        # X ← T X J (the factor's rows by R, its columns by J_l⁻¹), plus E on its block.
+        X = torch.cat([X[..., : s.start, :], R @ X[..., s, :], X[..., s.stop :, :]], -2)
+        X = torch.cat([X[..., :, : s.start], X[..., :, s] @ Jinv, X[..., :, s.stop :]], -1)
+        X = X + torch.nn.functional.pad(E, (s.start, M.dim - s.stop, s.start, M.dim - s.stop))
+    H = X.sum(0)
+    G = Tw.sum(0)
+    step = -torch.linalg.solve(H, G)
+    for f, s in zip(factors, t_slices):
+        if isinstance(f, UnitQuaternion):
+            norm = step[..., s].norm(dim=-1, keepdim=True)
+            scale = torch.where(norm > math.pi / 2, (math.pi / 2) / norm.clamp_min(1e-300), torch.ones_like(norm))
+            step = torch.cat([step[..., : s.start], step[..., s] * scale, step[..., s.stop :]], -1)
+    return step
 
 
 def stack(gaussians: Sequence[Gaussian], dim: int = 0) -> Gaussian:

@@ -147,3 +147,43 @@ class UnitQuaternion(Manifold):
         e = torch.zeros(*batch_shape, 4, dtype=dtype, device=device)
         e[..., 0] = 1.0
         return e
+
+
+def hat(v: Tensor) -> Tensor:
+    """Skew-symmetric matrices ``[v]×`` ``(..., 3, 3)`` of 3-vectors ``(..., 3)``."""
+    z = torch.zeros_like(v[..., 0])
+    x, y, w = v.unbind(-1)
+    return torch.stack(
+        [torch.stack([z, -w, y], -1), torch.stack([w, z, -x], -1), torch.stack([-y, x, z], -1)], -2
+    )
+
+
+def _angle_coefficients(v: Tensor):
+    """(1-cosθ)/θ², (θ-sinθ)/θ³ and 1/θ² - (1+cosθ)/(2θ sinθ) of |v| = θ, Taylor-safe near 0."""
+    sq = (v * v).sum(-1)[..., None, None]
+    small = sq < _SMALL_ANGLE_SQ
+    s = torch.where(small, torch.ones_like(sq), sq)
+    th = torch.sqrt(s)
+    a = torch.where(small, 0.5 - sq / 24 + sq * sq / 720, (1 - torch.cos(th)) / s)
+    b = torch.where(small, 1 / 6 - sq / 120 + sq * sq / 5040, (th - torch.sin(th)) / (s * th))
+    c = torch.where(small, 1 / 12 + sq / 720 + sq * sq / 30240,
+                    1 / s - (1 + torch.cos(th)) / (2 * th * torch.sin(th)))
+    return a, b, c
+
+
+def left_jacobian(v: Tensor) -> Tensor:
+    """SO(3) left Jacobian ``J_l(v)`` ``(..., 3, 3)``: Exp(v + dv) ≈ Exp(J_l(v) dv) Exp(v)."""
+    a, b, _ = _angle_coefficients(v)
+    return torch.eye(3, dtype=v.dtype, device=v.device) + a * hat(v) + b * _hat_squared(v)
+
+
+def left_jacobian_inverse(v: Tensor) -> Tensor:
+    """``J_l(v)⁻¹`` ``(..., 3, 3)``: Log(Exp(d) Exp(v)) ≈ v + J_l(v)⁻¹ d (valid for |v| < π)."""
+    _, _, c = _angle_coefficients(v)
+    return torch.eye(3, dtype=v.dtype, device=v.device) - 0.5 * hat(v) + c * _hat_squared(v)
+
+
+def _hat_squared(v: Tensor) -> Tensor:
+    """``[v]×² = v vᵀ - |v|² I`` without a matrix product."""
+    eye = torch.eye(3, dtype=v.dtype, device=v.device)
+    return v.unsqueeze(-1) * v.unsqueeze(-2) - (v * v).sum(-1)[..., None, None] * eye
