@@ -191,3 +191,13 @@ def test_product_far_apart_factors_converge_or_warn(gen):
                      if issubclass(w.category, NumericalWarning))
     assert converged.float().mean() > 0.9
     assert n_reported >= int((~converged).sum())
+
+
+def test_product_newton_converges_in_few_iterations(gen):
+    """Factors ~1 rad apart: six Newton steps reach the tolerance solution (plain iteration needs ~20)."""
+    g1, _ = _transformed_pair(gen)
+    v = torch.randn(6, 7, generator=gen) * torch.tensor([0.05, 0.05, 0.05, 0.6, 0.6, 0.6, 0.01])
+    g2 = Gaussian(ROBOT, ROBOT.exp(g1.mean, v), random_spd(6, 7, gen, 0.05))
+    exact = product(g1, g2)
+    few = product(g1, g2, iterations=6)
+    assert torch.allclose(ROBOT.dist(exact.mean, few.mean), torch.zeros(6), atol=1e-8)

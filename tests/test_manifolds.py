@@ -144,3 +144,18 @@ def test_bad_input_raises():
         Euclidean(0)
     with pytest.raises(TypeError, match="factors"):
         Product(Euclidean(1), "S3")
+
+
+def test_so3_jacobians_match_autograd(gen):
+    from tptorch.manifolds.quaternion import hat, left_jacobian, left_jacobian_inverse, quat_to_rotvec
+
+    for scale in (1e-5, 0.3, 2.0):
+        r = torch.randn(3, generator=gen) * scale
+        f = lambda d: quat_to_rotvec(quat_multiply(rotvec_to_quat(d), rotvec_to_quat(r)))
+        J = torch.autograd.functional.jacobian(f, torch.zeros(3))
+        assert torch.allclose(J, left_jacobian_inverse(r), atol=1e-9)
+        w = torch.randn(3, generator=gen)
+        g = lambda phi: quat_to_matrix(rotvec_to_quat(phi)) @ w
+        J2 = torch.autograd.functional.jacobian(g, r)
+        assert torch.allclose(J2, -hat(quat_to_matrix(rotvec_to_quat(r)) @ w) @ left_jacobian(r), atol=1e-9)
+        assert torch.allclose(left_jacobian(r) @ left_jacobian_inverse(r), torch.eye(3), atol=1e-9)
