@@ -1,1 +1,5 @@
 """Trajectory and condition models: TP-GMM, TP-HSMM (and its temporal part, hsmm), preconditions and effects."""
+
+from .conditions import CONDITION_REGULARIZATION, EffectModel, PreconditionModel, TaskParameterizedGaussians
+from .tp_gmm import REGULARIZATION, TPGMM, TPGMMParameters, e_step, m_step
+from .tp_hsmm import TPHSMM

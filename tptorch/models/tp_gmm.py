@@ -1,0 +1,543 @@
+"""Task-parameterized Gaussian mixture models (TP-GMM) on Riemannian manifolds, fitted by batched EM.
+
+A TP-GMM with K components and P frames keeps, for every component k and frame p, a Gaussian
+N(μ_kp, Σ_kp) on the manifold in frame p's *local* coordinates, plus priors π_k. A data point is
+seen from every frame: ``x (N, P, A)`` holds, for each sample n, its coordinates in each of the P
+frames (``frame_p.apply_inverse(point)``). Its likelihood under component k is the product over
+frames of the frame-local densities, so
+
+    log p(x_n) = log Σ_k π_k Π_p N(x_np | μ_kp, Σ_kp),
+
+with the Riemannian Gaussian density of :mod:`tptorch.gaussian` (a normal density of
+``log(μ_kp, x_np)`` in the tangent space at the mean).
+
+Batching. A model may carry leading batch dimensions (``batch_shape``): independent mixtures that
+share the data, e.g. restarts and candidate numbers of components. Candidates with fewer
+components than the largest are *padded*: the ``active (..., K)`` mask switches the padding off
+(prior exactly 0, responsibilities exactly 0). One EM iteration is one batched computation over
+(batch, N, K, P) — no Python loop over samples, components or frames: Cholesky factors of the
+covariances, triangular inverses, one batched matmul for the Mahalanobis terms; the M-step is
+weighted statistics batched over (batch, K, P), with a warm-started Karcher mean on curved
+manifolds.
+
+Numerics. Responsibilities are ``exp`` of log-responsibilities clamped to
+``NUMERICS.log_floor`` (a clamped value contributes at most e^-700 ≈ 1e-304, below anything
+representable next to the maximum, so the clamp does not warn). Every fitted covariance gets a
+*ridge* on its diagonal: :data:`REGULARIZATION`, in physical units per tangent dimension.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import NamedTuple, Optional, Sequence, Union
+
+import torch
+from torch import Tensor
+
+from ..gaussian import Gaussian, initial_mean
+from ..manifolds import Euclidean, Manifold, Product, UnitQuaternion, pose_manifold, robot_manifold
+from ..settings import NUMERICS, warn
+
+__all__ = [
+    "REGULARIZATION",
+    "Regularization",
+    "TPGMM",
+    "TPGMMParameters",
+    "bic",
+    "e_step",
+    "m_step",
+    "manifold_from_name",
+    "manifold_name",
+    "n_free_parameters",
+]
+
+_EPS = torch.finfo(torch.float64).eps
+
+
+@dataclass
+class Regularization:
+    """Ridge added to every covariance the TP-GMM M-step fits, per tangent dimension.
+
+    Units are those of the tangent space: m² for positions, rad² of rotation for orientations
+    (world-frame rotation vectors), m² for the gripper opening. The defaults correspond to a
+    standard deviation of 1 mm, 0.57° and 1 mm: far below the spread of a demonstrated motion, so
+    they only matter where a component sees (almost) no variation — a gripper held closed, an
+    object held still — which would otherwise give a singular covariance. ``euclidean`` is used
+    for every dimension of a plain ``Euclidean(n)`` manifold (the scikit-learn-like case;
+    scikit-learn's ``reg_covar`` default is 1e-6 too).
+    """
+
+    position: float = 1e-6
+    orientation: float = 1e-4
+    gripper: float = 1e-6
+    euclidean: float = 1e-6
+
+    def ridge_for(self, manifold: Manifold, dtype=torch.float64, device=None) -> Tensor:
+        """The ridge as a tensor ``(D,)`` for ``manifold`` (R^3 factors: position; S^3:
+        orientation; other R^n factors of a product: gripper)."""
+        if isinstance(manifold, Euclidean):
+            values = [self.euclidean] * manifold.dim
+        elif isinstance(manifold, UnitQuaternion):
+            values = [self.orientation] * 3
+        elif isinstance(manifold, Product):
+            values, seen_position = [], False
+            for f in manifold.factors:
+                if isinstance(f, UnitQuaternion):
+                    values += [self.orientation] * 3
+                elif isinstance(f, Euclidean) and f.dim == 3 and not seen_position:
+                    values += [self.position] * 3
+                    seen_position = True
+                elif isinstance(f, Euclidean):
+                    values += [self.gripper] * f.dim
+                else:
+                    raise ValueError(f"manifold: no default ridge for factor {f} of {manifold}")
+        else:
+            raise ValueError(f"manifold: no default ridge for {manifold}; pass ridge= explicitly")
+        return torch.tensor(values, dtype=dtype, device=device)
+
+
+#: The default TP-GMM regularisation (change for a session: ``REGULARIZATION.position = ...``).
+REGULARIZATION = Regularization()
+
+RidgeLike = Union[float, Tensor, None]
+
+
+def manifold_name(manifold: Manifold) -> str:
+    """A short name from which :func:`manifold_from_name` rebuilds the manifold (for files)."""
+    if isinstance(manifold, Euclidean):
+        return f"euclidean({manifold.dim})"
+    if isinstance(manifold, UnitQuaternion):
+        return "quaternion"
+    if repr(manifold) == repr(robot_manifold()):
+        return "robot"
+    if repr(manifold) == repr(pose_manifold()):
+        return "pose"
+    raise ValueError(f"manifold: {manifold} has no file name (supported: Euclidean(n), S^3, POSE, ROBOT)")
+
+
+def manifold_from_name(name: str) -> Manifold:
+    if name == "robot":
+        return robot_manifold()
+    if name == "pose":
+        return pose_manifold()
+    if name == "quaternion":
+        return UnitQuaternion()
+    if name.startswith("euclidean(") and name.endswith(")"):
+        return Euclidean(int(name[len("euclidean("):-1]))
+    raise ValueError(f"manifold: unknown manifold name {name!r} (expected robot, pose, quaternion, euclidean(n))")
+
+
+def _resolve_ridge(ridge: RidgeLike, manifold: Manifold, like: Tensor) -> Tensor:
+    if ridge is None:
+        return REGULARIZATION.ridge_for(manifold, like.dtype, like.device)
+    r = torch.as_tensor(ridge, dtype=like.dtype, device=like.device)
+    if r.dim() > 1 or (r.dim() == 1 and r.shape[0] != manifold.dim):
+        raise ValueError(f"ridge: expected a float or a tensor ({manifold.dim},), got shape {tuple(r.shape)}")
+    if bool((r < 0).any()):
+        raise ValueError(f"ridge: expected non-negative values, got {r.tolist()}")
+    return r.expand(manifold.dim)
+
+
+class TPGMMParameters(NamedTuple):
+    """Parameters of a (batch of) TP-GMM(s).
+
+    log_weights: (..., K) log π_k (−inf for padded components); means: (..., K, P, A) frame-local
+    means; covs: (..., K, P, D, D) frame-local covariances (tangent space at the mean).
+    """
+
+    log_weights: Tensor
+    means: Tensor
+    covs: Tensor
+
+
+class TPGMM(torch.nn.Module):
+    """A (batch of) task-parameterized GMM(s) on ``manifold``.
+
+    Parameters
+    ----------
+    manifold : Manifold — where each frame-local observation lives (A ambient, D tangent).
+    n_components : int — K (the largest, for a padded batch).
+    n_frames : int — P.
+    batch_shape : tuple — leading batch dimensions (restarts, candidate K); default ``()``.
+    active : Tensor of bool, shape (*batch_shape, K), optional — which components exist in each
+        batch entry (default: all).
+
+    Buffers: ``log_weights (*b, K)``, ``means (*b, K, P, A)``, ``covs (*b, K, P, D, D)``,
+    ``active (*b, K)``. Until fitted (or :meth:`set_parameters`), means are the manifold's origin,
+    covariances the identity and weights uniform.
+    """
+
+    log_weights: Tensor
+    means: Tensor
+    covs: Tensor
+    active: Tensor
+
+    def __init__(self, manifold: Manifold, n_components: int, n_frames: int, *, batch_shape=(),
+                 active: Optional[Tensor] = None, dtype=torch.float64):
+        super().__init__()
+        if not isinstance(manifold, Manifold):
+            raise TypeError(f"manifold: expected a tptorch Manifold, got {type(manifold).__name__}")
+        for name, v in (("n_components", n_components), ("n_frames", n_frames)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected a positive int, got {v!r}")
+        self.manifold = manifold
+        b = tuple(batch_shape)
+        K, P, A, D = n_components, n_frames, manifold.ambient_dim, manifold.dim
+        if active is None:
+            active = torch.ones(*b, K, dtype=torch.bool)
+        elif tuple(active.shape) != (*b, K):
+            raise ValueError(f"active: expected shape {(*b, K)}, got {tuple(active.shape)}")
+        active = active.to(torch.bool)
+        if bool((~active.any(-1)).any()):
+            raise ValueError("active: every batch entry needs at least one active component")
+        n_active = active.sum(-1, keepdim=True).to(dtype)
+        log_w = torch.where(active, -n_active.log(), torch.full_like(n_active, -math.inf))
+        self.register_buffer("log_weights", log_w)
+        self.register_buffer("means", manifold.identity((*b, K, P), dtype=dtype).clone())
+        self.register_buffer("covs", torch.eye(D, dtype=dtype).expand(*b, K, P, D, D).clone())
+        self.register_buffer("active", active)
+        #: Mean log-likelihood per sample after each E-step of the last :meth:`fit`: (iters, *b).
+        self.history: Optional[Tensor] = None
+
+    # -- properties ---------------------------------------------------------------------------
+    @property
+    def n_components(self) -> int:
+        return int(self.log_weights.shape[-1])
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.means.shape[-2])
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.log_weights.shape[:-1]
+
+    @property
+    def parameters_(self) -> TPGMMParameters:
+        return TPGMMParameters(self.log_weights, self.means, self.covs)
+
+    def extra_repr(self) -> str:
+        return (f"manifold={self.manifold}, n_components={self.n_components}, n_frames={self.n_frames}, "
+                f"batch_shape={tuple(self.batch_shape)}")
+
+    def set_parameters(self, params: TPGMMParameters, *, validate: bool = True) -> "TPGMM":
+        """Replace the statistics (e.g. from :func:`m_step` or from another implementation)."""
+        lw, mu, cov = params
+        if validate:
+            b, K, P = tuple(self.batch_shape), self.n_components, self.n_frames
+            A, D = self.manifold.ambient_dim, self.manifold.dim
+            for name, t, shape in (("log_weights", lw, (*b, K)), ("means", mu, (*b, K, P, A)),
+                                   ("covs", cov, (*b, K, P, D, D))):
+                if tuple(t.shape) != shape:
+                    raise ValueError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
+            self.manifold.check_point(mu, "means")
+            Gaussian(self.manifold, mu, cov)  # validates symmetry / positive definiteness
+        self.log_weights = lw.to(self.log_weights)
+        self.means = mu.to(self.means)
+        self.covs = cov.to(self.covs)
+        return self
+
+    def component_gaussians(self) -> Gaussian:
+        """The frame-local Gaussians as one batch ``(*b, K, P)``."""
+        return Gaussian(self.manifold, self.means, self.covs, validate=False)
+
+    # -- densities ----------------------------------------------------------------------------
+    def _check_x(self, x: Tensor, name: str = "x") -> None:
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name}: expected a torch.Tensor (N, P, A), got {type(x).__name__}")
+        P, A = self.n_frames, self.manifold.ambient_dim
+        if x.dim() != 3 or x.shape[1:] != (P, A):
+            raise ValueError(f"{name}: expected shape (N, {P}, {A}) (samples seen from each of the {P} frames), "
+                             f"got {tuple(x.shape)}")
+        self.manifold.check_point(x, name)
+
+    def log_prob(self, x: Tensor) -> Tensor:
+        """Per-sample log-likelihoods: ``x (N, P, A) -> (*batch_shape, N)``."""
+        self._check_x(x)
+        return e_step(self, x)[1]
+
+    def select(self, index) -> "TPGMM":
+        """One batch entry as an unbatched model with only its active components (in order)."""
+        flat_active = self.active.reshape(-1, self.n_components)
+        idx = int(torch.arange(flat_active.shape[0]).reshape(self.batch_shape)[index])
+        keep = flat_active[idx]
+        R = flat_active.shape[0]
+        lw = self.log_weights.reshape(R, -1)[idx][keep]
+        mu = self.means.reshape(R, *self.means.shape[len(self.batch_shape):])[idx][keep]
+        cov = self.covs.reshape(R, *self.covs.shape[len(self.batch_shape):])[idx][keep]
+        out = TPGMM(self.manifold, int(keep.sum()), self.n_frames, dtype=self.means.dtype)
+        out.set_parameters(TPGMMParameters(lw - torch.logsumexp(lw, -1), mu, cov), validate=False)
+        if self.history is not None:
+            out.history = self.history.reshape(self.history.shape[0], R)[:, idx]
+        return out
+
+    def permute_components(self, order: Tensor) -> "TPGMM":
+        """Reorder the components (unbatched models): ``order (K,)`` lists old indices."""
+        if len(self.batch_shape):
+            raise ValueError("permute_components: only for unbatched models (batch_shape ())")
+        self.log_weights = self.log_weights[order]
+        self.means = self.means[order]
+        self.covs = self.covs[order]
+        self.active = self.active[order]
+        return self
+
+    # -- estimation ---------------------------------------------------------------------------
+    def initialize(self, x: Tensor, *, init: str = "time", phase: Optional[Tensor] = None,
+                   generator: Optional[torch.Generator] = None, ridge: RidgeLike = None) -> "TPGMM":
+        """Initial parameters from a hard assignment of the samples.
+
+        ``init="time"``: sample n goes to component ``floor(phase_n · K_b)`` of each batch entry
+        b (K_b its active count); ``phase (N,)`` in [0, 1) is the sample's position in time
+        within its demonstration (default: its index / N). ``init="kmeans"``: k-means++ seeding
+        and 10 Lloyd iterations on the standardised ambient coordinates of all frames
+        (quaternions on the w ≥ 0 hemisphere), independently per batch entry, random draws from
+        ``generator``. Then one M-step from the hard responsibilities.
+        """
+        self._check_x(x)
+        N = x.shape[0]
+        R, K = int(math.prod(self.batch_shape)), self.n_components
+        active = self.active.reshape(R, K)
+        n_active = active.sum(-1)
+        if init == "time":
+            if phase is None:
+                phase = torch.arange(N, dtype=x.dtype, device=x.device) / N
+            if tuple(phase.shape) != (N,) or bool(((phase < 0) | (phase >= 1)).any()):
+                raise ValueError(f"phase: expected shape ({N},) with values in [0, 1), got shape {tuple(phase.shape)}")
+            labels = (phase[None, :] * n_active[:, None]).floor().long().clamp(max=(n_active - 1)[:, None])
+            # Active components may be any subset: map rank -> component index.
+            rank_to_index = torch.sort(torch.where(active, torch.arange(K), K + torch.arange(K)), -1).indices
+            labels = torch.gather(rank_to_index, 1, labels)
+        elif init == "kmeans":
+            labels = _kmeans_labels(self.manifold, x, active, generator)
+        else:
+            raise ValueError(f"init: expected 'time' or 'kmeans', got {init!r}")
+        resp = torch.nn.functional.one_hot(labels, K).to(x.dtype)  # (R, N, K)
+        # A component that received no sample keeps a tiny share of every sample (a broad start).
+        empty = (resp.sum(1, keepdim=True) == 0) & active[:, None, :]
+        resp = torch.where(empty, torch.full_like(resp, 1e-3), resp) * active[:, None, :]
+        resp = resp.reshape(*self.batch_shape, N, K)
+        params = m_step(self, x, resp, ridge=ridge, warm_start=False)
+        return self.set_parameters(params, validate=False)
+
+    def fit(self, x: Tensor, *, init: Optional[str] = "time", phase: Optional[Tensor] = None,
+            max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
+            generator: Optional[torch.Generator] = None) -> "TPGMM":
+        """EM on ``x (N, P, A)``, all batch entries at once.
+
+        Starts from :meth:`initialize` (``init`` = "time" or "kmeans"; None keeps the current
+        parameters), then alternates :func:`e_step` and :func:`m_step` until the mean per-sample
+        log-likelihood of every batch entry changes by less than ``tol`` (nats per sample) or
+        ``max_iter`` iterations. ``self.history (iters, *batch_shape)`` records the mean per-sample
+        log-likelihood at each E-step (of the parameters before that iteration's M-step).
+        Non-convergence warns. Returns ``self``.
+        """
+        self._check_x(x)
+        N = x.shape[0]
+        K_act = self.active.reshape(-1, self.n_components).sum(-1)
+        if N < 2 * int(K_act.max()):
+            raise ValueError(f"x: {N} samples cannot support {int(K_act.max())} components (need at least "
+                             f"2 per component); use fewer components or more data")
+        if init is not None:
+            self.initialize(x, init=init, phase=phase, generator=generator, ridge=ridge)
+        history = []
+        prev = None
+        converged = False
+        for _ in range(max_iter):
+            resp, loglik = e_step(self, x)
+            mean_ll = loglik.mean(-1)
+            history.append(mean_ll)
+            if prev is not None and float((mean_ll - prev).abs().max()) < tol:
+                converged = True
+                break
+            prev = mean_ll
+            self.set_parameters(m_step(self, x, resp, ridge=ridge), validate=False)
+        if not converged:
+            resp, loglik = e_step(self, x)
+            history.append(loglik.mean(-1))
+            if float((history[-1] - history[-2]).abs().max()) >= tol:
+                warn(f"TPGMM.fit: EM not converged after {max_iter} iterations (last change "
+                     f"{float((history[-1] - history[-2]).abs().max()):.2e} >= tol {tol:.0e} nats per sample)")
+        self.history = torch.stack(history)
+        return self
+
+    @classmethod
+    def fit_select(cls, manifold: Manifold, x: Tensor, n_frames: int, candidates: Sequence[int], *,
+                   restarts: int = 1, init: str = "time", phase: Optional[Tensor] = None,
+                   criterion: str = "bic", max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
+                   generator: Optional[torch.Generator] = None):
+        """Fit every candidate number of components × ``restarts`` as ONE padded batch, keep the
+        best by BIC (``criterion="bic"``, lowest wins; the only criterion offered here — held-out
+        likelihood needs demonstrations, see :mod:`tptorch.skill`).
+
+        Returns ``(model, report)``: the chosen unbatched model and a dict with ``candidates``,
+        ``bic (C, restarts)``, ``loglik (C, restarts)`` (total), ``chosen_k``, ``history``.
+        """
+        if criterion != "bic":
+            raise ValueError(f"criterion: TPGMM.fit_select supports 'bic', got {criterion!r}")
+        cands = [int(k) for k in candidates]
+        if not cands or min(cands) < 1:
+            raise ValueError(f"candidates: expected positive ints, got {list(candidates)}")
+        if init == "time" and restarts > 1:
+            # Time-based starts are deterministic: restarts would be identical copies.
+            restarts = 1
+        C, Kmax = len(cands), max(cands)
+        active = torch.arange(Kmax)[None, :] < torch.tensor(cands)[:, None]
+        active = active[:, None, :].expand(C, restarts, Kmax).clone()
+        model = cls(manifold, Kmax, n_frames, batch_shape=(C, restarts), active=active, dtype=x.dtype)
+        model.fit(x, init=init, phase=phase, max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
+        ll = model.log_prob(x).sum(-1)  # (C, R)
+        scores = bic(ll, torch.tensor(cands)[:, None].expand(C, restarts), n_frames, manifold, x.shape[0])
+        scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, math.inf))
+        best = int(scores.reshape(-1).argmin())
+        c, r = divmod(best, restarts)
+        chosen = model.select((c, r))
+        report = {"candidates": cands, "bic": scores, "loglik": ll, "chosen_k": cands[c],
+                  "chosen_restart": r, "history": model.history}
+        return chosen, report
+
+
+# ---------------------------------------------------------------------------------------------
+# pure E/M steps (the Lightning wrapper calls these too)
+# ---------------------------------------------------------------------------------------------
+
+
+def _flat(model: TPGMM):
+    R = int(math.prod(model.batch_shape))
+    K, P = model.n_components, model.n_frames
+    A, D = model.manifold.ambient_dim, model.manifold.dim
+    return (R, K, P, A, D, model.log_weights.reshape(R, K), model.means.reshape(R, K, P, A),
+            model.covs.reshape(R, K, P, D, D), model.active.reshape(R, K))
+
+
+def component_log_prob(model: TPGMM, x: Tensor) -> Tensor:
+    """log Π_p N(x_np | μ_kp, Σ_kp) for every component: ``x (N, P, A) -> (*b, N, K)``.
+
+    Padded components get −inf.
+    """
+    R, K, P, A, D, _, mu, cov, active = _flat(model)
+    L = torch.linalg.cholesky(cov)  # (R, K, P, D, D)
+    eye = torch.eye(D, dtype=cov.dtype, device=cov.device)
+    L_inv = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
+    half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (R, K, P)
+    xt = x.transpose(0, 1)  # (P, N, A)
+    v = model.manifold.log(mu.unsqueeze(-2), xt)  # (R, K, P, N, D)
+    z = v @ L_inv.transpose(-1, -2)  # rows: L⁻¹ v
+    maha = (z * z).sum(-1)  # (R, K, P, N)
+    logp = (-0.5 * maha - half_logdet.unsqueeze(-1)).sum(2) - 0.5 * P * D * math.log(2 * math.pi)
+    logp = logp.transpose(1, 2)  # (R, N, K)
+    logp = torch.where(active[:, None, :], logp, torch.full_like(logp, -math.inf))
+    return logp.reshape(*model.batch_shape, x.shape[0], K)
+
+
+def e_step(model: TPGMM, x: Tensor):
+    """Responsibilities and per-sample log-likelihoods.
+
+    Returns ``(resp (*b, N, K), loglik (*b, N))``: resp rows sum to 1 over the active components
+    (padded ones exactly 0); log-responsibilities are clamped at ``NUMERICS.log_floor`` before
+    ``exp``.
+    """
+    logp = component_log_prob(model, x) + model.log_weights.unsqueeze(-2)
+    loglik = torch.logsumexp(logp, -1)
+    log_resp = (logp - loglik.unsqueeze(-1)).clamp(min=NUMERICS.log_floor)
+    resp = torch.exp(log_resp) * model.active.unsqueeze(-2)
+    return resp, loglik
+
+
+def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, warm_start: bool = True,
+           mean_iterations: Optional[int] = None, tol: Optional[float] = None) -> TPGMMParameters:
+    """Weighted maximum-likelihood parameters from responsibilities ``resp (*b, N, K)``.
+
+    π_k = N_k / N with N_k = Σ_n r_nk (+10 ε, as scikit-learn, so an empty component does not
+    divide by zero); μ_kp = the r_·k-weighted Fréchet mean of x_·p (on flat manifolds the weighted
+    average; on curved ones Karcher iterations started from the current means when
+    ``warm_start``, else from a closed-form start, until the step is below ``tol``, at most
+    ``mean_iterations``, defaults from NUMERICS); Σ_kp = Σ_n w_nk log(μ_kp, x_np) log(...)ᵀ + ridge
+    (default :data:`REGULARIZATION`). Padded components keep their parameters. Returns
+    :class:`TPGMMParameters`; ``model`` is not modified.
+    """
+    M = model.manifold
+    R, K, P, A, D, _, mu_old, cov_old, active = _flat(model)
+    N = x.shape[0]
+    resp = resp.reshape(R, N, K)
+    Nk = resp.sum(1) + 10 * _EPS  # (R, K)
+    w = (resp / Nk[:, None, :]).transpose(1, 2)  # (R, K, N), rows sum to 1
+    xt = x.transpose(0, 1)  # (P, N, A)
+    if M.is_flat:
+        mu = torch.einsum("rkn,pna->rkpa", w, xt)
+    else:
+        wp = w.unsqueeze(2).expand(R, K, P, N)
+        if warm_start:
+            mu = mu_old
+        else:
+            mu = initial_mean(M, xt.expand(R, K, P, N, A), wp)
+        max_iter = NUMERICS.max_iterations if mean_iterations is None else mean_iterations
+        tol = NUMERICS.iteration_tolerance if tol is None else tol
+        for _ in range(max_iter):
+            step = (wp.unsqueeze(-1) * M.log(mu.unsqueeze(-2), xt)).sum(-2)  # (R, K, P, D)
+            mu = M.exp(mu, step)
+            if float(step.abs().amax()) < tol:
+                break
+    v = M.log(mu.unsqueeze(-2), xt)  # (R, K, P, N, D)
+    cov = (w[:, :, None, :, None] * v).transpose(-1, -2) @ v
+    r = _resolve_ridge(ridge, M, cov)
+    cov = cov + torch.diag_embed(r.expand(*cov.shape[:-1]))
+    cov = 0.5 * (cov + cov.transpose(-1, -2))
+    log_w = torch.log(Nk / N)
+    act = active
+    log_w = torch.where(act, log_w, torch.full_like(log_w, -math.inf))
+    mu = torch.where(act[:, :, None, None], mu, mu_old)
+    cov = torch.where(act[:, :, None, None, None], cov, cov_old)
+    b = model.batch_shape
+    return TPGMMParameters(log_w.reshape(*b, K), M.canonicalize(mu).reshape(*b, K, P, A),
+                           cov.reshape(*b, K, P, D, D))
+
+
+def n_free_parameters(n_components: Tensor, n_frames: int, manifold: Manifold) -> Tensor:
+    """Free parameters of a TP-GMM: (K − 1) priors + K·P·(D + D(D+1)/2)."""
+    D = manifold.dim
+    return (n_components - 1) + n_components * n_frames * (D + D * (D + 1) // 2)
+
+
+def bic(total_loglik: Tensor, n_components: Tensor, n_frames: int, manifold: Manifold, n_samples: int) -> Tensor:
+    """Bayesian information criterion −2 log L + n_params log N (lower is better)."""
+    return -2.0 * total_loglik + n_free_parameters(n_components, n_frames, manifold).to(total_loglik) * math.log(n_samples)
+
+
+def _kmeans_labels(manifold: Manifold, x: Tensor, active: Tensor, generator: Optional[torch.Generator],
+                   n_iter: int = 10) -> Tensor:
+    """k-means++ then Lloyd, batched over R entries with their own active counts → labels (R, N)."""
+    R, K = active.shape
+    N = x.shape[0]
+    feats = manifold.canonicalize(x).reshape(N, -1)
+    std = feats.std(0, unbiased=False)
+    feats = (feats - feats.mean(0)) / torch.where(std > 1e-12, std, torch.ones_like(std))
+    F = feats.expand(R, N, feats.shape[-1])
+    centres = torch.empty(R, K, feats.shape[-1], dtype=x.dtype, device=x.device)
+    first = torch.randint(N, (R,), generator=generator, device=x.device)
+    centres[:, 0] = feats[first]
+    d2 = ((F - centres[:, :1]) ** 2).sum(-1)  # (R, N)
+    for k in range(1, K):  # seeding: one draw per component, batched over restarts
+        probs = d2 / d2.sum(-1, keepdim=True).clamp_min(1e-300)
+        probs = torch.where(probs.sum(-1, keepdim=True) > 0, probs, torch.full_like(probs, 1.0 / N))
+        pick = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+        centres[:, k] = feats[pick]
+        d2 = torch.minimum(d2, ((F - centres[:, k:k + 1]) ** 2).sum(-1))
+    big = torch.tensor(math.inf, dtype=x.dtype)
+    for _ in range(n_iter):
+        dist = torch.cdist(F, centres) ** 2  # (R, N, K)
+        dist = torch.where(active[:, None, :], dist, big)
+        labels = dist.argmin(-1)
+        onehot = torch.nn.functional.one_hot(labels, K).to(x.dtype)
+        counts = onehot.sum(1)  # (R, K)
+        new = onehot.transpose(1, 2) @ F / counts.clamp_min(1)[..., None]
+        centres = torch.where(counts[..., None] > 0, new, centres)
+    return labels
+
+
+def timed_fit(model: TPGMM, x: Tensor, **kw):
+    """Fit and return (model, seconds) — a convenience for benchmarks."""
+    t0 = time.perf_counter()
+    model.fit(x, **kw)
+    return model, time.perf_counter() - t0

@@ -1,0 +1,492 @@
+"""A skill: its spec (objects, free parameters, frames), trajectory model (TP-HSMM) and conditions.
+
+Batched and differentiable evaluation in new scenes (DESIGN §4):
+
+- :meth:`Skill.frames` builds the task parameters TP_a from a scene: an object's or free
+  parameter's frame is its pose; ``r`` is the robot's end-effector pose (position + orientation of
+  ``robot``) at the skill start.
+- :meth:`Skill.world_components` maps every component's frame-local Gaussians to the world and
+  multiplies them over the frames → a Gaussian batch (B, K) on R^3 × S^3 × R.
+- :meth:`Skill.confidence` is the paper's eq. (5):
+  c_a = log Σ_k π_k N(ξ | μ̂_k, Σ̂_k) + Σ_{o ∈ O_a ∪ F_a} log N(p_o | μ̂_1,o, Σ̂_1,o), ξ the robot
+  state at the skill start. ``trajectory_weights="priors"`` (default, as the paper writes) uses
+  the mixture priors π_k; ``"initial"`` uses the HSMM's initial-state distribution instead (for a
+  left-to-right model: the first component only, i.e. "does the robot stand where this skill
+  starts"). A target whose precondition has no frame (TP_a = {o}) contributes nothing.
+- :meth:`Skill.predict` is eq. (6): robot final = mean of the last component's world Gaussian,
+  o ∈ O_a final = mean of its effect product, other objects unchanged.
+
+Everything takes ``product_iterations``: None iterates every Gaussian product to convergence; an
+int runs that many iterations (deterministic cost, differentiable with autograd).
+
+Files: :meth:`Skill.save` writes ``{format, format_version, spec, n_components, state_dict}`` with
+``torch.save`` to a temporary file renamed into place (atomic); :meth:`Skill.load` reads it with
+``weights_only=True`` and raises :class:`SkillFormatError` (a ``ValueError``) naming the file and
+what is wrong for a corrupt, foreign or mismatched file.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Mapping, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from .data import Demonstration, DemonstrationFormatError, validate_set
+from .frames import Frame
+from .gaussian import Gaussian, product
+from .manifolds import POSE, ROBOT
+from .models.conditions import (
+    CONDITION_REGULARIZATION,
+    MIN_DEMONSTRATIONS,
+    ConditionRegularization,
+    EffectModel,
+    PreconditionModel,
+)
+from .models.tp_gmm import RidgeLike
+from .models.tp_hsmm import DEFAULT_SUBSAMPLE, TPHSMM
+
+__all__ = [
+    "ConfidenceTerms",
+    "DEFAULT_CANDIDATES",
+    "FORMAT_VERSION",
+    "ROBOT_FRAME",
+    "Skill",
+    "SkillFormatError",
+    "SkillSpec",
+    "choose_frames",
+    "demo_frame_poses",
+    "demo_sequences",
+]
+
+FORMAT_VERSION = 1
+_FORMAT = "tptorch.skill"
+#: Name of the frame at the robot's initial end-effector pose.
+ROBOT_FRAME = "r"
+#: Default candidate numbers of components for model selection.
+DEFAULT_CANDIDATES = tuple(range(4, 11))
+
+
+class SkillFormatError(ValueError):
+    """A skill file is corrupt, not a skill file, or does not match the expected format."""
+
+
+@dataclass(frozen=True)
+class SkillSpec:
+    """What a skill acts on: ``objects`` O_a, ``free_parameters`` F_a and its frames TP_a ⊆
+    O_a ∪ F_a ∪ {"r"} (names, in a fixed order)."""
+
+    name: str
+    objects: tuple[str, ...]
+    free_parameters: tuple[str, ...] = ()
+    frames: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"name: expected a non-empty skill name, got {self.name!r}")
+        for fld in ("objects", "free_parameters", "frames"):
+            v = getattr(self, fld)
+            if isinstance(v, str) or not all(isinstance(s, str) and s for s in v):
+                raise ValueError(f"{fld}: expected a list of non-empty names, got {v!r}")
+            object.__setattr__(self, fld, tuple(v))
+            if len(set(v)) != len(v):
+                raise ValueError(f"{fld}: names must be unique, got {list(v)}")
+        if ROBOT_FRAME in self.objects or ROBOT_FRAME in self.free_parameters:
+            raise ValueError(f"objects/free_parameters: {ROBOT_FRAME!r} is reserved for the robot frame; rename it")
+        clash = set(self.objects) & set(self.free_parameters)
+        if clash:
+            raise ValueError(f"free_parameters: {sorted(clash)} also listed as objects; a name is one or the other")
+        if not self.frames:
+            raise ValueError(f"frames: skill {self.name!r} needs at least one frame (choose from {self.frame_choices})")
+        unknown = [f for f in self.frames if f not in self.frame_choices]
+        if unknown:
+            raise ValueError(
+                f"frames: skill {self.name!r} names unknown frame(s) {unknown}; frames must be among the "
+                f"skill's objects, free parameters or {ROBOT_FRAME!r}: {list(self.frame_choices)}"
+            )
+
+    @property
+    def frame_choices(self) -> tuple[str, ...]:
+        return (*self.objects, *self.free_parameters, ROBOT_FRAME)
+
+    @property
+    def targets(self) -> tuple[str, ...]:
+        """Precondition targets O_a ∪ F_a."""
+        return (*self.objects, *self.free_parameters)
+
+    def replace_frames(self, frames: Sequence[str]) -> "SkillSpec":
+        return SkillSpec(self.name, self.objects, self.free_parameters, tuple(frames))
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "SkillSpec":
+        return cls(d["name"], tuple(d["objects"]), tuple(d.get("free_parameters", ())), tuple(d["frames"]))
+
+
+@dataclass
+class ConfidenceTerms:
+    """Eq. (5) and its parts, each ``(B,)``: ``total = trajectory_term + Σ precondition_terms``."""
+
+    total: Tensor
+    trajectory_term: Tensor
+    precondition_terms: dict[str, Tensor] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# demonstrations → training data
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_demos(spec: SkillSpec, demos: Sequence[Demonstration]) -> list[Demonstration]:
+    if isinstance(demos, Demonstration) or not isinstance(demos, (list, tuple)):
+        raise TypeError(f"demos: expected a list of tptorch.data.Demonstration, got {type(demos).__name__}")
+    demos = list(demos)
+    if len(demos) < MIN_DEMONSTRATIONS:
+        raise ValueError(f"demos: skill {spec.name!r} has {len(demos)} demonstrations; at least "
+                         f"{MIN_DEMONSTRATIONS} are needed to fit its conditions (record more)")
+    for i, d in enumerate(demos):
+        if not isinstance(d, Demonstration):
+            raise TypeError(f"demos[{i}]: expected a Demonstration, got {type(d).__name__}")
+    try:
+        validate_set(demos)
+    except DemonstrationFormatError as exc:
+        raise ValueError(str(exc)) from None
+    d0 = demos[0]
+    missing = [o for o in spec.objects if o not in d0.objects]
+    if missing:
+        raise ValueError(f"demos[*].objects: skill {spec.name!r} needs objects {missing}, the demonstrations "
+                         f"record {sorted(d0.objects)}; fix the skill's objects or re-record")
+    missing = [f for f in spec.free_parameters if f not in d0.free_parameters]
+    if missing:
+        raise ValueError(f"demos[*].free_parameters: skill {spec.name!r} needs {missing}, the demonstrations "
+                         f"have {sorted(d0.free_parameters)}")
+    return demos
+
+
+def demo_frame_poses(spec: SkillSpec, demos: Sequence[Demonstration], names: Optional[Sequence[str]] = None) -> dict[str, Tensor]:
+    """Initial pose of every frame (or target) name of each demonstration → {name: (M, 7)}."""
+    names = spec.frame_choices if names is None else names
+    out = {}
+    for n in names:
+        if n == ROBOT_FRAME:
+            out[n] = torch.stack([d.robot[0, :7] for d in demos])
+        elif n in spec.free_parameters:
+            out[n] = torch.stack([d.free_parameters[n] for d in demos])
+        else:
+            out[n] = torch.stack([d.objects[n][0] for d in demos])
+    return out
+
+
+def demo_sequences(spec: SkillSpec, demos: Sequence[Demonstration]) -> list[Tensor]:
+    """Each demonstration's robot trajectory seen from every frame of ``spec``: list of (T_m, P, 8)."""
+    poses = demo_frame_poses(spec, demos, spec.frames)
+    P = torch.stack([poses[f] for f in spec.frames], 1)  # (M, P, 7)
+    out = []
+    for m, d in enumerate(demos):
+        frame = Frame.from_pose(P[m], validate=False)  # batch (P,)
+        out.append(frame.apply_inverse(d.robot[:, None, :]))  # (T, P, 8)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the skill
+# ---------------------------------------------------------------------------------------------
+
+
+class Skill(torch.nn.Module):
+    """A learned skill (buffers only). Build with :meth:`fit` or :meth:`load`."""
+
+    def __init__(self, spec: SkillSpec, n_components: int, *, dtype=torch.float64):
+        super().__init__()
+        if not isinstance(spec, SkillSpec):
+            raise TypeError(f"spec: expected a SkillSpec, got {type(spec).__name__}")
+        self.spec = spec
+        self.trajectory = TPHSMM(ROBOT, n_components, len(spec.frames), dtype=dtype)
+        self.precondition = PreconditionModel(spec.targets, spec.frames, dtype=dtype)
+        self.effect = EffectModel(spec.objects, spec.frames, dtype=dtype)
+
+    # -- accessors -----------------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def n_components(self) -> int:
+        return self.trajectory.n_components
+
+    @property
+    def dynamics(self):
+        """The HSMM dynamics (:class:`tptorch.models.hsmm.HSMMDynamics`)."""
+        return self.trajectory.dynamics
+
+    @property
+    def log_priors(self) -> Tensor:
+        """log π_k, ``(K,)``."""
+        return self.trajectory.gmm.log_weights
+
+    def extra_repr(self) -> str:
+        s = self.spec
+        return f"name={s.name!r}, objects={list(s.objects)}, free={list(s.free_parameters)}, frames={list(s.frames)}"
+
+    # -- scenes --------------------------------------------------------------------------------
+    def _check_scene(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]]):
+        ROBOT.check_point(robot, "robot")
+        if robot.dim() != 2:
+            raise ValueError(f"robot: expected shape (B, 8), got {tuple(robot.shape)}")
+        B = robot.shape[0]
+        free = {} if free is None else free
+        for name in self.spec.objects:
+            if name not in objects:
+                raise ValueError(f"objects: skill {self.name!r} needs the pose of {name!r}, got {sorted(objects)}")
+        for name in self.spec.free_parameters:
+            if name not in free:
+                raise ValueError(f"free: skill {self.name!r} needs free parameter {name!r}, got {sorted(free)}")
+        for table, what in ((objects, "objects"), (free, "free")):
+            for name, p in table.items():
+                if name in self.spec.targets:
+                    POSE.check_point(p, f"{what}[{name!r}]")
+                    if tuple(p.shape) != (B, 7):
+                        raise ValueError(f"{what}[{name!r}]: expected shape ({B}, 7) (B from robot), got {tuple(p.shape)}")
+        return free
+
+    def frames(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
+               *, validate: bool = True) -> dict[str, Frame]:
+        """TP_a from a scene: ``robot (B, 8)``, ``objects {name: (B, 7)}``, ``free {name: (B, 7)}`` →
+        {frame name: Frame of batch (B,)}."""
+        if validate:
+            free = self._check_scene(robot, objects, free)
+        free = {} if free is None else free
+        out = {}
+        for f in self.spec.frames:
+            if f == ROBOT_FRAME:
+                pose = robot[..., :7]
+            elif f in self.spec.free_parameters:
+                pose = free[f]
+            else:
+                pose = objects[f]
+            out[f] = Frame.from_pose(pose, validate=False)
+        return out
+
+    def world_components(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
+                         *, product_iterations: Optional[int] = None, validate: bool = True,
+                         frames: Optional[dict[str, Frame]] = None) -> Gaussian:
+        """World Gaussians of the K components on R^3 × S^3 × R, batch ``(B, K)``: the product
+        over TP_a of each frame-local Gaussian mapped by its frame."""
+        if frames is None:
+            frames = self.frames(robot, objects, free, validate=validate)
+        gmm = self.trajectory.gmm
+        parts = []
+        for p, name in enumerate(self.spec.frames):
+            f = frames[name]
+            f = Frame(f.position.unsqueeze(-2), f.rotation.unsqueeze(-2), validate=False)  # (B, 1)
+            parts.append(f.apply_gaussian(Gaussian(ROBOT, gmm.means[:, p], gmm.covs[:, p], validate=False)))
+        return product(*parts, iterations=product_iterations)
+
+    def confidence(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
+                   *, product_iterations: Optional[int] = None, return_terms: bool = False,
+                   trajectory_weights: str = "priors", validate: bool = True):
+        """Eq. (5) for B scenes → ``(B,)``, or :class:`ConfidenceTerms` with ``return_terms``.
+
+        ``robot (B, 8)`` is the robot state at the skill start (ξ), also frame ``r``.
+        """
+        frames = self.frames(robot, objects, free, validate=validate)
+        free = {} if free is None else free
+        world = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames)
+        if trajectory_weights == "priors":
+            log_w = self.log_priors
+        elif trajectory_weights == "initial":
+            log_w = self.dynamics.log_initial
+        else:
+            raise ValueError(f"trajectory_weights: expected 'priors' or 'initial', got {trajectory_weights!r}")
+        traj = torch.logsumexp(world.log_prob(robot.unsqueeze(-2)) + log_w, -1)
+        terms = {}
+        for o in self.spec.targets:
+            if not self.precondition.frames_of(o):
+                continue
+            g = self.precondition.world(o, frames, product_iterations=product_iterations)
+            pose = free[o] if o in self.spec.free_parameters else objects[o]
+            terms[o] = g.log_prob(pose)
+        total = traj + sum(terms.values()) if terms else traj
+        if return_terms:
+            return ConfidenceTerms(total, traj, terms)
+        return total
+
+    def predict(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
+                *, product_iterations: Optional[int] = None, validate: bool = True):
+        """Eq. (6): ``(robot_final (B, 8), objects_final {name: (B, 7)})``; objects outside O_a are
+        returned unchanged (the same tensors)."""
+        frames = self.frames(robot, objects, free, validate=validate)
+        world = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames)
+        robot_final = world.mean[..., -1, :]
+        out = dict(objects)
+        for o in self.spec.objects:
+            out[o] = self.effect.world(o, frames, product_iterations=product_iterations).mean
+        return robot_final, out
+
+    # -- training ------------------------------------------------------------------------------
+    @classmethod
+    def fit(cls, spec: SkillSpec, demos: Sequence[Demonstration], n_components: Optional[int] = None, *,
+            candidates: Sequence[int] = DEFAULT_CANDIDATES, restarts: int = 1, init: str = "time",
+            subsample: int = DEFAULT_SUBSAMPLE, max_iter: int = 100, tol: float = 1e-6,
+            ridge: RidgeLike = None, condition_regularization: Optional[ConditionRegularization] = None,
+            generator: Optional[torch.Generator] = None):
+        """Train a skill on its demonstrations → ``(skill, report)``.
+
+        ``n_components=None`` selects K among ``candidates`` by BIC (one padded EM batch);
+        candidates larger than the shortest subsampled demonstration are dropped. Frames are taken
+        from each demonstration's initial poses. The report holds ``chosen_k``, ``candidates``,
+        ``bic``, ``loglik_history``, ``n_demonstrations``, ``n_samples``, ``subsample`` and
+        ``train_s``.
+        """
+        t0 = time.perf_counter()
+        if not isinstance(spec, SkillSpec):
+            raise TypeError(f"spec: expected a SkillSpec, got {type(spec).__name__}")
+        demos = _check_demos(spec, demos)
+        seqs = demo_sequences(spec, demos)
+        shortest = min(s.shape[0] for s in seqs) // subsample
+        if n_components is not None:
+            cands = [int(n_components)]
+        else:
+            cands = [int(k) for k in candidates if int(k) <= shortest]
+            if not cands:
+                raise ValueError(f"candidates: none of {list(candidates)} fits the shortest demonstration "
+                                 f"({shortest} samples after subsampling by {subsample}); lower them or subsample")
+        traj, rep = TPHSMM.fit_select(ROBOT, seqs, cands, subsample=subsample, init=init, restarts=restarts,
+                                      max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
+        skill = cls(spec, traj.n_components, dtype=seqs[0].dtype)
+        skill.trajectory = traj
+        reg = CONDITION_REGULARIZATION if condition_regularization is None else condition_regularization
+        frame_poses = demo_frame_poses(spec, demos)
+        skill.precondition.fit(demo_frame_poses(spec, demos, spec.targets), frame_poses, regularization=reg)
+        finals = {o: torch.stack([d.objects[o][-1] for d in demos]) for o in spec.objects}
+        skill.effect.fit(finals, frame_poses, regularization=reg)
+        report = {
+            "skill": spec.name, "chosen_k": traj.n_components, "candidates": rep["candidates"],
+            "bic": rep["bic"].squeeze(-1).tolist(), "loglik_history": rep["history"],
+            "n_demonstrations": len(demos), "n_samples": rep["n_samples"], "subsample": subsample,
+            "train_s": time.perf_counter() - t0,
+        }
+        return skill, report
+
+    # -- files ---------------------------------------------------------------------------------
+    def save(self, path) -> Path:
+        """Write the skill to ``path`` atomically (temporary file + rename)."""
+        path = Path(path)
+        payload = {
+            "format": _FORMAT, "format_version": FORMAT_VERSION, "spec": self.spec.to_dict(),
+            "n_components": self.n_components,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(payload, f)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path, *, expected_name: Optional[str] = None) -> "Skill":
+        """Read a skill written by :meth:`save`; :class:`SkillFormatError` for a bad file."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"skill file {path} does not exist")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises several types for a damaged archive
+            raise SkillFormatError(f"{path}: not a readable tptorch skill file ({type(exc).__name__}: {exc}); "
+                                   "re-train it with Skill.fit(...).save(path)") from None
+        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+            raise SkillFormatError(f"{path}: not a tptorch skill file (missing format tag {_FORMAT!r})")
+        if payload.get("format_version") != FORMAT_VERSION:
+            raise SkillFormatError(f"{path}: format_version {payload.get('format_version')!r} is not supported "
+                                   f"(expected {FORMAT_VERSION}); re-train and save with this tptorch")
+        try:
+            spec = SkillSpec.from_dict(payload["spec"])
+            skill = cls(spec, int(payload["n_components"]))
+            skill.load_state_dict(payload["state_dict"], strict=True)
+        except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+            raise SkillFormatError(f"{path}: contents do not match a skill ({type(exc).__name__}: {exc})") from None
+        if expected_name is not None and spec.name != expected_name:
+            raise SkillFormatError(f"{path}: holds skill {spec.name!r}, expected {expected_name!r}")
+        return skill
+
+
+# ---------------------------------------------------------------------------------------------
+# automatic frame choice
+# ---------------------------------------------------------------------------------------------
+
+
+def heldout_world_loglik(skill: Skill, demos: Sequence[Demonstration], *, subsample: int = DEFAULT_SUBSAMPLE) -> Tensor:
+    """Mean per-step world-frame log-likelihood of each demonstration's robot trajectory under
+    the skill's mixture in that demonstration's scene: log Σ_k π_k N(ξ_t | μ̂_k, Σ̂_k) → (M,)."""
+    spec = skill.spec
+    poses = demo_frame_poses(spec, demos, spec.frames)
+    robot0 = torch.stack([d.robot[0] for d in demos])
+    objects = {n: poses[n] for n in spec.frames if n in spec.objects}
+    free = {n: poses[n] for n in spec.frames if n in spec.free_parameters}
+    frames = {n: Frame.from_pose(poses[n], validate=False) for n in spec.frames}
+    world = skill.world_components(robot0, objects, free, frames=frames)  # (M, K)
+    out = []
+    for m, d in enumerate(demos):
+        xi = d.robot[::subsample]  # (T, 8)
+        lp = world[m].log_prob(xi[:, None, :]) + skill.log_priors  # (T, K)
+        out.append(torch.logsumexp(lp, -1).mean())
+    return torch.stack(out)
+
+
+def choose_frames(spec: SkillSpec, demos: Sequence[Demonstration], candidates: Optional[Sequence[Sequence[str]]] = None,
+                  *, n_components: Optional[int] = None, folds: int = 3, subsample: int = DEFAULT_SUBSAMPLE,
+                  **fit_kw):
+    """Choose TP_a among candidate frame sets by held-out likelihood.
+
+    Criterion: ``folds``-fold cross-validation over demonstrations (fold i holds out demonstrations
+    i, i + folds, ...); for each candidate set the skill is trained on the other demonstrations and
+    scored by :func:`heldout_world_loglik` on the held-out ones (mean nats per time step of the
+    world-frame robot trajectory — comparable across frame sets, unlike the frame-local
+    likelihood whose dimension grows with P). Highest mean wins. ``candidates`` default: every
+    non-empty subset of O_a ∪ F_a ∪ {r}. ``n_components``: fixed K for the comparison (default:
+    the K that BIC picks with all candidate frames).
+
+    Returns ``(best spec, report)`` with report ``{"scores": {frames tuple: mean}, "per_fold":
+    {frames tuple: [fold means]}, "chosen": frames tuple, "n_components": K}``.
+    """
+    demos = _check_demos(spec, demos)
+    choices = spec.frame_choices
+    if candidates is None:
+        candidates = [c for n in range(1, len(choices) + 1) for c in itertools.combinations(choices, n)]
+    candidates = [tuple(c) for c in candidates]
+    for c in candidates:
+        spec.replace_frames(c)  # validates names
+    M = len(demos)
+    if not 2 <= folds <= M:
+        raise ValueError(f"folds: expected 2 <= folds <= {M} (number of demonstrations), got {folds}")
+    if n_components is None:
+        _, rep = Skill.fit(spec.replace_frames(choices), demos, subsample=subsample, **fit_kw)
+        n_components = rep["chosen_k"]
+    scores, per_fold = {}, {}
+    for c in candidates:
+        s = spec.replace_frames(c)
+        fold_means = []
+        for i in range(folds):
+            test = [d for j, d in enumerate(demos) if j % folds == i]
+            train = [d for j, d in enumerate(demos) if j % folds != i]
+            sk, _ = Skill.fit(s, train, n_components, subsample=subsample, **fit_kw)
+            fold_means.append(float(heldout_world_loglik(sk, test, subsample=subsample).mean()))
+        per_fold[c] = fold_means
+        scores[c] = sum(fold_means) / len(fold_means)
+    best = max(scores, key=lambda c: scores[c] if math.isfinite(scores[c]) else -math.inf)
+    return spec.replace_frames(best), {"scores": scores, "per_fold": per_fold, "chosen": best,
+                                       "n_components": n_components}
