@@ -54,6 +54,10 @@ __all__ = [
 ]
 
 _EPS = torch.finfo(torch.float64).eps
+#: Karcher-mean iterations per M-step on curved manifolds when warm-started from the current means
+#: (a generalised EM step: the mean moves toward the weighted Fréchet mean and keeps converging
+#: over the EM iterations; one full solve per M-step costs several times more for no better fit).
+MEAN_ITERATIONS_PER_M_STEP = 3
 
 
 @dataclass
@@ -414,21 +418,69 @@ def _flat(model: TPGMM):
 def component_log_prob(model: TPGMM, x: Tensor) -> Tensor:
     """log Π_p N(x_np | μ_kp, Σ_kp) for every component: ``x (N, P, A) -> (*b, N, K)``.
 
-    Padded components get −inf.
+    Padded components get −inf. Curved manifolds: tangent vectors ``log(μ_kp, x_np)`` for all
+    (batch, K, P, N) at once, whitened by the triangular inverse of the Cholesky factor.
+    Flat manifolds: the quadratic form expanded, −½(x−μ)ᵀΛ(x−μ) = −½ xᵀΛx + xᵀΛμ − ½ μᵀΛμ, summed
+    over frames in ONE matrix product of per-sample features [x xᵀ (upper triangle), x] of the
+    data centred at its mean (the centring keeps the expansion's cancellation at the level of the
+    data spread over the component width: harmless in float64).
     """
     R, K, P, A, D, _, mu, cov, active = _flat(model)
     L = torch.linalg.cholesky(cov)  # (R, K, P, D, D)
-    eye = torch.eye(D, dtype=cov.dtype, device=cov.device)
-    L_inv = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
     half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (R, K, P)
-    xt = x.transpose(0, 1)  # (P, N, A)
-    v = model.manifold.log(mu.unsqueeze(-2), xt)  # (R, K, P, N, D)
+    N = x.shape[0]
+    if model.manifold.is_flat:
+        centre, xc, quad, feats = _flat_features(x)  # (P, D), (N, P, D), (N, P, D(D+1)/2), (N, P F)
+        mc = mu - centre  # (R, K, P, D)
+        prec = torch.cholesky_inverse(L)
+        prec_mu = (prec @ mc.unsqueeze(-1)).squeeze(-1)  # (R, K, P, D)
+        iu = torch.triu_indices(D, D, device=x.device)
+        # Off-diagonal entries appear twice in xᵀΛx.
+        scale = torch.where(iu[0] == iu[1], -0.5, -1.0).to(x.dtype)
+        w_quad = prec[..., iu[0], iu[1]] * scale  # (R, K, P, D(D+1)/2)
+        weights = torch.cat([w_quad, prec_mu], -1)  # (R, K, P, F)
+        weights = weights.permute(2, 3, 0, 1).reshape(-1, R * K)  # (P F, R K)
+        const = (-0.5 * (prec_mu * mc).sum(-1) - half_logdet).sum(-1)  # (R, K)
+        logp = (feats @ weights).reshape(N, R, K).transpose(0, 1) + const.unsqueeze(1)
+        logp = logp - 0.5 * P * D * math.log(2 * math.pi)
+    else:
+        maha = _tangent_mahalanobis(model.manifold, x, mu, L)  # (R, K, P, N)
+        logp = (-0.5 * maha - half_logdet.unsqueeze(-1)).sum(2) - 0.5 * P * D * math.log(2 * math.pi)
+        logp = logp.transpose(1, 2)  # (R, N, K)
+    logp = logp.masked_fill(~active[:, None, :], -math.inf)
+    return logp.reshape(*model.batch_shape, N, K)
+
+
+def _tangent_mahalanobis(manifold: Manifold, x: Tensor, mu: Tensor, L: Tensor) -> Tensor:
+    """|L⁻¹ log(μ, x)|² for x (N, P, A), μ (R, K, P, A), L (R, K, P, D, D) → (R, K, P, N)."""
+    D = L.shape[-1]
+    eye = torch.eye(D, dtype=L.dtype, device=L.device)
+    L_inv = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
+    v = manifold.log(mu.unsqueeze(-2), x.transpose(0, 1))  # (R, K, P, N, D)
     z = v @ L_inv.transpose(-1, -2)  # rows: L⁻¹ v
-    maha = (z * z).sum(-1)  # (R, K, P, N)
-    logp = (-0.5 * maha - half_logdet.unsqueeze(-1)).sum(2) - 0.5 * P * D * math.log(2 * math.pi)
-    logp = logp.transpose(1, 2)  # (R, N, K)
-    logp = torch.where(active[:, None, :], logp, torch.full_like(logp, -math.inf))
-    return logp.reshape(*model.batch_shape, x.shape[0], K)
+    return (z * z).sum(-1)
+
+
+_feature_cache: dict = {}
+
+
+def _flat_features(x: Tensor):
+    """Centre (P, D), centred data (N, P, D) and upper-triangular outer products (N, P, D(D+1)/2)
+    of flat data ``x (N, P, D)``, and both concatenated per sample (N, P F); cached for the last tensor seen (EM reuses it every step)."""
+    key = (id(x), x._version, x.data_ptr(), tuple(x.shape), x.dtype)
+    hit = _feature_cache.get("entry")
+    if hit is not None and hit[0] == key and hit[1]() is x:
+        return hit[2]
+    import weakref
+
+    D = x.shape[-1]
+    centre = x.mean(0)
+    xc = x - centre
+    iu = torch.triu_indices(D, D, device=x.device)
+    quad = xc[..., iu[0]] * xc[..., iu[1]]
+    out = (centre, xc, quad, torch.cat([quad, xc], -1).reshape(x.shape[0], -1))
+    _feature_cache["entry"] = (key, weakref.ref(x), out)
+    return out
 
 
 def e_step(model: TPGMM, x: Tensor):
@@ -453,7 +505,7 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     divide by zero); μ_kp = the r_·k-weighted Fréchet mean of x_·p (on flat manifolds the weighted
     average; on curved ones Karcher iterations started from the current means when
     ``warm_start``, else from a closed-form start, until the step is below ``tol``, at most
-    ``mean_iterations``, defaults from NUMERICS); Σ_kp = Σ_n w_nk log(μ_kp, x_np) log(...)ᵀ + ridge
+    ``mean_iterations`` — default :data:`MEAN_ITERATIONS_PER_M_STEP` warm, NUMERICS.max_iterations cold); Σ_kp = Σ_n w_nk log(μ_kp, x_np) log(...)ᵀ + ridge
     (default :data:`REGULARIZATION`). Padded components keep their parameters. Returns
     :class:`TPGMMParameters`; ``model`` is not modified.
     """
@@ -462,25 +514,40 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     N = x.shape[0]
     resp = resp.reshape(R, N, K)
     Nk = resp.sum(1) + 10 * _EPS  # (R, K)
-    w = (resp / Nk[:, None, :]).transpose(1, 2)  # (R, K, N), rows sum to 1
+    w = (resp / Nk[:, None, :]).transpose(1, 2).contiguous()  # (R, K, N), rows sum to 1
     xt = x.transpose(0, 1)  # (P, N, A)
     if M.is_flat:
-        mu = torch.einsum("rkn,pna->rkpa", w, xt)
+        # Weighted first and second moments as two matrix products on centred data.
+        centre, xc, quad, _ = _flat_features(x)
+        wf = w.reshape(R * K, N)
+        m1 = (wf @ xc.reshape(N, P * D)).reshape(R, K, P, D)
+        m2 = (wf @ quad.reshape(N, -1)).reshape(R, K, P, -1)
+        wsum = (resp.sum(1) / Nk)[..., None, None]  # (R, K, 1, 1), 1 up to the 10 ε
+        mc = m1 / wsum
+        iu = torch.triu_indices(D, D, device=x.device)
+        cov = torch.zeros(R, K, P, D, D, dtype=x.dtype, device=x.device)
+        cov[..., iu[0], iu[1]] = m2
+        cov[..., iu[1], iu[0]] = m2
+        cov = cov - wsum.unsqueeze(-1) * mc.unsqueeze(-1) * mc.unsqueeze(-2)
+        mu = mc + centre
     else:
         wp = w.unsqueeze(2).expand(R, K, P, N)
         if warm_start:
             mu = mu_old
         else:
             mu = initial_mean(M, xt.expand(R, K, P, N, A), wp)
-        max_iter = NUMERICS.max_iterations if mean_iterations is None else mean_iterations
+        if mean_iterations is not None:
+            max_iter = mean_iterations
+        else:
+            max_iter = MEAN_ITERATIONS_PER_M_STEP if warm_start else NUMERICS.max_iterations
         tol = NUMERICS.iteration_tolerance if tol is None else tol
         for _ in range(max_iter):
             step = (wp.unsqueeze(-1) * M.log(mu.unsqueeze(-2), xt)).sum(-2)  # (R, K, P, D)
             mu = M.exp(mu, step)
             if float(step.abs().amax()) < tol:
                 break
-    v = M.log(mu.unsqueeze(-2), xt)  # (R, K, P, N, D)
-    cov = (w[:, :, None, :, None] * v).transpose(-1, -2) @ v
+        v = M.log(mu.unsqueeze(-2), xt)  # (R, K, P, N, D)
+        cov = (w[:, :, None, :, None] * v).transpose(-1, -2) @ v
     r = _resolve_ridge(ridge, M, cov)
     cov = cov + torch.diag_embed(r.expand(*cov.shape[:-1]))
     cov = 0.5 * (cov + cov.transpose(-1, -2))
