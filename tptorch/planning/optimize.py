@@ -1,0 +1,235 @@
+"""Optimisation of free task parameters (paper eq. 9): p_F* = argmax c_a(s_0, p_F).
+
+Two methods behind :func:`optimize_free_parameters`:
+
+- ``"nelder-mead"`` — the paper's baseline: scipy's Nelder–Mead, one scene at a time, free
+  parameters optimised one after another, and within a free parameter first along the coordinate
+  with the largest demonstrated variance, then the two largest, and so on (each stage warm-started
+  from the last), every evaluation iterating the Gaussian products to convergence.
+- ``"gradient"`` — ours: all scenes × several starts in one batch, Adam on the free parameters
+  with gradients through a fixed number of Newton iterations of every Gaussian product (the
+  paper calls these gradients intractable; autograd makes them routine), best-so-far kept per
+  start, and the winner of each scene re-evaluated with converged products.
+
+Free parameters are vectors ``(x, y, z, yaw)`` (see :mod:`.free_parameters`), scaled by the
+demonstrated standard deviation of each coordinate (``scale``) and kept inside ``bounds``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .free_parameters import FreeSlot, pose_from_vector
+from .sequence import evaluate_sequence
+
+#: Default (x, y, z, yaw) scale when no demonstrations say otherwise: 5 cm, 5 cm, 1 cm, 0.3 rad.
+DEFAULT_SCALE = (0.05, 0.05, 0.01, 0.3)
+#: Default box bounds of (x, y, z, yaw): the reachable table area, yaw in [-π, π].
+DEFAULT_BOUNDS = ((0.15, -0.6, 0.0, -math.pi), (0.8, 0.6, 0.2, math.pi))
+
+
+@dataclass
+class OptimizationResult:
+    """``vectors (B, S, 4)`` and ``poses (B, S, 7)`` of the S free slots, ``confidence (B,)`` at
+    them (converged products), the initial confidence ``initial_confidence (B,)``, the number of
+    sequence evaluations (scene-evaluations, counting every batch entry), wall time and method."""
+
+    slots: list
+    vectors: Tensor
+    poses: Tensor
+    confidence: Tensor
+    initial_confidence: Tensor
+    evaluations: int
+    time_s: float
+    method: str
+
+    def free_dicts(self, n_skills: int, index: Optional[int] = None) -> list[dict]:
+        """Per skill, its free parameters {name: (B, 7)} (or (7,) for one scene ``index``)."""
+        out = [{} for _ in range(n_skills)]
+        for s, slot in enumerate(self.slots):
+            p = self.poses[:, s] if index is None else self.poses[index, s]
+            out[slot.step][slot.name] = p
+        return out
+
+
+def _expand_scene(robot: Tensor, objects: Mapping[str, Tensor], repeats: int):
+    r = robot.repeat_interleave(repeats, 0)
+    o = {k: v.repeat_interleave(repeats, 0) for k, v in objects.items()}
+    return r, o
+
+
+def sequence_objective(skills, robot, objects, slots, vectors, *, product_iterations=None, validate=False):
+    """c_a for B scenes at free-parameter vectors ``(B, S, 4)`` → ``(B,)``."""
+    free = [{} for _ in skills]
+    poses = pose_from_vector(vectors)
+    for s, slot in enumerate(slots):
+        free[slot.step][slot.name] = poses[:, s]
+    return evaluate_sequence(skills, robot, objects, free, product_iterations=product_iterations,
+                             validate=validate).confidence
+
+
+def _check(skills, robot, objects, slots, init):
+    if not slots:
+        raise ValueError("slots: the sequence has no free parameters to optimise")
+    for s in slots:
+        if not (0 <= s.step < len(skills)):
+            raise ValueError(f"slots: {s} refers to step {s.step}, the sequence has {len(skills)} skills")
+        if s.name not in skills[s.step].spec.free_parameters:
+            raise ValueError(f"slots: skill {skills[s.step].name!r} at step {s.step} has no free parameter {s.name!r}")
+    B = robot.shape[0]
+    if init.shape != (B, len(slots), 4):
+        raise ValueError(f"init: expected shape ({B}, {len(slots)}, 4) = (scenes, free slots, x-y-z-yaw), got {tuple(init.shape)}")
+    if not bool(torch.isfinite(init).all()):
+        raise ValueError("init: contains NaN or inf")
+
+
+def optimize_free_parameters(
+    skills: Sequence,
+    robot: Tensor,
+    objects: Mapping[str, Tensor],
+    slots: Sequence[FreeSlot],
+    init: Tensor,
+    *,
+    method: str = "gradient",
+    scale: Optional[Tensor] = None,
+    bounds=DEFAULT_BOUNDS,
+    n_starts: int = 8,
+    steps: int = 40,
+    learning_rate: float = 0.15,
+    product_iterations: int = 3,
+    chunk_size: int = 4096,
+    generator: Optional[torch.Generator] = None,
+    nm_max_evaluations: int = 400,
+    nm_tolerance: float = 1e-3,
+) -> OptimizationResult:
+    """Maximise the sequence confidence over the free parameters, for B scenes.
+
+    Parameters
+    ----------
+    skills : the sequence a_1 … a_H.
+    robot : (B, 8); objects : name → (B, 7) — the initial scenes.
+    slots : the free parameters to optimise, as (step, name).
+    init : (B, S, 4) — starting vectors, e.g. the rough estimate p_d = μ̂_1,o of the skill after
+        the transition.
+    method : "gradient" (ours) or "nelder-mead" (the paper's baseline).
+    scale : (S, 4) or (4,) — demonstrated standard deviation of each coordinate; steps, starts and
+        the baseline's coordinate order use it. Default :data:`DEFAULT_SCALE`.
+    bounds : ((4,), (4,)) — lower and upper limits of (x, y, z, yaw).
+    """
+    slots = list(slots)
+    robot = robot.detach()
+    objects = {k: v.detach() for k, v in objects.items()}
+    _check(skills, robot, objects, slots, init)
+    dtype = robot.dtype
+    S = len(slots)
+    scale_t = torch.as_tensor(DEFAULT_SCALE if scale is None else scale, dtype=dtype)
+    scale_t = scale_t.expand(S, 4).clone()
+    if not bool((scale_t > 0).all()):
+        raise ValueError(f"scale: every coordinate's scale must be positive, got {scale_t.tolist()}")
+    low = torch.as_tensor(bounds[0], dtype=dtype)
+    high = torch.as_tensor(bounds[1], dtype=dtype)
+    init = torch.maximum(torch.minimum(init.to(dtype), high), low)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        c0 = sequence_objective(skills, robot, objects, slots, init)
+    if method == "gradient":
+        best_v, evals = _gradient(skills, robot, objects, slots, init, scale_t, low, high, n_starts, steps,
+                                  learning_rate, product_iterations, chunk_size, generator)
+    elif method in ("nelder-mead", "nelder_mead", "baseline"):
+        best_v, evals = _nelder_mead(skills, robot, objects, slots, init, scale_t, low, high,
+                                     nm_max_evaluations, nm_tolerance)
+        method = "nelder-mead"
+    else:
+        raise ValueError(f"method: expected 'gradient' or 'nelder-mead', got {method!r}")
+    with torch.no_grad():
+        c = sequence_objective(skills, robot, objects, slots, best_v)
+        # Never return worse than the start (the gradient phase used approximate products).
+        worse = c < c0
+        best_v = torch.where(worse[:, None, None], init, best_v)
+        c = torch.where(worse, c0, c)
+    return OptimizationResult(slots, best_v, pose_from_vector(best_v), c, c0, evals,
+                              time.perf_counter() - t0, method)
+
+
+def _gradient(skills, robot, objects, slots, init, scale, low, high, n_starts, steps, lr,
+              product_iterations, chunk_size, generator):
+    B, S, _ = init.shape
+    n_starts = max(1, int(n_starts))
+    if generator is None:
+        generator = torch.Generator().manual_seed(0)
+    # Starts: the given estimate, then draws around it with the demonstrated spread.
+    noise = torch.randn(B, n_starts - 1, S, 4, generator=generator, dtype=init.dtype)
+    starts = torch.cat([init.unsqueeze(1), init.unsqueeze(1) + noise * scale], 1)  # (B, n, S, 4)
+    starts = torch.maximum(torch.minimum(starts, high), low)
+    per_chunk = max(1, chunk_size // n_starts)
+    out = []
+    evals = 0
+    for b0 in range(0, B, per_chunk):
+        b1 = min(B, b0 + per_chunk)
+        r, o = _expand_scene(robot[b0:b1], {k: v[b0:b1] for k, v in objects.items()}, n_starts)
+        v0 = starts[b0:b1].reshape(-1, S, 4)
+        z = torch.zeros_like(v0, requires_grad=True)
+        opt = torch.optim.Adam([z], lr=lr)
+        best_c = torch.full((v0.shape[0],), -math.inf, dtype=v0.dtype)
+        best_v = v0.clone()
+        for _ in range(steps):
+            v = torch.maximum(torch.minimum(v0 + z * scale, high), low)
+            c = sequence_objective(skills, r, o, slots, v, product_iterations=product_iterations)
+            evals += v.shape[0]
+            with torch.no_grad():
+                better = torch.isfinite(c) & (c > best_c)
+                best_c = torch.where(better, c, best_c)
+                best_v = torch.where(better[:, None, None], v.detach(), best_v)
+            opt.zero_grad(set_to_none=True)
+            (-c[torch.isfinite(c)].sum()).backward()
+            opt.step()
+        n = b1 - b0
+        best_c = best_c.view(n, n_starts)
+        winner = best_c.argmax(1)
+        out.append(best_v.view(n, n_starts, S, 4)[torch.arange(n), winner])
+    return torch.cat(out, 0), evals
+
+
+def _nelder_mead(skills, robot, objects, slots, init, scale, low, high, max_evals, tol):
+    from scipy.optimize import minimize
+
+    B, S, _ = init.shape
+    result = init.clone()
+    evals = 0
+    for b in range(B):
+        r = robot[b : b + 1]
+        o = {k: v[b : b + 1] for k, v in objects.items()}
+        v = init[b].clone()
+        for s in range(S):  # free parameters one after another
+            order = torch.argsort(scale[s], descending=True).tolist()
+            for k in range(1, 5):  # first the most-varied coordinate, then the top two, ...
+                dims = order[:k]
+                x0 = ((v[s, dims] - init[b, s, dims]) / scale[s, dims]).numpy()
+
+                def f(x, s=s, dims=dims):
+                    w = v.clone()
+                    w[s, dims] = init[b, s, dims] + torch.from_numpy(np.asarray(x)).to(w.dtype) * scale[s, dims]
+                    with torch.no_grad():
+                        c = sequence_objective(skills, r, o, slots, w.unsqueeze(0))
+                    c = float(c[0])
+                    return -c if math.isfinite(c) else 1e300
+
+                lo = ((low[dims] - init[b, s, dims]) / scale[s, dims]).numpy()
+                hi = ((high[dims] - init[b, s, dims]) / scale[s, dims]).numpy()
+                # Initial simplex: one demonstrated standard deviation along each coordinate.
+                simplex = np.vstack([x0] + [x0 + np.eye(k)[i] for i in range(k)])
+                simplex = np.clip(simplex, lo, hi)
+                res = minimize(f, x0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                               options={"maxfev": max_evals // 4, "xatol": tol, "fatol": tol,
+                                        "initial_simplex": simplex})
+                evals += int(res.nfev)
+                v[s, dims] = init[b, s, dims] + torch.from_numpy(res.x).to(v.dtype) * scale[s, dims]
+        result[b] = v
+    return result, evals

@@ -1,0 +1,80 @@
+"""Confidence of a skill sequence (paper eq. 7–8).
+
+For a sequence a = a_1 … a_H, the state before each skill is predicted from the previous one
+(ŝ_1 = s_0, ŝ_{h+1} = Ω_{a_h}(ŝ_h, p_F)) and the sequence confidence is the soft minimum
+
+    c_a = -log Σ_h exp(-c_{a_h}(ŝ_h, p_F)),
+
+which is never raised by appending a skill and equals c_{a_1} for a single skill.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+
+def soft_minimum(confidences: Tensor, dim: int = -1) -> Tensor:
+    """``-logsumexp(-c)`` along ``dim`` (≤ min, and ≤ any sub-sequence's value)."""
+    return -torch.logsumexp(-confidences, dim=dim)
+
+
+@dataclass
+class SequenceEvaluation:
+    """Result of :func:`evaluate_sequence` for B scenes.
+
+    ``confidence (B,)``; ``per_skill (B, H)``; ``terms`` the per-skill ConfidenceTerms;
+    ``states`` the predicted states before each skill and after the last: H + 1 pairs
+    ``(robot (B, 8), objects {name: (B, 7)})``.
+    """
+
+    confidence: Tensor
+    per_skill: Tensor
+    terms: list = field(default_factory=list)
+    states: list = field(default_factory=list)
+
+
+def evaluate_sequence(
+    skills: Sequence,
+    robot: Tensor,
+    objects: Mapping[str, Tensor],
+    free: Optional[Sequence[Mapping[str, Tensor]]] = None,
+    *,
+    product_iterations: Optional[int] = None,
+    validate: bool = True,
+) -> SequenceEvaluation:
+    """Eq. (7)–(8) for B scenes at once.
+
+    Parameters
+    ----------
+    skills : the skills a_1 … a_H (objects with ``confidence(...)`` and ``predict(...)`` as
+        :class:`tptorch.skill.Skill`).
+    robot : Tensor, shape (B, 8) — the robot state at the start.
+    objects : name → Tensor (B, 7) — every object's pose at the start.
+    free : per skill, its free parameters name → Tensor (B, 7) (``{}`` for skills without).
+    product_iterations : None iterates Gaussian products to convergence; an int fixes the count
+        (differentiable with a fixed graph, as the gradient optimiser uses).
+    """
+    if len(skills) == 0:
+        raise ValueError("skills: a sequence needs at least one skill")
+    free = [{} for _ in skills] if free is None else list(free)
+    if len(free) != len(skills):
+        raise ValueError(f"free: expected one dict per skill ({len(skills)}), got {len(free)}")
+    states = [(robot, dict(objects))]
+    terms, per_skill = [], []
+    for h, skill in enumerate(skills):
+        r, objs = states[-1]
+        evaluate = getattr(skill, "evaluate", None)
+        if evaluate is not None:
+            t, (r_next, o_next) = evaluate(r, objs, free[h], product_iterations=product_iterations, validate=validate)
+        else:
+            t = skill.confidence(r, objs, free[h], product_iterations=product_iterations, return_terms=True, validate=validate)
+            r_next, o_next = skill.predict(r, objs, free[h], product_iterations=product_iterations, validate=validate)
+        terms.append(t)
+        per_skill.append(t.total)
+        states.append((r_next, dict(o_next)))
+    per_skill = torch.stack(per_skill, -1)
+    return SequenceEvaluation(soft_minimum(per_skill), per_skill, terms, states)
