@@ -8,6 +8,9 @@ import math
 import pytest
 import torch
 
+# Two cores shared by several test runs: more than one intra-op thread only adds contention.
+torch.set_num_threads(1)
+
 from tptorch.data import Demonstration
 from tptorch.frames import Frame
 from tptorch.manifolds import POSE, ROBOT

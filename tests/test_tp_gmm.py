@@ -9,6 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+# Two cores shared by several test runs: more than one intra-op thread only adds contention.
+torch.set_num_threads(1)
+
 from tptorch.frames import Frame
 from tptorch.manifolds import ROBOT, Euclidean
 from tptorch.models import tp_gmm
