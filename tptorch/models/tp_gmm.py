@@ -506,7 +506,12 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     average; on curved ones Karcher iterations started from the current means when
     ``warm_start``, else from a closed-form start, until the step is below ``tol``, at most
     ``mean_iterations`` — default :data:`MEAN_ITERATIONS_PER_M_STEP` warm, NUMERICS.max_iterations cold); Σ_kp = Σ_n w_nk log(μ_kp, x_np) log(...)ᵀ + ridge
-    (default :data:`REGULARIZATION`). Padded components keep their parameters. Returns
+    (default :data:`REGULARIZATION`). Padded components keep their parameters.
+
+    On R^n this is the exact M-step (EM never decreases the likelihood, up to the ridge). On
+    curved manifolds the weighted Karcher mean and the covariance in its tangent space are the
+    standard tangent-space approximation of the Riemannian-Gaussian MLE: the log-likelihood can
+    dip by ~1e-5 nats per sample late in a fit (measured on the robot manifold). Returns
     :class:`TPGMMParameters`; ``model`` is not modified.
     """
     M = model.manifold
