@@ -47,7 +47,7 @@ objects:
     wall_thickness: 0.01
     lip: 0.015              # floor plate in front of the opening
   b2:                       # open bin for drop
-    pose: [0.35, -0.30, 0.0, 0.0]      # centre of the floor's underside
+    pose: [0.30, -0.40, 0.0, 0.0]      # centre of the floor's underside
     inner: [0.14, 0.14]
     wall_height: 0.05
     wall_thickness: 0.008
@@ -74,7 +74,7 @@ demonstrator:
   side_region: {x: [0.279, 0.296], y: [0.23, 0.40], yaw: [-0.12, 0.12]}
   start_region: {x: [0.30, 0.50], y: [-0.15, 0.15], z: [0.25, 0.40]}
   central_start_region: {x: [0.38, 0.46], y: [-0.06, 0.06], z: [0.28, 0.34]}
-  side_pitch: 0.14          # side grasp: approach pitched down by this angle
+  side_pitch: 0.07          # side grasp: approach pitched down by this angle
   side_grip_depth: 0.015    # side grasp: fingertips this far past the box's rear face
   noise: 0.002              # amplitude of smooth path noise (m)
   max_attempts_factor: 4    # give up after num x this many attempts

@@ -46,7 +46,7 @@ DEFAULTS: dict[str, Any] = {
             "lip": 0.015,
         },
         "b2": {
-            "pose": [0.35, -0.30, 0.0, 0.0],
+            "pose": [0.30, -0.40, 0.0, 0.0],
             "inner": [0.14, 0.14],
             "wall_height": 0.05,
             "wall_thickness": 0.008,
@@ -66,7 +66,7 @@ DEFAULTS: dict[str, Any] = {
         "side_region": {"x": [0.279, 0.296], "y": [0.23, 0.40], "yaw": [-0.12, 0.12]},
         "start_region": {"x": [0.30, 0.50], "y": [-0.15, 0.15], "z": [0.25, 0.40]},
         "central_start_region": {"x": [0.38, 0.46], "y": [-0.06, 0.06], "z": [0.28, 0.34]},
-        "side_pitch": 0.14,
+        "side_pitch": 0.07,
         "side_grip_depth": 0.015,
         "noise": 0.002,
         "max_attempts_factor": 4,

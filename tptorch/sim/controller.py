@@ -34,6 +34,11 @@ class ImpedanceGains:
     pinv_damping: float
     torque_limits: np.ndarray
     rest_joints: np.ndarray
+    joint_lower: np.ndarray | None = None
+    joint_upper: np.ndarray | None = None
+    #: Joint-limit avoidance: a spring of this stiffness (N·m/rad) acts within ``limit_margin``.
+    limit_stiffness: float = 30.0
+    limit_margin: float = 0.15
 
     @classmethod
     def from_config(cls, cfg: dict) -> "ImpedanceGains":
@@ -91,6 +96,13 @@ def impedance_torques(
     tau0 = gains.nullspace_stiffness * (gains.rest_joints - q) - gains.nullspace_damping * qd
     y = np.linalg.solve(JJt, np.einsum("bij,bj->bi", jacobian, tau0)[..., None])[..., 0]
     tau += tau0 - np.einsum("bij,bj->bi", Jt, y)
+    if gains.joint_lower is not None:
+        # Not projected: staying off the joint limits beats tracking (PyBullet's hard limits
+        # would otherwise stop the arm dead and wreck the posture).
+        m = gains.limit_margin
+        below = np.maximum(gains.joint_lower + m - q, 0.0)
+        above = np.maximum(q - (gains.joint_upper - m), 0.0)
+        tau += gains.limit_stiffness * (below - above)
     tau += bias
     return np.clip(tau, -gains.torque_limits, gains.torque_limits)
 

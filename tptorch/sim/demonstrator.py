@@ -123,6 +123,11 @@ class Demonstrator:
                 box = [x, y, float(self.env.support_height(x, y) + self.env.box_size[2] / 2), yaw]
             params["box"] = box
             params["start_yaw"] = float(rng.uniform(-0.4, 0.4))
+            if skill == "grasp_side":
+                # The teacher already holds the hand sideways: turning from a top-down start
+                # would take the wrist through its joint limits.
+                params["start_pitch"] = float(rng.uniform(0.0, 0.25))
+                params["start_position"] = [float(rng.uniform(0.20, 0.30)), float(rng.uniform(0.12, 0.30)), float(rng.uniform(0.14, 0.22))]
         elif skill == "translate":
             if object_pose is not None:
                 dest = [float(v) for v in object_pose]
@@ -134,8 +139,8 @@ class Demonstrator:
             params["start_yaw"] = float(rng.uniform(-0.5, 0.5))
         elif skill == "insert":
             b1_yaw = self.cfg["objects"]["b1"]["pose"][3]
-            params["start_position"][2] = float(rng.uniform(0.15, 0.25))
-            params["start_yaw"] = float(b1_yaw + rng.uniform(-0.3, 0.3))
+            params["start_position"] = [float(rng.uniform(0.35, 0.48)), float(rng.uniform(-0.18, 0.02)), float(rng.uniform(0.12, 0.20))]
+            params["start_yaw"] = float(b1_yaw + rng.uniform(-0.25, 0.25))
         elif skill == "drop":
             params["start_position"] = _uniform(rng, d["central_start_region"], ("x", "y", "z"))
             params["start_yaw"] = float(rng.uniform(-0.4, 0.4))
@@ -152,14 +157,36 @@ class Demonstrator:
         """Reset the world for the skill's start; returns the call that did it (for replay)."""
         p = np.asarray(params["start_position"])
         if skill in ("grasp_top", "grasp_side"):
-            state = np.concatenate([p, top_hand_orientation(params["start_yaw"]), [OPEN]])
+            if skill == "grasp_side":
+                q0 = side_hand_orientation(params["start_yaw"], params["start_pitch"])
+            else:
+                q0 = top_hand_orientation(params["start_yaw"])
+            state = np.concatenate([p, q0, [OPEN]])
             call = {"method": "reset", "object_pose": list(params["box"]), "robot_state": state.tolist()}
+            if skill == "grasp_side":
+                # Start on the arm's branch that suits the grasp (the IK solution at the box).
+                box = np.asarray(params["box"])
+                qg = side_hand_orientation(box[3], self.dcfg["side_pitch"])
+                grasp = box[:3] - box_in_hand(np.zeros(3), qg, "side", self.cfg)[:3]
+                try:
+                    call["ik_seed"] = self.env.inverse_kinematics(grasp, qg).tolist()
+                except ValueError:
+                    pass
         elif skill in ("translate", "drop"):
             state = np.concatenate([p, top_hand_orientation(params["start_yaw"])])
             call = {"method": "reset_in_hand", "grasp": "top", "robot_state": state.tolist()}
         else:  # insert
             q = side_hand_orientation(params["start_yaw"], self.dcfg["side_pitch"])
             call = {"method": "reset_in_hand", "grasp": "side", "robot_state": np.concatenate([p, q]).tolist()}
+            # Start on the arm's branch that suits the insertion (IK at b1's opening).
+            b1 = self.env.object_pose("b1")
+            axis = rot.rotate(b1[3:], [1.0, 0.0, 0.0])
+            qi = side_hand_orientation(float(rot.yaw_of(b1[3:])), self.dcfg["side_pitch"])
+            near = b1[:3] - 0.08 * axis + np.array([0.0, 0.0, side_tcp_height(self.dcfg["side_pitch"])])
+            try:
+                call["ik_seed"] = self.env.inverse_kinematics(near, qi).tolist()
+            except ValueError:
+                pass
         run_setup(self.env, call)
         return call
 
@@ -289,7 +316,14 @@ class Demonstrator:
             raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
         rng = np.random.default_rng((int(seed), SKILLS.index(skill), int(index)))
         params = self.sample_parameters(skill, rng, object_pose)
-        call = self.setup(skill, params)
+        try:
+            call = self.setup(skill, params)
+        except (ValueError, RuntimeError) as exc:
+            if object_pose is not None and "object_pose" in str(exc):
+                raise
+            from .env import Outcome
+
+            return None, Outcome(False, f"set-up failed: {exc}"), None
         start_robot, start_objects = self.env.observe()
         start_joints = self.env.joint_positions()
         wps = self.waypoints(skill, params)
@@ -329,9 +363,9 @@ class Demonstrator:
 def run_setup(env: SimEnv, call: dict[str, Any]):
     """Re-create a demonstration's start from its ``meta['setup']``."""
     if call["method"] == "reset":
-        return env.reset(object_pose=call["object_pose"], robot_state=call["robot_state"])
+        return env.reset(object_pose=call["object_pose"], robot_state=call["robot_state"], ik_seed=call.get("ik_seed"))
     if call["method"] == "reset_in_hand":
-        return env.reset_in_hand(call["grasp"], call["robot_state"])
+        return env.reset_in_hand(call["grasp"], call["robot_state"], ik_seed=call.get("ik_seed"))
     raise ValueError(f"setup: unknown method {call['method']!r}")
 
 

@@ -13,6 +13,7 @@ only on the reset's arguments (this is what makes a seed reproduce a demonstrati
 
 from __future__ import annotations
 
+import copy
 import math
 import tempfile
 import time
@@ -152,6 +153,8 @@ class SimEnv:
         self._robot_urdf = str(Path(pybullet_data.getDataPath()) / self.config["robot"]["urdf"])
         self.kin = PandaKinematics(self._robot_urdf, self.config["robot"]["tcp_link"])
         self.gains = ImpedanceGains.from_config(self.config)
+        self.gains.joint_lower = self.kin.lower.copy()
+        self.gains.joint_upper = self.kin.upper.copy()
         phys = self.config["physics"]
         self.dt = float(phys["time_step"])
         self.reference_rate_hz = float(phys["reference_rate_hz"])
@@ -314,7 +317,7 @@ class SimEnv:
         rest = self.gains.rest_joints
         seeds = [rest if seed is None else np.asarray(seed, dtype=np.float64)]
         rng = np.random.default_rng(12345)  # fixed: IK must not depend on any caller's randomness
-        seeds += [np.clip(rest + rng.normal(0, 0.5, 7), lo, hi) for _ in range(4)]
+        seeds += [np.clip(rest + rng.normal(0, 0.8, 7), lo, hi) for _ in range(12)]
         best = (np.inf, None)
         for q in seeds:
             q = q.copy()
@@ -332,7 +335,7 @@ class SimEnv:
             p, quat, _ = self.kin.tcp(q)
             pe = float(np.linalg.norm(target_p - p))
             oe = float(rot.angle_between(quat, target_q))
-            if pe < 1e-4 and oe < 1e-3:
+            if pe < 5e-4 and oe < 5e-3:
                 return q
             if pe + 0.1 * oe < best[0]:
                 best = (pe + 0.1 * oe, (pe, oe))
@@ -351,6 +354,7 @@ class SimEnv:
         joints=None,
         settle_s: float = 0.3,
         check_overlap: bool = True,
+        ik_seed=None,
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Rebuild the world and place the robot and the box; returns :meth:`observe`.
 
@@ -361,6 +365,7 @@ class SimEnv:
         robot_state : (8,) TCP pose + gripper opening, solved by IK (nearest the rest posture).
         joints : (9,) or (7,) joint positions, instead of ``robot_state``.
         settle_s : seconds of holding still afterwards (the box settles, transients decay).
+        ik_seed : (7,) joints to start the IK from (picks the arm's branch); default rest.
         """
         if robot_state is not None and joints is not None:
             raise ValueError("reset: give robot_state or joints, not both")
@@ -371,7 +376,8 @@ class SimEnv:
         )
         if robot_state is not None:
             rs = self._parse_robot_state(robot_state)
-            q = np.concatenate([self.inverse_kinematics(rs[:3], rs[3:7]), [rs[7] / 2, rs[7] / 2]])
+            seed = None if ik_seed is None else _as_array(ik_seed, (7,), "ik_seed")
+            q = np.concatenate([self.inverse_kinematics(rs[:3], rs[3:7], seed=seed), [rs[7] / 2, rs[7] / 2]])
         elif joints is not None:
             j = _as_array(joints, (7, 9), "joints")
             q = np.concatenate([j, [self._grip_max / 2] * 2]) if j.shape[0] == 7 else j.copy()
@@ -418,13 +424,14 @@ class SimEnv:
         pts = self._client.getClosestPoints(a, b, 0.0)
         return max((-p[8] for p in pts), default=0.0)
 
-    def reset_in_hand(self, grasp: str, robot_state, settle_s: float = 0.4) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def reset_in_hand(self, grasp: str, robot_state, settle_s: float = 0.4, ik_seed=None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Rebuild the world with the box held in the hand (set-up for translate/insert/drop).
 
         Parameters
         ----------
         grasp : ``"top"`` or ``"side"`` — how the box sits in the hand (see :func:`box_in_hand`).
         robot_state : (8,) or (7,) TCP pose; the gripper opening is taken from the box.
+        ik_seed : (7,) joints to start the IK from (picks the arm's branch).
         """
         if grasp not in GRASPS:
             raise ValueError(f"grasp: expected one of {sorted(GRASPS)}, got {grasp!r}")
@@ -432,7 +439,8 @@ class SimEnv:
         width = float(self.box_size[1])
         rs = self._parse_robot_state(np.concatenate([a[:7], [width]]))
         box = box_in_hand(rs[:3], rs[3:7], grasp, self.config)
-        q = np.concatenate([self.inverse_kinematics(rs[:3], rs[3:7]), [width / 2 + 0.001] * 2])
+        seed = None if ik_seed is None else _as_array(ik_seed, (7,), "ik_seed")
+        q = np.concatenate([self.inverse_kinematics(rs[:3], rs[3:7], seed=seed), [width / 2 + 0.001] * 2])
         self._build()
         c = self._client
         for j, v in zip(ALL_JOINTS, q):
@@ -464,13 +472,16 @@ class SimEnv:
                 force=self._grip_force, maxVelocity=self._grip_vmax,
             )
 
+    def _current_posture(self) -> np.ndarray:
+        return self.joint_positions()[:7]
+
     def hold(self, seconds: float, gripper: float | None = None) -> TrackResult:
         """Hold the current TCP pose (and gripper, unless given) for ``seconds``."""
         state = self.robot_state()
         if gripper is not None:
             state[7] = gripper
         n = max(2, int(round(seconds * self.reference_rate_hz)) + 1)
-        return self.track(np.repeat(state[None], n, axis=0), feedforward=False, check=False)
+        return self.track(np.repeat(state[None], n, axis=0), feedforward=False, check=False, posture=self._current_posture())
 
     def track(
         self,
@@ -478,6 +489,7 @@ class SimEnv:
         velocity=None,
         feedforward: bool = True,
         check: bool = True,
+        posture="auto",
     ) -> TrackResult:
         """Track a reference given at the reference rate (50 Hz) with the impedance controller.
 
@@ -489,6 +501,10 @@ class SimEnv:
             held over each interval. Without it, ``feedforward`` uses the reference's own
             finite-difference twist.
         check : validate the reference (shape, finite, unit quaternions, within reach).
+        posture : the null-space posture (7,) joint angles; ``"auto"`` (default) = the IK
+            solution (nearest the rest posture) of the reference's last pose, which keeps the
+            redundant arm in the branch that suits where the motion ends (for a side grasp, a
+            wrist held above the table); ``"rest"`` = ``robot.rest_joints`` of the config.
 
         Returns
         -------
@@ -496,13 +512,13 @@ class SimEnv:
         """
         ref = self._check_reference(reference, velocity) if check else np.asarray(reference, dtype=np.float64)
         vel = None if velocity is None else np.asarray(velocity, dtype=np.float64)
+        gains = self._posture_gains(ref, posture)
         dense = densify(ref, self.steps_per_sample, self.dt, vel, feedforward)
         T = ref.shape[0]
         s = self.steps_per_sample
         c = self._client
         rid = self.robot_id
         kin = self.kin
-        gains = self.gains
         zeros9 = [0.0] * 9
         achieved = np.empty((T, 8))
         joints = np.empty((T, 9))
@@ -553,6 +569,27 @@ class SimEnv:
             if k % _CONTACT_EVERY == 0:
                 self._collect_contacts(contacts, env_ids)
         return self._finish(ref, achieved, objects, joints, contacts, t0)
+
+    def _posture_gains(self, ref: np.ndarray, posture) -> ImpedanceGains:
+        if isinstance(posture, str):
+            if posture == "rest":
+                return self.gains
+            if posture != "auto":
+                raise ValueError(f"posture: expected 'auto', 'rest' or (7,) joint angles, got {posture!r}")
+            key = tuple(np.round(ref[-1, :7], 9))
+            cache = getattr(self, "_posture_cache", {})
+            if key not in cache:
+                try:
+                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7])
+                except ValueError:
+                    cache[key] = self.gains.rest_joints
+                self._posture_cache = cache if len(cache) < 256 else {key: cache[key]}
+            target = cache[key]
+        else:
+            target = _as_array(posture, (7,), "posture")
+        g = copy.copy(self.gains)
+        g.rest_joints = np.asarray(target, dtype=np.float64)
+        return g
 
     def _collect_contacts(self, contacts: dict, env_ids: dict) -> None:
         for pt in self._client.getContactPoints(bodyA=self.robot_id):

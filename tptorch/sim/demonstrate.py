@@ -1,0 +1,107 @@
+"""Command line: generate demonstrations with the scripted demonstrator.
+
+    python -m tptorch.sim.demonstrate --skill grasp_top --num 9 --seed 0 --out assets/demos
+    python -m tptorch.sim.demonstrate --all --seed 0 --out assets/demos
+    python -m tptorch.sim.demonstrate --skill grasp_top --num 3 --seed 1 --out /tmp/d --object-pose 0.5,0.0,0.01,0.3
+
+Writes ``<out>/<skill>.npz`` (``tptorch.data.save``). Exits with status 1 and a one-line message
+when it cannot produce the requested demonstrations (bad arguments, or every attempt failed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from ..data import save
+from .demonstrator import DEFAULT_COUNTS, Demonstrator
+from .env import SimEnv
+from .success import SKILLS
+
+
+class DemonstrationError(RuntimeError):
+    pass
+
+
+def generate(skill: str, num: int, seed: int, env: SimEnv, object_pose=None, log=None) -> list:
+    """``num`` successful demonstrations of ``skill``; raises :class:`DemonstrationError` if the
+    attempt budget (``demonstrator.max_attempts_factor`` × num) runs out."""
+    if skill not in SKILLS:
+        raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
+    if num < 1:
+        raise ValueError(f"num: expected a positive number of demonstrations, got {num}")
+    if object_pose is not None and skill in ("insert", "drop"):
+        raise ValueError(f"object-pose: {skill} starts with the box in the hand; --object-pose applies to grasp_top, grasp_side and translate (d)")
+    dm = Demonstrator(env)
+    budget = int(env.config["demonstrator"]["max_attempts_factor"]) * num
+    demos, failures = [], []
+    for k in range(budget):
+        demo, outcome, _ = dm.attempt(skill, seed, k, object_pose=object_pose)
+        if log:
+            log(f"{skill} attempt {k}: {'ok' if demo is not None else 'failed'} - {outcome.reason}")
+        if demo is None:
+            failures.append(outcome.reason)
+        else:
+            demos.append(demo)
+            if len(demos) == num:
+                return demos
+    last = failures[-1] if failures else "no attempt made"
+    raise DemonstrationError(
+        f"{skill}: only {len(demos)} of {num} demonstrations succeeded in {budget} attempts "
+        f"(last failure: {last})"
+    )
+
+
+def _parse_pose(text: str):
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"object-pose: expected x,y,z[,yaw] numbers, got {text!r}") from None
+    if len(vals) not in (3, 4):
+        raise ValueError(f"object-pose: expected 3 or 4 comma-separated numbers x,y,z[,yaw], got {len(vals)} in {text!r}")
+    return vals if len(vals) == 4 else vals + [0.0]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tptorch.sim.demonstrate", description=__doc__.split("\n\n")[0])
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--skill", help=f"one of {', '.join(SKILLS)}")
+    g.add_argument("--all", action="store_true", help="the default set: " + ", ".join(f"{k} {v}" for k, v in DEFAULT_COUNTS.items()))
+    ap.add_argument("--num", type=int, default=None, help="number of demonstrations (default: the skill's default count)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--object-pose", default=None, help="x,y,z[,yaw]: box pose for grasps, destination d for translate")
+    ap.add_argument("--config", default=None, help="scene YAML (default: built-in = configs/scene.yaml)")
+    ap.add_argument("--gui", action="store_true", help="show the PyBullet window")
+    ap.add_argument("--snapshot", action="store_true", help="save a PNG of each skill's last demonstration's end")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    try:
+        if args.skill is not None and args.skill not in SKILLS:
+            raise ValueError(f"skill: unknown skill {args.skill!r}; expected one of {', '.join(SKILLS)}")
+        pose = _parse_pose(args.object_pose) if args.object_pose else None
+        if args.all and pose is not None:
+            raise ValueError("object-pose: not allowed with --all")
+        jobs = list(DEFAULT_COUNTS.items()) if args.all else [(args.skill, args.num or DEFAULT_COUNTS[args.skill])]
+        env = SimEnv(args.config, gui=args.gui, seed=args.seed)
+        out = Path(args.out)
+        for skill, num in jobs:
+            t0 = time.perf_counter()
+            demos = generate(skill, num, args.seed, env, object_pose=pose, log=log)
+            path = save(out / f"{skill}.npz", demos)
+            if args.snapshot:
+                env.snapshot(out / f"{skill}.png")
+            if log:
+                log(f"{skill}: wrote {len(demos)} demonstrations to {path} in {time.perf_counter() - t0:.1f} s")
+        env.close()
+    except (ValueError, FileNotFoundError, DemonstrationError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
