@@ -1,0 +1,99 @@
+"""Reference trajectories of a learned skill in a new scene (Algorithm 1, lines 9–10).
+
+1. The skill's components are mapped to the world with the frames of the observed scene and
+   multiplied over frames (:meth:`tptorch.skill.Skill.world_components`).
+2. The most likely HSMM state sequence for the skill's expected duration (the sum of the states'
+   mean durations, at 50 Hz) comes from an observation-free explicit-duration Viterbi that must
+   end in the last state.
+3. Linear-quadratic tracking of that sequence of Gaussians: a double integrator in the tangent
+   space of the robot manifold R^3 × S^3 × R at the start state ξ_0 (component means by the log
+   map, precisions by parallel transport), tracking cost = each step's component precision,
+   a small control cost, and the start state pinned. The solution is mapped back with exp; its
+   velocities are the velocity feed-forward.
+
+The tangent space at ξ_0 is one chart for the whole motion: accurate while the hand turns by well
+under π during a skill, which holds for every demonstrated skill here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Optional
+
+import torch
+from torch import Tensor
+
+from ..manifolds import ROBOT
+from .lqt import double_integrator, lqt
+
+
+@dataclass
+class Reference:
+    """``states (T, 8)``, ``velocities (T, 7)`` (tangent, world frame), ``state_sequence (T,)``,
+    the world component means ``(K, 8)`` it tracked, and ``rate_hz``."""
+
+    states: Tensor
+    velocities: Tensor
+    state_sequence: Tensor
+    component_means: Tensor
+    rate_hz: float
+
+    @property
+    def duration_s(self) -> float:
+        return self.states.shape[0] / self.rate_hz
+
+
+def expected_horizon(skill, rate_hz: float = 50.0, scale: float = 1.0) -> int:
+    """Sum of the states' mean durations (steps at ``rate_hz``), at least one step per state."""
+    d = skill.dynamics.duration_mean.clamp_min(1.0)
+    return int(round(float(d.sum()) * scale))
+
+
+def reference_trajectory(
+    skill,
+    robot: Tensor,
+    objects: Mapping[str, Tensor],
+    free: Optional[Mapping[str, Tensor]] = None,
+    *,
+    rate_hz: float = 50.0,
+    horizon: Optional[int] = None,
+    control_cost: float = 1e-5,
+    velocity_cost: float = 1e-3,
+) -> Reference:
+    """The skill's reference in the scene ``robot (8,)``, ``objects {name: (7,)}``, ``free {name: (7,)}``.
+
+    ``control_cost`` weighs accelerations (tangent units per s², squared) against the components'
+    precisions; ``velocity_cost`` pulls the last state to rest.
+    """
+    robot = torch.as_tensor(robot, dtype=torch.float64)
+    objects = {k: torch.as_tensor(v, dtype=torch.float64)[None] for k, v in objects.items()}
+    free = {k: torch.as_tensor(v, dtype=torch.float64)[None] for k, v in (free or {}).items()}
+    with torch.no_grad():
+        world = skill.world_components(robot[None], objects, free)  # batch (1, K)
+    means, precisions = world.mean[0], world.precision[0]  # (K, 8), (K, 7, 7)
+    K = means.shape[0]
+    T = expected_horizon(skill, rate_hz) if horizon is None else int(horizon)
+    T = max(T, K)
+    states = skill.trajectory.most_likely_states(T, final_state=K - 1)
+    if bool((states < 0).any()):
+        raise ValueError(f"horizon: no state sequence of {T} steps reaches the last state of skill {skill.name!r}")
+    x0 = robot
+    # Tangent chart at the start: targets and precisions of every step's component.
+    targets = ROBOT.log(x0.expand(K, 8), means)  # (K, 7)
+    prec = ROBOT.transport_bilinear(means, x0.expand(K, 8), precisions)  # (K, 7, 7)
+    D = ROBOT.dim
+    A, B = double_integrator(D, 1.0 / rate_hz)
+    Q = torch.zeros(T, 2 * D, 2 * D, dtype=torch.float64)
+    Q[:, :D, :D] = prec[states]
+    Q[-1, D:, D:] = velocity_cost * torch.eye(D, dtype=torch.float64) * prec[states[-1]].diagonal().mean()
+    z_target = torch.zeros(T, 2 * D, dtype=torch.float64)
+    z_target[:, :D] = targets[states]
+    R = control_cost * torch.eye(D, dtype=torch.float64) * prec.diagonal(dim1=-2, dim2=-1).mean()
+    z, _ = lqt(A, B, Q, z_target, R, torch.zeros(2 * D, dtype=torch.float64))
+    xs = ROBOT.exp(x0.expand(T, 8), z[:, :D])
+    # canonical quaternion hemisphere, continuous along the path
+    q = xs[:, 3:7]
+    sign = torch.where((q[1:] * q[:-1]).sum(-1) < 0, -1.0, 1.0)
+    sign = torch.cat([torch.ones(1, dtype=q.dtype), torch.cumprod(sign, 0)])
+    xs = torch.cat([xs[:, :3], q * sign[:, None], xs[:, 7:]], -1)
+    return Reference(xs, z[:, D:], states, means, rate_hz)

@@ -1,0 +1,113 @@
+"""Planning scenes from the scene configuration (no simulator needed).
+
+A planning scene is the state s_0 the planner sees: the robot's end-effector state and the poses
+of ``o``, ``b1`` and ``b2``. The robot starts at the *home* state: the centre of the
+demonstrator's ``start_region``, hand pointing down (heading 0), gripper open — where the
+demonstrations of the first skills started. The box rests on whatever supports it at (x, y):
+the platform's top inside its footprint, else the table.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from ..manifolds import quat_multiply
+from ..planning.free_parameters import pose_from_vector
+
+#: Hand pointing straight down (180° about x), w-x-y-z.
+DOWN = (0.0, 1.0, 0.0, 0.0)
+
+
+def load_config(path=None) -> dict:
+    from ..sim.config import load_scene_config  # yaml + validation only
+
+    return load_scene_config(path)
+
+
+def _yaw_pose(x, y, z, yaw) -> Tensor:
+    return pose_from_vector(torch.tensor([float(x), float(y), float(z), float(yaw)], dtype=torch.float64))
+
+
+def home_state(config: Mapping) -> Tensor:
+    """The robot's home state (8,): centre of the start region, hand down, gripper open."""
+    r = config["demonstrator"]["start_region"]
+    pos = torch.tensor([sum(r[k]) / 2 for k in ("x", "y", "z")], dtype=torch.float64)
+    q = torch.tensor(DOWN, dtype=torch.float64)
+    grip = torch.tensor([float(config["gripper"]["max_opening"])], dtype=torch.float64)
+    return torch.cat([pos, q, grip])
+
+
+def support_height(config: Mapping, x, y) -> Tensor:
+    """Height of the supporting surface at (x, y) (platform top or table), elementwise."""
+    x = torch.as_tensor(x, dtype=torch.float64)
+    y = torch.as_tensor(y, dtype=torch.float64)
+    p = config["objects"]["platform"]
+    cx, cy, cz, yaw = p["pose"]
+    sx, sy, sz = p["size"]
+    dx, dy = x - cx, y - cy
+    c, s = math.cos(yaw), math.sin(yaw)
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    inside = (lx.abs() <= sx / 2) & (ly.abs() <= sy / 2)
+    top = cz + sz / 2
+    return torch.where(inside, torch.full_like(x, top), torch.zeros_like(x))
+
+
+def box_pose(config: Mapping, x, y, yaw=0.0, z: Optional[float] = None) -> Tensor:
+    """Pose (..., 7) of the box lying flat at (x, y) with heading ``yaw`` (z from the support if None)."""
+    x = torch.as_tensor(x, dtype=torch.float64)
+    y = torch.as_tensor(y, dtype=torch.float64)
+    half = float(config["objects"]["o"]["size"][2]) / 2
+    zz = support_height(config, x, y) + half if z is None else torch.full_like(x, float(z))
+    yaw = torch.as_tensor(yaw, dtype=torch.float64).expand_as(x)
+    return pose_from_vector(torch.stack([x, y, zz, yaw], -1))
+
+
+def container_poses(config: Mapping) -> dict[str, Tensor]:
+    out = {}
+    for name in ("b1", "b2"):
+        x, y, z, yaw = config["objects"][name]["pose"]
+        out[name] = _yaw_pose(x, y, z, yaw)
+    return out
+
+
+def planning_scene(config: Mapping, object_poses: Tensor, robot_state: Optional[Tensor] = None):
+    """Batched planning scene for B box poses ``(B, 7)`` → ``(robot (B, 8), objects {name: (B, 7)})``."""
+    B = object_poses.shape[0]
+    robot = (home_state(config) if robot_state is None else torch.as_tensor(robot_state, dtype=torch.float64))
+    robot = robot.expand(B, 8).clone()
+    objects = {"o": object_poses}
+    for name, pose in container_poses(config).items():
+        objects[name] = pose.expand(B, 7).clone()
+    return robot, objects
+
+
+def parse_object_pose(text: str, config: Mapping) -> Tensor:
+    """``"x,y,z[,yaw]"`` → box pose (7,). Raises ValueError with the expected format."""
+    try:
+        values = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        raise ValueError(f"--object-pose: expected numbers 'x,y,z[,yaw]' (m, m, m, rad), got {text!r}") from None
+    if len(values) not in (3, 4) or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"--object-pose: expected 3 or 4 finite numbers 'x,y,z[,yaw]', got {text!r}")
+    x, y, z = values[:3]
+    yaw = values[3] if len(values) == 4 else 0.0
+    check_workspace(config, torch.tensor([[x, y, z]]), "--object-pose")
+    return _yaw_pose(x, y, z, yaw)
+
+
+#: Workspace in which poses are accepted: a box around the robot's reachable table area (m).
+WORKSPACE = {"x": (0.15, 0.80), "y": (-0.60, 0.60), "z": (0.0, 0.40)}
+
+
+def check_workspace(config: Mapping, positions: Tensor, name: str) -> None:
+    for i, k in enumerate("xyz"):
+        lo, hi = WORKSPACE[k]
+        bad = (positions[..., i] < lo) | (positions[..., i] > hi)
+        if bool(bad.any()):
+            v = float(positions[..., i][bad].reshape(-1)[0])
+            raise ValueError(f"{name}: {k} = {v} is outside the workspace [{lo}, {hi}] m; "
+                             f"choose a pose within x {WORKSPACE['x']}, y {WORKSPACE['y']}, z {WORKSPACE['z']}")
