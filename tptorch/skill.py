@@ -71,7 +71,7 @@ _FORMAT = "tptorch.skill"
 #: Name of the frame at the robot's initial end-effector pose.
 ROBOT_FRAME = "r"
 #: Default candidate numbers of components for model selection.
-DEFAULT_CANDIDATES = tuple(range(4, 11))
+DEFAULT_CANDIDATES = tuple(range(3, 9))
 
 
 class SkillFormatError(ValueError):
@@ -336,11 +336,13 @@ class Skill(torch.nn.Module):
     @classmethod
     def fit(cls, spec: SkillSpec, demos: Sequence[Demonstration], n_components: Optional[int] = None, *,
             candidates: Sequence[int] = DEFAULT_CANDIDATES, restarts: int = 1, init: str = "time",
-            subsample: int = DEFAULT_SUBSAMPLE, max_iter: int = 100, tol: float = 1e-6,
+            subsample: int = DEFAULT_SUBSAMPLE, max_iter: int = 100, tol: float = 1e-3,
             ridge: RidgeLike = None, condition_regularization: Optional[ConditionRegularization] = None,
             generator: Optional[torch.Generator] = None):
         """Train a skill on its demonstrations → ``(skill, report)``.
 
+        EM stops when the mean log-likelihood per sample of every candidate changes by less
+        than ``tol`` (default 1e-3 nats, as scikit-learn) or after ``max_iter``.
         ``n_components=None`` selects K among ``candidates`` by BIC (one padded EM batch);
         candidates larger than the shortest subsampled demonstration are dropped. Frames are taken
         from each demonstration's initial poses. The report holds ``chosen_k``, ``candidates``,

@@ -57,7 +57,7 @@ _EPS = torch.finfo(torch.float64).eps
 #: Karcher-mean iterations per M-step on curved manifolds when warm-started from the current means
 #: (a generalised EM step: the mean moves toward the weighted Fréchet mean and keeps converging
 #: over the EM iterations; one full solve per M-step costs several times more for no better fit).
-MEAN_ITERATIONS_PER_M_STEP = 3
+MEAN_ITERATIONS_PER_M_STEP = 1
 
 
 @dataclass
@@ -547,12 +547,12 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
             max_iter = MEAN_ITERATIONS_PER_M_STEP if warm_start else NUMERICS.max_iterations
         tol = NUMERICS.iteration_tolerance if tol is None else tol
         for _ in range(max_iter):
-            step = (wp.unsqueeze(-1) * M.log(mu.unsqueeze(-2), xt)).sum(-2)  # (R, K, P, D)
+            step = (wp.unsqueeze(-2) @ M.log(mu.unsqueeze(-2), xt)).squeeze(-2)  # (R, K, P, D)
             mu = M.exp(mu, step)
             if float(step.abs().amax()) < tol:
                 break
         v = M.log(mu.unsqueeze(-2), xt)  # (R, K, P, N, D)
-        cov = (w[:, :, None, :, None] * v).transpose(-1, -2) @ v
+        cov = (wp.unsqueeze(-1) * v).transpose(-1, -2) @ v
     r = _resolve_ridge(ridge, M, cov)
     cov = cov + torch.diag_embed(r.expand(*cov.shape[:-1]))
     cov = 0.5 * (cov + cov.transpose(-1, -2))

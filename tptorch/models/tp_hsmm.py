@@ -8,8 +8,9 @@ demonstrations (50 Hz for the default library).
 Training (:meth:`TPHSMM.fit` / :meth:`TPHSMM.fit_select`), per the usual TP-HSMM practice:
 
 1. every demonstration, seen from every frame, is a sequence ``(T_m, P, A)``; the sequences are
-   concatenated after keeping every ``subsample``-th step (default 5: 50 Hz → 10 Hz; consecutive
-   samples at 50 Hz are nearly identical, so EM sees the same shape at a fifth of the cost);
+   concatenated after keeping every ``subsample``-th step (default 10: 50 Hz → 5 Hz; consecutive
+   samples at 50 Hz are nearly identical, so EM sees the same shape at a tenth of the cost; the
+   dynamics are still fitted on the full-rate state sequences);
 2. EM of the TP-GMM from a *time-based* start (each demonstration cut into K equal segments) or a
    k-means-like start; candidate K × restarts as one padded batch, chosen by BIC;
 3. components are sorted by their mean phase (position in time within the demonstrations), so
@@ -35,8 +36,8 @@ from .tp_gmm import TPGMM, RidgeLike, component_log_prob, e_step
 
 __all__ = ["TPHSMM", "DEFAULT_SUBSAMPLE"]
 
-#: Default temporal subsampling factor of the EM data (50 Hz demonstrations → 10 Hz).
-DEFAULT_SUBSAMPLE = 5
+#: Default temporal subsampling factor of the EM data (50 Hz demonstrations → 5 Hz).
+DEFAULT_SUBSAMPLE = 10
 
 
 def _check_sequences(sequences, manifold: Manifold, n_frames: Optional[int]) -> list[Tensor]:

@@ -1,0 +1,191 @@
+"""Training benchmark: the whole skill library, and one EM iteration against scikit-learn.
+
+Prints ONE JSON line:
+
+- ``library_train_s``: training of all five skills of ``assets/demos/`` (model selection over the
+  candidate K included), ``per_skill_s`` and ``chosen_k`` per skill; when ``assets/demos`` holds no
+  ``*.npz`` the run uses synthetic demonstrations (counts as in the paper's Fig. 2) and says so in
+  ``demos_source``;
+- ``em_iter_ms``: one EM iteration (E-step + M-step) of the Euclidean special case, N = 3000,
+  D = 7, K = 18, full covariances (median over repeats), and ``sklearn_em_iter_ms``: one iteration
+  of ``sklearn.mixture.GaussianMixture`` on the same data and size, measured in the same run
+  (its ``_e_step`` + ``_m_step``, the body of its EM loop).
+
+Both libraries run single-threaded (``torch.set_num_threads(1)``, ``OMP_NUM_THREADS=1`` for
+NumPy's BLAS): on the 2 shared cores of the dev machine extra threads only add contention.
+
+Usage: ``python benchmarks/train.py [--demos assets/demos] [--repeats 50]``
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tptorch.data import Demonstration, load_library  # noqa: E402
+from tptorch.manifolds import Euclidean  # noqa: E402
+from tptorch.manifolds.quaternion import quat_multiply, rotvec_to_quat  # noqa: E402
+from tptorch.models.tp_gmm import TPGMM, e_step, m_step  # noqa: E402
+from tptorch.skill import Skill, SkillSpec  # noqa: E402
+
+#: DESIGN.md §6: skill → (O_a, F_a, TP_a, number of demonstrations in the paper).
+LIBRARY = {
+    "grasp_top": (("o",), (), ("o", "r"), 9),
+    "grasp_side": (("o",), (), ("o", "r"), 7),
+    "translate": (("o",), ("d",), ("d", "r"), 15),
+    "insert": (("o", "b1"), (), ("b1", "r"), 9),
+    "drop": (("o", "b2"), (), ("b2", "r"), 6),
+}
+
+
+def _yaw(a):
+    return rotvec_to_quat(torch.tensor([0.0, 0.0, float(a)]))
+
+
+def _smooth(a, b, n):
+    s = 0.5 - 0.5 * torch.cos(math.pi * torch.linspace(0, 1, n))[:, None]
+    return a + s * (b - a)
+
+
+def synthetic_demos(name, M, gen):
+    """Scripted stand-ins (start → approach the skill's target frame → act → retreat), 50 Hz."""
+    objects, free, frames, _ = LIBRARY[name]
+    target_name = frames[0]
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    demos = []
+    for _ in range(M):
+        u = lambda *s: torch.rand(*s, generator=gen)
+        scene = {n: torch.cat([torch.tensor([0.3, -0.3, 0.0]) + torch.tensor([0.3, 0.6, 0.05]) * u(3),
+                               _yaw((u(1).item() - 0.5) * 1.5)]) for n in (*objects, *free)}
+        target = scene[target_name]
+        start = torch.tensor([0.3, -0.1, 0.3]) + torch.tensor([0.2, 0.3, 0.1]) * u(3)
+        q0 = quat_multiply(_yaw(u(1).item() - 0.5), down)
+        q1 = quat_multiply(target[3:], down)
+        n = [int(40 + 30 * u(1).item()), int(25 + 10 * u(1).item()), 15, int(25 + 10 * u(1).item())]
+        above = target[:3] + torch.tensor([0.0, 0.0, 0.1])
+        pos = torch.cat([_smooth(start, above, n[0]), _smooth(above, target[:3], n[1]),
+                         target[:3].expand(n[2], 3), _smooth(target[:3], above, n[3])])
+        pos = pos + 1e-3 * torch.randn(pos.shape, generator=gen)
+        from tptorch.manifolds import UnitQuaternion
+        S = UnitQuaternion()
+        s = (0.5 - 0.5 * torch.cos(math.pi * torch.linspace(0, 1, n[0])))[:, None]
+        quat = torch.cat([S.exp(q0.expand(n[0], 4), s * S.log(q0, q1)), q1.expand(sum(n[1:]), 4)])
+        g0, g1 = (0.08, 0.03) if name.startswith("grasp") else (0.03, 0.08)
+        grip = torch.cat([torch.full((n[0] + n[1], 1), g0), _smooth(torch.tensor([g0]), torch.tensor([g1]), n[2]),
+                          torch.full((n[3], 1), g1)])
+        robot = torch.cat([pos, quat, grip], -1)
+        T = robot.shape[0]
+        traj = {o: scene[o].expand(T, 7).clone() for o in objects}
+        if target_name != "o":  # the object travels with the hand and ends at the target
+            traj["o"] = torch.cat([pos, quat_multiply(quat, down.expand(T, 4))], -1)
+            traj["o"][-n[3]:] = traj["o"][-n[3]]
+        demos.append(Demonstration(name, robot, traj, 50.0, free_parameters={d: scene[d] for d in free}))
+    return demos
+
+
+def time_library(demos_dir: Path):
+    files = sorted(demos_dir.glob("*.npz")) if demos_dir.exists() else []
+    if files:
+        library = load_library(demos_dir)
+        source = str(demos_dir)
+    else:
+        gen = torch.Generator().manual_seed(0)
+        library = {name: synthetic_demos(name, spec[3], gen) for name, spec in LIBRARY.items()}
+        source = f"synthetic (no *.npz in {demos_dir})"
+    per_skill, chosen_k, n_demos = {}, {}, {}
+    t0 = time.perf_counter()
+    for name, (objects, free, frames, _) in LIBRARY.items():
+        if name not in library:
+            continue
+        t = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            _, report = Skill.fit(SkillSpec(name, objects, free, frames), library[name])
+        per_skill[name] = round(time.perf_counter() - t, 4)
+        chosen_k[name] = report["chosen_k"]
+        n_demos[name] = report["n_demonstrations"]
+    total = time.perf_counter() - t0
+    missing = [n for n in LIBRARY if n not in library]
+    return {"library_train_s": round(total, 4), "per_skill_s": per_skill, "chosen_k": chosen_k,
+            "n_demonstrations": n_demos, "demos_source": source, "missing_skills": missing}
+
+
+def time_em(repeats: int):
+    from sklearn.mixture import GaussianMixture
+
+    N, D, K = 3000, 7, 18
+    rng = np.random.default_rng(0)
+    centres = rng.normal(scale=4.0, size=(K, D))
+    X = centres[rng.integers(0, K, N)] + rng.normal(size=(N, D))
+    gm = GaussianMixture(K, covariance_type="full", max_iter=1, random_state=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gm.fit(X)  # k-means start + 1 iteration: both libraries then iterate from these parameters
+    x = torch.from_numpy(X)[:, None, :]
+    model = TPGMM(Euclidean(D), K, 1)
+    from tptorch.models.tp_gmm import TPGMMParameters
+    model.set_parameters(TPGMMParameters(torch.tensor(np.log(gm.weights_)), torch.tensor(gm.means_)[:, None],
+                                         torch.tensor(gm.covariances_)[:, None]))
+
+    def torch_iter():
+        resp, _ = e_step(model, x)
+        model.set_parameters(m_step(model, x, resp, ridge=1e-6), validate=False)
+
+    def sklearn_iter():
+        _, log_resp = gm._e_step(X)
+        gm._m_step(X, log_resp)
+
+    def median_ms(f):
+        for _ in range(3):
+            f()
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t)
+        return 1e3 * statistics.median(ts)
+
+    # Interleave to share any drift in machine load fairly.
+    torch_ms, sk_ms = [], []
+    for _ in range(3):
+        torch_ms.append(median_ms(torch_iter))
+        sk_ms.append(median_ms(sklearn_iter))
+    agreement = abs(float(model.log_prob(x).mean()) - float(gm.score(X)))
+    return {"em_iter_ms": round(min(torch_ms), 4), "sklearn_em_iter_ms": round(min(sk_ms), 4),
+            "em_speedup_vs_sklearn": round(min(sk_ms) / min(torch_ms), 2),
+            "em_loglik_abs_diff_after_iterations": agreement}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--demos", type=Path, default=ROOT / "assets" / "demos")
+    ap.add_argument("--repeats", type=int, default=50)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
+    out = {"benchmark": "train", "torch_threads": torch.get_num_threads()}
+    out.update(time_library(args.demos))
+    out.update(time_em(args.repeats))
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
