@@ -27,6 +27,7 @@ from .env import (
     side_hand_orientation,
     top_hand_orientation,
 )
+from .env import track_batch
 from .success import SKILLS
 
 __all__ = [
@@ -43,4 +44,5 @@ __all__ = [
     "pose_from_xyz_yaw",
     "side_hand_orientation",
     "top_hand_orientation",
+    "track_batch",
 ]

@@ -93,7 +93,7 @@ def impedance_torques(
     tau = np.einsum("bij,bj->bi", Jt, F)
     # Null-space posture term, projected so it does not disturb the TCP.
     JJt = jacobian @ Jt + (gains.pinv_damping**2) * np.eye(6)
-    tau0 = gains.nullspace_stiffness * (gains.rest_joints - q) - gains.nullspace_damping * qd
+    tau0 = gains.nullspace_stiffness * (gains.rest_joints - q) - gains.nullspace_damping * qd  # rest: (7,) or (B, 7)
     y = np.linalg.solve(JJt, np.einsum("bij,bj->bi", jacobian, tau0)[..., None])[..., 0]
     tau += tau0 - np.einsum("bij,bj->bi", Jt, y)
     if gains.joint_lower is not None:

@@ -754,3 +754,77 @@ FINGER_HALF_THICKNESS = 0.0105
 def side_tcp_height(pitch: float, clearance: float = 0.002) -> float:
     """Height of the TCP above the support during a side grasp (lowest finger point at ``clearance``)."""
     return clearance + TIP_OFFSET * math.sin(pitch) + FINGER_HALF_THICKNESS * math.cos(pitch)
+
+
+def track_batch(envs: Sequence[SimEnv], references, feedforward: bool = True, kinematics: str = "torch", posture="auto") -> list[TrackResult]:
+    """Track one reference per environment, stepping all environments together.
+
+    Each control step reads every environment's joints, evaluates the TCP kinematics of all of
+    them in **one** batched call (pytorch-kinematics by default), applies the impedance law to the
+    whole batch at once and then steps each PyBullet world.
+
+    Parameters
+    ----------
+    envs : B environments (each its own PyBullet world).
+    references : (B, T, 8) references at the reference rate, one per environment.
+    kinematics : ``"torch"`` (pytorch-kinematics, batched) or ``"numpy"``.
+    """
+    if len(envs) == 0:
+        raise ValueError("envs: expected at least one environment")
+    refs = [envs[b]._check_reference(r, None) for b, r in enumerate(references)]
+    if len({r.shape[0] for r in refs}) != 1 or len(refs) != len(envs):
+        raise ValueError("references: expected one (T, 8) reference per environment, all of the same T")
+    B, T = len(envs), refs[0].shape[0]
+    s = envs[0].steps_per_sample
+    dense = [densify(r, s, e.dt, None, feedforward) for e, r in zip(envs, refs)]
+    dpos = np.stack([d.position for d in dense], axis=1)
+    dquat = np.stack([d.quaternion for d in dense], axis=1)
+    dtwist = np.stack([d.twist for d in dense], axis=1)
+    dgrip = np.stack([d.gripper for d in dense], axis=1)
+    gains = copy.copy(envs[0].gains)
+    gains.rest_joints = np.stack([e._posture_gains(r, posture).rest_joints for e, r in zip(envs, refs)])
+    kin = envs[0].kin
+    clients = [e._client for e in envs]
+    rids = [e.robot_id for e in envs]
+    zeros9 = [0.0] * 9
+    achieved = np.empty((T, B, 8))
+    joints = np.empty((T, B, 9))
+    objects = [{n: np.empty((T, 7)) for n in OBJECT_NAMES} for _ in envs]
+    obj_ids = [[(n, e.body_ids[n]) for n in OBJECT_NAMES] for e in envs]
+    contacts = [dict() for _ in envs]
+    env_ids = [{e.table_id: "table", **{e.body_ids[n]: n for n in OBJECT_NAMES}} for e in envs]
+    t0 = [e.time for e in envs]
+    Q = np.empty((B, 9))
+    QD = np.empty((B, 9))
+    bias = np.empty((B, 7))
+    n_steps = (T - 1) * s
+    for k in range(n_steps + 1):
+        for b in range(B):
+            st = clients[b].getJointStates(rids[b], ALL_JOINTS)
+            Q[b] = [x[0] for x in st]
+            QD[b] = [x[1] for x in st]
+        p, quat, J = kin.tcp(Q[:, :7], backend=kinematics)
+        if k % s == 0:
+            i = k // s
+            achieved[i, :, :3] = p
+            achieved[i, :, 3:7] = quat
+            achieved[i, :, 7] = Q[:, 7] + Q[:, 8]
+            joints[i] = Q
+            for b in range(B):
+                for n, bid in obj_ids[b]:
+                    pos, orn = clients[b].getBasePositionAndOrientation(bid)
+                    objects[b][n][i, :3] = pos
+                    objects[b][n][i, 3:] = (orn[3], orn[0], orn[1], orn[2])
+        if k == n_steps:
+            break
+        for b in range(B):
+            bias[b] = clients[b].calculateInverseDynamics(rids[b], Q[b].tolist(), QD[b].tolist(), zeros9)[:7]
+        tau = impedance_torques(gains, Q[:, :7], QD[:, :7], p, quat, J, dpos[k], dquat[k], dtwist[k], bias)
+        for b in range(B):
+            clients[b].setJointMotorControlArray(rids[b], ARM_JOINTS, pb.TORQUE_CONTROL, forces=tau[b].tolist())
+            envs[b]._set_gripper(dgrip[k, b])
+            clients[b].stepSimulation()
+            envs[b].time += envs[b].dt
+            if k % _CONTACT_EVERY == 0:
+                envs[b]._collect_contacts(contacts[b], env_ids[b])
+    return [envs[b]._finish(refs[b], achieved[:, b].copy(), objects[b], joints[:, b].copy(), contacts[b], t0[b]) for b in range(B)]

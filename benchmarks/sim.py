@@ -1,0 +1,100 @@
+"""Speed and tracking quality of the PyBullet harness; prints one JSON line.
+
+    .venv/bin/python benchmarks/sim.py [--seconds 4] [--envs 16]
+
+- realtime_factor_single: simulated seconds per wall-clock second, one environment, 1 kHz
+  physics with the full impedance controller in the loop (kinematics by the numpy evaluation of
+  the pytorch-kinematics chain, the default of SimEnv).
+- realtime_factor_single_torch: the same with pytorch-kinematics called every step (baseline).
+- realtime_factor_batch: aggregate over --envs environments stepped together with one batched
+  pytorch-kinematics call per control step (tptorch.sim.track_batch).
+- tracking errors of the single run (RMS/max TCP position in m, RMS orientation in rad) on a
+  reference that sweeps the workspace and turns the hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tptorch.sim import SimEnv, top_hand_orientation, track_batch  # noqa: E402
+from tptorch.sim import rotations as rot  # noqa: E402
+
+
+def sweep_reference(seconds: float, rate: float, phase: float = 0.0) -> np.ndarray:
+    """A smooth loop through the workspace: 10 cm circle + 6 cm up/down, ±0.3 rad of yaw."""
+    t = np.arange(int(seconds * rate) + 1) / rate
+    ramp = np.minimum(1.0, t / 0.5)  # start at rest
+    w = 2 * np.pi / 2.0
+    pos = np.stack(
+        [0.45 + 0.10 * ramp * np.sin(w * t + phase) , 0.10 * ramp * (1 - np.cos(w * t + phase)) - 0.1 * ramp * (1 - np.cos(phase)), 0.30 + 0.06 * ramp * np.sin(0.5 * w * t)],
+        axis=1,
+    )
+    pos[:, 0] -= 0.10 * ramp * np.sin(phase)
+    yaw = 0.3 * ramp * np.sin(0.5 * w * t)
+    quat = np.stack([top_hand_orientation(y) for y in yaw])
+    grip = np.full((t.size, 1), 0.08)
+    return np.concatenate([pos, quat, grip], axis=1)
+
+
+def start_state(ref0: np.ndarray) -> np.ndarray:
+    return ref0.copy()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=4.0)
+    ap.add_argument("--envs", type=int, default=16)
+    args = ap.parse_args()
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    out: dict = {"seconds": args.seconds, "envs": args.envs, "cpu_count": os.cpu_count()}
+
+    env = SimEnv()
+    ref = sweep_reference(args.seconds, env.reference_rate_hz)
+    env.reset(robot_state=ref[0])
+    t = time.perf_counter()
+    res = env.track(ref)
+    wall = time.perf_counter() - t
+    out["realtime_factor_single"] = round(args.seconds / wall, 2)
+    out["tracking_rms_position_m"] = round(res.rms_position_error, 5)
+    out["tracking_max_position_m"] = round(float(res.position_error.max()), 5)
+    out["tracking_rms_orientation_rad"] = round(res.rms_orientation_error, 5)
+    env.close()
+
+    env_t = SimEnv(kinematics="torch")
+    env_t.reset(robot_state=ref[0])
+    t = time.perf_counter()
+    res_t = env_t.track(ref)
+    out["realtime_factor_single_torch"] = round(args.seconds / (time.perf_counter() - t), 2)
+    out["single_torch_vs_numpy_max_state_diff"] = float(np.abs(res_t.achieved - res.achieved).max())
+    env_t.close()
+
+    envs = [SimEnv() for _ in range(args.envs)]
+    refs = [sweep_reference(args.seconds, envs[0].reference_rate_hz, phase=0.2 * b) for b in range(args.envs)]
+    for e, r in zip(envs, refs):
+        e.reset(robot_state=r[0])
+    t = time.perf_counter()
+    results = track_batch(envs, refs)
+    wall = time.perf_counter() - t
+    out["realtime_factor_batch"] = round(args.envs * args.seconds / wall, 2)
+    out["batch_tracking_rms_position_m"] = round(float(np.sqrt(np.mean([r.rms_position_error**2 for r in results]))), 5)
+    for e in envs:
+        e.close()
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,276 @@
+"""Fast tests of the PyBullet harness: math, configuration, conversions, bad input, committed data."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("pybullet")
+
+from tptorch import data  # noqa: E402
+from tptorch.sim import SimEnv, load_scene_config  # noqa: E402
+from tptorch.sim import rotations as rot  # noqa: E402
+from tptorch.sim.assets import scene_urdfs  # noqa: E402
+from tptorch.sim.config import DEFAULTS  # noqa: E402
+from tptorch.sim.controller import ImpedanceGains, densify, gripper_command, impedance_torques  # noqa: E402
+from tptorch.sim.demonstrator import DEFAULT_COUNTS  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMOS = ROOT / "assets" / "demos"
+
+
+def random_quats(n, seed=0):
+    return rot.normalize(np.random.default_rng(seed).normal(size=(n, 4)))
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = SimEnv()
+    yield e
+    e.close()
+
+
+# ----------------------------------------------------------------------------- rotations
+def test_pybullet_order_roundtrip():
+    q = random_quats(5)
+    assert np.allclose(rot.from_pybullet(rot.to_pybullet(q)), q)
+    assert rot.to_pybullet(np.array([1.0, 0, 0, 0])) == [0.0, 0.0, 0.0, 1.0]
+
+
+def test_exp_log_roundtrip_and_hemisphere():
+    q = random_quats(50)
+    assert np.allclose(rot.exp_map(rot.log_map(q)), rot.canonical(q))
+    assert np.allclose(rot.log_map(q), rot.log_map(-q))
+    assert (np.linalg.norm(rot.log_map(q), axis=1) <= np.pi + 1e-12).all()
+
+
+def test_relative_rotation_ignores_sign_of_reference():
+    # The naive error would drive the hand 180° off for a sign-flipped reference.
+    a, b = random_quats(20, 1), random_quats(20, 2)
+    assert np.allclose(rot.relative_rotation_vector(a, b), rot.relative_rotation_vector(a, -b))
+    assert np.allclose(rot.relative_rotation_vector(a, -a), 0.0, atol=1e-7)
+    w = rot.relative_rotation_vector(a, b)
+    assert np.allclose(rot.canonical(rot.multiply(rot.exp_map(w), a)), rot.canonical(b))
+
+
+def test_matches_library_unit_quaternion_log():
+    torch = pytest.importorskip("torch")
+    try:
+        from tptorch.manifolds import UnitQuaternion
+    except ImportError:
+        pytest.skip("tptorch.manifolds not available")
+    a, b = random_quats(30, 3), random_quats(30, 4)
+    lib = UnitQuaternion().log(torch.from_numpy(a), torch.from_numpy(b)).numpy()
+    assert np.allclose(rot.relative_rotation_vector(a, b), lib, atol=1e-9)
+
+
+def test_matrix_roundtrip_and_slerp():
+    q = random_quats(40, 5)
+    assert np.allclose(rot.from_matrix(rot.to_matrix(q)), rot.canonical(q))
+    for i in range(5):
+        assert np.allclose(rot.from_matrix_single(rot.to_matrix(q[i])), rot.canonical(q[i]))
+    a, b = q[:10], q[10:20]
+    assert np.allclose(rot.canonical(rot.slerp(a, b, 0.0)), rot.canonical(a))
+    assert np.allclose(rot.canonical(rot.slerp(a, b, 1.0)), rot.canonical(b))
+    mid = rot.slerp(a, b, 0.5)
+    assert np.allclose(rot.angle_between(a, mid), rot.angle_between(mid, b))
+
+
+# ----------------------------------------------------------------------------- kinematics
+def test_kinematics_numpy_matches_pytorch_kinematics_and_pybullet(env):
+    q = np.random.default_rng(0).uniform(env.kin.lower, env.kin.upper, (6, 7))
+    pn, qn, Jn = env.kin.tcp(q, backend="numpy")
+    pt, qt, Jt = env.kin.tcp(q, backend="torch")
+    assert pn.shape == (6, 3) and qn.shape == (6, 4) and Jn.shape == (6, 6, 7)
+    assert np.allclose(pn, pt, atol=1e-10) and np.allclose(Jn, Jt, atol=1e-10)
+    assert np.allclose(rot.angle_between(qn, qt), 0.0, atol=1e-6)
+    for i in range(6):
+        p1, q1, J1 = env.kin.tcp(q[i])
+        assert np.allclose(p1, pn[i], atol=1e-12) and np.allclose(J1, Jn[i], atol=1e-12)
+    # Against PyBullet's own forward kinematics and Jacobian (float32 link states).
+    c = env._client
+    for j, v in enumerate(q[0]):
+        c.resetJointState(env.robot_id, j, float(v))
+    ls = c.getLinkState(env.robot_id, 11, computeForwardKinematics=True)
+    assert np.allclose(ls[4], pn[0], atol=1e-5)
+    assert rot.angle_between(rot.from_pybullet(ls[5]), qn[0]) < 1e-4
+    lin, ang = c.calculateJacobian(env.robot_id, 11, [0, 0, 0], list(q[0]) + [0.02, 0.02], [0.0] * 9, [0.0] * 9)
+    assert np.allclose(np.asarray(lin)[:, :7], Jn[0, :3], atol=1e-5)
+    assert np.allclose(np.asarray(ang)[:, :7], Jn[0, 3:], atol=1e-5)
+
+
+def test_kinematics_rejects_bad_shape(env):
+    with pytest.raises(ValueError, match="q: expected shape"):
+        env.kin.tcp(np.zeros(6))
+    with pytest.raises(ValueError, match="backend"):
+        env.kin.tcp(np.zeros(7), backend="jax")
+
+
+# ----------------------------------------------------------------------------- controller
+def _gains():
+    return ImpedanceGains.from_config(load_scene_config())
+
+
+def test_impedance_zero_error_gives_bias_and_flipped_reference_same_torque(env):
+    g = _gains()
+    q = g.rest_joints[None]
+    p, quat, J = env.kin.tcp(q)
+    bias = np.arange(7.0)[None] * 0.1
+    zero = np.zeros((1, 6))
+    tau = impedance_torques(g, q, np.zeros((1, 7)), p, quat, J, p, quat, zero, bias)
+    assert np.allclose(tau, bias, atol=1e-9)
+    ref_q = rot.multiply(rot.exp_map(np.array([[0.0, 0.0, 0.3]])), quat)
+    t1 = impedance_torques(g, q, np.zeros((1, 7)), p, quat, J, p, ref_q, zero, bias)
+    t2 = impedance_torques(g, q, np.zeros((1, 7)), p, quat, J, p, -ref_q, zero, bias)
+    assert np.allclose(t1, t2)
+    # A position error along +x pushes the TCP along +x: Jᵀ F projected back is positive.
+    t3 = impedance_torques(g, q, np.zeros((1, 7)), p, quat, J, p + [[0.01, 0, 0]], quat, zero, 0 * bias)
+    assert (J[0, :3] @ (t3[0])).dot([1, 0, 0]) > 0
+
+
+def test_impedance_respects_torque_limits(env):
+    g = _gains()
+    q = g.rest_joints[None]
+    p, quat, J = env.kin.tcp(q)
+    tau = impedance_torques(g, q, np.zeros((1, 7)), p, quat, J, p + 10.0, quat, np.zeros((1, 6)), np.zeros((1, 7)))
+    assert (np.abs(tau) <= g.torque_limits + 1e-12).all()
+
+
+def test_batched_law_equals_loop(env):
+    g = _gains()
+    rng = np.random.default_rng(1)
+    q = g.rest_joints + rng.normal(0, 0.2, (4, 7))
+    qd = rng.normal(0, 0.1, (4, 7))
+    p, quat, J = env.kin.tcp(q)
+    rp, rq = p + rng.normal(0, 0.01, (4, 3)), random_quats(4, 9)
+    tw, b = rng.normal(0, 0.1, (4, 6)), rng.normal(0, 1, (4, 7))
+    batched = impedance_torques(g, q, qd, p, quat, J, rp, rq, tw, b)
+    for i in range(4):
+        one = impedance_torques(g, q[i : i + 1], qd[i : i + 1], p[i : i + 1], quat[i : i + 1], J[i : i + 1], rp[i : i + 1], rq[i : i + 1], tw[i : i + 1], b[i : i + 1])
+        assert np.allclose(one[0], batched[i])
+
+
+def test_gripper_command_and_densify():
+    assert gripper_command(0.08, 0.08, 0.01) == pytest.approx(0.08)
+    assert gripper_command(0.0, 0.08, 0.01) == 0.0
+    assert gripper_command(0.04, 0.08, 0.01) < 0.04  # holding a 4 cm box squeezes it
+    ref = np.zeros((3, 8))
+    ref[:, 3] = 1.0
+    ref[:, 0] = [0.0, 0.1, 0.1]
+    d = densify(ref, 20, 0.001)
+    assert d.position.shape == (41, 3)
+    assert d.position[10, 0] == pytest.approx(0.05)
+    assert d.twist[5, 0] == pytest.approx(0.1 / 0.02)
+    assert d.twist[25, 0] == pytest.approx(0.0)
+
+
+# ----------------------------------------------------------------------------- configuration
+def test_scene_yaml_equals_defaults():
+    with open(ROOT / "configs" / "scene.yaml") as f:
+        assert load_scene_config(yaml.safe_load(f)) == load_scene_config(None) == DEFAULTS
+
+
+def test_config_rejects_unknown_and_bad_values(tmp_path):
+    with pytest.raises(ValueError, match="unknown key controller.'stifness'"):
+        load_scene_config({"controller": {"stifness": 1.0}})
+    with pytest.raises(ValueError, match="gripper.force must be a finite number"):
+        load_scene_config({"gripper": {"force": "strong"}})
+    with pytest.raises(ValueError, match="objects.o.mass must be positive"):
+        load_scene_config({"objects": {"o": {"mass": -1.0}}})
+    with pytest.raises(ValueError, match="reference_rate_hz must divide"):
+        load_scene_config({"physics": {"reference_rate_hz": 30}})
+    with pytest.raises(FileNotFoundError):
+        load_scene_config(tmp_path / "missing.yaml")
+
+
+def test_committed_urdfs_are_current():
+    for name, text in scene_urdfs().items():
+        assert (ROOT / "assets" / f"{name}.urdf").read_text() == text, f"regenerate: python -m tptorch.sim.assets --out assets"
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_observe_shapes_and_conventions(env):
+    robot, objects = env.reset(settle_s=0.0)
+    assert robot.shape == (8,) and set(objects) == {"o", "platform", "b1", "b2"}
+    assert all(v.shape == (7,) for v in objects.values())
+    assert abs(np.linalg.norm(robot[3:7]) - 1) < 1e-9 and robot[3] >= 0
+    assert objects["o"][2] == pytest.approx(env.box_size[2] / 2, abs=1e-3)  # table top at z = 0
+    assert objects["platform"][2] + env.config["objects"]["platform"]["size"][2] / 2 == pytest.approx(0.05)
+
+
+def test_unreachable_pose_raises(env):
+    far = np.array([1.5, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0, 0.08])
+    with pytest.raises(ValueError, match="robot_state: TCP position .* out of reach"):
+        env.reset(robot_state=far)
+    with pytest.raises(ValueError, match="reference: TCP position .* out of reach"):
+        env.track(np.stack([far, far]))
+    below = far.copy()
+    below[:3] = [0.4, 0.0, -0.2]
+    with pytest.raises(ValueError, match="below the table"):
+        env.reset(robot_state=below)
+
+
+def test_objects_inside_each_other_raise(env):
+    with pytest.raises(ValueError, match="object_pose: box o .* penetrates platform"):
+        env.reset(object_pose=[0.35, 0.3, 0.03, 0.0])
+    with pytest.raises(ValueError, match="penetrates table"):
+        env.reset(object_pose=[0.5, 0.0, -0.005, 0.0])
+    with pytest.raises(ValueError, match="penetrates b1"):
+        b1 = env.config["objects"]["b1"]["pose"]
+        env.reset(object_pose=[b1[0], b1[1], 0.03, 0.0])
+
+
+def test_bad_arrays_raise(env):
+    with pytest.raises(ValueError, match="reference: expected"):
+        env.track(np.zeros((5, 7)))
+    ref = np.zeros((3, 8))
+    ref[:, 3] = 2.0
+    with pytest.raises(ValueError, match="unit norm"):
+        env.track(ref)
+    ref[:, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        env.track(ref)
+    with pytest.raises(ValueError, match="object_pose: expected"):
+        env.reset(object_pose=[0.1, 0.2])
+
+
+def test_unknown_skill_raises(env):
+    with pytest.raises(ValueError, match="skill: unknown skill 'grasp_bottom'"):
+        env.check_success("grasp_bottom")
+    with pytest.raises(ValueError, match="grasp: expected one of"):
+        env.reset_in_hand("pinch", [0.4, 0, 0.3, 0, 1, 0, 0])
+
+
+def test_cli_errors_exit_nonzero(tmp_path):
+    cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "juggle", "--num", "1", "--out", str(tmp_path)]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 1
+    assert r.stderr.strip().splitlines()[-1].startswith("error: skill: unknown skill 'juggle'")
+    cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "grasp_top", "--num", "1", "--out", str(tmp_path), "--object-pose", "0.35,0.3,0.03"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 1 and "penetrates platform" in r.stderr
+    assert not list(tmp_path.glob("*.npz"))
+
+
+# ----------------------------------------------------------------------------- committed data
+@pytest.mark.parametrize("skill", list(DEFAULT_COUNTS))
+def test_committed_demonstrations_validate(skill):
+    demos = data.load(DEMOS / f"{skill}.npz")
+    assert len(demos) == DEFAULT_COUNTS[skill]
+    for d in demos:
+        assert d.skill == skill and d.rate_hz == 50.0
+        assert set(d.objects) == {"o", "platform", "b1", "b2"}
+        assert d.meta["outcome"]["success"] is True
+        assert d.robot.shape[1] == 8 and d.length > 50
+        if skill == "translate":
+            assert set(d.free_parameters) == {"d"}
+        # Recorded quaternions are continuous (no sign flips between samples).
+        q = d.robot[:, 3:7]
+        assert bool(((q[1:] * q[:-1]).sum(-1) > 0).all())
+    total = sum(p.stat().st_size for p in DEMOS.glob("*.npz"))
+    assert total < 5e6

@@ -1,0 +1,107 @@
+"""Physics outcomes of the PyBullet harness (slow: each runs a few simulated seconds)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from tptorch import data  # noqa: E402
+from tptorch.sim import SimEnv, track_batch  # noqa: E402
+from tptorch.sim.demonstrator import Demonstrator, replay  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMOS = ROOT / "assets" / "demos"
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = SimEnv()
+    yield e
+    e.close()
+
+
+def test_top_grasp_lifts_the_box(env):
+    demo, outcome, result = Demonstrator(env).attempt("grasp_top", seed=5, index=0, object_pose=[0.5, 0.0, 0.01, 0.3])
+    assert outcome.success, outcome.reason
+    assert outcome.details["lift"] > 0.05
+    assert env.fingers_touch("o")
+    assert result.rms_position_error < 0.005  # tracking ~2 mm RMS
+
+
+def test_side_grasp_on_platform_succeeds_and_on_table_fails_by_contact(env):
+    dm = Demonstrator(env)
+    _, ok, res_ok = dm.attempt("grasp_side", seed=0, index=1, object_pose=[0.29, 0.30, 0.06, 0.0])
+    assert ok.success, ok.reason
+    assert not [c for c in res_ok.environment_contacts() if c.other == "table"]
+    # Same grasp, box on the table: the arm hits the table before the hand reaches the box.
+    _, bad, res_bad = dm.attempt("grasp_side", seed=0, index=1, object_pose=[0.45, 0.0, 0.01, 0.0])
+    assert not bad.success
+    arm_hits = [c for c in bad.contacts if c.other == "table" and "finger" not in c.robot_link]
+    assert arm_hits, bad.reason
+    assert max(c.max_force for c in arm_hits) > 10.0
+    assert "table" in bad.reason
+
+
+@pytest.mark.parametrize("skill", ["insert", "drop", "translate"])
+def test_in_hand_skills_end_with_the_box_in_place(env, skill):
+    dm = Demonstrator(env)
+    for k in range(4):
+        demo, outcome, _ = dm.attempt(skill, seed=0, index=k)
+        if demo is not None:
+            break
+    assert demo is not None, outcome.reason
+    box = env.object_pose("o")
+    if skill == "insert":
+        assert outcome.details["inside"] and "inside b1" in outcome.reason
+    elif skill == "drop":
+        assert outcome.details["inside"] and "inside b2" in outcome.reason
+    else:
+        d = demo.free_parameters["d"].numpy()
+        assert np.linalg.norm(box[:3] - d[:3]) < 0.02
+    assert not env.robot_touches("o")
+
+
+@pytest.mark.parametrize("skill", ["grasp_top", "grasp_side", "translate", "insert", "drop"])
+def test_replaying_recorded_reference_reproduces_outcome(env, skill):
+    demo = data.load(DEMOS / f"{skill}.npz")[0]
+    result, outcome = replay(env, demo)
+    assert outcome.success, outcome.reason
+    assert np.allclose(result.achieved, demo.robot.numpy(), atol=1e-6)
+    assert np.allclose(result.objects["o"][-1, :3], demo.objects["o"][-1, :3].numpy(), atol=1e-4)
+
+
+def test_seed_reproduces_demonstration_bit_for_bit():
+    committed = data.load(DEMOS / "grasp_top.npz")[1]
+    k = committed.meta["attempt"]
+    with SimEnv() as e:
+        dm = Demonstrator(e)
+        dm.attempt("drop", seed=3, index=0)  # a different history must not matter
+        again, _, _ = dm.attempt("grasp_top", seed=committed.meta["seed"], index=k)
+    assert again is not None
+    assert np.array_equal(again.robot.numpy(), committed.robot.numpy())
+    for n in committed.objects:
+        assert np.array_equal(again.objects[n].numpy(), committed.objects[n].numpy())
+
+
+def test_batched_tracking_matches_single(env):
+    envs = [SimEnv() for _ in range(3)]
+    try:
+        refs = []
+        for b, e in enumerate(envs):
+            s, _ = e.reset(object_pose=[0.5, 0.1 * b - 0.1, 0.01, 0.0])
+            ref = np.repeat(s[None], 26, axis=0)
+            ref[:, 2] -= np.linspace(0.0, 0.05, 26)
+            refs.append(ref)
+        batch = track_batch(envs, refs)
+        env.reset(object_pose=[0.5, -0.1, 0.01, 0.0])
+        single = env.track(refs[0])
+        assert np.allclose(batch[0].achieved, single.achieved, atol=1e-6)
+        assert all(r.rms_position_error < 0.005 for r in batch)
+    finally:
+        for e in envs:
+            e.close()
