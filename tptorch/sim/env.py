@@ -628,7 +628,10 @@ class SimEnv:
                 f"{int(bad[0])} has norm {n[bad[0]]:.6f}"
             )
         ref = ref.copy()
-        ref[:, 3:7] /= n[:, None]
+        # Renormalise only rows that need it, so an already-normalised reference (e.g. one read
+        # back from a demonstration) is used bit for bit and replays reproduce exactly.
+        off = np.abs(n - 1.0) > 1e-12
+        ref[off, 3:7] /= n[off, None]
         if (ref[:, 7] < -1e-6).any() or (ref[:, 7] > self._grip_max + 1e-6).any():
             raise ValueError(f"reference: gripper opening (column 7) must be in [0, {self._grip_max}] m")
         self._check_reachable(ref[:, :3], "reference")

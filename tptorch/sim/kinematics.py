@@ -28,6 +28,8 @@ ARM_DOF = 7
 
 
 def _load_chain(urdf_path: str | Path, tcp_link: str):
+    import contextlib
+    import io
     import logging
 
     import pytorch_kinematics as pk
@@ -39,7 +41,8 @@ def _load_chain(urdf_path: str | Path, tcp_link: str):
     old = logger.level
     logger.setLevel(logging.ERROR)
     try:
-        with warnings.catch_warnings():
+        # ... and its bundled urdf_parser_py writes each one to sys.stderr.
+        with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
             warnings.simplefilter("ignore")
             chain = pk.build_serial_chain_from_urdf(text, tcp_link)
     finally:
