@@ -7,7 +7,11 @@
   the pytorch-kinematics chain, the default of SimEnv).
 - realtime_factor_single_torch: the same with pytorch-kinematics called every step (baseline).
 - realtime_factor_batch: aggregate over --envs environments stepped together with one batched
-  pytorch-kinematics call per control step (tptorch.sim.track_batch).
+  pytorch-kinematics call per control step (tptorch.sim.track_batch);
+  realtime_factor_batch_numpy: the same with the batched numpy evaluation of the chain.
+- realtime_factor_physics_only: PyBullet's own cost per 1 ms step for one environment (step,
+  joint-state read, inverse dynamics), the ceiling for any controller on this machine.
+The null-space posture (one IK per reference) is solved before the clock starts.
 - tracking errors of the single run (RMS/max TCP position in m, RMS orientation in rad) on a
   reference that sweeps the workspace and turns the hand.
 """
@@ -33,7 +37,7 @@ def sweep_reference(seconds: float, rate: float, phase: float = 0.0) -> np.ndarr
     """A smooth loop through the workspace: 10 cm circle + 6 cm up/down, ±0.3 rad of yaw."""
     t = np.arange(int(seconds * rate) + 1) / rate
     ramp = np.minimum(1.0, t / 0.5)  # start at rest
-    w = 2 * np.pi / 2.0
+    w = 2 * np.pi / 4.0  # 4 s per loop: ~0.16 m/s, like the demonstrations
     pos = np.stack(
         [0.45 + 0.10 * ramp * np.sin(w * t + phase) , 0.10 * ramp * (1 - np.cos(w * t + phase)) - 0.1 * ramp * (1 - np.cos(phase)), 0.30 + 0.06 * ramp * np.sin(0.5 * w * t)],
         axis=1,
@@ -52,7 +56,7 @@ def start_state(ref0: np.ndarray) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=4.0)
-    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--envs", type=int, default=32)
     args = ap.parse_args()
     try:
         import torch
@@ -65,8 +69,9 @@ def main() -> None:
     env = SimEnv()
     ref = sweep_reference(args.seconds, env.reference_rate_hz)
     env.reset(robot_state=ref[0])
+    posture = env.inverse_kinematics(ref[-1, :3], ref[-1, 3:7])  # one-off, not per step
     t = time.perf_counter()
-    res = env.track(ref)
+    res = env.track(ref, posture=posture)
     wall = time.perf_counter() - t
     out["realtime_factor_single"] = round(args.seconds / wall, 2)
     out["tracking_rms_position_m"] = round(res.rms_position_error, 5)
@@ -77,20 +82,41 @@ def main() -> None:
     env_t = SimEnv(kinematics="torch")
     env_t.reset(robot_state=ref[0])
     t = time.perf_counter()
-    res_t = env_t.track(ref)
+    res_t = env_t.track(ref, posture=posture)
     out["realtime_factor_single_torch"] = round(args.seconds / (time.perf_counter() - t), 2)
     out["single_torch_vs_numpy_max_state_diff"] = float(np.abs(res_t.achieved - res.achieved).max())
     env_t.close()
+
+    # Floor set by PyBullet alone: stepSimulation + joint-state read + inverse dynamics + torque
+    # write, no kinematics and no control law (arm held by PyBullet's velocity motors).
+    import pybullet as pb
+
+    env_f = SimEnv()
+    env_f.reset()
+    cid = env_f._client._client
+    pb.setJointMotorControlArray(env_f.robot_id, list(range(7)), pb.VELOCITY_CONTROL, forces=[200.0] * 7, physicsClientId=cid)
+    n = int(args.seconds / env_f.dt)
+    t = time.perf_counter()
+    for _ in range(n):
+        st = pb.getJointStates(env_f.robot_id, [0, 1, 2, 3, 4, 5, 6, 9, 10], physicsClientId=cid)
+        pb.calculateInverseDynamics(env_f.robot_id, [s[0] for s in st], [s[1] for s in st], [0.0] * 9, physicsClientId=cid)
+        pb.stepSimulation(physicsClientId=cid)
+    out["realtime_factor_physics_only"] = round(args.seconds / (time.perf_counter() - t), 2)
+    env_f.close()
 
     envs = [SimEnv() for _ in range(args.envs)]
     refs = [sweep_reference(args.seconds, envs[0].reference_rate_hz, phase=0.2 * b) for b in range(args.envs)]
     for e, r in zip(envs, refs):
         e.reset(robot_state=r[0])
-    t = time.perf_counter()
-    results = track_batch(envs, refs)
-    wall = time.perf_counter() - t
-    out["realtime_factor_batch"] = round(args.envs * args.seconds / wall, 2)
-    out["batch_tracking_rms_position_m"] = round(float(np.sqrt(np.mean([r.rms_position_error**2 for r in results]))), 5)
+    postures = [e.inverse_kinematics(r[-1, :3], r[-1, 3:7]) for e, r in zip(envs, refs)]  # one-off, not per step
+    for name, backend in (("realtime_factor_batch", "torch"), ("realtime_factor_batch_numpy", "numpy")):
+        for e, r in zip(envs, refs):
+            e.reset(robot_state=r[0])
+        t = time.perf_counter()
+        results = track_batch(envs, refs, kinematics=backend, posture=np.stack(postures))
+        wall = time.perf_counter() - t
+        out[name] = round(args.envs * args.seconds / wall, 2)
+        out[name.replace("realtime_factor", "tracking_rms_position_m")] = round(float(np.sqrt(np.mean([r.rms_position_error**2 for r in results]))), 5)
     for e in envs:
         e.close()
     print(json.dumps(out))

@@ -274,3 +274,26 @@ def test_committed_demonstrations_validate(skill):
         assert bool(((q[1:] * q[:-1]).sum(-1) > 0).all())
     total = sum(p.stat().st_size for p in DEMOS.glob("*.npz"))
     assert total < 5e6
+
+
+def test_single_law_equals_batched_law(env):
+    from tptorch.sim.controller import impedance_torques_single
+
+    g = _gains()
+    g.joint_lower, g.joint_upper = env.kin.lower, env.kin.upper
+    rng = np.random.default_rng(7)
+    for i in range(5):
+        q = np.clip(g.rest_joints + rng.normal(0, 0.6, 7), env.kin.lower, env.kin.upper)
+        qd = rng.normal(0, 0.3, 7)
+        p, quat, J = env.kin.tcp(q)
+        rp, rq = p + rng.normal(0, 0.02, 3), random_quats(1, 20 + i)[0] * (-1) ** i
+        tw, b = rng.normal(0, 0.1, 6), rng.normal(0, 1, 7)
+        one = impedance_torques_single(g, q, qd, p, quat, J, rp, rq, tw, b)
+        batched = impedance_torques(g, q[None], qd[None], p[None], quat[None], J[None], rp[None], rq[None], tw[None], b[None])[0]
+        assert np.allclose(one, batched, atol=1e-10)
+
+
+def test_snapshot_writes_png(env, tmp_path):
+    env.reset(settle_s=0.0)
+    path = env.snapshot(tmp_path / "scene.png", width=160, height=120)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

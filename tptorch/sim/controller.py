@@ -16,6 +16,7 @@ The gripper is not part of this law: its fingers run PyBullet's position motors 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,3 +163,48 @@ def densify(reference: np.ndarray, steps_per_sample: int, dt: float, velocity: n
         twist = seg[np.minimum(idx, T - 2)]
         twist[-1] = 0.0
     return DenseReference(pos, quat, grip, twist)
+
+
+def impedance_torques_single(
+    gains: ImpedanceGains,
+    q: np.ndarray,
+    qd: np.ndarray,
+    position: np.ndarray,
+    quaternion: np.ndarray,
+    jacobian: np.ndarray,
+    ref_position: np.ndarray,
+    ref_quaternion: np.ndarray,
+    ref_twist: np.ndarray,
+    bias: np.ndarray,
+) -> np.ndarray:
+    """:func:`impedance_torques` for one environment (unbatched arrays: (7,), (3,), (4,), (6, 7)).
+
+    Same law, written with scalar quaternion arithmetic and 2-D products: at this size numpy's
+    per-call overhead is the whole cost, and this runs every millisecond.
+    """
+    w1, x1, y1, z1 = ref_quaternion.tolist()
+    w2, x2, y2, z2 = quaternion.tolist()
+    # e = q_ref ⊗ q⁻¹, then its log on the hemisphere w >= 0.
+    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
+    x = -w1 * x2 + x1 * w2 - y1 * z2 + z1 * y2
+    y = -w1 * y2 + x1 * z2 + y1 * w2 - z1 * x2
+    z = -w1 * z2 - x1 * y2 + y1 * x2 + z1 * w2
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 * math.atan2(s, w) / s if s > 1e-10 else 2.0 / max(w, 1e-12)
+    twist = jacobian @ qd
+    F = np.empty(6)
+    F[:3] = gains.position_stiffness * (ref_position - position) + gains.position_damping * (ref_twist[:3] - twist[:3])
+    F[3:] = gains.orientation_stiffness * k * np.array([x, y, z]) + gains.orientation_damping * (ref_twist[3:] - twist[3:])
+    Jt = jacobian.T
+    tau = Jt @ F
+    JJt = jacobian @ Jt
+    JJt.flat[::7] += gains.pinv_damping**2
+    tau0 = gains.nullspace_stiffness * (gains.rest_joints - q) - gains.nullspace_damping * qd
+    tau += tau0 - Jt @ np.linalg.solve(JJt, jacobian @ tau0)
+    if gains.joint_lower is not None:
+        m = gains.limit_margin
+        tau += gains.limit_stiffness * (np.maximum(gains.joint_lower + m - q, 0.0) - np.maximum(q - (gains.joint_upper - m), 0.0))
+    tau += bias
+    return np.clip(tau, -gains.torque_limits, gains.torque_limits)

@@ -14,6 +14,7 @@ only on the reset's arguments (this is what makes a seed reproduce a demonstrati
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import tempfile
 import time
@@ -29,7 +30,7 @@ from pybullet_utils import bullet_client
 from . import rotations as rot
 from .assets import write_scene_urdfs
 from .config import load_scene_config
-from .controller import ImpedanceGains, densify, gripper_command, impedance_torques
+from .controller import ImpedanceGains, densify, gripper_command, impedance_torques, impedance_torques_single
 from .kinematics import PandaKinematics
 
 ARM_JOINTS = [0, 1, 2, 3, 4, 5, 6]
@@ -321,16 +322,17 @@ class SimEnv:
         best = (np.inf, None)
         for q in seeds:
             q = q.copy()
-            for _ in range(iterations):
+            for it in range(iterations):
                 p, quat, J = self.kin.tcp(q)
                 e = np.concatenate([target_p - p, rot.relative_rotation_vector(quat, target_q)])
                 err = float(np.linalg.norm(e[:3]) + 0.1 * np.linalg.norm(e[3:]))
-                if np.linalg.norm(e[:3]) < 1e-5 and np.linalg.norm(e[3:]) < 1e-4:
+                if np.linalg.norm(e[:3]) < 2e-5 and np.linalg.norm(e[3:]) < 2e-4:
                     break
                 JJt = J @ J.T + 1e-4 * np.eye(6)
                 dq = J.T @ np.linalg.solve(JJt, e)
                 N = np.eye(7) - J.T @ np.linalg.solve(JJt, J)
-                dq += N @ (0.1 * (rest - q))
+                if it < iterations // 3:  # pull towards the rest posture, then converge exactly
+                    dq += N @ (0.1 * (rest - q))
                 q = np.clip(q + np.clip(dq, -0.3, 0.3), lo + 1e-3, hi - 1e-3)
             p, quat, _ = self.kin.tcp(q)
             pe = float(np.linalg.norm(target_p - p))
@@ -462,7 +464,8 @@ class SimEnv:
 
     # ------------------------------------------------------------------------------- control
     def _set_gripper(self, reference_opening: float, force: bool = False) -> None:
-        target = float(gripper_command(reference_opening, self._grip_max, self._grip_squeeze))
+        g, m = float(reference_opening), self._grip_max
+        target = min(max((g - self._grip_squeeze) * m / (m - self._grip_squeeze), 0.0), m)  # = gripper_command
         if not force and self._grip_target is not None and abs(target - self._grip_target) < 1e-6:
             return
         self._grip_target = target
@@ -516,7 +519,7 @@ class SimEnv:
         dense = densify(ref, self.steps_per_sample, self.dt, vel, feedforward)
         T = ref.shape[0]
         s = self.steps_per_sample
-        c = self._client
+        c = _RawClient(self._client)
         rid = self.robot_id
         kin = self.kin
         zeros9 = [0.0] * 9
@@ -557,11 +560,10 @@ class SimEnv:
                 break
             qd = [st[1] for st in states]
             bias = c.calculateInverseDynamics(rid, q, qd, zeros9)
-            tau = impedance_torques(
-                gains, qa[None], np.array(qd[:7])[None], p[None], quat[None], J[None],
-                dense.position[k][None], dense.quaternion[k][None], dense.twist[k][None],
-                np.array(bias[:7])[None],
-            )[0]
+            tau = impedance_torques_single(
+                gains, qa, np.array(qd[:7]), p, quat, J,
+                dense.position[k], dense.quaternion[k], dense.twist[k], np.array(bias[:7]),
+            )
             c.setJointMotorControlArray(rid, ARM_JOINTS, pb.TORQUE_CONTROL, forces=tau.tolist())
             self._set_gripper(dense.gripper[k])
             c.stepSimulation()
@@ -684,6 +686,16 @@ class SimEnv:
         return path
 
 
+class _RawClient:
+    """PyBullet functions bound to one physics client once (BulletClient re-wraps every
+    attribute access in a new partial, a few µs that matter at 1 kHz)."""
+
+    def __init__(self, client) -> None:
+        cid = client._client
+        for name in ("getJointStates", "getBasePositionAndOrientation", "calculateInverseDynamics", "setJointMotorControlArray", "stepSimulation"):
+            setattr(self, name, functools.partial(getattr(pb, name), physicsClientId=cid))
+
+
 def continuous_quaternions(q: np.ndarray) -> np.ndarray:
     """Flip signs along a (T, 4) sequence so consecutive samples share a hemisphere (first w ≥ 0)."""
     q = np.array(q, dtype=np.float64)
@@ -771,6 +783,7 @@ def track_batch(envs: Sequence[SimEnv], references, feedforward: bool = True, ki
     envs : B environments (each its own PyBullet world).
     references : (B, T, 8) references at the reference rate, one per environment.
     kinematics : ``"torch"`` (pytorch-kinematics, batched) or ``"numpy"``.
+    posture : ``"auto"``, ``"rest"`` (as in :meth:`SimEnv.track`), (7,) or (B, 7) joint angles.
     """
     if len(envs) == 0:
         raise ValueError("envs: expected at least one environment")
@@ -785,9 +798,12 @@ def track_batch(envs: Sequence[SimEnv], references, feedforward: bool = True, ki
     dtwist = np.stack([d.twist for d in dense], axis=1)
     dgrip = np.stack([d.gripper for d in dense], axis=1)
     gains = copy.copy(envs[0].gains)
-    gains.rest_joints = np.stack([e._posture_gains(r, posture).rest_joints for e, r in zip(envs, refs)])
+    if isinstance(posture, str):
+        gains.rest_joints = np.stack([e._posture_gains(r, posture).rest_joints for e, r in zip(envs, refs)])
+    else:
+        gains.rest_joints = _as_array(posture, (7,), "posture") * np.ones((B, 7))
     kin = envs[0].kin
-    clients = [e._client for e in envs]
+    clients = [_RawClient(e._client) for e in envs]
     rids = [e.robot_id for e in envs]
     zeros9 = [0.0] * 9
     achieved = np.empty((T, B, 8))
