@@ -105,3 +105,17 @@ def test_batched_tracking_matches_single(env):
     finally:
         for e in envs:
             e.close()
+
+
+def test_cli_fails_cleanly_when_every_attempt_fails(tmp_path):
+    import subprocess
+    import sys
+
+    # A side grasp of a box on the table fails physically every time (the arm hits the table).
+    cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "grasp_side", "--num", "1", "--seed", "0",
+           "--out", str(tmp_path), "--object-pose", "0.45,0.0,0.01", "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 1
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: grasp_side: only 0 of 1 demonstrations succeeded in 4 attempts")
+    assert not list(tmp_path.glob("*.npz"))
