@@ -278,7 +278,7 @@ class Skill(torch.nn.Module):
 
     def world_components(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
                          *, product_iterations: Optional[int] = None, validate: bool = True,
-                         frames: Optional[dict[str, Frame]] = None) -> Gaussian:
+                         frames: Optional[dict[str, Frame]] = None, components=slice(None)) -> Gaussian:
         """World Gaussians of the K components on R^3 × S^3 × R, batch ``(B, K)``: the product
         over TP_a of each frame-local Gaussian mapped by its frame."""
         if frames is None:
@@ -288,7 +288,8 @@ class Skill(torch.nn.Module):
         for p, name in enumerate(self.spec.frames):
             f = frames[name]
             f = Frame(f.position.unsqueeze(-2), f.rotation.unsqueeze(-2), validate=False)  # (B, 1)
-            parts.append(f.apply_gaussian(Gaussian(ROBOT, gmm.means[:, p], gmm.covs[:, p], validate=False)))
+            local = Gaussian(ROBOT, gmm.means[components, p], gmm.covs[components, p], validate=False)
+            parts.append(f.apply_gaussian(local))
         return product(*parts, iterations=product_iterations)
 
     def confidence(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
@@ -298,6 +299,25 @@ class Skill(torch.nn.Module):
 
         ``robot (B, 8)`` is the robot state at the skill start (ξ), also frame ``r``.
         """
+        terms, _ = self.evaluate(robot, objects, free, product_iterations=product_iterations,
+                                 trajectory_weights=trajectory_weights, validate=validate, predict=False)
+        return terms if return_terms else terms.total
+
+    def predict(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
+                *, product_iterations: Optional[int] = None, validate: bool = True):
+        """Eq. (6): ``(robot_final (B, 8), objects_final {name: (B, 7)})``; objects outside O_a are
+        returned unchanged (the same tensors)."""
+        frames = self.frames(robot, objects, free, validate=validate)
+        last = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames,
+                                     components=slice(-1, None))
+        return self._predict_from(last.mean[..., -1, :], objects, frames, product_iterations)
+
+    def evaluate(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
+                 *, product_iterations: Optional[int] = None, trajectory_weights: str = "priors",
+                 validate: bool = True, predict: bool = True):
+        """Confidence (eq. 5) and prediction (eq. 6) sharing one computation of the world
+        components → ``(ConfidenceTerms, (robot_final, objects_final))`` (the prediction is None
+        with ``predict=False``)."""
         frames = self.frames(robot, objects, free, validate=validate)
         free = {} if free is None else free
         world = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames)
@@ -316,17 +336,12 @@ class Skill(torch.nn.Module):
             pose = free[o] if o in self.spec.free_parameters else objects[o]
             terms[o] = g.log_prob(pose)
         total = traj + sum(terms.values()) if terms else traj
-        if return_terms:
-            return ConfidenceTerms(total, traj, terms)
-        return total
+        result = ConfidenceTerms(total, traj, terms)
+        if not predict:
+            return result, None
+        return result, self._predict_from(world.mean[..., -1, :], objects, frames, product_iterations)
 
-    def predict(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
-                *, product_iterations: Optional[int] = None, validate: bool = True):
-        """Eq. (6): ``(robot_final (B, 8), objects_final {name: (B, 7)})``; objects outside O_a are
-        returned unchanged (the same tensors)."""
-        frames = self.frames(robot, objects, free, validate=validate)
-        world = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames)
-        robot_final = world.mean[..., -1, :]
+    def _predict_from(self, robot_final: Tensor, objects, frames, product_iterations):
         out = dict(objects)
         for o in self.spec.objects:
             out[o] = self.effect.world(o, frames, product_iterations=product_iterations).mean

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from .free_parameters import FreeSlot, pose_from_vector
-from .sequence import evaluate_sequence
+from .sequence import evaluate_sequence, soft_minimum
 
 #: Default (x, y, z, yaw) scale when no demonstrations say otherwise: 5 cm, 5 cm, 1 cm, 0.3 rad.
 DEFAULT_SCALE = (0.05, 0.05, 0.01, 0.3)
@@ -59,12 +59,6 @@ class OptimizationResult:
         return out
 
 
-def _expand_scene(robot: Tensor, objects: Mapping[str, Tensor], repeats: int):
-    r = robot.repeat_interleave(repeats, 0)
-    o = {k: v.repeat_interleave(repeats, 0) for k, v in objects.items()}
-    return r, o
-
-
 def sequence_objective(skills, robot, objects, slots, vectors, *, product_iterations=None, validate=False):
     """c_a for B scenes at free-parameter vectors ``(B, S, 4)`` → ``(B,)``."""
     free = [{} for _ in skills]
@@ -73,6 +67,42 @@ def sequence_objective(skills, robot, objects, slots, vectors, *, product_iterat
         free[slot.step][slot.name] = poses[:, s]
     return evaluate_sequence(skills, robot, objects, free, product_iterations=product_iterations,
                              validate=validate).confidence
+
+
+class _Objective:
+    """c_a as a function of the free-parameter vectors, with the prefix of the sequence before the
+    first free parameter (which does not depend on them) evaluated once."""
+
+    def __init__(self, skills, robot, objects, slots, prefix_iterations=None):
+        self.first = min(s.step for s in slots)
+        self.skills = list(skills)
+        self.slots = slots
+        with torch.no_grad():
+            if self.first > 0:
+                ev = evaluate_sequence(self.skills[: self.first], robot, objects,
+                                       product_iterations=prefix_iterations, validate=False)
+                self.prefix = ev.per_skill  # (B, first)
+                self.robot, self.objects = ev.states[-1]
+            else:
+                self.prefix = robot.new_zeros(robot.shape[0], 0)
+                self.robot, self.objects = robot, dict(objects)
+
+    def select(self, index: Tensor) -> "_Objective":
+        out = object.__new__(_Objective)
+        out.first, out.skills, out.slots = self.first, self.skills, self.slots
+        out.prefix = self.prefix[index]
+        out.robot = self.robot[index]
+        out.objects = {k: v[index] for k, v in self.objects.items()}
+        return out
+
+    def __call__(self, vectors: Tensor, product_iterations=None) -> Tensor:
+        free = [{} for _ in self.skills]
+        poses = pose_from_vector(vectors)
+        for s, slot in enumerate(self.slots):
+            free[slot.step][slot.name] = poses[:, s]
+        ev = evaluate_sequence(self.skills[self.first :], self.robot, self.objects, free[self.first :],
+                               product_iterations=product_iterations, validate=False)
+        return soft_minimum(torch.cat([self.prefix, ev.per_skill], -1))
 
 
 def _check(skills, robot, objects, slots, init):
@@ -136,20 +166,20 @@ def optimize_free_parameters(
     low = torch.as_tensor(bounds[0], dtype=dtype)
     high = torch.as_tensor(bounds[1], dtype=dtype)
     init = torch.maximum(torch.minimum(init.to(dtype), high), low)
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        c0 = sequence_objective(skills, robot, objects, slots, init)
-    if method == "gradient":
-        best_v, evals = _gradient(skills, robot, objects, slots, init, scale_t, low, high, n_starts, steps,
-                                  learning_rate, product_iterations, chunk_size, generator)
-    elif method in ("nelder-mead", "nelder_mead", "baseline"):
-        best_v, evals = _nelder_mead(skills, robot, objects, slots, init, scale_t, low, high,
-                                     nm_max_evaluations, nm_tolerance)
-        method = "nelder-mead"
-    else:
+    if method not in ("gradient", "nelder-mead", "nelder_mead", "baseline"):
         raise ValueError(f"method: expected 'gradient' or 'nelder-mead', got {method!r}")
+    t0 = time.perf_counter()
+    objective = _Objective(skills, robot, objects, slots)
     with torch.no_grad():
-        c = sequence_objective(skills, robot, objects, slots, best_v)
+        c0 = objective(init)
+    if method == "gradient":
+        best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
+                                  learning_rate, product_iterations, chunk_size, generator)
+    else:
+        best_v, evals = _nelder_mead(objective, init, scale_t, low, high, nm_max_evaluations, nm_tolerance)
+        method = "nelder-mead"
+    with torch.no_grad():
+        c = objective(best_v)
         # Never return worse than the start (the gradient phase used approximate products).
         worse = c < c0
         best_v = torch.where(worse[:, None, None], init, best_v)
@@ -158,8 +188,7 @@ def optimize_free_parameters(
                               time.perf_counter() - t0, method)
 
 
-def _gradient(skills, robot, objects, slots, init, scale, low, high, n_starts, steps, lr,
-              product_iterations, chunk_size, generator):
+def _gradient(objective, init, scale, low, high, n_starts, steps, lr, product_iterations, chunk_size, generator):
     B, S, _ = init.shape
     n_starts = max(1, int(n_starts))
     if generator is None:
@@ -173,7 +202,7 @@ def _gradient(skills, robot, objects, slots, init, scale, low, high, n_starts, s
     evals = 0
     for b0 in range(0, B, per_chunk):
         b1 = min(B, b0 + per_chunk)
-        r, o = _expand_scene(robot[b0:b1], {k: v[b0:b1] for k, v in objects.items()}, n_starts)
+        sub = objective.select(torch.arange(b0, b1).repeat_interleave(n_starts))
         v0 = starts[b0:b1].reshape(-1, S, 4)
         z = torch.zeros_like(v0, requires_grad=True)
         opt = torch.optim.Adam([z], lr=lr)
@@ -181,7 +210,7 @@ def _gradient(skills, robot, objects, slots, init, scale, low, high, n_starts, s
         best_v = v0.clone()
         for _ in range(steps):
             v = torch.maximum(torch.minimum(v0 + z * scale, high), low)
-            c = sequence_objective(skills, r, o, slots, v, product_iterations=product_iterations)
+            c = sub(v, product_iterations=product_iterations)
             evals += v.shape[0]
             with torch.no_grad():
                 better = torch.isfinite(c) & (c > best_c)
@@ -197,15 +226,14 @@ def _gradient(skills, robot, objects, slots, init, scale, low, high, n_starts, s
     return torch.cat(out, 0), evals
 
 
-def _nelder_mead(skills, robot, objects, slots, init, scale, low, high, max_evals, tol):
+def _nelder_mead(objective, init, scale, low, high, max_evals, tol):
     from scipy.optimize import minimize
 
     B, S, _ = init.shape
     result = init.clone()
     evals = 0
     for b in range(B):
-        r = robot[b : b + 1]
-        o = {k: v[b : b + 1] for k, v in objects.items()}
+        one = objective.select(torch.tensor([b]))
         v = init[b].clone()
         for s in range(S):  # free parameters one after another
             order = torch.argsort(scale[s], descending=True).tolist()
@@ -217,7 +245,7 @@ def _nelder_mead(skills, robot, objects, slots, init, scale, low, high, max_eval
                     w = v.clone()
                     w[s, dims] = init[b, s, dims] + torch.from_numpy(np.asarray(x)).to(w.dtype) * scale[s, dims]
                     with torch.no_grad():
-                        c = sequence_objective(skills, r, o, slots, w.unsqueeze(0))
+                        c = one(w.unsqueeze(0))
                     c = float(c[0])
                     return -c if math.isfinite(c) else 1e300
 
