@@ -29,7 +29,7 @@ from matplotlib.patches import Ellipse  # noqa: E402
 from .data import Demonstration  # noqa: E402
 from .skill import Skill, demo_sequences  # noqa: E402
 
-__all__ = ["fig2_table", "plot_skill", "write_fig2_table"]
+__all__ = ["PAPER_FIG2", "fig2_table", "plot_skill", "write_fig2_table"]
 
 _CM = 100.0
 _PROJECTIONS = (("x", "y", 0, 1), ("x", "z", 0, 2))
@@ -135,22 +135,33 @@ def plot_skill(skill: Skill, demos: Sequence[Demonstration], path: Union[str, os
 # ---------------------------------------------------------------------------------------------
 
 _COLUMNS = ("skill", "M_a", "K_a", "TP_a", "train_s")
+#: The paper's Fig. 2 (Schwenkel et al. 2019): skill → (M_a, K_a, TP_a, T_train in s), for comparison.
+PAPER_FIG2 = {
+    "grasp_top": (9, 8, ("o", "r"), 3.5),
+    "grasp_side": (7, 14, ("o", "r"), 9.4),
+    "translate": (15, 18, ("d", "r"), 3.7),
+    "insert": (9, 10, ("b1", "r"), 6.1),
+    "drop": (6, 10, ("b2", "r"), 6.3),
+}
 
 
 def fig2_table(rows: Sequence[dict]) -> str:
     """Markdown of the Fig. 2 table. Each row: ``skill``, ``M_a`` (demonstrations), ``K_a`` (chosen
     components), ``TP_a`` (list of frames), ``train_s`` (s); optional ``frames_auto`` (the
     held-out scores of an automatic frame choice, shown in a note)."""
-    lines = ["| skill | M_a | K_a | TP_a | training time (s) |", "|---|---:|---:|---|---:|"]
+    lines = ["| skill | M_a | K_a | TP_a | training time (s) | paper: M_a, K_a, TP_a, time (s) |",
+             "|---|---:|---:|---|---:|---|"]
     notes = []
     for r in rows:
-        lines.append(f"| {r['skill']} | {r['M_a']} | {r['K_a']} | {{{', '.join(r['TP_a'])}}} | {r['train_s']:.2f} |")
+        ref = PAPER_FIG2.get(r["skill"])
+        ref = "" if ref is None else f"{ref[0]}, {ref[1]}, {{{', '.join(ref[2])}}}, {ref[3]}"
+        lines.append(f"| {r['skill']} | {r['M_a']} | {r['K_a']} | {{{', '.join(r['TP_a'])}}} | {r['train_s']:.2f} | {ref} |")
         if r.get("frames_auto"):
             scores = ", ".join(f"{{{k.replace('+', ', ')}}}: {v:.2f}" for k, v in r["frames_auto"]["scores"].items())
             notes.append(f"- {r['skill']}: TP_a chosen automatically by held-out log-likelihood per step "
                          f"(nats, higher is better): {scores}")
     total = sum(r["train_s"] for r in rows)
-    lines.append(f"| **total** | {sum(r['M_a'] for r in rows)} | | | {total:.2f} |")
+    lines.append(f"| **total** | {sum(r['M_a'] for r in rows)} | | | {total:.2f} | |")
     return "\n".join(lines + ([""] + notes if notes else [])) + "\n"
 
 

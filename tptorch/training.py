@@ -334,7 +334,8 @@ class SkillEMModule(L.LightningModule):
             default :data:`tptorch.models.tp_gmm.REGULARIZATION`.
         condition_regularization: ``{position, orientation, shrinkage}`` of the precondition and
             effect Gaussians; default :data:`tptorch.models.conditions.CONDITION_REGULARIZATION`.
-        seed: seed of the generator for kmeans starts.
+        seed: seed of the generator for kmeans starts (default: ``torch.initial_seed()``, i.e. the
+            CLI's ``seed_everything``).
         figure: PNG path for :func:`tptorch.figures.plot_skill` (None: no figure).
 
     The number of EM iterations is capped by the trainer's ``max_epochs``.
@@ -342,7 +343,7 @@ class SkillEMModule(L.LightningModule):
 
     def __init__(self, out: Optional[str] = None, candidates: list[int] = list(DEFAULT_CANDIDATES),
                  n_components: Optional[int] = None, init: str = "time", restarts: int = 1, tol: float = 1e-6,
-                 ridge: Optional[dict] = None, condition_regularization: Optional[dict] = None, seed: int = 0,
+                 ridge: Optional[dict] = None, condition_regularization: Optional[dict] = None, seed: Optional[int] = None,
                  figure: Optional[str] = None):
         super().__init__()
         self.save_hyperparameters()
@@ -393,7 +394,8 @@ class SkillEMModule(L.LightningModule):
         active = torch.arange(Kmax)[None, :] < torch.tensor(cands)[:, None]
         active = active[:, None, :].expand(C, restarts, Kmax).clone()
         self.candidates, self.restarts = cands, restarts
-        gen = torch.Generator().manual_seed(int(hp.seed)) if hp.init == "kmeans" else None
+        seed = torch.initial_seed() if hp.seed is None else int(hp.seed)
+        gen = torch.Generator().manual_seed(seed) if hp.init == "kmeans" else None
         with torch.no_grad():
             em = TPGMM(ROBOT, Kmax, len(data.spec.frames), batch_shape=(C, restarts), active=active, dtype=x.dtype)
             em.initialize(x, init=hp.init, phase=data.phase, generator=gen, ridge=self._ridge)
@@ -489,6 +491,155 @@ class SkillEMModule(L.LightningModule):
 def quiet_lightning() -> None:
     """Silence Lightning's advice that does not apply to EM on a one-item data set."""
     for pattern in (".*does not have many workers.*", ".*number of training batches.*",
-                    ".*`configure_optimizers` returned `None`.*", ".*GPU available but not used.*",
-                    ".*LightningCLI.*`configure_optimizers`.*", ".*Checkpoint directory.*"):
+                    ".*configure_optimizers` returned `None`.*", ".*GPU available but not used.*",
+                    ".*LeafSpec.*", ".*Checkpoint directory.*"):
         warnings.filterwarnings("ignore", message=pattern)
+
+
+# ---------------------------------------------------------------------------------------------
+# skill configs (configs/skills/<skill>.yaml) and the whole library
+# ---------------------------------------------------------------------------------------------
+
+
+def _init_keys(cls) -> set[str]:
+    import inspect
+
+    return {n for n in inspect.signature(cls.__init__).parameters if n != "self"}
+
+
+def read_skill_config(path: Union[str, os.PathLike]) -> dict:
+    """Read a LightningCLI skill config (``data``, ``model``, ``trainer``, ``seed_everything``
+    sections) and check its keys → the parsed dict. Errors name the file and the key."""
+    import yaml
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"skill config {str(path)!r} does not exist (see configs/skills/ for examples)")
+    try:
+        cfg = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{path}: expected a mapping with sections data, model, trainer; got {type(cfg).__name__}")
+    unknown = set(cfg) - {"data", "model", "trainer", "seed_everything", "ckpt_path"}
+    if unknown:
+        raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}; expected data, model, trainer, seed_everything")
+    for section, cls, required in (("data", SkillDataModule, {"skill", "demos", "objects"}), ("model", SkillEMModule, set())):
+        sec = cfg.get(section) or {}
+        if not isinstance(sec, dict):
+            raise ValueError(f"{path}: {section}: expected a mapping, got {type(sec).__name__}")
+        allowed = _init_keys(cls)
+        bad = set(sec) - allowed
+        if bad:
+            raise ValueError(f"{path}: {section}.{sorted(bad)[0]}: unknown key; expected one of {sorted(allowed)}")
+        missing = required - set(sec)
+        if missing:
+            raise ValueError(f"{path}: {section}.{sorted(missing)[0]}: required key missing")
+        cfg[section] = sec
+    cfg.setdefault("trainer", {})
+    return cfg
+
+
+def _fig2_row(summary: dict, train_s: float) -> dict:
+    row = {"skill": summary["skill"], "M_a": summary["n_demonstrations"], "K_a": summary["chosen_k"],
+           "TP_a": summary["frames"], "O_a": summary["objects"], "F_a": summary["free_parameters"],
+           "train_s": train_s, "n_samples": summary["n_samples"], "iterations": summary["iterations"],
+           "candidates": summary["candidates"]}
+    if "frame_choice" in summary:
+        row["frames_auto"] = summary["frame_choice"]
+    return row
+
+
+def train_skill(cfg: dict, *, demos_dir: Optional[str] = None, out_dir: Union[str, os.PathLike] = "outputs/skills",
+                figures_dir: Optional[Union[str, os.PathLike]] = "outputs/figures", seed: int = 0,
+                engine: str = "plain", log_dir: Union[str, os.PathLike] = "outputs/lightning_logs",
+                config_name: str = "config") -> dict:
+    """Train one skill from a parsed skill config → its Fig. 2 row.
+
+    ``engine="plain"``: :meth:`Skill.fit` (no Lightning), with ``trainer.max_epochs`` as the EM
+    iteration cap; ``"lightning"``: a :class:`lightning.pytorch.Trainer` with the Lightning module
+    (TensorBoard logs under ``log_dir/<skill>``). Both write ``out_dir/<skill>.skill`` + ``.json``
+    and, with ``figures_dir``, ``figures_dir/skill_<skill>.png``. ``demos_dir`` overrides
+    ``data.demos`` (the skill is then found by name among the directory's files).
+    """
+    data_cfg, model_cfg = dict(cfg["data"]), dict(cfg["model"])
+    name = data_cfg["skill"]
+    if demos_dir is not None:
+        data_cfg["demos"] = demos_dir
+    out = Path(out_dir) / f"{name}.skill"
+    figure = None if figures_dir is None else Path(figures_dir) / f"skill_{name}.png"
+    max_iter = int(cfg["trainer"].get("max_epochs", 100))
+    model_cfg.pop("out", None)
+    model_cfg.pop("figure", None)
+    if model_cfg.get("seed") is None:
+        model_cfg["seed"] = seed
+    if engine == "plain":
+        try:
+            dm = SkillDataModule(**data_cfg)
+        except TypeError as exc:
+            raise ValueError(f"{config_name}: data: {exc}") from None
+        module = SkillEMModule(**model_cfg)  # validates the model section the same way
+        t0 = time.perf_counter()
+        dm.setup("fit")  # frames: auto runs here
+        data = dm.data
+        hp = module.hparams
+        gen = torch.Generator().manual_seed(int(hp.seed))
+        skill, report = Skill.fit(data.spec, data.demos, hp.n_components, candidates=hp.candidates,
+                                  restarts=hp.restarts, init=hp.init, subsample=data.subsample, max_iter=max_iter,
+                                  tol=hp.tol, ridge=module._ridge, condition_regularization=module._condition_reg,
+                                  generator=gen)
+        train_s = time.perf_counter() - t0
+        skill.save(out)
+        summary = report_json(report, skill, data)
+        summary["train_s"] = train_s
+        write_json(out.with_suffix(".json"), summary)
+        if figure is not None:
+            from .figures import plot_skill
+
+            plot_skill(skill, data.demos, figure, subsample=data.subsample)
+    elif engine == "lightning":
+        quiet_lightning()
+        L.seed_everything(seed, verbose=False)
+        dm = SkillDataModule(**data_cfg)
+        module = SkillEMModule(**model_cfg)
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        trainer = L.Trainer(max_epochs=max_iter, logger=TensorBoardLogger(str(log_dir), name=name),
+                            enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=False,
+                            log_every_n_steps=1, num_sanity_val_steps=0, accelerator="cpu", devices=1)
+        t0 = time.perf_counter()
+        trainer.fit(module, datamodule=dm)
+        train_s = time.perf_counter() - t0
+        summary = module.save_outputs(str(out), None if figure is None else str(figure))
+    else:
+        raise ValueError(f"engine: expected 'plain' or 'lightning', got {engine!r}")
+    return _fig2_row(summary, train_s)
+
+
+def train_library(skill_configs: Sequence[Union[str, os.PathLike]], *, demos_dir: Optional[str] = None,
+                  out_dir: Union[str, os.PathLike] = "outputs/skills",
+                  figures_dir: Optional[Union[str, os.PathLike]] = "outputs/figures", seed: int = 0,
+                  engine: str = "plain", log_dir: Union[str, os.PathLike] = "outputs/lightning_logs",
+                  progress: bool = True) -> list[dict]:
+    """Train every skill config (all configs are read and checked first, so a typo in the last
+    one fails before any training), write the Fig. 2 table into ``out_dir`` → its rows."""
+    from tqdm import tqdm
+
+    from .figures import write_fig2_table
+
+    cfgs = [(str(p), read_skill_config(p)) for p in skill_configs]
+    names = [c["data"]["skill"] for _, c in cfgs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"skills: skill names repeat across the configs: {names}")
+    torch.manual_seed(seed)
+    rows = []
+    bar = tqdm(cfgs, desc="training skills", unit="skill", disable=not progress)
+    t0 = time.perf_counter()
+    for path, cfg in bar:
+        bar.set_postfix_str(cfg["data"]["skill"])
+        rows.append(train_skill(cfg, demos_dir=demos_dir, out_dir=out_dir, figures_dir=figures_dir, seed=seed,
+                                engine=engine, log_dir=log_dir, config_name=path))
+    total = time.perf_counter() - t0
+    write_fig2_table(rows, out_dir, meta={"engine": engine, "seed": seed, "wall_s": total,
+                                          "torch_threads": torch.get_num_threads()})
+    return rows
