@@ -149,7 +149,7 @@ class Frame:
         A = self.tangent_map(g.manifold)
         At = A.transpose(-1, -2)
         mean = self.apply(g.mean)
-        cov = A @ g.cov @ At
+        cov = A @ g._cov @ At if g._cov is not None else None
         precision = A @ g._precision @ At if g._precision is not None else None
         return Gaussian(g.manifold, mean, cov, precision=precision, validate=False)
 

@@ -59,11 +59,15 @@ class Gaussian:
         self,
         manifold: Manifold,
         mean: Tensor,
-        cov: Tensor,
+        cov: Optional[Tensor],
         *,
         precision: Optional[Tensor] = None,
         validate: bool = True,
     ):
+        if cov is None and precision is None:
+            raise ValueError("cov: give a covariance (or, internally, a precision)")
+        if validate and cov is None:
+            raise ValueError("cov: expected a covariance tensor, got None")
         if validate:
             if not isinstance(manifold, Manifold):
                 raise TypeError(f"manifold: expected a tptorch Manifold, got {type(manifold).__name__}")
@@ -77,14 +81,24 @@ class Gaussian:
                 ) from None
         self.manifold = manifold
         self.mean = mean
-        self.cov = cov
+        self._cov = cov
         self._precision = precision
         self._scale_tril: Optional[Tensor] = None
+        self._precision_tril: Optional[Tensor] = None
 
     # -- basic properties ---------------------------------------------------------------------
     @property
+    def cov(self) -> Tensor:
+        """Covariance ``(..., D, D)`` in the tangent space at the mean (from the precision if the
+        Gaussian was built from one, e.g. by :func:`product`; cached)."""
+        if self._cov is None:
+            self._cov = torch.cholesky_inverse(self.precision_tril)
+        return self._cov
+
+    @property
     def batch_shape(self) -> torch.Size:
-        return torch.broadcast_shapes(self.mean.shape[:-1], self.cov.shape[:-2])
+        m = self._cov if self._cov is not None else self._precision
+        return torch.broadcast_shapes(self.mean.shape[:-1], m.shape[:-2])
 
     @property
     def scale_tril(self) -> Tensor:
@@ -92,6 +106,13 @@ class Gaussian:
         if self._scale_tril is None:
             self._scale_tril = torch.linalg.cholesky(self.cov)
         return self._scale_tril
+
+    @property
+    def precision_tril(self) -> Tensor:
+        """Lower Cholesky factor of the precision, ``(..., D, D)`` (cached)."""
+        if self._precision_tril is None:
+            self._precision_tril = torch.linalg.cholesky(self.precision)
+        return self._precision_tril
 
     @property
     def precision(self) -> Tensor:
@@ -103,6 +124,9 @@ class Gaussian:
     def __getitem__(self, index) -> "Gaussian":
         batch = self.batch_shape
         mean = self.mean.expand(*batch, self.mean.shape[-1])[index]
+        if self._cov is None:
+            P = self._precision.expand(*batch, *self._precision.shape[-2:])[index]
+            return Gaussian(self.manifold, mean, None, precision=P, validate=False)
         cov = self.cov.expand(*batch, *self.cov.shape[-2:])[index]
         return Gaussian(self.manifold, mean, cov, validate=False)
 
@@ -114,17 +138,23 @@ class Gaussian:
         """Log-density at points ``x (..., A)`` (broadcast against the batch) → ``(...)``."""
         check_trailing(x, self.manifold.ambient_dim, "x", f"points of {self.manifold}")
         v = self.manifold.log(self.mean, x)
-        L = self.scale_tril
-        L = L.expand(*torch.broadcast_shapes(L.shape[:-2], v.shape[:-1]), *L.shape[-2:])
-        z = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)
         D = self.manifold.dim
-        half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+        if self._cov is None and self._scale_tril is None:
+            # Built from a precision Λ = L Lᵀ: vᵀΛv = |Lᵀ v|², log det Σ = −2 Σ log diag L.
+            L = self.precision_tril
+            z = (L.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
+            half_logdet = -torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+        else:
+            L = self.scale_tril
+            L = L.expand(*torch.broadcast_shapes(L.shape[:-2], v.shape[:-1]), *L.shape[-2:])
+            z = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)
+            half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
         return -0.5 * (z * z).sum(-1) - half_logdet - 0.5 * D * math.log(2 * math.pi)
 
     def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Tensor:
         """``n`` samples per batch entry, ``(n, ..., A)``: exp(mean, L z) with z ~ N(0, I)."""
         batch = self.batch_shape
-        z = torch.randn(n, *batch, self.manifold.dim, dtype=self.cov.dtype, device=self.cov.device,
+        z = torch.randn(n, *batch, self.manifold.dim, dtype=self.mean.dtype, device=self.mean.device,
                         generator=generator)
         v = (self.scale_tril @ z.unsqueeze(-1)).squeeze(-1)
         return self.manifold.exp(self.mean.expand(n, *batch, self.mean.shape[-1]), v)
@@ -260,6 +290,8 @@ def product(
             raise TypeError(f"gaussians[{i}]: expected a Gaussian, got {type(g).__name__}")
         if repr(g.manifold) != repr(M):
             raise ValueError(f"gaussians[{i}]: manifold {g.manifold} differs from {M} of gaussians[0]")
+    if len(gaussians) == 1:
+        return gaussians[0]  # the product of one factor is itself
     batch = torch.broadcast_shapes(*[g.batch_shape for g in gaussians])
     A, D = M.ambient_dim, M.dim
     means = [g.mean.expand(*batch, A) for g in gaussians]
@@ -270,7 +302,9 @@ def product(
         eta = sum((P @ (m - means[0]).unsqueeze(-1)).squeeze(-1) for m, P in zip(means, precisions))
         L = torch.linalg.cholesky(lam)
         mu = means[0] + torch.cholesky_solve(eta.unsqueeze(-1), L).squeeze(-1)
-        return Gaussian(M, mu, torch.cholesky_inverse(L), precision=lam, validate=False)
+        g = Gaussian(M, mu, None, precision=lam, validate=False)
+        g._precision_tril = L
+        return g
 
     # Factors stacked on a leading axis: every operation below runs once for all of them.
     means = torch.stack(means)  # (F, ..., A)
@@ -322,15 +356,17 @@ def product(
         warn(f"Gaussian product on {M}: {int(failed.sum())} of {n} not converged (tol {tol:.0e}, "
              f"at most {max_iter} iterations; their factors may be near each other's cut locus)")
     out = _at_point(M, mu, means.reshape(-1, n, A), precisions.reshape(-1, n, D, D))
-    return Gaussian(M, out.mean.reshape(*batch, A), out.cov.reshape(*batch, D, D),
-                    precision=out._precision.reshape(*batch, D, D), validate=False)
+    g = Gaussian(M, out.mean.reshape(*batch, A), None, precision=out._precision.reshape(*batch, D, D), validate=False)
+    g._precision_tril = out._precision_tril.reshape(*batch, D, D)
+    return g
 
 
 def _at_point(M: Manifold, mu: Tensor, means, precisions) -> Gaussian:
     """The product Gaussian with mean ``mu``: covariance = inverse of the transported precisions."""
     lam = M.transport_bilinear(means, mu, precisions).sum(0)
-    L = torch.linalg.cholesky(lam)
-    return Gaussian(M, mu, torch.cholesky_inverse(L), precision=lam, validate=False)
+    g = Gaussian(M, mu, None, precision=lam, validate=False)
+    g._precision_tril = torch.linalg.cholesky(lam)
+    return g
 
 
 def _newton_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:

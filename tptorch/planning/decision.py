@@ -197,7 +197,7 @@ def plan_task(
     robot: Tensor,
     objects: Mapping[str, Tensor],
     *,
-    method: str = "gradient",
+    method: str = "search",
     search: bool = True,
     rule: Optional[DecisionRule] = None,
     **optimizer_options,

@@ -127,7 +127,7 @@ def optimize_free_parameters(
     slots: Sequence[FreeSlot],
     init: Tensor,
     *,
-    method: str = "gradient",
+    method: str = "search",
     scale: Optional[Tensor] = None,
     bounds=DEFAULT_BOUNDS,
     n_starts: int = 8,
@@ -138,6 +138,9 @@ def optimize_free_parameters(
     generator: Optional[torch.Generator] = None,
     nm_max_evaluations: int = 400,
     nm_tolerance: float = 1e-3,
+    population: int = 48,
+    generations: int = 8,
+    elites: int = 8,
 ) -> OptimizationResult:
     """Maximise the sequence confidence over the free parameters, for B scenes.
 
@@ -148,7 +151,8 @@ def optimize_free_parameters(
     slots : the free parameters to optimise, as (step, name).
     init : (B, S, 4) — starting vectors, e.g. the rough estimate p_d = μ̂_1,o of the skill after
         the transition.
-    method : "gradient" (ours) or "nelder-mead" (the paper's baseline).
+    method : "search" (ours, default: batched cross-entropy direct search), "gradient" (ours:
+        batched multi-start Adam through autograd) or "nelder-mead" (the paper's baseline).
     scale : (S, 4) or (4,) — demonstrated standard deviation of each coordinate; steps, starts and
         the baseline's coordinate order use it. Default :data:`DEFAULT_SCALE`.
     bounds : ((4,), (4,)) — lower and upper limits of (x, y, z, yaw).
@@ -166,13 +170,16 @@ def optimize_free_parameters(
     low = torch.as_tensor(bounds[0], dtype=dtype)
     high = torch.as_tensor(bounds[1], dtype=dtype)
     init = torch.maximum(torch.minimum(init.to(dtype), high), low)
-    if method not in ("gradient", "nelder-mead", "nelder_mead", "baseline"):
-        raise ValueError(f"method: expected 'gradient' or 'nelder-mead', got {method!r}")
+    if method not in ("search", "gradient", "nelder-mead", "nelder_mead", "baseline"):
+        raise ValueError(f"method: expected 'search', 'gradient' or 'nelder-mead', got {method!r}")
     t0 = time.perf_counter()
     objective = _Objective(skills, robot, objects, slots)
     with torch.no_grad():
         c0 = objective(init)
-    if method == "gradient":
+    if method == "search":
+        best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
+                                        product_iterations, chunk_size, generator)
+    elif method == "gradient":
         best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
                                   learning_rate, product_iterations, chunk_size, generator)
     else:
@@ -186,6 +193,47 @@ def optimize_free_parameters(
         c = torch.where(worse, c0, c)
     return OptimizationResult(slots, best_v, pose_from_vector(best_v), c, c0, evals,
                               time.perf_counter() - t0, method)
+
+
+def _batched_search(objective, init, scale, low, high, population, generations, elites, product_iterations,
+                    chunk_size, generator):
+    """Cross-entropy method, all scenes and all candidates of a generation in one batched call.
+
+    Each scene keeps a Gaussian search distribution over its free-parameter vectors, started at
+    the estimate with twice the demonstrated spread; each generation samples ``population``
+    candidates (the current mean among them), evaluates them without gradients and refits the
+    distribution to the ``elites`` best. The best vector ever seen is returned.
+    """
+    B, S, _ = init.shape
+    if generator is None:
+        generator = torch.Generator().manual_seed(0)
+    mean = init.clone()
+    std = (2.0 * scale).expand(B, S, 4).clone()
+    best_v = init.clone()
+    best_c = torch.full((B,), -math.inf, dtype=init.dtype)
+    per_chunk = max(1, chunk_size // population)
+    evals = 0
+    with torch.no_grad():
+        for _ in range(generations):
+            z = torch.randn(B, population, S, 4, generator=generator, dtype=init.dtype)
+            z[:, 0] = 0.0  # the current mean is always a candidate
+            cand = torch.maximum(torch.minimum(mean.unsqueeze(1) + z * std.unsqueeze(1), high), low)
+            c = torch.empty(B, population, dtype=init.dtype)
+            for b0 in range(0, B, per_chunk):
+                b1 = min(B, b0 + per_chunk)
+                sub = objective.select(torch.arange(b0, b1).repeat_interleave(population))
+                c[b0:b1] = sub(cand[b0:b1].reshape(-1, S, 4), product_iterations=product_iterations).view(b1 - b0, population)
+            evals += B * population
+            c = torch.where(torch.isfinite(c), c, torch.full_like(c, -math.inf))
+            top = c.topk(elites, dim=1)
+            idx = top.indices[..., None, None].expand(B, elites, S, 4)
+            elite = cand.gather(1, idx)
+            improved = top.values[:, 0] > best_c
+            best_c = torch.where(improved, top.values[:, 0], best_c)
+            best_v = torch.where(improved[:, None, None], elite[:, 0], best_v)
+            mean = elite.mean(1)
+            std = torch.maximum(elite.std(1), 0.02 * scale)
+    return best_v, evals
 
 
 def _gradient(objective, init, scale, low, high, n_starts, steps, lr, product_iterations, chunk_size, generator):
