@@ -94,7 +94,7 @@ def test_sequence_confidence_single_and_appending(gen):
     assert two.per_skill.shape == (6, 2) and len(two.states) == 3
 
 
-@pytest.mark.parametrize("method", ["gradient", "nelder-mead"])
+@pytest.mark.parametrize("method", ["search", "gradient", "nelder-mead"])
 def test_optimisers_find_closed_form_optimum(method, gen):
     """soft-min of two symmetric quadratics in d_xy → the midpoint; yaw → y0 (place), z → z0 (pick)."""
     a, b = torch.tensor([0.40, 0.20]), torch.tensor([0.46, 0.28])
@@ -103,7 +103,7 @@ def test_optimisers_find_closed_form_optimum(method, gen):
     init = torch.tensor([0.5, 0.0, 0.01, 0.0]).expand(3, 1, 4).clone()
     res = optimize_free_parameters(skills, robot, objects, [FreeSlot(0, "d")], init, method=method,
                                    scale=torch.tensor([0.05, 0.05, 0.01, 0.3]), steps=150, learning_rate=0.1,
-                                   nm_max_evaluations=2000, nm_tolerance=1e-6)
+                                   nm_max_evaluations=2000, nm_tolerance=1e-6, generations=25)
     v = res.vectors[:, 0]
     expected = torch.cat([(a + b) / 2, torch.tensor([0.03, 0.3])])
     tol = torch.tensor([2e-3, 2e-3, 1e-3, 2e-2])
@@ -226,14 +226,15 @@ def test_batched_sequence_equals_loop(real_skills, gen):
         assert torch.allclose(one.confidence, batched.confidence[b : b + 1], atol=1e-8)
 
 
-def test_gradient_optimiser_not_worse_than_nelder_mead_on_real_skills(real_skills, gen):
+def test_our_optimisers_not_worse_than_nelder_mead_on_real_skills(real_skills, gen):
     skills = [real_skills["translate"], real_skills["grasp_top"]]
     robot, objects = _real_scene(2, gen)
     from tptorch.planning.decision import rough_estimate
 
     slots = [FreeSlot(0, "d")]
     init, scale = rough_estimate(skills, slots, robot, objects)
-    ours = optimize_free_parameters(skills, robot, objects, slots, init, method="gradient", scale=scale)
     base = optimize_free_parameters(skills, robot, objects, slots, init, method="nelder-mead", scale=scale)
-    assert bool((ours.confidence >= base.confidence - 0.5).all()), (ours.confidence, base.confidence)
-    assert bool((ours.confidence >= ours.initial_confidence).all())
+    for method in ("search", "gradient"):
+        ours = optimize_free_parameters(skills, robot, objects, slots, init, method=method, scale=scale)
+        assert bool((ours.confidence >= base.confidence - 0.5).all()), (method, ours.confidence, base.confidence)
+        assert bool((ours.confidence >= ours.initial_confidence).all())
