@@ -232,7 +232,9 @@ def _batched_search(objective, init, scale, low, high, population, generations, 
             best_c = torch.where(improved, top.values[:, 0], best_c)
             best_v = torch.where(improved[:, None, None], elite[:, 0], best_v)
             mean = elite.mean(1)
-            std = torch.maximum(elite.std(1), 0.02 * scale)
+            # Smoothed update: the spread shrinks at most by half per generation (premature
+            # collapse is the usual failure of the cross-entropy method).
+            std = torch.maximum(0.5 * std + 0.5 * elite.std(1), 0.02 * scale)
     return best_v, evals
 
 
