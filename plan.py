@@ -30,8 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenes", help="JSON file: a list of box poses [x, y, z(, yaw)] (or {'object_pose': ...})")
     ap.add_argument("--scene", default="configs/scene.yaml", help="scene configuration (default: %(default)s)")
     ap.add_argument("--skills", default="outputs/skills", help="directory of trained skill files (default: %(default)s)")
-    ap.add_argument("--method", default="gradient", choices=["gradient", "nelder-mead"],
-                    help="free-parameter optimiser: ours (batched gradient) or the paper's baseline")
+    ap.add_argument("--method", default="search", choices=["search", "gradient", "nelder-mead"],
+                    help="free-parameter optimiser: ours (batched direct search, default; or batched "
+                         "multi-start gradient) or the paper's Nelder-Mead baseline")
     ap.add_argument("--no-search", action="store_true", help="only compare the task's fixed alternatives")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table1", action="store_true", help="reproduce Table 1 for both tasks (both methods)")

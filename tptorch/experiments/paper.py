@@ -58,9 +58,9 @@ def table1(skills: Mapping, config: Mapping, *, out_dir="outputs", seed: int = 0
         robot, objects = planning_scene(config, poses[b : b + 1])
         row = {"p_box": [round(float(v), 3) for v in poses[b, :3]]}
         for key, task in tasks.items():
-            for method in ("gradient", "nelder-mead"):
+            for method in ("search", "nelder-mead"):
                 base, res, dt = _optimise(task, skills, robot, objects, method, seed)
-                tag = "ours" if method == "gradient" else "nm"
+                tag = "ours" if method == "search" else "nm"
                 row[f"{key}_c_a"] = float(base[0])
                 row[f"{key}_c_alt_{tag}"] = float(res.confidence[0])
                 row[f"{key}_p_d_{tag}"] = [round(float(v), 3) for v in res.vectors[0, 0]]
@@ -90,7 +90,7 @@ def _fmt_p(p):
 def _table1_markdown(rows) -> str:
     lines = [
         "Table 1 — confidence at the paper's initial box poses (c: eq. 7; p_d*: x, y, z; yaw rad; "
-        "T_opt: s; ours = batched gradient, NM = Nelder–Mead baseline)",
+        "T_opt: s; ours = batched direct search, NM = Nelder–Mead baseline)",
         "",
         "| p_box | c_a2 | c_a'2 ours | p_d* ours | T_opt ours | c_a'2 NM | p_d* NM | T_opt NM "
         "| c_a1 | c_a'1 ours | p_d* ours | T_opt ours | c_a'1 NM | p_d* NM | T_opt NM |",
@@ -107,7 +107,7 @@ def _table1_markdown(rows) -> str:
 
 
 def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outputs", seed: int = 0,
-             chunk: int = 625, steps: int = 25, n_starts: int = 4) -> dict:
+             chunk: int = 625, **search_options) -> dict:
     """Fig. 3 for both tasks on a ``grid × grid`` mesh; returns timings and file names."""
     from tqdm import tqdm
 
@@ -126,7 +126,7 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
         c_a, c_alt, d = [], [], []
         for i0 in tqdm(range(0, poses.shape[0], chunk), desc=f"heatmap {key}", unit="chunk", leave=False):
             robot, objects = planning_scene(config, poses[i0 : i0 + chunk])
-            base, res, _ = _optimise(task, skills, robot, objects, "gradient", seed, steps=steps, n_starts=n_starts)
+            base, res, _ = _optimise(task, skills, robot, objects, "search", seed, **search_options)
             c_a.append(base)
             c_alt.append(res.confidence)
             d.append(res.vectors[:, 0])
