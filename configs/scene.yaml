@@ -71,9 +71,9 @@ demonstrator:
   # Regions the scripted demonstrator draws from (DESIGN.md §6): [x_min, x_max], [y_min, y_max].
   table_region: {x: [0.38, 0.60], y: [-0.12, 0.10], yaw: [-0.6, 0.6]}
   platform_region: {x: [0.32, 0.40], y: [0.25, 0.38], yaw: [-0.6, 0.6]}
-  side_region: {x: [0.279, 0.296], y: [0.23, 0.40], yaw: [-0.12, 0.12]}
+  side_region: {x: [0.30, 0.40], y: [0.209, 0.226], yaw: [1.45, 1.69]}   # at the platform's -y edge, approached along +y
   start_region: {x: [0.30, 0.50], y: [-0.15, 0.15], z: [0.25, 0.40]}
-  central_start_region: {x: [0.38, 0.46], y: [-0.06, 0.06], z: [0.28, 0.34]}
+  central_start_region: {x: [0.38, 0.46], y: [-0.06, 0.06], yaw: [-0.6, 0.6]}   # drop starts where grasp_top ends for a box here
   side_pitch: 0.07          # side grasp: approach pitched down by this angle
   side_grip_depth: 0.015    # side grasp: fingertips this far past the box's rear face
   noise: 0.002              # amplitude of smooth path noise (m)

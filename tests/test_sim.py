@@ -269,6 +269,10 @@ def test_committed_demonstrations_validate(skill):
         assert d.robot.shape[1] == 8 and d.length > 50
         if skill == "translate":
             assert set(d.free_parameters) == {"d"}
+        # Chaining: every skill starts top-down (home, or where grasp_top / translate end)
+        # except insert, which starts sideways where grasp_side ends.
+        z = rot.rotate(d.robot[0, 3:7].numpy(), [0.0, 0.0, 1.0])
+        assert (abs(z[2]) < 0.2) if skill == "insert" else (z[2] < -0.99)
         # Recorded quaternions are continuous (no sign flips between samples).
         q = d.robot[:, 3:7]
         assert bool(((q[1:] * q[:-1]).sum(-1) > 0).all())
@@ -297,3 +301,35 @@ def test_snapshot_writes_png(env, tmp_path):
     env.reset(settle_s=0.0)
     path = env.snapshot(tmp_path / "scene.png", width=160, height=120)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_demonstrated_starts_are_where_the_previous_skills_end(env):
+    """Each skill starts where the skills before it in the paper's sequences end (DESIGN.md §6)."""
+    from tptorch.sim.demonstrator import Demonstrator
+
+    dm = Demonstrator(env)
+    dc = env.config["demonstrator"]
+    starts = {"grasp_top": set(), "grasp_side": set()}
+    for k in range(12):
+        for skill in ("grasp_top", "grasp_side"):
+            p = dm.sample_parameters(skill, np.random.default_rng((0, k)))
+            starts[skill].add(p["start"])
+            s, box = np.asarray(p["start_position"]), np.asarray(p["box"])
+            if p["start"] == "translate":  # retreated above the box it just put down
+                assert np.linalg.norm(s[:2] - box[:2]) < 0.006 and 0.055 < s[2] - box[2] < 0.11
+                assert abs(p["start_yaw"] - box[3]) < 0.06
+            else:
+                assert all(dc["start_region"][c][0] <= s[i] <= dc["start_region"][c][1] for i, c in enumerate("xyz"))
+        for skill in ("translate", "drop"):  # where grasp_top ends: lifted above the grasped box
+            p = dm.sample_parameters(skill, np.random.default_rng((1, k)))
+            s, box = np.asarray(p["start_position"]), np.asarray(p["grasped_at"])
+            assert np.linalg.norm(s[:2] - box[:2]) < 0.006 and 0.075 < s[2] - box[2] < 0.125
+            if skill == "drop":
+                reg = dc["central_start_region"]
+                assert reg["x"][0] <= box[0] <= reg["x"][1] and reg["y"][0] <= box[1] <= reg["y"][1]
+        p = dm.sample_parameters("insert", np.random.default_rng((2, k)))  # where grasp_side ends
+        grasp, _ = dm.side_grasp_pose(p["grasped_at"])
+        s = np.asarray(p["start_position"])
+        assert np.linalg.norm(s[:2] - grasp[:2]) < 0.006 and 0.055 < s[2] - grasp[2] < 0.105
+        assert env.support_height(*p["grasped_at"][:2]) > 0  # on the platform
+    assert starts == {"grasp_top": {"home", "translate"}, "grasp_side": {"home", "translate"}}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ pytest.importorskip("pybullet")
 
 from tptorch import data  # noqa: E402
 from tptorch.sim import SimEnv, track_batch  # noqa: E402
+from tptorch.sim import rotations as rot  # noqa: E402
 from tptorch.sim.demonstrator import Demonstrator, replay  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,9 +35,12 @@ def test_top_grasp_lifts_the_box(env):
     assert result.rms_position_error < 0.005  # tracking ~2 mm RMS
 
 
+SIDE_BOX = [0.35, 0.215, 0.06, math.pi / 2]  # at the platform's -y edge, approached along +y
+
+
 def test_side_grasp_on_platform_succeeds_and_on_table_fails_by_contact(env):
     dm = Demonstrator(env)
-    _, ok, res_ok = dm.attempt("grasp_side", seed=0, index=1, object_pose=[0.29, 0.30, 0.06, 0.0])
+    _, ok, res_ok = dm.attempt("grasp_side", seed=0, index=1, object_pose=SIDE_BOX)
     assert ok.success, ok.reason
     assert not [c for c in res_ok.environment_contacts() if c.other == "table"]
     # Same grasp, box on the table: the arm hits the table before the hand reaches the box.
@@ -45,6 +50,28 @@ def test_side_grasp_on_platform_succeeds_and_on_table_fails_by_contact(env):
     assert arm_hits, bad.reason
     assert max(c.max_force for c in arm_hits) > 10.0
     assert "table" in bad.reason
+
+
+def _hand_z(q):
+    return rot.rotate(q, [0.0, 0.0, 1.0])
+
+
+@pytest.mark.parametrize("index, start", [(1, "home"), (0, "translate")])
+def test_side_grasp_starts_top_down_from_home_and_from_translates_end(env, index, start):
+    # The planner chains grasp_side after the home state (a_2) and after translate (a'_2): both
+    # start top-down, and the wrist turns the hand sideways on the way (a plain 90° pitch).
+    dm = Demonstrator(env)
+    demo, ok, _ = dm.attempt("grasp_side", seed=0, index=index, object_pose=SIDE_BOX)
+    assert ok.success, ok.reason
+    assert demo.meta["parameters"]["start"] == start
+    r = demo.robot.numpy()
+    assert _hand_z(r[0, 3:7])[2] < -0.99  # starts pointing down
+    assert abs(_hand_z(r[-1, 3:7])[2]) < 0.2  # ends sideways
+    if start == "translate":  # just above the box, as translate leaves it
+        assert np.linalg.norm(r[0, :2] - np.asarray(SIDE_BOX[:2])) < 0.01
+    else:
+        reg = env.config["demonstrator"]["start_region"]
+        assert all(reg[k][0] <= r[0, i] <= reg[k][1] for i, k in enumerate("xyz"))
 
 
 @pytest.mark.parametrize("skill", ["insert", "drop", "translate"])

@@ -106,44 +106,94 @@ class Demonstrator:
         self.dcfg = env.config["demonstrator"]
 
     # ------------------------------------------------------------------ scene / style sampling
+    # Skills are chained by the planner: the state where one skill ends is where the next one
+    # starts, and a skill is confident only near its demonstrated starts. So each skill's
+    # demonstrations start where the skills before it in the paper's sequences (DESIGN.md §6:
+    # grasp_top·drop, grasp_top·translate·grasp_top·drop, grasp_side·insert,
+    # grasp_top·translate·grasp_side·insert) end, drawn from that skill's own scene distribution
+    # and its end pose worked out analytically (lift/retreat heights as in ``waypoints``), plus a
+    # few mm of the scatter a real end state has:
+    #   grasp_top  ← home (start region, top-down) | translate's end (retreat above d = the box)
+    #   grasp_side ← home (start region, top-down) | translate's end above a platform d = the box
+    #   translate  ← grasp_top's end (box lifted above where it was grasped: table or platform)
+    #   insert     ← grasp_side's end (box lifted above the platform edge, hand sideways)
+    #   drop       ← grasp_top's end for a box in the central region only (by design)
+    def _box(self, rng: np.random.Generator, region: dict) -> list[float]:
+        x, y, yaw = _uniform(rng, region, ("x", "y", "yaw"))
+        return [x, y, float(self.env.support_height(x, y) + self.env.box_size[2] / 2), yaw]
+
+    def _grasp_top_box(self, rng: np.random.Generator) -> list[float]:
+        d = self.dcfg
+        return self._box(rng, d["platform_region"] if rng.uniform() < 0.4 else d["table_region"])
+
+    @staticmethod
+    def _scatter(rng: np.random.Generator, amount: float = 0.003) -> np.ndarray:
+        return rng.uniform(-amount, amount, 3)
+
+    def _home_start(self, rng: np.random.Generator) -> tuple[list[float], float]:
+        """A top-down start in the start region (the robot's home, where a task begins)."""
+        return _uniform(rng, self.dcfg["start_region"], ("x", "y", "z")), float(rng.uniform(-0.4, 0.4))
+
+    def _after_translate(self, rng: np.random.Generator, d: list[float]) -> tuple[list[float], float]:
+        """Where translate ends after placing the box at ``d``: retreated above it, top-down."""
+        p = np.asarray(d[:3]) + np.array([0.0, 0.0, 0.002 + 0.08 + 0.02 * rng.uniform(-1, 1)]) + self._scatter(rng)
+        return p.tolist(), float(d[3]) + float(rng.uniform(-0.05, 0.05))
+
+    def _after_grasp_top(self, rng: np.random.Generator, box: list[float]) -> tuple[list[float], float]:
+        """Where grasp_top ends for a box at ``box``: lifted above it, top-down (TCP = box centre)."""
+        p = np.asarray(box[:3]) + np.array([0.0, 0.0, 0.001 + 0.10 + 0.02 * rng.uniform(-1, 1)]) + self._scatter(rng)
+        return p.tolist(), _hand_yaw_for_box(box[3]) + float(rng.uniform(-0.05, 0.05))
+
+    def side_grasp_pose(self, box) -> tuple[np.ndarray, np.ndarray]:
+        """TCP position and hand quaternion of the side grasp of a box at ``box`` (x, y, z, yaw)."""
+        pitch = self.dcfg["side_pitch"]
+        q = side_hand_orientation(float(box[3]), pitch)
+        grasp = np.asarray(box[:3], dtype=np.float64) - box_in_hand(np.zeros(3), q, "side", self.cfg)[:3]
+        grasp[2] = box[2] - self.env.box_size[2] / 2 + side_tcp_height(pitch) + 0.0005
+        return grasp, q
+
     def sample_parameters(self, skill: str, rng: np.random.Generator, object_pose=None) -> dict[str, Any]:
         d = self.dcfg
         tempo = float(rng.uniform(0.85, 1.2))
-        start_xyz = _uniform(rng, d["start_region"], ("x", "y", "z"))
-        params: dict[str, Any] = {"tempo": tempo, "start_position": start_xyz}
+        params: dict[str, Any] = {"tempo": tempo}
         if skill in ("grasp_top", "grasp_side"):
             if object_pose is not None:
                 box = [float(v) for v in object_pose]
             elif skill == "grasp_top":
-                region = d["platform_region"] if rng.uniform() < 0.4 else d["table_region"]
-                x, y, yaw = _uniform(rng, region, ("x", "y", "yaw"))
-                box = [x, y, float(self.env.support_height(x, y) + self.env.box_size[2] / 2), yaw]
+                box = self._grasp_top_box(rng)
             else:
-                x, y, yaw = _uniform(rng, d["side_region"], ("x", "y", "yaw"))
-                box = [x, y, float(self.env.support_height(x, y) + self.env.box_size[2] / 2), yaw]
+                box = self._box(rng, d["side_region"])
             params["box"] = box
-            params["start_yaw"] = float(rng.uniform(-0.4, 0.4))
-            if skill == "grasp_side":
-                # The teacher already holds the hand sideways: turning from a top-down start
-                # would take the wrist through its joint limits.
-                params["start_pitch"] = float(rng.uniform(0.0, 0.25))
-                params["start_position"] = [float(rng.uniform(0.20, 0.30)), float(rng.uniform(0.12, 0.30)), float(rng.uniform(0.14, 0.22))]
+            # Half the time the robot comes from home, half the time from having just put the
+            # box down there with translate (a'_1, a'_2); both start top-down.
+            if rng.uniform() < 0.5:
+                params["start"] = "home"
+                params["start_position"], params["start_yaw"] = self._home_start(rng)
+            else:
+                params["start"] = "translate"
+                params["start_position"], params["start_yaw"] = self._after_translate(rng, box)
         elif skill == "translate":
             if object_pose is not None:
                 dest = [float(v) for v in object_pose]
             else:
-                region = d["platform_region"] if rng.uniform() < 0.4 else d["table_region"]
-                x, y, yaw = _uniform(rng, region, ("x", "y", "yaw"))
-                dest = [x, y, float(self.env.support_height(x, y) + self.env.box_size[2] / 2), yaw]
+                u = rng.uniform()
+                # Table, the platform, or the platform's edge (where grasp_side picks it up: a'_2).
+                region = d["table_region"] if u < 0.55 else (d["platform_region"] if u < 0.8 else d["side_region"])
+                dest = self._box(rng, region)
             params["d"] = dest
-            params["start_yaw"] = float(rng.uniform(-0.5, 0.5))
+            params["grasped_at"] = self._grasp_top_box(rng)
+            params["start_position"], params["start_yaw"] = self._after_grasp_top(rng, params["grasped_at"])
         elif skill == "insert":
-            b1_yaw = self.cfg["objects"]["b1"]["pose"][3]
-            params["start_position"] = [float(rng.uniform(0.35, 0.48)), float(rng.uniform(-0.18, 0.02)), float(rng.uniform(0.12, 0.20))]
-            params["start_yaw"] = float(b1_yaw + rng.uniform(-0.25, 0.25))
+            box = self._box(rng, d["side_region"])
+            params["grasped_at"] = box
+            grasp, _ = self.side_grasp_pose(box)
+            lift = grasp + np.array([0.0, 0.0, 0.08 + 0.02 * rng.uniform(-1, 1)]) + self._scatter(rng)
+            params["start_position"] = lift.tolist()
+            params["start_yaw"] = float(box[3] + rng.uniform(-0.03, 0.03))
         elif skill == "drop":
-            params["start_position"] = _uniform(rng, d["central_start_region"], ("x", "y", "z"))
-            params["start_yaw"] = float(rng.uniform(-0.4, 0.4))
+            box = self._box(rng, d["central_start_region"])
+            params["grasped_at"] = box
+            params["start_position"], params["start_yaw"] = self._after_grasp_top(rng, box)
             params["drop_offset"] = [float(v) for v in rng.uniform(-0.03, 0.03, 2)]
             params["drop_height"] = float(rng.uniform(0.03, 0.05))
         else:
@@ -157,17 +207,10 @@ class Demonstrator:
         """Reset the world for the skill's start; returns the call that did it (for replay)."""
         p = np.asarray(params["start_position"])
         if skill in ("grasp_top", "grasp_side"):
-            if skill == "grasp_side":
-                q0 = side_hand_orientation(params["start_yaw"], params["start_pitch"])
-            else:
-                q0 = top_hand_orientation(params["start_yaw"])
-            state = np.concatenate([p, q0, [OPEN]])
+            state = np.concatenate([p, top_hand_orientation(params["start_yaw"]), [OPEN]])
             call = {"method": "reset", "object_pose": list(params["box"]), "robot_state": state.tolist()}
             if skill == "grasp_side":
-                # Start on the arm's branch that suits the grasp (the IK solution at the box).
-                box = np.asarray(params["box"])
-                qg = side_hand_orientation(box[3], self.dcfg["side_pitch"])
-                grasp = box[:3] - box_in_hand(np.zeros(3), qg, "side", self.cfg)[:3]
+                grasp, qg = self.side_grasp_pose(params["box"])
                 try:
                     call["ik_seed"] = self.env.inverse_kinematics(grasp, qg).tolist()
                 except ValueError:
@@ -175,16 +218,12 @@ class Demonstrator:
         elif skill in ("translate", "drop"):
             state = np.concatenate([p, top_hand_orientation(params["start_yaw"])])
             call = {"method": "reset_in_hand", "grasp": "top", "robot_state": state.tolist()}
-        else:  # insert
+        else:  # insert: just lifted by grasp_side, on the branch grasp_side used
             q = side_hand_orientation(params["start_yaw"], self.dcfg["side_pitch"])
             call = {"method": "reset_in_hand", "grasp": "side", "robot_state": np.concatenate([p, q]).tolist()}
-            # Start on the arm's branch that suits the insertion (IK at b1's opening).
-            b1 = self.env.object_pose("b1")
-            axis = rot.rotate(b1[3:], [1.0, 0.0, 0.0])
-            qi = side_hand_orientation(float(rot.yaw_of(b1[3:])), self.dcfg["side_pitch"])
-            near = b1[:3] - 0.08 * axis + np.array([0.0, 0.0, side_tcp_height(self.dcfg["side_pitch"])])
+            grasp, qg = self.side_grasp_pose(params["grasped_at"])
             try:
-                call["ik_seed"] = self.env.inverse_kinematics(near, qi).tolist()
+                call["ik_seed"] = self.env.inverse_kinematics(grasp, qg).tolist()
             except ValueError:
                 pass
         run_setup(self.env, call)
@@ -218,14 +257,9 @@ class Demonstrator:
                 Waypoint(lift, q, 0.0, 0.3, precise=True),
             ]
         if skill == "grasp_side":
-            pitch = self.dcfg["side_pitch"]
             yaw = float(rot.yaw_of(box[3:]))
-            q = side_hand_orientation(yaw, pitch)
+            grasp, q = self.side_grasp_pose([box[0], box[1], box[2], yaw])
             a = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-            tcp_to_box = box_in_hand(np.zeros(3), q, "side", self.cfg)[:3]
-            support = box[2] - env.box_size[2] / 2
-            grasp = box[:3] - tcp_to_box
-            grasp[2] = support + side_tcp_height(pitch) + 0.0005
             pre = grasp - a * (0.08 + 0.01 * off[0])
             above = pre + np.array([0.0, 0.0, 0.07 + 0.02 * off[1]]) + 0.01 * off[2] * np.array([-a[1], a[0], 0])
             lift = grasp + np.array([0.0, 0.0, 0.08 + 0.02 * off[3]])
@@ -249,12 +283,9 @@ class Demonstrator:
         width = float(env.box_size[1])
         if skill == "translate":
             dest = np.asarray(params["d"])
-            target_q = rot.from_yaw(dest[3])
-            # Of the two equivalent box headings pick the one the hand reaches with less turning.
-            alt_q = rot.from_yaw(dest[3] + math.pi)
-            t1, q1 = tcp_for_box(dest[:3] + [0, 0, 0.002], target_q)
-            t2, q2 = tcp_for_box(dest[:3] + [0, 0, 0.002], alt_q)
-            place, qp = (t1, q1) if rot.angle_between(q1, robot[3:7]) <= rot.angle_between(q2, robot[3:7]) else (t2, q2)
+            # The box is put down at d's own heading (not the equivalent one turned by π), so the
+            # hand ends at heading d_yaw above d: where grasp_top / grasp_side then start from.
+            place, qp = tcp_for_box(dest[:3] + [0, 0, 0.002], rot.from_yaw(dest[3]))
             above = place + np.array([0.01 * off[0], 0.01 * off[1], 0.09 + 0.03 * off[2]])
             retreat = place + np.array([0.0, 0.0, 0.08 + 0.02 * off[3]])
             return [

@@ -719,10 +719,16 @@ GRASPS = ("top", "side")
 
 def side_hand_orientation(approach_yaw: float, pitch: float) -> np.ndarray:
     """Hand quaternion for a side grasp: approach along heading ``approach_yaw``, pitched down by
-    ``pitch``, fingers spreading horizontally (hand x pointing down)."""
+    ``pitch``, fingers spreading horizontally (hand x pointing up, hand y = -world y at heading 0).
+
+    This is :func:`top_hand_orientation` (``approach_yaw``) pitched up by 90° - ``pitch`` about
+    the hand's y axis — a plain wrist pitch, so a teacher can turn a top-down hand sideways on the
+    way to the box. (The other choice, hand x down, is the same grip for the symmetric Panda
+    gripper but differs from top-down by a further 180° twist about the approach axis, which runs
+    joint 7 into its limit.)"""
     ct, st = math.cos(pitch), math.sin(pitch)
     z = np.array([ct, 0.0, -st])
-    y = np.array([0.0, 1.0, 0.0])
+    y = np.array([0.0, -1.0, 0.0])
     x = np.cross(y, z)
     R0 = np.stack([x, y, z], axis=1)
     Rz = rot.to_matrix(rot.from_yaw(approach_yaw))
