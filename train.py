@@ -10,6 +10,8 @@ The whole library (all five skills, the Fig. 2 table and one check figure per sk
                             [--out outputs/skills] [--figures outputs/figures] [--seed 0]
                             [--engine plain|lightning] [--skills grasp_top drop ...]
 
+Threads: ``TPTORCH_NUM_THREADS`` (default 1, the fastest for these small EM problems; see main()).
+
 ``library`` reads the same skill configs as ``fit`` (their ``data`` and ``model`` sections and
 ``trainer.max_epochs``); ``--engine plain`` (default) trains each with ``Skill.fit`` directly,
 ``--engine lightning`` runs a Lightning Trainer per skill (TensorBoard logs under
@@ -23,6 +25,7 @@ program with exit status 2 and a one-line message naming the field and the fix.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -122,9 +125,14 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     import torch
 
-    # EM responsibilities clamped at exp(-700) times small tangent vectors make subnormal floats,
-    # which are 10-100x slower on x86: flushing them to zero makes training 20x faster (measured
-    # 15 s -> 0.65 s on grasp_top) and changes values only below 1e-308.
+    # Speed, measured on the 2-core dev machine (drop, 10 candidate K, EM to convergence):
+    # - EM tensors are small (candidates x K x frames x ~500 samples), so intra-op threads only
+    #   add synchronisation; on a loaded machine OpenMP threads waiting on a descheduled peer made
+    #   a 0.8 s fit take 63 s with 2 threads. Default: 1 thread (TPTORCH_NUM_THREADS to change).
+    # - Responsibilities clamped at exp(-700) times small tangent vectors give subnormal floats,
+    #   10-100x slower on x86; flushing them to zero (values below 1e-308 only) took grasp_top
+    #   from 15 s to 0.65 s. The flag is per thread: with more threads the workers keep them.
+    torch.set_num_threads(int(os.environ.get("TPTORCH_NUM_THREADS", "1")))
     torch.set_flush_denormal(True)
     from tptorch.skill import SkillFormatError
     from tptorch.data import DemonstrationFormatError

@@ -37,12 +37,16 @@ DOWN = torch.tensor([0.0, 1.0, 0.0, 0.0])
 SPEC = SkillSpec("grasp_top", ("o",), (), ("o", "r"))
 
 
-@pytest.fixture(autouse=True)
-def _flush_denormals():
-    # As train.py does: subnormal floats from clamped responsibilities are very slow on x86.
-    old = torch.set_flush_denormal(True)
+@pytest.fixture(autouse=True, scope="module")
+def _fast_em():
+    # As train.py does: one thread (small tensors; OpenMP stalls on a loaded machine) and no
+    # subnormal floats (clamped responsibilities make them; they are very slow on x86).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
     yield
-    torch.set_flush_denormal(False) if old else None
+    torch.set_flush_denormal(False)
+    torch.set_num_threads(threads)
 
 
 def _segment(a, b, n):
@@ -261,7 +265,6 @@ def test_cli_unknown_frame_exits_nonzero(tmp_path, demo_file):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.slow
 def test_cli_fit_missing_demo_file_exits_nonzero(tmp_path):
     cfg = _skill_config(tmp_path, "grasp_top", tmp_path / "missing.npz", ["o"])
     r = _run("fit", "--config", cfg)
@@ -298,3 +301,21 @@ def test_main_library_unknown_config_key_returns_2(tmp_path, demo_file, capsys):
     rc = _train_main()(["library", "--skills", str(cfg), "--out", str(tmp_path / "out"), "--no-progress"])
     assert rc == 2
     assert "data.frame: unknown key" in capsys.readouterr().err
+
+
+def test_frames_auto_records_the_comparison(tmp_path, demo_file):
+    from tptorch.figures import fig2_table
+    from tptorch.training import train_skill
+
+    cfg = read_skill_config(_skill_config(tmp_path, "grasp_top", demo_file, ["o"], frames="auto", frame_folds=2,
+                                          frame_n_components=3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        row = train_skill(cfg, out_dir=tmp_path / "out", figures_dir=None)
+    scores = row["frames_auto"]["scores"]
+    assert set(scores) == {"o", "r", "o+r"}
+    assert row["TP_a"] == max(scores, key=scores.get).split("+")
+    assert Skill.load(tmp_path / "out" / "grasp_top.skill").spec.frames == tuple(row["TP_a"])
+    summary = json.loads((tmp_path / "out" / "grasp_top.json").read_text())
+    assert summary["frame_choice"]["scores"] == pytest.approx(scores)
+    assert "chosen automatically" in fig2_table([row])

@@ -79,7 +79,7 @@ def plot_skill(skill: Skill, demos: Sequence[Demonstration], path: Union[str, os
 
     fig = plt.figure(figsize=(11, 4.2 * P + 3.4))
     grid = fig.add_gridspec(P + 1, 2, height_ratios=[4.2] * P + [3.0], hspace=0.38, wspace=0.22,
-                            top=1 - 0.5 / fig.get_figheight())
+                            top=1 - 0.95 / fig.get_figheight())
     for p, frame in enumerate(spec.frames):
         for col, (a, b, i, j) in enumerate(_PROJECTIONS):
             ax = fig.add_subplot(grid[p, col])
@@ -123,7 +123,7 @@ def plot_skill(skill: Skill, demos: Sequence[Demonstration], path: Union[str, os
     ax.set_title("gripper opening, coloured by each demonstration's Viterbi state sequence", fontsize=10)
     ax.grid(alpha=0.3)
     fig.suptitle(f"{spec.name}: M = {len(seqs)} demonstrations, K = {K} components, TP = {{{', '.join(spec.frames)}}}",
-                 fontsize=13, y=1 - 0.15 / fig.get_figheight())
+                 fontsize=13, y=1 - 0.2 / fig.get_figheight())
     path = Path(path)
     _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png"))
     plt.close(fig)

@@ -342,7 +342,7 @@ class SkillEMModule(L.LightningModule):
     """
 
     def __init__(self, out: Optional[str] = None, candidates: list[int] = list(DEFAULT_CANDIDATES),
-                 n_components: Optional[int] = None, init: str = "time", restarts: int = 1, tol: float = 1e-6,
+                 n_components: Optional[int] = None, init: str = "time", restarts: int = 1, tol: float = 1e-3,
                  ridge: Optional[dict] = None, condition_regularization: Optional[dict] = None, seed: Optional[int] = None,
                  figure: Optional[str] = None):
         super().__init__()
