@@ -95,6 +95,10 @@ def _scene_poses(args, config) -> torch.Tensor:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     torch.set_default_dtype(torch.float64)
+    # Many small batched ops: one intra-op thread wins on 2 cores (set TPTORCH_NUM_THREADS to change).
+    import os
+
+    torch.set_num_threads(int(os.environ.get("TPTORCH_NUM_THREADS", "1")))
     try:
         from tptorch.experiments.scenes import load_config, planning_scene
         from tptorch.planning import load_task, plan_task

@@ -2,6 +2,8 @@ import pytest
 import torch
 
 torch.set_default_dtype(torch.float64)
+# Small batched ops: one intra-op thread is faster than two on a loaded 2-core machine.
+torch.set_num_threads(1)
 
 
 @pytest.fixture

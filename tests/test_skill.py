@@ -145,8 +145,19 @@ def test_predict(trained):
     assert objects_final["b"] is objects["b"]  # not in O_a: unchanged
     true_final = torch.stack([d.objects["o"][-1] for d in demos])
     assert float((objects_final["o"][:, :3] - true_final[:, :3]).norm(dim=-1).max()) < 0.01
-    last = skill.world_components(robot, objects)[:, -1]
-    torch.testing.assert_close(robot_final, last.mean)
+    # the robot's final state: its effect model predicts where the demonstrations ended
+    true_robot = torch.stack([d.robot[-1] for d in demos])
+    assert float((robot_final[:, :3] - true_robot[:, :3]).norm(dim=-1).max()) < 0.01
+    assert float(ROBOT.dist(robot_final, true_robot).max()) < 0.05
+    # the paper's rule, the mean of the last component, is centimetres short of it
+    import tptorch.skill as skill_module
+
+    skill_module.ROBOT_PREDICTION = "last_component"
+    try:
+        paper_final, _ = skill.predict(robot, objects)
+    finally:
+        skill_module.ROBOT_PREDICTION = "effect"
+    torch.testing.assert_close(paper_final, skill.world_components(robot, objects)[:, -1].mean)
 
 
 def test_confidence_gradient(trained):

@@ -21,6 +21,10 @@ class Numerics:
     quaternion_tolerance: float = 1e-3
     #: Log-values are clamped to this before ``exp`` (float64 ``exp`` below ~-708 is denormal/slow).
     log_floor: float = -700.0
+    #: Responsibilities with a log below this are set to exactly 0: e^-230 ≈ 1e-100 is negligible
+    #: next to any row's largest (≥ 1/K), and products of tiny weights with data would otherwise
+    #: produce subnormal numbers, which are 10-100x slower on many CPUs.
+    log_zero: float = -230.0
     #: Tolerance (tangent norm) at which iterative means and Gaussian products stop.
     iteration_tolerance: float = 1e-10
     #: Iteration cap for iterative means and Gaussian products.

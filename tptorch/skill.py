@@ -13,7 +13,10 @@ Batched and differentiable evaluation in new scenes (DESIGN §4):
   the mixture priors π_k; ``"initial"`` uses the HSMM's initial-state distribution instead (for a
   left-to-right model: the first component only, i.e. "does the robot stand where this skill
   starts"). A target whose precondition has no frame (TP_a = {o}) contributes nothing.
-- :meth:`Skill.predict` is eq. (6): robot final = mean of the last component's world Gaussian,
+- :meth:`Skill.predict` is eq. (6), with one change: the robot's final state is predicted like an
+  object's, by the product over TP_a of task-parameterized Gaussians of the demonstrations' final
+  robot poses (the paper takes the mean of the last component's world Gaussian, which averages
+  the whole final motion segment; set ``ROBOT_PREDICTION = "last_component"`` for that),
   o ∈ O_a final = mean of its effect product, other objects unchanged.
 
 Everything takes ``product_iterations``: None iterates every Gaussian product to convergence; an
@@ -66,10 +69,17 @@ __all__ = [
     "demo_sequences",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _FORMAT = "tptorch.skill"
 #: Name of the frame at the robot's initial end-effector pose.
 ROBOT_FRAME = "r"
+#: Target name of the robot's final pose in the effect model.
+ROBOT_EFFECT = "robot"
+#: How eq. (6) predicts the robot's final state: "effect" (default; a task-parameterized Gaussian
+#: of the demonstrations' final poses, like the objects' effects) or "last_component" (the
+#: paper: the mean of the last HSMM component, i.e. the average of the final motion segment,
+#: which sits centimetres short of where the skill actually ends).
+ROBOT_PREDICTION = "effect"
 #: Default candidate numbers of components for model selection.
 DEFAULT_CANDIDATES = tuple(range(3, 9))
 
@@ -213,6 +223,10 @@ class Skill(torch.nn.Module):
         self.trajectory = TPHSMM(ROBOT, n_components, len(spec.frames), dtype=dtype)
         self.precondition = PreconditionModel(spec.targets, spec.frames, dtype=dtype)
         self.effect = EffectModel(spec.objects, spec.frames, dtype=dtype)
+        # The robot's own effect: its final pose (R^3 × S^3) in every frame, as for objects, and the
+        # demonstrations' mean final gripper opening (frames do not act on it).
+        self.robot_effect = EffectModel((ROBOT_EFFECT,), spec.frames, dtype=dtype)
+        self.register_buffer("final_gripper", torch.zeros(1, dtype=dtype))
 
     # -- accessors -----------------------------------------------------------------------------
     @property
@@ -308,9 +322,11 @@ class Skill(torch.nn.Module):
         """Eq. (6): ``(robot_final (B, 8), objects_final {name: (B, 7)})``; objects outside O_a are
         returned unchanged (the same tensors)."""
         frames = self.frames(robot, objects, free, validate=validate)
-        last = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames,
-                                     components=slice(-1, None))
-        return self._predict_from(last.mean[..., -1, :], objects, frames, product_iterations)
+        last = None
+        if ROBOT_PREDICTION == "last_component":
+            last = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames,
+                                         components=slice(-1, None)).mean[..., -1, :]
+        return self._predict_from(last, objects, frames, product_iterations)
 
     def evaluate(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
                  *, product_iterations: Optional[int] = None, trajectory_weights: str = "priors",
@@ -341,7 +357,12 @@ class Skill(torch.nn.Module):
             return result, None
         return result, self._predict_from(world.mean[..., -1, :], objects, frames, product_iterations)
 
-    def _predict_from(self, robot_final: Tensor, objects, frames, product_iterations):
+    def _predict_from(self, last_component_mean: Optional[Tensor], objects, frames, product_iterations):
+        if ROBOT_PREDICTION == "last_component":
+            robot_final = last_component_mean
+        else:
+            pose = self.robot_effect.world(ROBOT_EFFECT, frames, product_iterations=product_iterations).mean
+            robot_final = torch.cat([pose, self.final_gripper.expand(*pose.shape[:-1], 1)], -1)
         out = dict(objects)
         for o in self.spec.objects:
             out[o] = self.effect.world(o, frames, product_iterations=product_iterations).mean
@@ -379,13 +400,7 @@ class Skill(torch.nn.Module):
                                  f"({shortest} samples after subsampling by {subsample}); lower them or subsample")
         traj, rep = TPHSMM.fit_select(ROBOT, seqs, cands, subsample=subsample, init=init, restarts=restarts,
                                       max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
-        skill = cls(spec, traj.n_components, dtype=seqs[0].dtype)
-        skill.trajectory = traj
-        reg = CONDITION_REGULARIZATION if condition_regularization is None else condition_regularization
-        frame_poses = demo_frame_poses(spec, demos)
-        skill.precondition.fit(demo_frame_poses(spec, demos, spec.targets), frame_poses, regularization=reg)
-        finals = {o: torch.stack([d.objects[o][-1] for d in demos]) for o in spec.objects}
-        skill.effect.fit(finals, frame_poses, regularization=reg)
+        skill = cls.from_trajectory(spec, demos, traj, condition_regularization=condition_regularization)
         report = {
             "skill": spec.name, "chosen_k": traj.n_components, "candidates": rep["candidates"],
             "bic": rep["bic"].squeeze(-1).tolist(), "loglik_history": rep["history"],
@@ -393,6 +408,27 @@ class Skill(torch.nn.Module):
             "train_s": time.perf_counter() - t0,
         }
         return skill, report
+
+    @classmethod
+    def from_trajectory(cls, spec: SkillSpec, demos: Sequence[Demonstration], trajectory: TPHSMM, *,
+                        condition_regularization: Optional[ConditionRegularization] = None) -> "Skill":
+        """A skill from a trained trajectory model: fits the precondition, effect and robot-effect
+        models on the demonstrations (the part of :meth:`fit` after EM; the Lightning wrapper
+        calls it too)."""
+        demos = _check_demos(spec, demos)
+        skill = cls(spec, trajectory.n_components, dtype=demos[0].robot.dtype)
+        skill.trajectory = trajectory
+        reg = CONDITION_REGULARIZATION if condition_regularization is None else condition_regularization
+        frame_poses = demo_frame_poses(spec, demos)
+        skill.precondition.fit(demo_frame_poses(spec, demos, spec.targets), frame_poses, regularization=reg)
+        finals = {o: torch.stack([d.objects[o][-1] for d in demos]) for o in spec.objects}
+        skill.effect.fit(finals, frame_poses, regularization=reg)
+        robot_final = torch.stack([d.robot[-1] for d in demos])
+        q = robot_final[:, 3:7]
+        robot_final_pose = torch.cat([robot_final[:, :3], q / q.norm(dim=-1, keepdim=True)], -1)
+        skill.robot_effect.fit({ROBOT_EFFECT: robot_final_pose}, frame_poses, regularization=reg)
+        skill.final_gripper.copy_(robot_final[:, 7].mean().reshape(1))
+        return skill
 
     # -- files ---------------------------------------------------------------------------------
     def save(self, path) -> Path:

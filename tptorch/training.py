@@ -266,13 +266,7 @@ def finish_skill(data: SkillData, em: TPGMM, candidates: Sequence[int], restarts
     traj.gmm = gmm
     # Hook used: TPHSMM._fit_dynamics (private; the same call TPHSMM.fit_select makes).
     traj.dynamics = traj._fit_dynamics(data.seqs)
-    skill = Skill(spec, traj.n_components, dtype=x.dtype)
-    skill.trajectory = traj
-    reg = CONDITION_REGULARIZATION if condition_regularization is None else condition_regularization
-    frame_poses = demo_frame_poses(spec, data.demos)
-    skill.precondition.fit(demo_frame_poses(spec, data.demos, spec.targets), frame_poses, regularization=reg)
-    finals = {o: torch.stack([d.objects[o][-1] for d in data.demos]) for o in spec.objects}
-    skill.effect.fit(finals, frame_poses, regularization=reg)
+    skill = Skill.from_trajectory(spec, data.demos, traj, condition_regularization=condition_regularization)
     report = {
         "skill": spec.name, "chosen_k": int(candidates[c]), "candidates": list(candidates),
         "bic": scores.squeeze(-1).tolist(), "loglik_history": history, "n_demonstrations": len(data.demos),

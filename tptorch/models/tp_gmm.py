@@ -488,12 +488,13 @@ def e_step(model: TPGMM, x: Tensor):
 
     Returns ``(resp (*b, N, K), loglik (*b, N))``: resp rows sum to 1 over the active components
     (padded ones exactly 0); log-responsibilities are clamped at ``NUMERICS.log_floor`` before
-    ``exp``.
+    ``exp``, and those below ``NUMERICS.log_zero`` give exactly 0.
     """
     logp = component_log_prob(model, x) + model.log_weights.unsqueeze(-2)
     loglik = torch.logsumexp(logp, -1)
     log_resp = (logp - loglik.unsqueeze(-1)).clamp(min=NUMERICS.log_floor)
-    resp = torch.exp(log_resp) * model.active.unsqueeze(-2)
+    # Negligible responsibilities become exactly 0 (see NUMERICS.log_zero: no subnormals downstream).
+    resp = torch.where(log_resp < NUMERICS.log_zero, 0.0, torch.exp(log_resp)) * model.active.unsqueeze(-2)
     return resp, loglik
 
 
