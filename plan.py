@@ -123,8 +123,10 @@ def main(argv=None) -> int:
         task.check_skills(list(skills))
         robot, objects = planning_scene(config, poses)
         t0 = time.perf_counter()
+        from tptorch.experiments.scenes import resting_projection
+
         decision = plan_task(task, skills, robot, objects, method=args.method, search=not args.no_search,
-                             generator=torch.Generator().manual_seed(args.seed))
+                             generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config))
         elapsed = time.perf_counter() - t0
         results = []
         for b in range(poses.shape[0]):

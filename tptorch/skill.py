@@ -69,7 +69,7 @@ __all__ = [
     "demo_sequences",
 ]
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 _FORMAT = "tptorch.skill"
 #: Name of the frame at the robot's initial end-effector pose.
 ROBOT_FRAME = "r"
@@ -227,6 +227,11 @@ class Skill(torch.nn.Module):
         # demonstrations' mean final gripper opening (frames do not act on it).
         self.robot_effect = EffectModel((ROBOT_EFFECT,), spec.frames, dtype=dtype)
         self.register_buffer("final_gripper", torch.zeros(1, dtype=dtype))
+        # World-frame statistics of every target's initial pose over the demonstrations: the
+        # paper's rough estimate of a free parameter (§5.2) and the scale of its search.
+        for name in spec.targets:
+            self.register_buffer(f"initial_mean_{name}", POSE.identity(dtype=dtype).clone())
+            self.register_buffer(f"initial_std_{name}", torch.ones(4, dtype=dtype))
 
     # -- accessors -----------------------------------------------------------------------------
     @property
@@ -428,7 +433,23 @@ class Skill(torch.nn.Module):
         robot_final_pose = torch.cat([robot_final[:, :3], q / q.norm(dim=-1, keepdim=True)], -1)
         skill.robot_effect.fit({ROBOT_EFFECT: robot_final_pose}, frame_poses, regularization=reg)
         skill.final_gripper.copy_(robot_final[:, 7].mean().reshape(1))
+        for name, poses in demo_frame_poses(spec, demos, spec.targets).items():
+            g = Gaussian.fit(POSE, poses, ridge=0.0)
+            getattr(skill, f"initial_mean_{name}").copy_(g.mean)
+            w, x, y, z = poses[:, 3:7].unbind(-1)
+            yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            mean_yaw = torch.atan2(yaw.sin().mean(), yaw.cos().mean())
+            dyaw = torch.remainder(yaw - mean_yaw + math.pi, 2 * math.pi) - math.pi
+            std = torch.cat([poses[:, :3].std(0, unbiased=False), dyaw.pow(2).mean().sqrt().reshape(1)])
+            getattr(skill, f"initial_std_{name}").copy_(std)
         return skill
+
+    def demonstrated_initial_pose(self, name: str) -> tuple[Tensor, Tensor]:
+        """World mean pose ``(7,)`` of target ``name`` at the start of the demonstrations and the
+        standard deviation of its (x, y, z, yaw) ``(4,)``."""
+        if name not in self.spec.targets:
+            raise ValueError(f"name: skill {self.name!r} has targets {list(self.spec.targets)}, not {name!r}")
+        return getattr(self, f"initial_mean_{name}"), getattr(self, f"initial_std_{name}")
 
     # -- files ---------------------------------------------------------------------------------
     def save(self, path) -> Path:

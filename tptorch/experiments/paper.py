@@ -23,7 +23,7 @@ from ..planning import Task, load_task
 from ..planning.decision import DecisionRule, _slots, rough_estimate
 from ..planning.optimize import optimize_free_parameters
 from ..planning.sequence import evaluate_sequence
-from .scenes import box_pose, planning_scene
+from .scenes import box_pose, planning_scene, resting_projection
 
 #: The paper's five initial box positions (Table 1); z is replaced by the support height here.
 PAPER_POSES = [(0.5, 0.0), (0.6, 0.1), (0.3, -0.08), (0.4, 0.3), (0.3, 0.4)]
@@ -37,15 +37,16 @@ def _tasks() -> dict[str, Task]:
     return {k: load_task(v) for k, v in TASK_FILES.items()}
 
 
-def _optimise(task: Task, skills, robot, objects, method: str, seed: int, **options):
+def _optimise(task: Task, skills, robot, objects, method: str, seed: int, config=None, **options):
     """c_a and the best fixed alternative's optimised c_a' (its first free slot's vector)."""
     base = evaluate_sequence([skills[n] for n in task.sequence], robot, objects, validate=False).confidence
     alt = [skills[n] for n in task.alternatives[0]]
     slots = _slots(alt)
     init, scale = rough_estimate(alt, slots, robot, objects)
     t = time.perf_counter()
+    project = resting_projection(config) if config is not None else None
     res = optimize_free_parameters(alt, robot, objects, slots, init, method=method, scale=scale,
-                                   generator=torch.Generator().manual_seed(seed), **options)
+                                   generator=torch.Generator().manual_seed(seed), project=project, **options)
     return base, res, time.perf_counter() - t
 
 
@@ -59,7 +60,7 @@ def table1(skills: Mapping, config: Mapping, *, out_dir="outputs", seed: int = 0
         row = {"p_box": [round(float(v), 3) for v in poses[b, :3]]}
         for key, task in tasks.items():
             for method in ("search", "nelder-mead"):
-                base, res, dt = _optimise(task, skills, robot, objects, method, seed)
+                base, res, dt = _optimise(task, skills, robot, objects, method, seed, config)
                 tag = "ours" if method == "search" else "nm"
                 row[f"{key}_c_a"] = float(base[0])
                 row[f"{key}_c_alt_{tag}"] = float(res.confidence[0])
@@ -126,7 +127,7 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
         c_a, c_alt, d = [], [], []
         for i0 in tqdm(range(0, poses.shape[0], chunk), desc=f"heatmap {key}", unit="chunk", leave=False):
             robot, objects = planning_scene(config, poses[i0 : i0 + chunk])
-            base, res, _ = _optimise(task, skills, robot, objects, "search", seed, **search_options)
+            base, res, _ = _optimise(task, skills, robot, objects, "search", seed, config, **search_options)
             c_a.append(base)
             c_alt.append(res.confidence)
             d.append(res.vectors[:, 0])

@@ -111,3 +111,18 @@ def check_workspace(config: Mapping, positions: Tensor, name: str) -> None:
             v = float(positions[..., i][bad].reshape(-1)[0])
             raise ValueError(f"{name}: {k} = {v} is outside the workspace [{lo}, {hi}] m; "
                              f"choose a pose within x {WORKSPACE['x']}, y {WORKSPACE['y']}, z {WORKSPACE['z']}")
+
+
+def resting_projection(config: Mapping):
+    """A map of free-parameter vectors ``(..., 4)`` that puts z where the box rests at (x, y).
+
+    Translate's destination is where the object will lie, so only (x, y, yaw) are free: z is the
+    support height there (platform top or table) plus half the box's height.
+    """
+    half = float(config["objects"]["o"]["size"][2]) / 2
+
+    def project(v: Tensor) -> Tensor:
+        z = support_height(config, v[..., 0].detach(), v[..., 1].detach()).to(v) + half
+        return torch.cat([v[..., :2], z.unsqueeze(-1), v[..., 3:]], -1)
+
+    return project

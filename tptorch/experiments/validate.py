@@ -92,7 +92,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     from tqdm import tqdm
 
     from ..planning import load_task, plan_task
-    from .scenes import load_config, planning_scene
+    from .scenes import load_config, planning_scene, resting_projection
 
     torch.set_default_dtype(torch.float64)
     config = load_config(scene)
@@ -104,7 +104,8 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     for key, path in TASK_FILES.items():
         task = load_task(path)
         robot, objects = planning_scene(config, poses)
-        d = plan_task(task, skills, robot, objects, search=False, generator=torch.Generator().manual_seed(seed))
+        d = plan_task(task, skills, robot, objects, search=False, generator=torch.Generator().manual_seed(seed),
+                      project=resting_projection(config))
         plans[key] = d
         for b in range(poses.shape[0]):
             for ci, cand in enumerate(d.candidates[:2]):

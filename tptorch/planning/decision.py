@@ -132,45 +132,32 @@ def _slots(skills) -> list[FreeSlot]:
 
 
 def rough_estimate(skills, slots, robot, objects) -> tuple[Tensor, Tensor]:
-    """The paper's rough estimate of every free slot and a per-coordinate scale.
+    """The paper's rough estimate of every free slot (§5.2) and a per-coordinate search scale.
 
-    For a transition at step h that moves object o, p ≈ μ̂_1,o of the next skill that handles o
-    (the world product of its precondition Gaussians for o), evaluated in the state predicted with
-    the destination first set to o's current pose. The scale is the standard deviation of the
-    transition's own precondition for the free parameter (the demonstrated spread of
-    destinations), per (x, y, z, yaw). Returns ``(init (B, S, 4), scale (S, 4))``.
+    For a transition at step h that moves object o, p ≈ μ̂_1,o: the mean initial pose of o in the
+    demonstrations of the next skill that handles o. The scale is the demonstrated spread of the
+    free parameter itself (its standard deviation over the transition's demonstrations, per
+    x, y, z, yaw). Skills without these statistics fall back to o's current pose and
+    :data:`DEFAULT_SCALE`. Returns ``(init (B, S, 4), scale (S, 4))``.
     """
     B = robot.shape[0]
     init = robot.new_zeros(B, len(slots), 4)
     scale = torch.as_tensor(DEFAULT_SCALE, dtype=robot.dtype).repeat(len(slots), 1)
-    free = [{} for _ in skills]
-    moved_object = {}
     for s, slot in enumerate(slots):
         sk = skills[slot.step]
         o = sk.spec.objects[0] if sk.spec.objects else None
-        moved_object[s] = o
         start = objects[o] if o is not None and o in objects else robot[:, :7]
-        free[slot.step][slot.name] = pose_from_vector(vector_from_pose(start))
-    with torch.no_grad():
-        ev = evaluate_sequence(skills, robot, objects, free, validate=False)
-        for s, slot in enumerate(slots):
-            sk = skills[slot.step]
-            o = moved_object[s]
-            vec = vector_from_pose(free[slot.step][slot.name])
-            for nxt in range(slot.step + 1, len(skills)):
-                nsk = skills[nxt]
-                if o in nsk.spec.objects and nsk.precondition.frames_of(o):
-                    r, objs = ev.states[nxt]
-                    frames = nsk.frames(r, objs, free[nxt], validate=False)
-                    vec = vector_from_pose(nsk.precondition.world(o, frames).mean)
-                    break
-            init[:, s] = vec
-            if sk.precondition.frames_of(slot.name):
-                r, objs = ev.states[slot.step]
-                frames = sk.frames(r, objs, free[slot.step], validate=False)
-                cov = sk.precondition.world(slot.name, frames).cov.mean(0)
-                std = torch.sqrt(torch.diagonal(cov)[[0, 1, 2, 5]])
-                scale[s] = torch.maximum(std, torch.tensor([1e-3, 1e-3, 1e-3, 1e-2], dtype=std.dtype))
+        vec = vector_from_pose(start)
+        for nxt in range(slot.step + 1, len(skills)):
+            nsk = skills[nxt]
+            if o in nsk.spec.objects and hasattr(nsk, "demonstrated_initial_pose"):
+                mean, _ = nsk.demonstrated_initial_pose(o)
+                vec = vector_from_pose(mean).expand(B, 4)
+                break
+        init[:, s] = vec
+        if hasattr(sk, "demonstrated_initial_pose"):
+            _, std = sk.demonstrated_initial_pose(slot.name)
+            scale[s] = torch.maximum(std, torch.tensor([1e-3, 1e-3, 1e-3, 1e-2], dtype=std.dtype))
     return init, scale
 
 

@@ -73,7 +73,8 @@ class _Objective:
     """c_a as a function of the free-parameter vectors, with the prefix of the sequence before the
     first free parameter (which does not depend on them) evaluated once."""
 
-    def __init__(self, skills, robot, objects, slots, prefix_iterations=None):
+    def __init__(self, skills, robot, objects, slots, prefix_iterations=None, project=None):
+        self.project = project
         self.first = min(s.step for s in slots)
         self.skills = list(skills)
         self.slots = slots
@@ -89,13 +90,15 @@ class _Objective:
 
     def select(self, index: Tensor) -> "_Objective":
         out = object.__new__(_Objective)
-        out.first, out.skills, out.slots = self.first, self.skills, self.slots
+        out.first, out.skills, out.slots, out.project = self.first, self.skills, self.slots, self.project
         out.prefix = self.prefix[index]
         out.robot = self.robot[index]
         out.objects = {k: v[index] for k, v in self.objects.items()}
         return out
 
     def __call__(self, vectors: Tensor, product_iterations=None) -> Tensor:
+        if self.project is not None:
+            vectors = self.project(vectors)
         free = [{} for _ in self.skills]
         poses = pose_from_vector(vectors)
         for s, slot in enumerate(self.slots):
@@ -141,6 +144,7 @@ def optimize_free_parameters(
     population: int = 48,
     generations: int = 8,
     elites: int = 8,
+    project=None,
 ) -> OptimizationResult:
     """Maximise the sequence confidence over the free parameters, for B scenes.
 
@@ -156,6 +160,9 @@ def optimize_free_parameters(
     scale : (S, 4) or (4,) — demonstrated standard deviation of each coordinate; steps, starts and
         the baseline's coordinate order use it. Default :data:`DEFAULT_SCALE`.
     bounds : ((4,), (4,)) — lower and upper limits of (x, y, z, yaw).
+    project : optional map of vectors ``(..., S, 4) → (..., S, 4)`` applied to every candidate,
+        e.g. setting z to the height of the surface at (x, y) so that a destination is always a
+        place where the object can rest (see :func:`tptorch.experiments.scenes.resting_projection`).
     """
     slots = list(slots)
     robot = robot.detach()
@@ -173,7 +180,7 @@ def optimize_free_parameters(
     if method not in ("search", "gradient", "nelder-mead", "nelder_mead", "baseline"):
         raise ValueError(f"method: expected 'search', 'gradient' or 'nelder-mead', got {method!r}")
     t0 = time.perf_counter()
-    objective = _Objective(skills, robot, objects, slots)
+    objective = _Objective(skills, robot, objects, slots, project=project)
     with torch.no_grad():
         c0 = objective(init)
     if method == "search":
@@ -185,6 +192,9 @@ def optimize_free_parameters(
     else:
         best_v, evals = _nelder_mead(objective, init, scale_t, low, high, nm_max_evaluations, nm_tolerance)
         method = "nelder-mead"
+    if project is not None:
+        best_v = project(best_v)
+        init = project(init)
     with torch.no_grad():
         c = objective(best_v)
         # Never return worse than the start (the gradient phase used approximate products).
