@@ -46,11 +46,16 @@ def test_reference_of_trained_skill_tracks_its_components(gen):
     assert ref.states.shape == (T, 8) and ref.velocities.shape == (T, 7)
     assert torch.allclose(ref.states[0], robot0, atol=1e-9)
     assert bool((ref.state_sequence[1:] >= ref.state_sequence[:-1]).all())
-    assert int(ref.state_sequence[-1]) == skill.n_components - 1
+    # the HSMM sequence ends in the last component, then settles at the final pose (pseudo-state K)
+    K = skill.n_components
+    assert int(ref.state_sequence[-1]) == K and int(ref.state_sequence[ref.state_sequence < K][-1]) == K - 1
+    assert float((ref.states[-1, :3] - d.robot[-1, :3]).norm()) < 0.02
     # the demonstrated grasp point (box position, gripper closing) is reached within a few mm
     grasp = objects["o"][:3]
     closest = (ref.states[:, :3] - grasp).norm(dim=-1).min()
     assert float(closest) < 0.01, float(closest)
     assert float(ref.states[:, 7].min()) < 0.045  # the gripper closes
     # duration near the demonstration's
-    assert abs(T - d.length) < 0.35 * d.length
+    settle = int((ref.state_sequence == K).sum())
+    assert settle == 25  # 0.5 s at 50 Hz
+    assert abs(T - settle - d.length) < 0.35 * d.length

@@ -29,8 +29,9 @@ from .lqt import double_integrator, lqt
 
 @dataclass
 class Reference:
-    """``states (T, 8)``, ``velocities (T, 7)`` (tangent, world frame), ``state_sequence (T,)``,
-    the world component means ``(K, 8)`` it tracked, and ``rate_hz``."""
+    """``states (T, 8)``, ``velocities (T, 7)`` (tangent, world frame), ``state_sequence (T,)``
+    (HSMM states; the value K marks the final settling towards the effect model's end pose),
+    the world means ``(K[+1], 8)`` it tracked, and ``rate_hz``."""
 
     states: Tensor
     velocities: Tensor
@@ -59,24 +60,43 @@ def reference_trajectory(
     horizon: Optional[int] = None,
     control_cost: float = 1e-5,
     velocity_cost: float = 1e-3,
+    settle_s: float = 0.5,
 ) -> Reference:
     """The skill's reference in the scene ``robot (8,)``, ``objects {name: (7,)}``, ``free {name: (7,)}``.
 
     ``control_cost`` weighs accelerations (tangent units per s², squared) against the components'
-    precisions; ``velocity_cost`` pulls the last state to rest.
+    precisions; ``velocity_cost`` pulls the last state to rest. The last component's mean is the
+    average of the final motion segment (e.g. the middle of a lift), so the reference continues
+    for ``settle_s`` towards where the demonstrations ended: the skill's robot-effect Gaussian
+    in this scene (when the skill has one).
     """
     robot = torch.as_tensor(robot, dtype=torch.float64)
     objects = {k: torch.as_tensor(v, dtype=torch.float64)[None] for k, v in objects.items()}
     free = {k: torch.as_tensor(v, dtype=torch.float64)[None] for k, v in (free or {}).items()}
     with torch.no_grad():
         world = skill.world_components(robot[None], objects, free)  # batch (1, K)
-    means, precisions = world.mean[0], world.precision[0]  # (K, 8), (K, 7, 7)
-    K = means.shape[0]
-    T = expected_horizon(skill, rate_hz) if horizon is None else int(horizon)
-    T = max(T, K)
-    states = skill.trajectory.most_likely_states(T, final_state=K - 1)
-    if bool((states < 0).any()):
-        raise ValueError(f"horizon: no state sequence of {T} steps reaches the last state of skill {skill.name!r}")
+        means, precisions = world.mean[0], world.precision[0]  # (K, 8), (K, 7, 7)
+        K = means.shape[0]
+        T = expected_horizon(skill, rate_hz) if horizon is None else int(horizon)
+        T = max(T, K)
+        states = skill.trajectory.most_likely_states(T, final_state=K - 1)
+        if bool((states < 0).any()):
+            raise ValueError(f"horizon: no state sequence of {T} steps reaches the last state of skill {skill.name!r}")
+        n_settle = int(round(settle_s * rate_hz)) if hasattr(skill, "robot_effect") else 0
+        if n_settle > 0:
+            # One more "component": the final pose (effect model) with the last gripper value.
+            frames = skill.frames(robot[None], objects, free, validate=False)
+            end = skill.robot_effect.world("robot", frames)
+            end_mean = torch.cat([end.mean[0], skill.final_gripper.reshape(1)])
+            end_prec = precisions[-1].clone()
+            end_prec[:6, :6] = end.precision[0]
+            end_prec[:6, 6] = 0.0
+            end_prec[6, :6] = 0.0
+            means = torch.cat([means, end_mean[None]])
+            precisions = torch.cat([precisions, end_prec[None]])
+            states = torch.cat([states, torch.full((n_settle,), K, dtype=states.dtype)])
+            T = T + n_settle
+            K = K + 1
     x0 = robot
     # Tangent chart at the start: targets and precisions of every step's component.
     targets = ROBOT.log(x0.expand(K, 8), means)  # (K, 7)

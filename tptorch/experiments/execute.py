@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..control import reference_trajectory
+from .scenes import stdout_to_stderr
 
 
 def _t(x) -> torch.Tensor:
@@ -64,22 +65,23 @@ def execute_plan(decision, b: int, skills: Mapping, config: Mapping, *, scene_pa
                  gif: Optional[str] = None, seed: int = 0, candidate: Optional[int] = None) -> dict:
     """Build the scene of scene ``b`` of a :class:`tptorch.planning.Decision`, execute its chosen
     candidate (or ``candidate``) and return the outcome dict (``success``, ``executed``, ...)."""
-    from ..sim import SimEnv
+    with stdout_to_stderr():
+        from ..sim import SimEnv
     from .scenes import home_state
 
     cand = decision.chosen(b) if candidate is None else decision.candidates[candidate]
     r0, objs0 = cand.evaluation.states[0]
     free = [{k: v[b] for k, v in f.items()} for f in _free_dicts(cand)]
-    env = SimEnv(scene_path, gui=gui, seed=seed)
-    try:
-        env.reset(object_pose=objs0["o"][b].numpy(), robot_state=home_state(config).numpy())
-        frames = [] if gif else None
-        out = execute_sequence(env, [skills[n] for n in cand.sequence], free)
-        if gif:
-            out["figure"] = str(_final_snapshot(env, gif))
-        return out
-    finally:
-        env.close()
+    with stdout_to_stderr():
+        env = SimEnv(scene_path, gui=gui, seed=seed)
+        try:
+            env.reset(object_pose=objs0["o"][b].numpy(), robot_state=home_state(config).numpy())
+            out = execute_sequence(env, [skills[n] for n in cand.sequence], free)
+            if gif:
+                out["figure"] = str(_final_snapshot(env, gif))
+            return out
+        finally:
+            env.close()
 
 
 def _free_dicts(cand) -> list[dict]:

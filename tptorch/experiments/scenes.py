@@ -9,7 +9,10 @@ the platform's top inside its footprint, else the table.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 from typing import Mapping, Optional, Sequence
 
 import torch
@@ -22,8 +25,24 @@ from ..planning.free_parameters import pose_from_vector
 DOWN = (0.0, 1.0, 0.0, 0.0)
 
 
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """Send file descriptor 1 to stderr for the duration (PyBullet prints banners on stdout when
+    imported and connected, which would break one-JSON-line outputs)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def load_config(path=None) -> dict:
-    from ..sim.config import load_scene_config  # yaml + validation only
+    with stdout_to_stderr():  # importing tptorch.sim imports PyBullet
+        from ..sim.config import load_scene_config  # yaml + validation only
 
     return load_scene_config(path)
 

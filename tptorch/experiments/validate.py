@@ -36,12 +36,16 @@ _worker: dict = {}
 def _init_worker(skills_dir: str, scene: Optional[str]) -> None:
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
-    from ..sim import SimEnv
     from ..skill import Skill
+    from .scenes import stdout_to_stderr
+
+    with stdout_to_stderr():
+        from ..sim import SimEnv
 
     _worker["skills"] = {p.stem: Skill.load(p) for p in Path(skills_dir).glob("*.skill")}
     _worker["skills"] = {s.name: s for s in _worker["skills"].values()}
-    _worker["env"] = SimEnv(scene)
+    with stdout_to_stderr():
+        _worker["env"] = SimEnv(scene)
     _worker["scene"] = scene
 
 
