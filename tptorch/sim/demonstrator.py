@@ -340,12 +340,30 @@ class Demonstrator:
             ]
         raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
 
+    # ------------------------------------------------------------------ start states only
+    @staticmethod
+    def generator(skill: str, seed: int, index: int) -> np.random.Generator:
+        """The generator of attempt ``index`` of ``skill`` with ``seed`` (scene, start, style)."""
+        if skill not in SKILLS:
+            raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
+        return np.random.default_rng((int(seed), SKILLS.index(skill), int(index)))
+
+    def sample_start(self, skill: str, seed: int, index: int, object_pose=None) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Draw a scene and start state of ``skill`` from the demonstrator's own distributions
+        (the same draw as attempt ``index`` with ``seed``) and set the world up for it, without
+        running the scripted motion → ``(parameters, set-up call)``. ``parameters["d"]`` is
+        translate's destination (x, y, z, yaw). Raises ``ValueError``/``RuntimeError`` when the
+        set-up is impossible (e.g. unreachable); callers draw another index then."""
+        params = self.sample_parameters(skill, self.generator(skill, seed, index), object_pose)
+        call = self.setup(skill, params)
+        return params, call
+
     # ------------------------------------------------------------------ one attempt
     def attempt(self, skill: str, seed: int, index: int, object_pose=None) -> tuple[Demonstration | None, Any, TrackResult | None]:
         """Run attempt ``index``; returns (demonstration or None if it failed, outcome, result)."""
         if skill not in SKILLS:
             raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
-        rng = np.random.default_rng((int(seed), SKILLS.index(skill), int(index)))
+        rng = self.generator(skill, seed, index)
         params = self.sample_parameters(skill, rng, object_pose)
         try:
             call = self.setup(skill, params)
