@@ -108,8 +108,13 @@ def _table1_markdown(rows) -> str:
 
 
 def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outputs", seed: int = 0,
-             chunk: int = 625, **search_options) -> dict:
-    """Fig. 3 for both tasks on a ``grid × grid`` mesh; returns timings and file names."""
+             chunk: int = 1250, coarse: int = 6) -> dict:
+    """Fig. 3 for both tasks on a ``grid × grid`` mesh; returns timings and file names.
+
+    Per-cell optimisation in two stages: a full search on a ``coarse × coarse`` sub-grid, then
+    every cell starts from the best of its rough estimate and the coarse optima and refines with
+    a short local search (two generations at half the demonstrated spread).
+    """
     from tqdm import tqdm
 
     tasks = _tasks()
@@ -117,17 +122,23 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
     ys = torch.linspace(*HEATMAP_Y, grid, dtype=torch.float64)
     X, Y = torch.meshgrid(xs, ys, indexing="ij")
     poses = box_pose(config, X.reshape(-1), Y.reshape(-1))
+    sub = torch.linspace(0, grid - 1, min(coarse, grid)).round().long()
+    coarse_idx = (sub[:, None] * grid + sub[None, :]).reshape(-1)
     out_dir = Path(out_dir) / "figures"
     out_dir.mkdir(parents=True, exist_ok=True)
-    result = {"grid": grid, "cells": grid * grid}
+    result = {"grid": grid, "cells": grid * grid, "coarse_cells": int(coarse_idx.numel())}
     maps = {}
     t_all = time.perf_counter()
     for key, task in tasks.items():
         t0 = time.perf_counter()
+        robot, objects = planning_scene(config, poses[coarse_idx])
+        _, res, _ = _optimise(task, skills, robot, objects, "search", seed, config)
+        shared = res.vectors  # (Nc, S, 4)
         c_a, c_alt, d = [], [], []
         for i0 in tqdm(range(0, poses.shape[0], chunk), desc=f"heatmap {key}", unit="chunk", leave=False):
             robot, objects = planning_scene(config, poses[i0 : i0 + chunk])
-            base, res, _ = _optimise(task, skills, robot, objects, "search", seed, config, **search_options)
+            base, res, _ = _optimise(task, skills, robot, objects, "search", seed, config, candidates=shared,
+                                     generations=2, population=12, elites=3, spread=0.5)
             c_a.append(base)
             c_alt.append(res.confidence)
             d.append(res.vectors[:, 0])

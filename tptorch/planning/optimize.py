@@ -136,14 +136,16 @@ def optimize_free_parameters(
     n_starts: int = 8,
     steps: int = 40,
     learning_rate: float = 0.15,
-    product_iterations: int = 3,
+    product_iterations: Optional[int] = 3,
     chunk_size: int = 4096,
     generator: Optional[torch.Generator] = None,
     nm_max_evaluations: int = 400,
     nm_tolerance: float = 1e-3,
-    population: int = 48,
-    generations: int = 8,
-    elites: int = 8,
+    population: int = 32,
+    generations: int = 6,
+    elites: int = 6,
+    candidates: Optional[Tensor] = None,
+    spread: float = 2.0,
     project=None,
 ) -> OptimizationResult:
     """Maximise the sequence confidence over the free parameters, for B scenes.
@@ -160,6 +162,9 @@ def optimize_free_parameters(
     scale : (S, 4) or (4,) — demonstrated standard deviation of each coordinate; steps, starts and
         the baseline's coordinate order use it. Default :data:`DEFAULT_SCALE`.
     bounds : ((4,), (4,)) — lower and upper limits of (x, y, z, yaw).
+    candidates : (C, S, 4), optional — shared candidate vectors (e.g. optima of neighbouring scenes);
+        with ``method="search"`` the best of them and ``init`` starts each scene's search.
+    spread : initial search spread of ``"search"``, in units of ``scale``.
     project : optional map of vectors ``(..., S, 4) → (..., S, 4)`` applied to every candidate,
         e.g. setting z to the height of the surface at (x, y) so that a destination is always a
         place where the object can rest (see :func:`tptorch.experiments.scenes.resting_projection`).
@@ -184,8 +189,10 @@ def optimize_free_parameters(
     with torch.no_grad():
         c0 = objective(init)
     if method == "search":
+        if candidates is not None:
+            init = _best_candidate(objective, init, candidates, low, high, chunk_size)
         best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
-                                        product_iterations, chunk_size, generator)
+                                        None, chunk_size, generator, spread)
     elif method == "gradient":
         best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
                                   learning_rate, product_iterations, chunk_size, generator)
@@ -205,20 +212,39 @@ def optimize_free_parameters(
                               time.perf_counter() - t0, method)
 
 
+def _best_candidate(objective, init, candidates, low, high, chunk_size):
+    """The best of the start and shared ``candidates (C, S, 4)`` per scene, evaluated in batches."""
+    B, S, _ = init.shape
+    cand = torch.cat([init.unsqueeze(1), candidates.to(init).expand(B, -1, S, 4)], 1)
+    cand = torch.maximum(torch.minimum(cand, high), low)
+    C = cand.shape[1]
+    c = torch.empty(B, C, dtype=init.dtype)
+    per_chunk = max(1, chunk_size // C)
+    with torch.no_grad():
+        for b0 in range(0, B, per_chunk):
+            b1 = min(B, b0 + per_chunk)
+            sub = objective.select(torch.arange(b0, b1).repeat_interleave(C))
+            c[b0:b1] = sub(cand[b0:b1].reshape(-1, S, 4)).view(b1 - b0, C)
+    c = torch.where(torch.isfinite(c), c, torch.full_like(c, -math.inf))
+    return cand[torch.arange(B), c.argmax(1)]
+
+
 def _batched_search(objective, init, scale, low, high, population, generations, elites, product_iterations,
-                    chunk_size, generator):
+                    chunk_size, generator, spread=2.0):
     """Cross-entropy method, all scenes and all candidates of a generation in one batched call.
 
     Each scene keeps a Gaussian search distribution over its free-parameter vectors, started at
     the estimate with twice the demonstrated spread; each generation samples ``population``
     candidates (the current mean among them), evaluates them without gradients and refits the
-    distribution to the ``elites`` best. The best vector ever seen is returned.
+    distribution to the ``elites`` best. The best vector ever seen is returned. Products are
+    iterated to convergence (converged entries drop out, so this costs little more than a fixed
+    count, and a fixed small count can be far off when frames disagree).
     """
     B, S, _ = init.shape
     if generator is None:
         generator = torch.Generator().manual_seed(0)
     mean = init.clone()
-    std = (2.0 * scale).expand(B, S, 4).clone()
+    std = (spread * scale).expand(B, S, 4).clone()
     best_v = init.clone()
     best_c = torch.full((B,), -math.inf, dtype=init.dtype)
     per_chunk = max(1, chunk_size // population)
