@@ -1,0 +1,103 @@
+"""Free-parameter optimisation: ours (batched direct search) against the paper's Nelder–Mead.
+
+Trains the five skills from ``assets/demos`` (or loads ``--skills``), draws box poses on the table
+and the platform, and optimises translate's destination d of both tasks' alternatives a'_1, a'_2:
+
+- ours: every scene of a task in one batched call (:func:`optimize_free_parameters`,
+  ``method="search"``), time divided by the number of scenes;
+- baseline: scipy Nelder–Mead one scene at a time (coordinates in order of demonstrated
+  variance, converged products), on the first ``--baseline-scenes`` scenes of each task;
+
+and reports the mean optimum of both on the *same* scenes. Then times the Fig. 3 heatmaps for
+both tasks on a ``--grid``² mesh. Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+
+def _skills(path):
+    from tptorch import data
+    from tptorch.skill import Skill, SkillSpec
+
+    if path:
+        return {s.name: s for s in (Skill.load(p) for p in sorted(Path(path).glob("*.skill")))}
+    specs = {"grasp_top": (("o",), (), ("o", "r")), "grasp_side": (("o",), (), ("o", "r")),
+             "translate": (("o",), ("d",), ("d", "r")), "insert": (("o", "b1"), (), ("b1", "r")),
+             "drop": (("o", "b2"), (), ("b2", "r"))}
+    return {n: Skill.fit(SkillSpec(n, *s), data.load(f"assets/demos/{n}.npz"))[0] for n, s in specs.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skills", help="directory of trained skills (default: train from assets/demos)")
+    ap.add_argument("--scenes", type=int, default=40, help="scenes per task for ours")
+    ap.add_argument("--baseline-scenes", type=int, default=4, help="scenes per task for Nelder-Mead")
+    ap.add_argument("--grid", type=int, default=50, help="heatmap cells per axis (0: skip)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore")
+    from tptorch.experiments import paper
+    from tptorch.experiments.scenes import box_pose, load_config, planning_scene, resting_projection
+    from tptorch.planning import load_task
+    from tptorch.planning.decision import _slots, rough_estimate
+    from tptorch.planning.optimize import optimize_free_parameters
+
+    config = load_config("configs/scene.yaml")
+    skills = _skills(args.skills)
+    g = torch.Generator().manual_seed(args.seed)
+    n = args.scenes
+    on_platform = torch.rand(n, generator=g) < 0.3
+    x = torch.where(on_platform, 0.28 + 0.14 * torch.rand(n, generator=g), 0.35 + 0.25 * torch.rand(n, generator=g))
+    y = torch.where(on_platform, 0.21 + 0.2 * torch.rand(n, generator=g), -0.15 + 0.3 * torch.rand(n, generator=g))
+    poses = box_pose(config, x, y, (torch.rand(n, generator=g) - 0.5))
+    project = resting_projection(config)
+    result = {"scenes_per_task": n, "baseline_scenes_per_task": args.baseline_scenes, "torch_threads": 1}
+    ours_t = base_t = 0.0
+    ours_c, base_c, ours_c_same = [], [], []
+    for key, path in paper.TASK_FILES.items():
+        task = load_task(path)
+        seq = [skills[s] for s in task.alternatives[0]]
+        slots = _slots(seq)
+        robot, objects = planning_scene(config, poses)
+        init, scale = rough_estimate(seq, slots, robot, objects)
+        t = time.perf_counter()
+        ours = optimize_free_parameters(seq, robot, objects, slots, init, method="search", scale=scale,
+                                        project=project, generator=torch.Generator().manual_seed(args.seed))
+        ours_t += time.perf_counter() - t
+        ours_c.append(ours.confidence)
+        m = args.baseline_scenes
+        r, o = robot[:m], {k: v[:m] for k, v in objects.items()}
+        t = time.perf_counter()
+        base = optimize_free_parameters(seq, r, o, slots, init[:m], method="nelder-mead", scale=scale, project=project)
+        base_t += time.perf_counter() - t
+        base_c.append(base.confidence)
+        ours_c_same.append(ours.confidence[:m])
+        result[f"{key}_ours_confidence_mean"] = float(ours.confidence[:m].mean())
+        result[f"{key}_baseline_confidence_mean"] = float(base.confidence.mean())
+    tasks = len(paper.TASK_FILES)
+    result["ours_s_per_scene"] = ours_t / (n * tasks)
+    result["baseline_s_per_scene"] = base_t / (args.baseline_scenes * tasks)
+    result["speedup"] = result["baseline_s_per_scene"] / result["ours_s_per_scene"]
+    result["ours_confidence_mean"] = float(torch.cat(ours_c_same).mean())
+    result["baseline_confidence_mean"] = float(torch.cat(base_c).mean())
+    result["ours_confidence_mean_all_scenes"] = float(torch.cat(ours_c).mean())
+    result["ours_not_worse_fraction"] = float((torch.cat(ours_c_same) >= torch.cat(base_c) - 1e-6).double().mean())
+    if args.grid:
+        hm = paper.heatmaps(skills, config, grid=args.grid, out_dir="outputs/benchmark", seed=args.seed)
+        result["heatmap_grid"] = args.grid
+        result["heatmap_s"] = hm["total_s"]
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
