@@ -77,4 +77,5 @@ demonstrator:
   side_pitch: 0.07          # side grasp: approach pitched down by this angle
   side_grip_depth: 0.015    # side grasp: fingertips this far past the box's rear face
   noise: 0.002              # amplitude of smooth path noise (m)
+  dwell: [0.4, 0.6]         # s: pause after the gripper closed (grasps) / opened (translate, insert, drop)
   max_attempts_factor: 4    # give up after num x this many attempts

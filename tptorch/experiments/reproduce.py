@@ -53,9 +53,13 @@ def reproduce_skill(env, skill, trials: int, seed: int, *, progress: bool = Fals
             free = {}
             if "d" in skill.spec.free_parameters:
                 free["d"] = env._parse_object_pose(params["d"], "d")
-            with stdout_to_stderr():
-                out = execute_sequence(env, [skill], [free])
-            o = out["outcomes"][0]
+            try:
+                with stdout_to_stderr():
+                    out = execute_sequence(env, [skill], [free])
+                o = out["outcomes"][0]
+            except ValueError as exc:  # the learned reference itself is not executable (e.g. below the table)
+                o = {"success": False, "reason": f"reference rejected: {exc}", "rms_position_error": float("nan"),
+                     "rms_orientation_error": float("nan"), "duration_s": float("nan")}
             rows.append({"index": k, "success": bool(o["success"]), "reason": o["reason"],
                          "rms_position_error": float(o["rms_position_error"]),
                          "rms_orientation_error": float(o["rms_orientation_error"]),
@@ -65,8 +69,8 @@ def reproduce_skill(env, skill, trials: int, seed: int, *, progress: bool = Fals
     finally:
         bar.close()
     ok = sum(r["success"] for r in rows)
-    rms_p = np.array([r["rms_position_error"] for r in rows])
-    rms_o = np.array([r["rms_orientation_error"] for r in rows])
+    rms_p = np.array([r["rms_position_error"] for r in rows if np.isfinite(r["rms_position_error"])] or [np.nan])
+    rms_o = np.array([r["rms_orientation_error"] for r in rows if np.isfinite(r["rms_orientation_error"])] or [np.nan])
     return {
         "skill": name,
         "trials": len(rows),

@@ -69,6 +69,7 @@ DEFAULTS: dict[str, Any] = {
         "side_pitch": 0.07,
         "side_grip_depth": 0.015,
         "noise": 0.002,
+        "dwell": [0.4, 0.6],
         "max_attempts_factor": 4,
     },
 }

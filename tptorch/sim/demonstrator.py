@@ -200,6 +200,10 @@ class Demonstrator:
             raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
         params["jitter"] = [float(v) for v in rng.uniform(0.9, 1.1, 8)]
         params["offsets"] = [float(v) for v in rng.uniform(-1.0, 1.0, 8)]
+        # A person pauses once the gripper has closed (before lifting) or opened (before
+        # retreating); without the pause the learned model has no "gripper closed/open at the
+        # grasp/release pose" component and its reference lifts while closing, retreats while opening.
+        params["dwell"] = float(rng.uniform(*self.dcfg["dwell"]))
         return params
 
     # ------------------------------------------------------------------ set-up (unrecorded)
@@ -239,6 +243,8 @@ class Demonstrator:
         def dur(i: int, base: float) -> float:
             return base * tempo * jit[i]
 
+        dwell = float(params.get("dwell", 0.2))
+
         robot, objects = env.observe()
         box = objects["o"]
         if skill == "grasp_top":
@@ -252,7 +258,7 @@ class Demonstrator:
                 Waypoint(grasp, q, OPEN, dur(1, 1.0), precise=True),
                 Waypoint(grasp, q, OPEN, dur(2, 0.2), precise=True),
                 Waypoint(grasp, q, 0.0, dur(3, 0.5), precise=True),
-                Waypoint(grasp, q, 0.0, 0.2, precise=True),
+                Waypoint(grasp, q, 0.0, dwell, precise=True),
                 Waypoint(lift, q, 0.0, dur(4, 1.2), precise=True),
                 Waypoint(lift, q, 0.0, 0.3, precise=True),
             ]
@@ -268,7 +274,7 @@ class Demonstrator:
                 Waypoint(pre, q, OPEN, dur(1, 1.0), precise=True),
                 Waypoint(grasp, q, OPEN, dur(2, 1.2), precise=True),
                 Waypoint(grasp, q, 0.0, dur(3, 0.5), precise=True),
-                Waypoint(grasp, q, 0.0, 0.2, precise=True),
+                Waypoint(grasp, q, 0.0, dwell, precise=True),
                 Waypoint(lift, q, 0.0, dur(4, 1.2), precise=True),
                 Waypoint(lift, q, 0.0, 0.3, precise=True),
             ]
@@ -293,7 +299,7 @@ class Demonstrator:
                 Waypoint(place, qp, width, dur(1, 1.1), precise=True),
                 Waypoint(place, qp, width, 0.2, precise=True),
                 Waypoint(place, qp, OPEN, dur(2, 0.5), precise=True),
-                Waypoint(place, qp, OPEN, 0.2, precise=True),
+                Waypoint(place, qp, OPEN, dwell, precise=True),
                 Waypoint(retreat, qp, OPEN, dur(3, 1.0), precise=True),
                 Waypoint(retreat, qp, OPEN, 0.3, precise=True),
             ]
@@ -303,19 +309,26 @@ class Demonstrator:
             b1_pose = env.object_pose("b1")
             axis = rot.rotate(b1_pose[3:], [1.0, 0.0, 0.0])
             gap = 0.003
-            local = np.array([L / 2 - gap - env.box_size[0] / 2, 0.0, env.box_size[2] / 2 + 0.001])
+            # Slide the box in a few mm above b1's floor (and over the pedestal's front edge) and let
+            # it drop when released: a reproduction that dips a few mm on the way in still clears it.
+            lift = 0.004
+            local = np.array([L / 2 - gap - env.box_size[0] / 2, 0.0, env.box_size[2] / 2 + lift])
             target_box = b1_pose[:3] + rot.rotate(b1_pose[3:], local)
             ins, qi = tcp_for_box(target_box, b1_pose[3:])
-            pre = ins - axis * (0.07 + 0.01 * off[0])
+            # lined up in front of the slot a little higher than the slot, pushed in and down to it
+            pre = ins - axis * (0.07 + 0.01 * off[0]) + np.array([0.0, 0.0, 0.008])
             above = pre + np.array([0.0, 0.0, 0.06 + 0.02 * off[1]]) + 0.01 * off[2] * np.array([-axis[1], axis[0], 0.0])
             back = ins - axis * 0.06
             up = back + np.array([0.0, 0.0, 0.06 + 0.02 * off[3]])
             return [
                 Waypoint(above, qi, width, dur(0, 1.8)),
                 Waypoint(pre, qi, width, dur(1, 1.0), precise=True),
+                # lined up with the slot: a moment's pause before pushing in (as a person does)
+                Waypoint(pre, qi, width, dur(6, 0.4), precise=True),
                 Waypoint(ins, qi, width, dur(2, 1.4), precise=True),
                 Waypoint(ins, qi, width, 0.2, precise=True),
                 Waypoint(ins, qi, OPEN, dur(3, 0.5), precise=True),
+                Waypoint(ins, qi, OPEN, dwell, precise=True),
                 Waypoint(back, qi, OPEN, dur(4, 1.0), precise=True),
                 Waypoint(up, qi, OPEN, dur(5, 0.8), precise=True),
                 Waypoint(up, qi, OPEN, 0.3, precise=True),
@@ -334,7 +347,7 @@ class Demonstrator:
                 Waypoint(over, qr, width, dur(0, 1.8)),
                 Waypoint(release, qr, width, dur(1, 0.8), precise=True),
                 Waypoint(release, qr, OPEN, dur(2, 0.4), precise=True),
-                Waypoint(release, qr, OPEN, 0.4, precise=True),
+                Waypoint(release, qr, OPEN, dwell, precise=True),
                 Waypoint(up, qr, OPEN, dur(3, 0.8), precise=True),
                 Waypoint(up, qr, OPEN, 0.5, precise=True),
             ]
