@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Mapping, Optional, Sequence
 
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..settings import NumericalWarning
 from .free_parameters import FreeSlot, pose_from_vector
 from .sequence import evaluate_sequence, soft_minimum
 
@@ -189,10 +191,15 @@ def optimize_free_parameters(
     with torch.no_grad():
         c0 = objective(init)
     if method == "search":
-        if candidates is not None:
-            init = _best_candidate(objective, init, candidates, low, high, chunk_size)
-        best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
-                                        None, chunk_size, generator, spread)
+        # Wild candidates (destinations far from anything demonstrated) make some Gaussian
+        # products fail to converge; that is expected while searching and only the final
+        # evaluation below reports it.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            if candidates is not None:
+                init = _best_candidate(objective, init, candidates, low, high, chunk_size)
+            best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
+                                            None, chunk_size, generator, spread)
     elif method == "gradient":
         best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
                                   learning_rate, product_iterations, chunk_size, generator)
