@@ -29,7 +29,7 @@ def _skills(path):
 
     if path:
         return {s.name: s for s in (Skill.load(p) for p in sorted(Path(path).glob("*.skill")))}
-    specs = {"grasp_top": (("o",), (), ("o", "r")), "grasp_side": (("o",), (), ("o", "r")),
+    specs = {"grasp_top": (("o",), (), ("o", "r")), "grasp_side": (("o", "platform"), (), ("o", "r", "platform")),
              "translate": (("o",), ("d",), ("d", "r")), "insert": (("o", "b1"), (), ("b1", "r")),
              "drop": (("o", "b2"), (), ("b2", "r"))}
     return {n: Skill.fit(SkillSpec(n, *s), data.load(f"assets/demos/{n}.npz"))[0] for n, s in specs.items()}

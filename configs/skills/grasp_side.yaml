@@ -1,13 +1,17 @@
-# Skill 'grasp_side' (DESIGN.md §6: O_a = {o}, F_a = {}, TP_a = {o, r}; o on the platform only).
+# Skill 'grasp_side' (DESIGN.md §6 lists O_a = {o}, TP_a = {o, r}; o on the platform only).
+# We add the platform as an object and a frame: a side grasp works only at the platform's edge
+# (on the table the arm hits it), a fact about the box relative to the platform that frames
+# {o, r} cannot express — with them a destination on the table next to the platform looks as
+# good to the planner as one on it. The platform is static, recorded in every demonstration.
 #   python train.py fit --config configs/skills/grasp_side.yaml
 # `python train.py library` reads the data and model sections and trainer.max_epochs of this file.
 seed_everything: 0
 data:
   skill: grasp_side
   demos: assets/demos/grasp_side.npz     # a .npz file, or a directory of them (skill found by name)
-  objects: [o]
+  objects: [o, platform]
   free_parameters: []
-  frames: [o, r]                # a list, "all" (O_a + F_a + r) or "auto" (held-out likelihood, choose_frames)
+  frames: [o, r, platform]                # a list, "all" (O_a + F_a + r) or "auto" (held-out likelihood, choose_frames)
   frame_folds: 3                    # cross-validation folds of frames: auto
   subsample: 10                     # EM sees every 10th step (50 Hz -> 5 Hz; the dynamics use the full rate)
 model:

@@ -86,8 +86,9 @@ def box_pose(config: Mapping, x, y, yaw=0.0, z: Optional[float] = None) -> Tenso
 
 
 def container_poses(config: Mapping) -> dict[str, Tensor]:
+    """Poses of the static objects ``b1``, ``b2`` and ``platform`` from the scene configuration."""
     out = {}
-    for name in ("b1", "b2"):
+    for name in ("b1", "b2", "platform"):
         x, y, z, yaw = config["objects"][name]["pose"]
         out[name] = _yaw_pose(x, y, z, yaw)
     return out

@@ -1,0 +1,56 @@
+"""The paper's qualitative claims, on skills trained from the shipped demonstrations (§6.2)."""
+
+import math
+
+import pytest
+import torch
+
+from tptorch import data
+from tptorch.experiments.scenes import box_pose, load_config, planning_scene, resting_projection
+from tptorch.planning import load_task, plan_task
+from tptorch.skill import Skill, SkillSpec
+
+SPECS = {"grasp_top": (("o",), (), ("o", "r")), "grasp_side": (("o", "platform"), (), ("o", "r", "platform")),
+         "translate": (("o",), ("d",), ("d", "r")), "insert": (("o", "b1"), (), ("b1", "r")),
+         "drop": (("o", "b2"), (), ("b2", "r"))}
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def library():
+    return {n: Skill.fit(SkillSpec(n, *s), data.load(f"assets/demos/{n}.npz"))[0] for n, s in SPECS.items()}
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config("configs/scene.yaml")
+
+
+def _decide(task_file, library, config, poses):
+    robot, objects = planning_scene(config, torch.stack(poses))
+    return plan_task(load_task(task_file), library, robot, objects, search=False, project=resting_projection(config))
+
+
+def test_task2_translates_from_the_table_not_from_the_side_grasp_edge(library, config):
+    table = [box_pose(config, 0.5, 0.0), box_pose(config, 0.42, 0.05, 0.3), box_pose(config, 0.55, -0.1)]
+    edge = box_pose(config, 0.35, 0.215, math.pi / 2)  # where side grasps were demonstrated
+    d = _decide("configs/tasks/task2.yaml", library, config, table + [edge])
+    for b in range(3):
+        assert d.chosen(b).sequence == ("grasp_top", "translate", "grasp_side", "insert"), b
+        assert float(d.candidates[0].confidence[b]) < -10  # a_2 hopeless on the table
+        # the destination is on the platform, at the edge where side grasps work
+        v = d.candidates[1].free_vectors[b, 0]
+        assert 0.29 < float(v[0]) < 0.41 and 0.19 < float(v[1]) < 0.24 and abs(float(v[2]) - 0.06) < 1e-6
+    assert d.chosen(3).sequence == ("grasp_side", "insert")
+
+
+def test_task1_transition_only_where_drop_was_not_demonstrated(library, config):
+    central = [box_pose(config, 0.42, 0.0), box_pose(config, 0.45, 0.04, 0.2)]
+    platform = [box_pose(config, 0.36, 0.32), box_pose(config, 0.4, 0.4)]
+    d = _decide("configs/tasks/task1.yaml", library, config, central + platform)
+    for b in range(2):
+        assert d.chosen(b).sequence == ("grasp_top", "drop"), b
+        assert abs(float(d.relative_improvement[b])) < 1.0  # negligible difference
+    for b in range(2, 4):
+        assert d.chosen(b).sequence == ("grasp_top", "translate", "grasp_top", "drop"), b
