@@ -195,7 +195,8 @@ def test_lightning_stops_on_convergence_and_writes_files(lightning_run):
 
 DESIGN_TABLE = {  # DESIGN.md §6: O_a, F_a, TP_a
     "grasp_top": (["o"], [], ["o", "r"]),
-    "grasp_side": (["o"], [], ["o", "r"]),
+    # deliberate deviation (see configs/skills/grasp_side.yaml): the platform as object and frame
+    "grasp_side": (["o", "platform"], [], ["o", "r", "platform"]),
     "translate": (["o"], ["d"], ["d", "r"]),
     "insert": (["o", "b1"], [], ["b1", "r"]),
     "drop": (["o", "b2"], [], ["b2", "r"]),
