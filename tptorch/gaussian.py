@@ -385,7 +385,10 @@ def _newton_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
     # means (F, ..., A) and precisions (F, ..., D, D): all factors at once.
     r = M.log(means, mu)
     w = (precisions @ r.unsqueeze(-1)).squeeze(-1)
+    tracked = torch.is_grad_enabled() and (means.requires_grad or precisions.requires_grad or mu.requires_grad)
     X = precisions.expand(*r.shape[:-1], M.dim, M.dim)
+    if not tracked:
+        X = X.clone()  # updated in place below (fewer passes over the batch of matrices)
     Tw = w
     for f, s in zip(factors, t_slices):
         if not isinstance(f, UnitQuaternion):
@@ -397,9 +400,14 @@ def _newton_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
         Tw = torch.cat([Tw[..., : s.start], Rw, Tw[..., s.stop :]], -1)
         E = -0.5 * hat(Rw) @ (left_jacobian(0.5 * r_o) @ Jinv)
         # X ← T X J (the factor's rows by R, its columns by J_l⁻¹), plus E on its block.
-        X = torch.cat([X[..., : s.start, :], R @ X[..., s, :], X[..., s.stop :, :]], -2)
-        X = torch.cat([X[..., :, : s.start], X[..., :, s] @ Jinv, X[..., :, s.stop :]], -1)
-        X = X + torch.nn.functional.pad(E, (s.start, M.dim - s.stop, s.start, M.dim - s.stop))
+        if tracked:  # out of place, for autograd
+            X = torch.cat([X[..., : s.start, :], R @ X[..., s, :], X[..., s.stop :, :]], -2)
+            X = torch.cat([X[..., :, : s.start], X[..., :, s] @ Jinv, X[..., :, s.stop :]], -1)
+            X = X + torch.nn.functional.pad(E, (s.start, M.dim - s.stop, s.start, M.dim - s.stop))
+        else:
+            X[..., s, :] = R @ X[..., s, :]
+            X[..., :, s] = X[..., :, s] @ Jinv
+            X[..., s, s] += E
     H = X.sum(0)
     G = Tw.sum(0)
     step = -torch.linalg.solve(H, G)
