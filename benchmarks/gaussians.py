@@ -145,7 +145,7 @@ def main():
     ap.add_argument("--n", type=int, default=10_000, help="configurations per batched call")
     ap.add_argument("--baseline-n", type=int, default=500, help="configurations timed in the numpy loop")
     ap.add_argument("--repeats", type=int, default=5)
-X
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default: %(default)s)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
