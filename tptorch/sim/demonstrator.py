@@ -245,6 +245,12 @@ class Demonstrator:
 
         dwell = float(params.get("dwell", 0.2))
 
+        def reach(i: int, base: float, target: np.ndarray) -> float:
+            """A first move takes less time when it is short (the hand already hovers near the
+            target, e.g. where translate left it): full ``base`` from 25 cm on, 35 % of it near 0."""
+            far = float(np.linalg.norm(np.asarray(target) - robot[:3]))
+            return dur(i, base) * float(np.clip(0.35 + far / 0.25 * 0.65, 0.35, 1.0))
+
         robot, objects = env.observe()
         box = objects["o"]
         if skill == "grasp_top":
@@ -254,7 +260,7 @@ class Demonstrator:
             pre = grasp + np.array([0.01 * off[0], 0.01 * off[1], 0.09 + 0.03 * off[2]])
             lift = grasp + np.array([0.0, 0.0, 0.10 + 0.02 * off[3]])
             return [
-                Waypoint(pre, q, OPEN, dur(0, 1.6)),
+                Waypoint(pre, q, OPEN, reach(0, 1.6, pre)),
                 Waypoint(grasp, q, OPEN, dur(1, 1.0), precise=True),
                 Waypoint(grasp, q, OPEN, dur(2, 0.2), precise=True),
                 Waypoint(grasp, q, 0.0, dur(3, 0.5), precise=True),
@@ -270,7 +276,7 @@ class Demonstrator:
             above = pre + np.array([0.0, 0.0, 0.07 + 0.02 * off[1]]) + 0.01 * off[2] * np.array([-a[1], a[0], 0])
             lift = grasp + np.array([0.0, 0.0, 0.08 + 0.02 * off[3]])
             return [
-                Waypoint(above, q, OPEN, dur(0, 2.0)),
+                Waypoint(above, q, OPEN, reach(0, 2.0, above)),
                 Waypoint(pre, q, OPEN, dur(1, 1.0), precise=True),
                 Waypoint(grasp, q, OPEN, dur(2, 1.2), precise=True),
                 Waypoint(grasp, q, 0.0, dur(3, 0.5), precise=True),
