@@ -1,0 +1,57 @@
+"""Executing planned sequences in PyBullet (slow): outcomes are judged by physics."""
+
+import pytest
+import torch
+
+from tptorch import data
+from tptorch.experiments.execute import execute_plan
+from tptorch.experiments.scenes import box_pose, load_config, planning_scene, resting_projection
+from tptorch.planning import load_task, plan_task
+from tptorch.skill import Skill
+from tptorch.training import read_skill_config
+
+pytestmark = pytest.mark.slow
+NAMES = ("grasp_top", "grasp_side", "translate", "insert", "drop")
+
+
+@pytest.fixture(scope="module")
+def library():
+    from tptorch.skill import SkillSpec
+
+    out = {}
+    for n in NAMES:
+        d = read_skill_config(f"configs/skills/{n}.yaml")["data"]
+        spec = SkillSpec(n, tuple(d["objects"]), tuple(d["free_parameters"]), tuple(d["frames"]))
+        out[n] = Skill.fit(spec, data.load(f"assets/demos/{n}.npz"))[0]
+    return out
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config("configs/scene.yaml")
+
+
+def _plan(task, library, config, x, y):
+    robot, objects = planning_scene(config, box_pose(config, x, y)[None])
+    return plan_task(load_task(task), library, robot, objects, search=False, project=resting_projection(config))
+
+
+def test_task1_executes_to_the_physical_check(library, config):
+    d = _plan("configs/tasks/task1.yaml", library, config, 0.45, 0.0)
+    out = execute_plan(d, 0, library, config, scene_path="configs/scene.yaml")
+    assert out["executed"] == list(d.chosen(0).sequence)
+    assert out["success"], out["outcomes"]
+    assert "inside b2" in out["outcomes"][-1]["reason"]
+
+
+def test_task2_from_the_table_transition_succeeds_and_the_requested_sequence_fails(library, config):
+    d = _plan("configs/tasks/task2.yaml", library, config, 0.5, 0.0)
+    assert d.chosen(0).sequence == ("grasp_top", "translate", "grasp_side", "insert")
+    out = execute_plan(d, 0, library, config, scene_path="configs/scene.yaml")
+    assert out["success"], out["outcomes"]
+    assert "inside b1" in out["outcomes"][-1]["reason"]
+    # The requested a_2 (side grasp on the table) fails physically, stops there and says why.
+    failed = execute_plan(d, 0, library, config, scene_path="configs/scene.yaml", candidate=0)
+    assert not failed["success"] and failed["failed_skill"] == "grasp_side"
+    assert failed["executed"] == ["grasp_side"] and len(failed["outcomes"]) == 1
+    assert not failed["outcomes"][0]["success"] and failed["outcomes"][0]["reason"]
