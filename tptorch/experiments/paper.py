@@ -23,7 +23,7 @@ from ..planning import Task, load_task
 from ..planning.decision import DecisionRule, _slots, rough_estimate
 from ..planning.optimize import optimize_free_parameters
 from ..planning.sequence import evaluate_sequence
-from .scenes import box_pose, planning_scene, resting_projection
+from .scenes import box_pose, planning_scene, platform_corners, resting_projection
 
 #: The paper's five initial box positions (Table 1); z is replaced by the support height here.
 PAPER_POSES = [(0.5, 0.0), (0.6, 0.1), (0.3, -0.08), (0.4, 0.3), (0.3, 0.4)]
@@ -163,16 +163,11 @@ def _plot_heatmaps(maps, xs, ys, config, path, tasks):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon, Rectangle
+    from matplotlib.patches import Polygon
 
     fig, axes = plt.subplots(1, len(maps), figsize=(6 * len(maps), 5.2), constrained_layout=True)
     axes = np.atleast_1d(axes)
-    p = config["objects"]["platform"]
-    cx, cy, _, yaw = p["pose"]
-    sx, sy = p["size"][:2]
-    corners = np.array([[-sx / 2, -sy / 2], [sx / 2, -sy / 2], [sx / 2, sy / 2], [-sx / 2, sy / 2]])
-    R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-    corners = corners @ R.T + np.array([cx, cy])
+    corners = platform_corners(config)
     for ax, (key, m) in zip(axes, maps.items()):
         ri = np.clip(m["ri"], -5, 5)
         im = ax.pcolormesh(xs, ys, ri.T, cmap="RdBu_r", vmin=-5, vmax=5, shading="nearest")

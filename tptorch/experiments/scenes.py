@@ -85,6 +85,18 @@ def box_pose(config: Mapping, x, y, yaw=0.0, z: Optional[float] = None) -> Tenso
     return pose_from_vector(torch.stack([x, y, zz, yaw], -1))
 
 
+def platform_corners(config: Mapping):
+    """The platform's footprint as a (4, 2) numpy array of (x, y) corners (for figures)."""
+    import numpy as np
+
+    p = config["objects"]["platform"]
+    cx, cy, _, yaw = p["pose"]
+    sx, sy = p["size"][:2]
+    corners = np.array([[-sx / 2, -sy / 2], [sx / 2, -sy / 2], [sx / 2, sy / 2], [-sx / 2, sy / 2]])
+    R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    return corners @ R.T + np.array([cx, cy])
+
+
 def container_poses(config: Mapping) -> dict[str, Tensor]:
     """Poses of the static objects ``b1``, ``b2`` and ``platform`` from the scene configuration."""
     out = {}

@@ -181,18 +181,15 @@ def _load_skills(directory):
 def _plot(table, config, path) -> None:
     import matplotlib
 
+    from .scenes import platform_corners
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
 
     tasks = sorted({r["task"] for r in table})
     fig, axes = plt.subplots(len(tasks), 3, figsize=(12, 4.2 * len(tasks)), constrained_layout=True, squeeze=False)
-    p = config["objects"]["platform"]
-    cx, cy, _, yaw = p["pose"]
-    sx, sy = p["size"][:2]
-    corners = np.array([[-sx / 2, -sy / 2], [sx / 2, -sy / 2], [sx / 2, sy / 2], [-sx / 2, sy / 2]])
-    R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-    corners = corners @ R.T + np.array([cx, cy])
+    corners = platform_corners(config)
     for i, key in enumerate(tasks):
         rows = [r for r in table if r["task"] == key]
         xy = np.array([r["pose"][:2] for r in rows])
