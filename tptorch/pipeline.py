@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="outputs")
     ap.add_argument("--demos", default="assets/demos")
     ap.add_argument("--grid", type=int, default=30, help="heatmap cells per axis (the paper-size 50 works too)")
-    ap.add_argument("--sweep", default="4x3", help="validation grid NXxNY (default: %(default)s)")
+    ap.add_argument("--sweep", default="5x4", help="validation grid NXxNY (default: %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a smoke run: tiny heatmap and sweep")
     args = ap.parse_args(argv)
