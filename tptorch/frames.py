@@ -149,8 +149,10 @@ class Frame:
         A = self.tangent_map(g.manifold)
         At = A.transpose(-1, -2)
         mean = self.apply(g.mean)
-        cov = A @ g._cov @ At if g._cov is not None else None
+        # Rotate whichever form is known; with a precision, the covariance stays lazy (products and
+        # densities need only the precision).
         precision = A @ g._precision @ At if g._precision is not None else None
+        cov = A @ g._cov @ At if (g._cov is not None and precision is None) else None
         return Gaussian(g.manifold, mean, cov, precision=precision, validate=False)
 
     def apply_inverse_gaussian(self, g: Gaussian) -> Gaussian:
