@@ -133,7 +133,7 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
         t0 = time.perf_counter()
         robot, objects = planning_scene(config, poses[coarse_idx])
         _, res, _ = _optimise(task, skills, robot, objects, "search", seed, config)
-        shared = res.vectors  # (Nc, S, 4)
+        shared = _distinct(res.vectors)  # (≤ Nc, S, 4): neighbouring cells mostly share their optimum
         c_a, c_alt, d = [], [], []
         for i0 in tqdm(range(0, poses.shape[0], chunk), desc=f"heatmap {key}", unit="chunk", leave=False):
             robot, objects = planning_scene(config, poses[i0 : i0 + chunk])
@@ -156,6 +156,16 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
     _plot_heatmaps(maps, xs.numpy(), ys.numpy(), config, png, tasks)
     result["files"] = [str(png), str(npz)]
     return result
+
+
+def _distinct(vectors: torch.Tensor, position_tol: float = 0.01, yaw_tol: float = 0.1) -> torch.Tensor:
+    """Greedy de-duplication of optima ``(N, S, 4)``: drop those within ~1 cm and 0.1 rad of a kept one."""
+    kept = []
+    for v in vectors:
+        if not any(bool(((v[:, :3] - k[:, :3]).norm(dim=-1) < position_tol).all()
+                        and ((v[:, 3] - k[:, 3]).abs() < yaw_tol).all()) for k in kept):
+            kept.append(v)
+    return torch.stack(kept)
 
 
 def _plot_heatmaps(maps, xs, ys, config, path, tasks):
