@@ -19,6 +19,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import torch
 
@@ -45,30 +46,13 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _fail(msg: str) -> "NoReturn":  # noqa: F821
+def _fail(msg: str) -> NoReturn:
     print(f"plan.py: error: {msg}", file=sys.stderr)
     raise SystemExit(2)
 
 
-def load_skills(directory) -> dict:
-    from tptorch.skill import Skill
-
-    directory = Path(directory)
-    files = sorted(p for p in directory.glob("*") if p.suffix in (".skill", ".pt"))
-    if not files:
-        raise FileNotFoundError(
-            f"no trained skills in {directory}; train them first: python train.py library "
-            f"--demos assets/demos --out {directory}"
-        )
-    skills = {}
-    for f in files:
-        s = Skill.load(f)
-        skills[s.name] = s
-    return skills
-
-
 def _scene_poses(args, config) -> torch.Tensor:
-    from tptorch.experiments.scenes import check_workspace, parse_object_pose
+    from tptorch.experiments.scenes import parse_object_pose
 
     if args.scenes:
         p = Path(args.scenes)
@@ -102,6 +86,7 @@ def main(argv=None) -> int:
     try:
         from tptorch.experiments.scenes import load_config, planning_scene
         from tptorch.planning import load_task, plan_task
+        from tptorch.skill import load_library as load_skills
 
         config = load_config(args.scene)
         if args.table1 or args.heatmap:

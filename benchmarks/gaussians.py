@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from tptorch.frames import Frame
 from tptorch.gaussian import Gaussian, product
-from tptorch.manifolds import ROBOT, UnitQuaternion, rotvec_to_quat
+from tptorch.manifolds import ROBOT, rotvec_to_quat
 
 
 def _random_quaternions(n, g):

@@ -18,21 +18,19 @@ import argparse
 import json
 import time
 import warnings
-from pathlib import Path
 
 import torch
 
 
 def _skills(path):
     from tptorch import data
-    from tptorch.skill import Skill, SkillSpec
+    from tptorch.skill import Skill, SkillSpec, load_library
 
     if path:
-        return {s.name: s for s in (Skill.load(p) for p in sorted(Path(path).glob("*.skill")))}
-    specs = {"grasp_top": (("o",), (), ("o", "r")), "grasp_side": (("o", "platform"), (), ("o", "r", "platform")),
-             "translate": (("o",), ("d",), ("d", "r")), "insert": (("o", "b1"), (), ("b1", "r")),
-             "drop": (("o", "b2"), (), ("b2", "r"))}
-    return {n: Skill.fit(SkillSpec(n, *s), data.load(f"assets/demos/{n}.npz"))[0] for n, s in specs.items()}
+        return load_library(path)
+    names = ("grasp_top", "grasp_side", "translate", "insert", "drop")
+    return {n: Skill.fit(SkillSpec.from_config(f"configs/skills/{n}.yaml"), data.load(f"assets/demos/{n}.npz"))[0]
+            for n in names}
 
 
 def main() -> None:

@@ -1,10 +1,8 @@
 """Reference retrieval: LQT against the batch least-squares solution; references of a trained skill."""
 
-import pytest
 import torch
 
 from tptorch.control import double_integrator, lqt, reference_trajectory
-from tptorch.manifolds import ROBOT
 from conftest import random_spd
 
 

@@ -1,14 +1,12 @@
 """Executing planned sequences in PyBullet (slow): outcomes are judged by physics."""
 
 import pytest
-import torch
 
 from tptorch import data
 from tptorch.experiments.execute import execute_plan
 from tptorch.experiments.scenes import box_pose, load_config, planning_scene, resting_projection
 from tptorch.planning import load_task, plan_task
-from tptorch.skill import Skill
-from tptorch.training import read_skill_config
+from tptorch.skill import Skill, SkillSpec
 
 pytestmark = pytest.mark.slow
 NAMES = ("grasp_top", "grasp_side", "translate", "insert", "drop")
@@ -16,14 +14,8 @@ NAMES = ("grasp_top", "grasp_side", "translate", "insert", "drop")
 
 @pytest.fixture(scope="module")
 def library():
-    from tptorch.skill import SkillSpec
-
-    out = {}
-    for n in NAMES:
-        d = read_skill_config(f"configs/skills/{n}.yaml")["data"]
-        spec = SkillSpec(n, tuple(d["objects"]), tuple(d["free_parameters"]), tuple(d["frames"]))
-        out[n] = Skill.fit(spec, data.load(f"assets/demos/{n}.npz"))[0]
-    return out
+    return {n: Skill.fit(SkillSpec.from_config(f"configs/skills/{n}.yaml"), data.load(f"assets/demos/{n}.npz"))[0]
+            for n in NAMES}
 
 
 @pytest.fixture(scope="module")

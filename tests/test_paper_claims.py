@@ -10,16 +10,15 @@ from tptorch.experiments.scenes import box_pose, load_config, planning_scene, re
 from tptorch.planning import load_task, plan_task
 from tptorch.skill import Skill, SkillSpec
 
-SPECS = {"grasp_top": (("o",), (), ("o", "r")), "grasp_side": (("o", "platform"), (), ("o", "r", "platform")),
-         "translate": (("o",), ("d",), ("d", "r")), "insert": (("o", "b1"), (), ("b1", "r")),
-         "drop": (("o", "b2"), (), ("b2", "r"))}
+NAMES = ("grasp_top", "grasp_side", "translate", "insert", "drop")
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def library():
-    return {n: Skill.fit(SkillSpec(n, *s), data.load(f"assets/demos/{n}.npz"))[0] for n, s in SPECS.items()}
+    return {n: Skill.fit(SkillSpec.from_config(f"configs/skills/{n}.yaml"), data.load(f"assets/demos/{n}.npz"))[0]
+            for n in NAMES}
 
 
 @pytest.fixture(scope="module")

@@ -6,21 +6,20 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from tptorch import data
 from tptorch.skill import Skill, SkillSpec
 
 ROOT = Path(__file__).resolve().parent.parent
-SPECS = {"grasp_top": (("o",), (), ("o", "r")), "translate": (("o",), ("d",), ("d", "r")),
-         "drop": (("o", "b2"), (), ("b2", "r"))}
+NAMES = ("grasp_top", "translate", "drop")  # the skills of task 1
 
 
 @pytest.fixture(scope="module")
 def skills_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("skills")
-    for name, spec in SPECS.items():
-        skill, _ = Skill.fit(SkillSpec(name, *spec), data.load(ROOT / "assets" / "demos" / f"{name}.npz"))
+    for name in NAMES:
+        spec = SkillSpec.from_config(ROOT / "configs" / "skills" / f"{name}.yaml")
+        skill, _ = Skill.fit(spec, data.load(ROOT / "assets" / "demos" / f"{name}.npz"))
         skill.save(out / f"{name}.skill")
     return out
 

@@ -231,3 +231,16 @@ def test_choose_frames_prefers_object_frame(trained):
     assert set(report["scores"]) == {("o", "r"), ("r",)}
     assert "o" in spec.frames  # the grasp is fixed relative to o: without it the model cannot generalise
     assert report["scores"][("o", "r")] > report["scores"][("r",)]
+
+
+def test_spec_from_config(tmp_path):
+    spec = SkillSpec.from_config("configs/skills/grasp_side.yaml")
+    assert (spec.name, spec.objects, spec.frames) == ("grasp_side", ("o", "platform"), ("o", "r", "platform"))
+    cfg = tmp_path / "s.yaml"
+    cfg.write_text("data: {skill: translate, objects: [o], free_parameters: [d], frames: all}\n")
+    assert SkillSpec.from_config(cfg).frames == ("o", "d", "r")
+    cfg.write_text("data: {skill: translate, objects: [o], frames: auto}\n")
+    with pytest.raises(ValueError, match="frames"):
+        SkillSpec.from_config(cfg)
+    with pytest.raises(FileNotFoundError):
+        SkillSpec.from_config(tmp_path / "missing.yaml")

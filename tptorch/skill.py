@@ -138,6 +138,27 @@ class SkillSpec:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
+    def from_config(cls, path) -> "SkillSpec":
+        """The spec in a skill config's ``data`` section (``configs/skills/<name>.yaml``): its
+        ``skill``, ``objects``, ``free_parameters`` and ``frames`` (a list, or ``all``)."""
+        import yaml
+
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"skill config {path} does not exist")
+        d = (yaml.safe_load(path.read_text()) or {}).get("data") or {}
+        if "skill" not in d or "objects" not in d:
+            raise ValueError(f"{path}: data.skill and data.objects are required")
+        objects, free = tuple(d["objects"]), tuple(d.get("free_parameters") or ())
+        frames = d.get("frames", "all")
+        if frames == "all":
+            frames = (*objects, *free, ROBOT_FRAME)
+        elif isinstance(frames, str):
+            raise ValueError(f"{path}: data.frames = {frames!r} needs training to decide; "
+                             "use `python train.py library` or give the frames as a list")
+        return cls(d["skill"], objects, free, tuple(frames))
+
+    @classmethod
     def from_dict(cls, d: Mapping) -> "SkillSpec":
         return cls(d["name"], tuple(d["objects"]), tuple(d.get("free_parameters", ())), tuple(d["frames"]))
 
@@ -496,6 +517,19 @@ class Skill(torch.nn.Module):
         if expected_name is not None and spec.name != expected_name:
             raise SkillFormatError(f"{path}: holds skill {spec.name!r}, expected {expected_name!r}")
         return skill
+
+
+def load_library(directory, names: Optional[Sequence[str]] = None) -> dict[str, "Skill"]:
+    """Every ``*.skill`` file in ``directory`` (or just ``names``) → {skill name: Skill}."""
+    directory = Path(directory)
+    files = sorted(directory.glob("*.skill")) if names is None else [directory / f"{n}.skill" for n in names]
+    if not files:
+        raise FileNotFoundError(
+            f"no trained skills (*.skill) in {directory}; train them first: "
+            f"python train.py library --demos assets/demos --out {directory}"
+        )
+    skills = [Skill.load(f) for f in files]
+    return {s.name: s for s in skills}
 
 
 # ---------------------------------------------------------------------------------------------

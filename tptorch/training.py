@@ -35,7 +35,7 @@ import os
 import tempfile
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
@@ -51,7 +51,7 @@ from .models.conditions import CONDITION_REGULARIZATION, ConditionRegularization
 from .models.tp_gmm import TPGMM, Regularization, bic, e_step, m_step
 from .models.tp_hsmm import DEFAULT_SUBSAMPLE, TPHSMM
 from .settings import warn
-from .skill import DEFAULT_CANDIDATES, Skill, SkillSpec, _check_demos, choose_frames, demo_frame_poses, demo_sequences
+from .skill import DEFAULT_CANDIDATES, Skill, SkillSpec, _check_demos, choose_frames, demo_sequences
 
 __all__ = [
     "EMConvergence",

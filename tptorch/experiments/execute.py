@@ -24,8 +24,7 @@ def _t(x) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=torch.float64)
 
 
-def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = None, *,
-                     snapshots: Optional[list] = None) -> dict:
+def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = None) -> dict:
     """Run ``skills`` one after another in ``env`` from its current state.
 
     ``free``: per skill, free parameters {name: pose (7,)}. Returns a JSON-ready dict with
@@ -51,8 +50,6 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
                      rms_position_error=result.rms_position_error,
                      rms_orientation_error=result.rms_orientation_error)
         outcomes.append(entry)
-        if snapshots is not None:
-            snapshots.append((skill.name, env.snapshot_array() if hasattr(env, "snapshot_array") else None))
         if not outcome.success:
             break
     success = len(executed) == len(skills) and all(o["success"] for o in outcomes)

@@ -13,12 +13,11 @@ import contextlib
 import math
 import os
 import sys
-from typing import Mapping, Optional, Sequence
+from typing import Mapping, Optional
 
 import torch
 from torch import Tensor
 
-from ..manifolds import quat_multiply
 from ..planning.free_parameters import pose_from_vector
 
 #: Hand pointing straight down (180° about x), w-x-y-z.

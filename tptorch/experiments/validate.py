@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing as mp
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Mapping, Optional
+from typing import Optional
 
 import numpy as np
 import torch
@@ -36,14 +35,13 @@ _worker: dict = {}
 def _init_worker(skills_dir: str, scene: Optional[str]) -> None:
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
-    from ..skill import Skill
+    from ..skill import load_library
     from .scenes import stdout_to_stderr
 
     with stdout_to_stderr():
         from ..sim import SimEnv
 
-    _worker["skills"] = {p.stem: Skill.load(p) for p in Path(skills_dir).glob("*.skill")}
-    _worker["skills"] = {s.name: s for s in _worker["skills"].values()}
+    _worker["skills"] = load_library(skills_dir)
     with stdout_to_stderr():
         _worker["env"] = SimEnv(scene)
     _worker["scene"] = scene
@@ -100,7 +98,9 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
 
     torch.set_default_dtype(torch.float64)
     config = load_config(scene)
-    skills = _load_skills(skills_dir)
+    from ..skill import load_library
+
+    skills = load_library(skills_dir)
     poses = grid_poses(config, nx, ny)
     support = ["platform" if float(p[2]) > 0.03 else "table" for p in poses]
     jobs, plans = [], {}
@@ -167,15 +167,6 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     _plot(table, config, png)
     summary["files"] = [str(js), str(png)]
     return summary
-
-
-def _load_skills(directory):
-    from ..skill import Skill
-
-    files = sorted(Path(directory).glob("*.skill"))
-    if not files:
-        raise FileNotFoundError(f"no trained skills (*.skill) in {directory}; run: python train.py library --out {directory}")
-    return {s.name: s for s in (Skill.load(f) for f in files)}
 
 
 def _plot(table, config, path) -> None:

@@ -17,8 +17,8 @@ parameters, and keeps the best.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Mapping, Optional, Sequence
+from dataclasses import dataclass
+from typing import Mapping, Optional
 
 import torch
 from torch import Tensor
