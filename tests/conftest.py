@@ -19,3 +19,12 @@ def random_quaternions(n, generator, dtype=torch.float64):
 def random_spd(n, d, generator, scale=1.0):
     A = torch.randn(n, d, d, generator=generator)
     return scale * (A @ A.transpose(-1, -2) / d + 0.1 * torch.eye(d))
+
+
+@pytest.fixture(params=["compiled", "torch"])
+def both_paths(request, monkeypatch):
+    """Run a test with the compiled kernels (tptorch._kernels) and again on the torch path."""
+    from tptorch.settings import NUMERICS
+
+    monkeypatch.setattr(NUMERICS, "compiled_kernels", request.param == "compiled")
+    return request.param

@@ -8,6 +8,9 @@ from tptorch.gaussian import Gaussian
 from tptorch.manifolds import POSE, ROBOT
 from conftest import random_quaternions, random_spd
 
+# Every test here runs on the compiled kernels and on the torch path.
+pytestmark = pytest.mark.usefixtures("both_paths")
+
 
 def _pose(n, gen):
     return torch.cat([torch.randn(n, 3, generator=gen), random_quaternions(n, gen)], -1)

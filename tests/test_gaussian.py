@@ -10,6 +10,9 @@ from tptorch.gaussian import Gaussian, product, stack
 from tptorch.manifolds import POSE, ROBOT, Euclidean, UnitQuaternion
 from conftest import random_quaternions, random_spd
 
+# Every test here runs on the compiled kernels and on the torch path.
+pytestmark = pytest.mark.usefixtures("both_paths")
+
 
 def _pose(n, gen, spread=0.3):
     return torch.cat([torch.randn(n, 3, generator=gen) * spread, random_quaternions(n, gen)], -1)

@@ -146,15 +146,65 @@ class Frame:
 
     def apply_gaussian(self, g: Gaussian) -> Gaussian:
         """A Gaussian in local coordinates → the same Gaussian in the world."""
-        A = self.tangent_map(g.manifold)
-        At = A.transpose(-1, -2)
         mean = self.apply(g.mean)
-        # Rotate whichever form is known; with a precision, the covariance stays lazy (products and
-        # densities need only the precision).
-        precision = A @ g._precision @ At if g._precision is not None else None
-        cov = A @ g._cov @ At if (g._cov is not None and precision is None) else None
-        return Gaussian(g.manifold, mean, cov, precision=precision, validate=False)
+        # Rotate the precision when it is known or cheap to get (a local model seen from more
+        # frames than it has entries): products and densities need only the precision, and the
+        # covariance stays lazy. Otherwise rotate the covariance.
+        frame_batch = self.batch_shape
+        if g._precision is None and g._cov is not None and g.batch_shape.numel() >= frame_batch.numel():
+            return Gaussian(g.manifold, mean, self._rotate(g.manifold, g._cov, g.batch_shape), validate=False)
+        precision = self._rotate(g.manifold, g.precision, g.batch_shape)
+        return Gaussian(g.manifold, mean, None, precision=precision, validate=False)
+
+    def _rotate(self, manifold: Manifold, X: Tensor, batch) -> Tensor:
+        """``A X Aᵀ`` for matrices ``X (..., D, D)`` of a Gaussian of batch shape ``batch``."""
+        from . import _kernels
+        from .settings import NUMERICS
+
+        R = self.rotation_matrix
+        needs_grad = torch.is_grad_enabled() and (X.requires_grad or R.requires_grad)
+        if (NUMERICS.compiled_kernels and _kernels.AVAILABLE and not needs_grad and X.dtype == torch.float64
+                and R.dtype == torch.float64 and X.device.type == "cpu"):
+            D = X.shape[-1]
+            out_batch = torch.broadcast_shapes(batch, self.batch_shape)
+            X = X.expand(*batch, D, D)
+            R = R.expand(*self.batch_shape, 3, 3)
+            x_index = torch.arange(batch.numel()).reshape(batch).expand(out_batch).reshape(-1)
+            r_index = torch.arange(self.batch_shape.numel()).reshape(self.batch_shape).expand(out_batch).reshape(-1)
+            out = torch.empty(*out_batch, D, D, dtype=X.dtype)
+            _kernels.rotate_matrices(X.reshape(-1, D, D).contiguous().numpy(), x_index.numpy(),
+                                     R.reshape(-1, 3, 3).contiguous().numpy(), r_index.numpy(),
+                                     _rotated_starts(manifold), out.reshape(-1, D, D).numpy())
+            return out
+        A = self.tangent_map(manifold)
+        return A @ X @ A.transpose(-1, -2)
 
     def apply_inverse_gaussian(self, g: Gaussian) -> Gaussian:
         """A Gaussian in world coordinates → the same Gaussian in this frame's coordinates."""
         return self.inverse().apply_gaussian(g)
+
+
+def _rotated_starts(manifold: Manifold):
+    """Tangent offsets of the 3 × 3 blocks a frame rotates (see :meth:`Frame.tangent_map`)."""
+    import numpy as np
+
+    key = repr(manifold)
+    if key not in _STARTS:
+        if isinstance(manifold, UnitQuaternion) or (isinstance(manifold, Euclidean) and manifold.dim == 3):
+            starts = [0]
+        elif isinstance(manifold, Product):
+            starts, seen_position, t = [], False, 0
+            for f in manifold.factors:
+                if isinstance(f, UnitQuaternion) or (isinstance(f, Euclidean) and f.dim == 3 and not seen_position):
+                    starts.append(t)
+                    seen_position = seen_position or isinstance(f, Euclidean)
+                elif not isinstance(f, Euclidean):
+                    raise ValueError(f"manifold: a Frame cannot act on factor {f} of {manifold}")
+                t += f.dim
+        else:
+            raise ValueError(f"manifold: a Frame acts on poses/robot states (R^3 × S^3 [× R^n]), not on {manifold}")
+        _STARTS[key] = np.asarray(starts, dtype=np.int64)
+    return _STARTS[key]
+
+
+_STARTS: dict = {}

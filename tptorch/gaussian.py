@@ -309,6 +309,9 @@ def product(
     # Factors stacked on a leading axis: every operation below runs once for all of them.
     means = torch.stack(means)  # (F, ..., A)
     precisions = torch.stack(precisions)  # (F, ..., D, D)
+    layout = _kernel_layout(M, means, precisions)
+    if layout is not None:
+        return _compiled_product(M, layout, means, precisions, batch, iterations, max_iter, tol)
     mu = means[0]
     if iterations is not None:
         for _ in range(int(iterations)):
@@ -358,6 +361,76 @@ def product(
     out = _at_point(M, mu, means.reshape(-1, n, A), precisions.reshape(-1, n, D, D))
     g = Gaussian(M, out.mean.reshape(*batch, A), None, precision=out._precision.reshape(*batch, D, D), validate=False)
     g._precision_tril = out._precision_tril.reshape(*batch, D, D)
+    return g
+
+
+def _kernel_layout(M: Manifold, means: Tensor, precisions: Tensor):
+    """(S^3 ambient offset, S^3 tangent offset, flat ambient indices, flat tangent indices) when
+    the compiled kernel can take this product (see :mod:`tptorch._kernels`), else None."""
+    from . import _kernels
+
+    if not (NUMERICS.compiled_kernels and _kernels.AVAILABLE):
+        return None
+    if means.dtype != torch.float64 or precisions.dtype != torch.float64 or means.device.type != "cpu":
+        return None
+    if torch.is_grad_enabled() and (means.requires_grad or precisions.requires_grad):
+        return None
+    key = repr(M)
+    if key not in _LAYOUTS:
+        _LAYOUTS[key] = _layout_of(M)
+    return _LAYOUTS[key]
+
+
+_LAYOUTS: dict = {}
+
+
+def _layout_of(M: Manifold):
+    from .manifolds import Euclidean, Product, UnitQuaternion
+
+    factors = M.factors if isinstance(M, Product) else (M,)
+    if sum(isinstance(f, UnitQuaternion) for f in factors) != 1:
+        return None
+    if not all(isinstance(f, (Euclidean, UnitQuaternion)) for f in factors):
+        return None
+    a = t = 0
+    qa = qt = -1
+    flat_a, flat_t = [], []
+    for f in factors:
+        if isinstance(f, UnitQuaternion):
+            qa, qt = a, t
+        else:
+            flat_a += range(a, a + f.dim)
+            flat_t += range(t, t + f.dim)
+        a += f.ambient_dim
+        t += f.dim
+    import numpy as np
+
+    return qa, qt, np.asarray(flat_a, dtype=np.int64), np.asarray(flat_t, dtype=np.int64)
+
+
+def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter, tol) -> Gaussian:
+    """:func:`product` by the compiled kernel (same algorithm, no autograd)."""
+    from . import _kernels
+
+    A, D = M.ambient_dim, M.dim
+    n = math.prod(batch)
+    F = means.shape[0]
+    ms = means.detach().reshape(F, n, A).contiguous()
+    Ps = precisions.detach().reshape(F, n, D, D).contiguous()
+    mu = torch.empty(n, A, dtype=torch.float64)
+    lam = torch.empty(n, D, D, dtype=torch.float64)
+    status = torch.empty(n, dtype=torch.int8)
+    qa, qt, flat_a, flat_t = layout
+    max_iter = NUMERICS.max_iterations if max_iter is None else int(max_iter)
+    tol = NUMERICS.iteration_tolerance if tol is None else float(tol)
+    fixed = -1 if iterations is None else int(iterations)
+    failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
+                                            mu.numpy(), lam.numpy(), status.numpy())
+    if iterations is None and failed:
+        warn(f"Gaussian product on {M}: {failed} of {n} not converged (tol {tol:.0e}, "
+             f"at most {max_iter} iterations; their factors may be near each other's cut locus)")
+    g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
+    g._precision_tril = torch.linalg.cholesky(g._precision)
     return g
 
 

@@ -31,6 +31,10 @@ class Numerics:
     max_iterations: int = 50
     #: Default ridge added to every fitted covariance's diagonal (tangent units squared).
     covariance_ridge: float = 1e-8
+    #: Gaussian products and frame transforms that need no autograd run compiled kernels
+    #: (:mod:`tptorch._kernels`, same algorithms) for float64 CPU tensors on poses, robot
+    #: states and S^3; False keeps everything on the torch path.
+    compiled_kernels: bool = True
 
 
 NUMERICS = Numerics()

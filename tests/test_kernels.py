@@ -1,0 +1,125 @@
+"""The compiled kernels (tptorch._kernels) against the torch implementations they replace."""
+
+import warnings
+
+import pytest
+import torch
+
+from tptorch import _kernels
+from tptorch.frames import Frame
+from tptorch.gaussian import Gaussian, product
+from tptorch.manifolds import POSE, ROBOT, UnitQuaternion
+from tptorch.settings import NUMERICS, NumericalWarning
+from conftest import random_quaternions, random_spd
+
+pytestmark = pytest.mark.skipif(not _kernels.AVAILABLE, reason="numba not installed")
+
+
+def _both(fn, monkeypatch):
+    """fn() with the compiled kernels, then on the torch path; warnings recorded for each."""
+    out = []
+    for compiled in (True, False):
+        monkeypatch.setattr(NUMERICS, "compiled_kernels", compiled)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = fn()
+        out.append((result, [str(w.message) for w in caught if issubclass(w.category, NumericalWarning)]))
+    return out
+
+
+def _points(M, n, gen, spread):
+    parts = []
+    if M is UnitQuaternion or isinstance(M, UnitQuaternion):
+        return random_quaternions(n, gen)
+    parts = [torch.randn(n, 3, generator=gen) * spread, random_quaternions(n, gen)]
+    if M.ambient_dim == 8:
+        parts.append(torch.rand(n, 1, generator=gen) * 0.08)
+    return torch.cat(parts, -1)
+
+
+@pytest.mark.parametrize("manifold", [ROBOT, POSE, UnitQuaternion()], ids=["robot", "pose", "s3"])
+@pytest.mark.parametrize("n_factors", [2, 3])
+def test_product_kernel_equals_torch(manifold, n_factors, gen, monkeypatch):
+    n, D = 400, manifold.dim
+    gs = [Gaussian(manifold, _points(manifold, n, gen, 0.2), random_spd(n, D, gen, 0.05)) for _ in range(n_factors)]
+    for g in gs:
+        g.precision
+    (fast, w_fast), (ref, w_ref) = _both(lambda: product(*gs), monkeypatch)
+    assert torch.allclose(manifold.dist(fast.mean, ref.mean), torch.zeros(n), atol=1e-12)
+    assert torch.allclose(fast.precision, ref.precision, rtol=1e-10, atol=1e-10)
+    assert torch.allclose(fast.precision_tril, ref.precision_tril, rtol=1e-9, atol=1e-9)
+    # Random orientations put some pairs near the cut locus: both report the same entries.
+    assert w_fast == w_ref
+
+
+@pytest.mark.parametrize("iterations", [0, 1, 3])
+def test_fixed_iterations_equal_torch(iterations, gen, monkeypatch):
+    g1 = Gaussian(ROBOT, _points(ROBOT, 50, gen, 0.2), random_spd(50, 7, gen, 0.05))
+    g2 = Gaussian(ROBOT, _points(ROBOT, 50, gen, 0.2), random_spd(50, 7, gen, 0.05))
+    (fast, _), (ref, _) = _both(lambda: product(g1, g2, iterations=iterations), monkeypatch)
+    assert torch.allclose(ROBOT.dist(fast.mean, ref.mean), torch.zeros(50), atol=1e-12)
+    assert torch.allclose(fast.precision, ref.precision, rtol=1e-10, atol=1e-10)
+
+
+def test_broadcast_batches_and_shapes(gen, monkeypatch):
+    """Factors of batch (B, 1) and (1, K), as world components of K states in B scenes."""
+    B, K = 5, 4
+    g1 = Gaussian(ROBOT, _points(ROBOT, B, gen, 0.2).view(B, 1, 8), random_spd(B, 7, gen, 0.05).view(B, 1, 7, 7))
+    g2 = Gaussian(ROBOT, _points(ROBOT, K, gen, 0.2).view(1, K, 8), random_spd(K, 7, gen, 0.05).view(1, K, 7, 7))
+    (fast, _), (ref, _) = _both(lambda: product(g1, g2), monkeypatch)
+    assert fast.mean.shape == (B, K, 8) and fast.precision.shape == (B, K, 7, 7)
+    assert torch.allclose(ROBOT.dist(fast.mean, ref.mean), torch.zeros(B, K), atol=1e-12)
+    for b in range(B):  # and equal to the loop over entries
+        one = product(g1[b, 0], g2[0, 1])
+        assert torch.allclose(ROBOT.dist(one.mean, fast.mean[b, 1]), torch.zeros(()), atol=1e-12)
+
+
+def test_product_of_agreeing_orientations_is_the_euclidean_closed_form(gen):
+    """All factors share one orientation and have block-diagonal precisions: the product's
+    position is the closed-form Euclidean product, its orientation the shared one."""
+    n = 30
+    q = random_quaternions(n, gen)
+    P_pos = [random_spd(n, 3, gen, 0.01) for _ in range(2)]
+    x = [torch.randn(n, 3, generator=gen) * 0.1 for _ in range(2)]
+    gs = []
+    for xi, Pi in zip(x, P_pos):
+        cov = torch.zeros(n, 6, 6)
+        cov[:, :3, :3] = Pi
+        cov[:, 3:, 3:] = 0.02 * torch.eye(3)
+        gs.append(Gaussian(POSE, torch.cat([xi, q], -1), cov))
+    p = product(*gs)
+    L = [torch.linalg.inv(Pi) for Pi in P_pos]
+    expect = torch.linalg.solve(L[0] + L[1], (L[0] @ x[0].unsqueeze(-1) + L[1] @ x[1].unsqueeze(-1))).squeeze(-1)
+    assert torch.allclose(p.mean[:, :3], expect, atol=1e-12)
+    assert torch.allclose(UnitQuaternion().dist(p.mean[:, 3:], q), torch.zeros(n), atol=1e-12)
+
+
+def test_rotate_kernel_equals_tangent_map(gen, monkeypatch):
+    """Frame.apply_gaussian: compiled rotation of precisions and covariances = A X Aᵀ."""
+    B, K = 6, 3
+    f = Frame(torch.randn(B, 1, 3, generator=gen), random_quaternions(B, gen).view(B, 1, 4))
+    for manifold in (ROBOT, POSE):
+        D = manifold.dim
+        local = Gaussian(manifold, _points(manifold, K, gen, 0.2), random_spd(K, D, gen, 0.05))
+        A = f.tangent_map(manifold)
+        (fast, _), (ref, _) = _both(lambda: f.apply_gaussian(Gaussian(manifold, local.mean, local.cov)), monkeypatch)
+        assert fast.precision.shape == (B, K, D, D)
+        assert torch.allclose(fast.precision, ref.precision, atol=1e-10)
+        assert torch.allclose(fast.precision, A @ local.precision @ A.transpose(-1, -2), atol=1e-10)
+        # A batch larger than the frame's keeps the covariance (rotated, not refactorised).
+        big = Gaussian(manifold, _points(manifold, B, gen, 0.2).view(B, 1, -1), random_spd(B, D, gen, 0.05).view(B, 1, D, D))
+        (fast, _), (ref, _) = _both(lambda: f.apply_gaussian(big), monkeypatch)
+        assert fast._cov is not None
+        assert torch.allclose(fast.cov, A @ big.cov @ A.transpose(-1, -2), atol=1e-12)
+
+
+def test_autograd_takes_the_torch_path(gen):
+    """Inputs that need gradients bypass the kernels and still get gradients."""
+    assert NUMERICS.compiled_kernels
+    mean = _points(ROBOT, 4, gen, 0.2).requires_grad_(True)
+    g1 = Gaussian(ROBOT, mean, random_spd(4, 7, gen, 0.05))
+    g2 = Gaussian(ROBOT, _points(ROBOT, 4, gen, 0.2), random_spd(4, 7, gen, 0.05))
+    f = Frame.from_pose(_points(POSE, 4, gen, 0.2))
+    p = product(f.apply_gaussian(g1), g2, iterations=4)
+    p.mean.sum().backward()
+    assert mean.grad is not None and torch.isfinite(mean.grad).all() and mean.grad.abs().sum() > 0

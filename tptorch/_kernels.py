@@ -1,0 +1,399 @@
+"""Compiled (numba) kernels for Gaussian products and frame transforms, used where autograd is not.
+
+Gaussian products on R^n × S^3 × R^m (:func:`newton_product`) and frame rotations of covariances
+or precisions (:func:`rotate_matrices`).
+
+:func:`tptorch.gaussian.product` solves the product's fixed-point equation by Newton's method.
+In torch every step is a few dozen passes over batches of D × D matrices; for the tiny matrices
+of poses (D = 6) and robot states (D = 7) those passes, not arithmetic, bound the throughput.
+This module runs the *same* algorithm one batch entry at a time in compiled code, so each entry
+stays in registers and cache: the same residuals (log maps), the same derivative (SO(3) Jacobians
+of the log map and of the half-angle transport), the same trust region (rotation steps ≤ π/2) and
+the same stopping rules (step below 0.1·√tol; give up after four steps that do not halve the best
+step). ``tests/test_kernels.py`` checks it against the torch implementation.
+
+The kernels are used only where autograd is not needed (no input requires a gradient, or grad
+mode is off) and for float64 CPU tensors; products also need a manifold with exactly one S^3
+factor (poses, robot states, S^3). Set ``tptorch.settings.NUMERICS.compiled_kernels = False`` to
+use the torch path everywhere. Compiled code is cached on disk by numba (first use: seconds).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba is a dependency; the torch path is the fallback if it cannot be imported
+    import numba
+
+    _jit = numba.njit(cache=True, nogil=True)
+    AVAILABLE = True
+except ImportError:  # pragma: no cover - exercised only without numba
+    numba = None
+    AVAILABLE = False
+
+    def _jit(f):
+        return f
+
+
+# Taylor thresholds, equal to tptorch.manifolds.quaternion's.
+_SMALL_ANGLE_SQ = 1e-4
+_SMALL_SINE_SQ = 1e-6
+
+STATUS_CONVERGED = 0
+STATUS_FAILED = 1
+
+
+@_jit
+def _relative_rotvec(m, a0, mu, b0, out):
+    """out[0:3] = Log(mu ⊗ m⁻¹), world-frame rotation vector on the hemisphere w ≥ 0."""
+    aw, ax, ay, az = mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3]
+    bw, bx, by, bz = m[a0], -m[a0 + 1], -m[a0 + 2], -m[a0 + 3]
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    sq = x * x + y * y + z * z
+    if sq < _SMALL_SINE_SQ:
+        t = sq / (w * w)
+        f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
+    else:
+        n = math.sqrt(sq)
+        f = 2.0 * math.atan2(n, w) / n
+    out[0] = f * x
+    out[1] = f * y
+    out[2] = f * z
+
+
+@_jit
+def _rotvec_quat(v0, v1, v2):
+    """Exp at the identity: rotation vector → unit quaternion (w, x, y, z)."""
+    sq = v0 * v0 + v1 * v1 + v2 * v2
+    if sq < _SMALL_ANGLE_SQ:
+        w = 1.0 - sq / 8.0 + sq * sq / 384.0
+        s = 0.5 - sq / 48.0 + sq * sq / 3840.0
+    else:
+        half = 0.5 * math.sqrt(sq)
+        w = math.cos(half)
+        s = math.sin(half) / (2.0 * half)
+    return w, s * v0, s * v1, s * v2
+
+
+@_jit
+def _half_rotation_matrix(r, R):
+    """R = rotation matrix of Exp(r / 2) (the transport of a tangent vector along log = r)."""
+    w, x, y, z = _rotvec_quat(0.5 * r[0], 0.5 * r[1], 0.5 * r[2])
+    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[0, 1] = 2.0 * (x * y - z * w)
+    R[0, 2] = 2.0 * (x * z + y * w)
+    R[1, 0] = 2.0 * (x * y + z * w)
+    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[1, 2] = 2.0 * (y * z - x * w)
+    R[2, 0] = 2.0 * (x * z - y * w)
+    R[2, 1] = 2.0 * (y * z + x * w)
+    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+
+
+@_jit
+def _jacobians(r, Jinv, Jh):
+    """Jinv = J_l(r)⁻¹ and Jh = J_l(r / 2), the SO(3) left Jacobians (Taylor-safe near 0)."""
+    sq = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    if sq < _SMALL_ANGLE_SQ:
+        c = 1.0 / 12.0 + sq / 720.0 + sq * sq / 30240.0
+    else:
+        th = math.sqrt(sq)
+        c = 1.0 / sq - (1.0 + math.cos(th)) / (2.0 * th * math.sin(th))
+    hq = 0.25 * sq  # |r / 2|²
+    if hq < _SMALL_ANGLE_SQ:
+        a = 0.5 - hq / 24.0 + hq * hq / 720.0
+        b = 1.0 / 6.0 - hq / 120.0 + hq * hq / 5040.0
+    else:
+        th = math.sqrt(hq)
+        a = (1.0 - math.cos(th)) / hq
+        b = (th - math.sin(th)) / (hq * th)
+    for i in range(3):
+        for j in range(3):
+            outer = r[i] * r[j]
+            eye = 1.0 if i == j else 0.0
+            # hat(v)[i, j] for v = r; [v]×² = v vᵀ − |v|² I.
+            hat = 0.0
+            if i == 0 and j == 1:
+                hat = -r[2]
+            elif i == 0 and j == 2:
+                hat = r[1]
+            elif i == 1 and j == 0:
+                hat = r[2]
+            elif i == 1 and j == 2:
+                hat = -r[0]
+            elif i == 2 and j == 0:
+                hat = -r[1]
+            elif i == 2 and j == 1:
+                hat = r[0]
+            Jinv[i, j] = eye - 0.5 * hat + c * (outer - sq * eye)
+            # J_l(r/2) = I + a [r/2]× + b [r/2]×², with [r/2]×² = (r rᵀ − |r|² I) / 4.
+            Jh[i, j] = eye + a * 0.5 * hat + b * 0.25 * (outer - sq * eye)
+
+
+@_jit
+def _solve(H, g, out, D):
+    """out = H⁻¹ g by Gaussian elimination with partial pivoting (H and g are overwritten).
+    Returns False if H is singular."""
+    for k in range(D):
+        p = k
+        big = abs(H[k, k])
+        for i in range(k + 1, D):
+            if abs(H[i, k]) > big:
+                big = abs(H[i, k])
+                p = i
+        if big == 0.0 or not math.isfinite(big):
+            return False
+        if p != k:
+            for j in range(D):
+                H[k, j], H[p, j] = H[p, j], H[k, j]
+            g[k], g[p] = g[p], g[k]
+        inv = 1.0 / H[k, k]
+        for i in range(k + 1, D):
+            f = H[i, k] * inv
+            if f != 0.0:
+                for j in range(k + 1, D):
+                    H[i, j] -= f * H[k, j]
+                g[i] -= f * g[k]
+    for i in range(D - 1, -1, -1):
+        s = g[i]
+        for j in range(i + 1, D):
+            s -= H[i, j] * out[j]
+        out[i] = s / H[i, i]
+    return True
+
+
+@_jit
+def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G, step):
+    """Newton step (into ``step``) for G(μ) = Σ_p T_p Λ_p log(m_p, μ) = 0 at μ = ``mu``.
+    Returns False when the Newton system is singular or not finite."""
+    F = means.shape[0]
+    nf = flat_t.shape[0]
+    for i in range(D):
+        G[i] = 0.0
+        for j in range(D):
+            H[i, j] = 0.0
+    rq = r[qt:qt + 3]
+    for p in range(F):
+        m = means[p, e]
+        P = precisions[p, e]
+        # Residual r = log(m_p, μ): differences on flat factors, relative rotation on S^3.
+        for k in range(nf):
+            r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
+        _relative_rotvec(m, qa, mu, qa, rq)
+        for i in range(D):
+            s = 0.0
+            for j in range(D):
+                s += P[i, j] * r[j]
+            w[i] = s
+        _half_rotation_matrix(rq, R)
+        _jacobians(rq, Jinv, Jh)
+        # G += T w: flat rows as they are, the S^3 rows rotated by R.
+        for k in range(nf):
+            G[flat_t[k]] += w[flat_t[k]]
+        Rw0 = R[0, 0] * w[qt] + R[0, 1] * w[qt + 1] + R[0, 2] * w[qt + 2]
+        Rw1 = R[1, 0] * w[qt] + R[1, 1] * w[qt + 1] + R[1, 2] * w[qt + 2]
+        Rw2 = R[2, 0] * w[qt] + R[2, 1] * w[qt + 1] + R[2, 2] * w[qt + 2]
+        G[qt] += Rw0
+        G[qt + 1] += Rw1
+        G[qt + 2] += Rw2
+        # H += T Λ J + E. Flat rows: Λ's rows, S^3 columns times J⁻¹.
+        for a in range(nf):
+            i = flat_t[a]
+            for b in range(nf):
+                H[i, flat_t[b]] += P[i, flat_t[b]]
+            for j in range(3):
+                H[i, qt + j] += P[i, qt] * Jinv[0, j] + P[i, qt + 1] * Jinv[1, j] + P[i, qt + 2] * Jinv[2, j]
+        # S^3 rows: R times Λ's rows (flat columns as they are, S^3 columns times J⁻¹).
+        for i in range(3):
+            for b in range(nf):
+                j = flat_t[b]
+                H[qt + i, j] += R[i, 0] * P[qt, j] + R[i, 1] * P[qt + 1, j] + R[i, 2] * P[qt + 2, j]
+            for j in range(3):  # M3 = R Λ_oo
+                M3[i, j] = R[i, 0] * P[qt, qt + j] + R[i, 1] * P[qt + 1, qt + j] + R[i, 2] * P[qt + 2, qt + j]
+        # Curvature term E = -½ [R w]× J_l(r/2) J_l(r)⁻¹ on the S^3 block.
+        for i in range(3):
+            for j in range(3):
+                # (Jh Jinv)[i, j]
+                Jh_Jinv_0 = Jh[0, 0] * Jinv[0, j] + Jh[0, 1] * Jinv[1, j] + Jh[0, 2] * Jinv[2, j]
+                Jh_Jinv_1 = Jh[1, 0] * Jinv[0, j] + Jh[1, 1] * Jinv[1, j] + Jh[1, 2] * Jinv[2, j]
+                Jh_Jinv_2 = Jh[2, 0] * Jinv[0, j] + Jh[2, 1] * Jinv[1, j] + Jh[2, 2] * Jinv[2, j]
+                if i == 0:
+                    e_ij = -Rw2 * Jh_Jinv_1 + Rw1 * Jh_Jinv_2
+                elif i == 1:
+                    e_ij = Rw2 * Jh_Jinv_0 - Rw0 * Jh_Jinv_2
+                else:
+                    e_ij = -Rw1 * Jh_Jinv_0 + Rw0 * Jh_Jinv_1
+                H[qt + i, qt + j] += (M3[i, 0] * Jinv[0, j] + M3[i, 1] * Jinv[1, j] + M3[i, 2] * Jinv[2, j]
+                                      - 0.5 * e_ij)
+    for i in range(D):
+        G[i] = -G[i]
+    if not _solve(H, G, step, D):
+        return False
+    for i in range(D):
+        if not math.isfinite(step[i]):
+            return False
+    # Trust region: rotation steps at most π/2.
+    n = math.sqrt(step[qt] ** 2 + step[qt + 1] ** 2 + step[qt + 2] ** 2)
+    if n > 0.5 * math.pi:
+        s = (0.5 * math.pi) / n
+        step[qt] *= s
+        step[qt + 1] *= s
+        step[qt + 2] *= s
+    return True
+
+
+@_jit
+def _exp_inplace(mu, step, qa, qt, flat_a, flat_t):
+    """μ ← exp(μ, step): add on flat factors, Exp(step) ⊗ q on S^3."""
+    for k in range(flat_t.shape[0]):
+        mu[flat_a[k]] += step[flat_t[k]]
+    aw, ax, ay, az = _rotvec_quat(step[qt], step[qt + 1], step[qt + 2])
+    bw, bx, by, bz = mu[qa], mu[qa + 1], mu[qa + 2], mu[qa + 3]
+    mu[qa] = aw * bw - ax * bx - ay * by - az * bz
+    mu[qa + 1] = aw * bx + ax * bw + ay * bz - az * by
+    mu[qa + 2] = aw * by - ax * bz + ay * bw + az * bx
+    mu[qa + 3] = aw * bz + ax * by - ay * bx + az * bw
+
+
+@_jit
+def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
+                   mu_out, lam_out, status):
+    """Product of F Gaussians for n batch entries.
+
+    means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
+    S^3 factor; flat_a / flat_t (int64): ambient / tangent index of every flat coordinate.
+    ``fixed_iterations`` ≥ 0 runs exactly that many Newton steps on every entry; −1 iterates to
+    ``tol`` (at most ``max_iter`` steps). Writes the product mean ``mu_out (n, A)``, its precision
+    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean and ``status (n,)`` (0 converged,
+    1 not converged). Returns the number of entries not converged.
+    """
+    F, n, A = means.shape
+    D = precisions.shape[-1]
+    r = np.empty(D)
+    w = np.empty(D)
+    G = np.empty(D)
+    step = np.empty(D)
+    H = np.empty((D, D))
+    R = np.empty((3, 3))
+    Jinv = np.empty((3, 3))
+    Jh = np.empty((3, 3))
+    M3 = np.empty((3, 3))
+    mu = np.empty(A)
+    threshold = 0.1 * math.sqrt(tol)
+    failed = 0
+    for e in range(n):
+        for i in range(A):
+            mu[i] = means[0, e, i]
+        ok = True
+        if fixed_iterations >= 0:
+            for _ in range(fixed_iterations):
+                if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
+                                    H, G, step):
+                    ok = False
+                    break
+                _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+        else:
+            best = math.inf
+            stalled = 0
+            ok = False
+            for _ in range(max_iter):
+                if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
+                                    H, G, step):
+                    break
+                size = 0.0
+                for i in range(D):
+                    size = max(size, abs(step[i]))
+                if size < threshold:
+                    # Quadratic convergence: after a step s the error is O(s²); take it and stop.
+                    _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+                    ok = True
+                    break
+                if size < 0.5 * best:
+                    best = size
+                    stalled = 0
+                else:
+                    stalled += 1
+                    if stalled >= 4:  # the step stopped shrinking: near a cut locus
+                        break
+                _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+        status[e] = STATUS_CONVERGED if ok else STATUS_FAILED
+        if not ok:
+            failed += 1
+        for i in range(A):
+            mu_out[e, i] = mu[i]
+        # Precision at the mean: Σ_p T_p Λ_p T_pᵀ (T_p rotates the S^3 rows and columns by R_p).
+        L = lam_out[e]
+        for i in range(D):
+            for j in range(D):
+                L[i, j] = 0.0
+        for p in range(F):
+            m = means[p, e]
+            P = precisions[p, e]
+            _relative_rotvec(m, qa, mu, qa, r)
+            _half_rotation_matrix(r, R)
+            for i in range(D):
+                for j in range(D):
+                    H[i, j] = P[i, j]
+            # Rows of the S^3 block: H[o, :] = R P[o, :]
+            for j in range(D):
+                a0, a1, a2 = P[qt, j], P[qt + 1, j], P[qt + 2, j]
+                for i in range(3):
+                    H[qt + i, j] = R[i, 0] * a0 + R[i, 1] * a1 + R[i, 2] * a2
+            # Columns: L += H with H[:, o] ← H[:, o] Rᵀ
+            for i in range(D):
+                a0, a1, a2 = H[i, qt], H[i, qt + 1], H[i, qt + 2]
+                for j in range(D):
+                    if j < qt or j >= qt + 3:
+                        L[i, j] += H[i, j]
+                for j in range(3):
+                    L[i, qt + j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
+    return failed
+
+
+@_jit
+def rotate_matrices(P, p_index, R, r_index, starts, out):
+    """out[e] = A P[p_index[e]] Aᵀ for every e, with A block-diagonal: R[r_index[e]] (3 × 3) on the
+    3 × 3 blocks that begin at ``starts``, the identity elsewhere (a frame acting on a covariance
+    or precision of positions and orientations; see :meth:`tptorch.frames.Frame.apply_gaussian`).
+
+    P (m, D, D), p_index (n,), R (k, 3, 3), r_index (n,), starts (b,) (int64), out (n, D, D).
+    """
+    n = out.shape[0]
+    D = out.shape[1]
+    nb = starts.shape[0]
+    Y = np.empty((D, D))
+    rotated = np.zeros(D, dtype=np.bool_)
+    for b in range(nb):
+        for k in range(3):
+            rotated[starts[b] + k] = True
+    for e in range(n):
+        X = P[p_index[e]]
+        Q = R[r_index[e]]
+        O = out[e]
+        for i in range(D):
+            if not rotated[i]:
+                for j in range(D):
+                    Y[i, j] = X[i, j]
+        for b in range(nb):  # rows: Y = A X
+            s = starts[b]
+            for j in range(D):
+                x0, x1, x2 = X[s, j], X[s + 1, j], X[s + 2, j]
+                for i in range(3):
+                    Y[s + i, j] = Q[i, 0] * x0 + Q[i, 1] * x1 + Q[i, 2] * x2
+        for j in range(D):
+            if not rotated[j]:
+                for i in range(D):
+                    O[i, j] = Y[i, j]
+        for b in range(nb):  # columns: O = Y Aᵀ
+            s = starts[b]
+            for i in range(D):
+                y0, y1, y2 = Y[i, s], Y[i, s + 1], Y[i, s + 2]
+                for j in range(3):
+                    O[i, s + j] = y0 * Q[j, 0] + y1 * Q[j, 1] + y2 * Q[j, 2]
