@@ -88,6 +88,7 @@ def main() -> None:
     result["speedup"] = result["baseline_s_per_scene"] / result["ours_s_per_scene"]
     result["ours_confidence_mean"] = float(torch.cat(ours_c_same).mean())
     result["baseline_confidence_mean"] = float(torch.cat(base_c).mean())
+    result["ours_minus_baseline_confidence_mean"] = result["ours_confidence_mean"] - result["baseline_confidence_mean"]
     result["ours_confidence_mean_all_scenes"] = float(torch.cat(ours_c).mean())
     result["ours_not_worse_fraction"] = float((torch.cat(ours_c_same) >= torch.cat(base_c) - 1e-6).double().mean())
     if args.grid:

@@ -277,6 +277,11 @@ def product(
     and reported in one warning. ``iterations=k`` runs exactly k steps on the whole batch (a fixed
     cost and autograd graph, as planning uses). On flat manifolds one step is exact.
 
+    Where no autograd is needed (float64 CPU tensors, no input requiring a gradient) and the
+    manifold has one S^3 factor, the same algorithm runs compiled per batch entry
+    (:mod:`tptorch._kernels`, several times faster); otherwise, and with
+    ``NUMERICS.compiled_kernels = False``, in batched torch.
+
     All factors must share the manifold; their batch shapes broadcast. Returns a Gaussian of the
     broadcast batch shape.
     """
