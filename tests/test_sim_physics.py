@@ -146,3 +146,17 @@ def test_cli_fails_cleanly_when_every_attempt_fails(tmp_path):
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("error: grasp_side: only 0 of 1 demonstrations succeeded in 4 attempts")
     assert not list(tmp_path.glob("*.npz"))
+
+
+def test_poses_left_out_of_the_sweep_do_not_rest_in_physics(env):
+    """rests_on_one_surface (which the validation sweep uses) against PyBullet: boxes it accepts
+    stay put; a box centred on the platform's rim, or on the table overlapping the platform, moves."""
+    from tptorch.experiments.scenes import load_config, rests_on_one_surface
+
+    config = load_config(ROOT / "configs" / "scene.yaml")
+    for x, y, expect in [(0.40, 0.217, True), (0.55, 0.0, True), (0.45, 0.217, False), (0.46, 0.217, False)]:
+        assert bool(rests_on_one_surface(config, x, y)) == expect, (x, y)
+        start = env.box_pose_on_support(x, y)
+        env.reset(object_pose=[x, y, 0.0], settle_s=1.5, check_overlap=False)
+        moved = float(np.linalg.norm(env.object_pose("o")[:3] - start[:3]))
+        assert (moved < 0.002) if expect else (moved > 0.01), (x, y, moved)

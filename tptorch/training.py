@@ -259,13 +259,7 @@ def finish_skill(data: SkillData, em: TPGMM, candidates: Sequence[int], restarts
     c, r = divmod(best, restarts)
     em.history = history
     gmm = em.select((c, r))
-    resp, _ = e_step(gmm, x)
-    mean_phase = (resp * phase[:, None]).sum(0) / resp.sum(0).clamp_min(1e-300)
-    gmm.permute_components(torch.argsort(mean_phase))
-    traj = TPHSMM(ROBOT, gmm.n_components, P, dtype=x.dtype)
-    traj.gmm = gmm
-    # Hook used: TPHSMM._fit_dynamics (private; the same call TPHSMM.fit_select makes).
-    traj.dynamics = traj._fit_dynamics(data.seqs)
+    traj = TPHSMM.from_mixture(gmm, x, phase, data.seqs)
     skill = Skill.from_trajectory(spec, data.demos, traj, condition_regularization=condition_regularization)
     report = {
         "skill": spec.name, "chosen_k": int(candidates[c]), "candidates": list(candidates),

@@ -74,6 +74,24 @@ def support_height(config: Mapping, x, y) -> Tensor:
     return torch.where(inside, torch.full_like(x, top), torch.zeros_like(x))
 
 
+def rests_on_one_surface(config: Mapping, x, y, yaw=0.0, margin: float = 0.005) -> Tensor:
+    """Whether the box lying flat at (x, y) with heading ``yaw`` has its whole footprint, grown by
+    ``margin`` (m), on one surface: on the platform's top, or on the table clear of the platform.
+    This is conservative: a box whose centre is at the rim tumbles off, one on the table that
+    overlaps the platform is pushed away (tests/test_sim_physics.py), and one overhanging the rim
+    is not where any skill was shown. Elementwise → bool tensor."""
+    x = torch.as_tensor(x, dtype=torch.float64)
+    y = torch.as_tensor(y, dtype=torch.float64)
+    yaw = torch.as_tensor(yaw, dtype=torch.float64).expand_as(x)
+    hx, hy = (float(v) / 2 + margin for v in config["objects"]["o"]["size"][:2])
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    centre = support_height(config, x, y)
+    same = torch.ones_like(x, dtype=torch.bool)
+    for ax, ay in ((hx, hy), (hx, -hy), (-hx, hy), (-hx, -hy)):
+        same &= support_height(config, x + c * ax - s * ay, y + s * ax + c * ay) == centre
+    return same
+
+
 def box_pose(config: Mapping, x, y, yaw=0.0, z: Optional[float] = None) -> Tensor:
     """Pose (..., 7) of the box lying flat at (x, y) with heading ``yaw`` (z from the support if None)."""
     x = torch.as_tensor(x, dtype=torch.float64)

@@ -80,13 +80,17 @@ def roc_auc(scores, labels) -> Optional[float]:
     return float((ranks[labels].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
-def grid_poses(config, nx: int, ny: int) -> torch.Tensor:
-    from .scenes import box_pose
+def grid_poses(config, nx: int, ny: int) -> tuple[torch.Tensor, list]:
+    """Box poses (N, 7) on an ``nx × ny`` grid over the sweep area, and the grid points left out
+    because the box would straddle the platform's rim (:func:`~.scenes.rests_on_one_surface`)."""
+    from .scenes import box_pose, rests_on_one_surface
 
     xs = torch.linspace(*SWEEP_X, nx, dtype=torch.float64)
     ys = torch.linspace(*SWEEP_Y, ny, dtype=torch.float64)
-    X, Y = torch.meshgrid(xs, ys, indexing="ij")
-    return box_pose(config, X.reshape(-1), Y.reshape(-1))
+    X, Y = (t.reshape(-1) for t in torch.meshgrid(xs, ys, indexing="ij"))
+    ok = rests_on_one_surface(config, X, Y)
+    skipped = [[round(float(a), 3), round(float(b), 3)] for a, b in zip(X[~ok], Y[~ok])]
+    return box_pose(config, X[ok], Y[ok]), skipped
 
 
 def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 4, workers: int = 2,
@@ -101,7 +105,10 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     from ..skill import load_library
 
     skills = load_library(skills_dir)
-    poses = grid_poses(config, nx, ny)
+    poses, skipped = grid_poses(config, nx, ny)
+    if skipped:
+        print(f"validate: {len(skipped)} grid point(s) left out, the box would straddle the platform's rim: {skipped}",
+              file=sys.stderr)
     support = ["platform" if float(p[2]) > 0.03 else "table" for p in poses]
     jobs, plans = [], {}
     t0 = time.perf_counter()
@@ -131,7 +138,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
             results.append(r)
     exec_s = time.perf_counter() - t1
     results.sort(key=lambda r: (r["task"], r["pose_index"], r["candidate"]))
-    summary = {"poses": int(poses.shape[0]), "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
+    summary = {"poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
                "episodes_per_minute": 60 * len(results) / max(exec_s, 1e-9)}
     by = {(r["task"], r["pose_index"], r["candidate"]): r for r in results}
     table = []

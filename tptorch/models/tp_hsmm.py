@@ -141,17 +141,28 @@ class TPHSMM(torch.nn.Module):
         phase = torch.cat([torch.arange(s.shape[0], dtype=x.dtype) / s.shape[0] for s in sub])
         gmm, report = TPGMM.fit_select(manifold, x, P, candidates, restarts=restarts, init=init, phase=phase,
                                        max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
-        # Component order = temporal order (mean phase under the posterior).
-        resp, _ = e_step(gmm, x)
-        mean_phase = (resp * phase[:, None]).sum(0) / resp.sum(0).clamp_min(1e-300)
-        gmm.permute_components(torch.argsort(mean_phase))
-        model = cls(manifold, gmm.n_components, P, dtype=x.dtype)
-        model.gmm = gmm
-        model.dynamics = model._fit_dynamics(seqs)
+        model = cls.from_mixture(gmm, x, phase, seqs)
         report.update(n_samples=int(x.shape[0]), subsample=subsample)
         return model, report
 
-    def _fit_dynamics(self, seqs: list[Tensor]) -> HSMMDynamics:
+    @classmethod
+    def from_mixture(cls, gmm: TPGMM, x: Tensor, phase: Tensor, seqs: list[Tensor]) -> "TPHSMM":
+        """A TP-HSMM from a fitted TP-GMM (unbatched): components put in temporal order (mean phase
+        of ``x (N, P, A)`` under the posterior, ``phase (N,)`` in [0, 1)), then transitions and
+        durations fitted to the demonstrations ``seqs`` (each ``(T_m, P, A)``) by
+        :meth:`fit_dynamics`. ``gmm`` is reordered in place."""
+        resp, _ = e_step(gmm, x)
+        mean_phase = (resp * phase[:, None]).sum(0) / resp.sum(0).clamp_min(1e-300)
+        gmm.permute_components(torch.argsort(mean_phase))
+        model = cls(gmm.manifold, gmm.n_components, gmm.n_frames, dtype=x.dtype)
+        model.gmm = gmm
+        model.dynamics = model.fit_dynamics(seqs)
+        return model
+
+    def fit_dynamics(self, seqs: list[Tensor]) -> HSMMDynamics:
+        """Left-to-right transitions and Gaussian durations from the demonstrations ``seqs`` (each
+        ``(T_m, P, A)``): a monotone arg-max segmentation gives rough dynamics, Viterbi under them
+        the final state sequences."""
         K = self.n_components
         emissions = [component_log_prob(self.gmm, s) for s in seqs]  # (T_m, K) each, full rate
         log_w = self.gmm.log_weights
