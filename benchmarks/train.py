@@ -37,6 +37,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import yaml  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -115,10 +117,18 @@ def time_library(demos_dir: Path):
     for name, (objects, free, frames, _) in LIBRARY.items():
         if name not in library:
             continue
+        # The shipped specs (configs/skills) for the shipped demonstrations; LIBRARY's for synthetic ones.
+        config = ROOT / "configs" / "skills" / f"{name}.yaml"
+        options = {}
+        if files and config.exists():
+            spec = SkillSpec.from_config(config)
+            options["candidates"] = yaml.safe_load(config.read_text())["model"]["candidates"]  # as train.py
+        else:
+            spec = SkillSpec(name, objects, free, frames)
         t = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            _, report = Skill.fit(SkillSpec(name, objects, free, frames), library[name])
+            _, report = Skill.fit(spec, library[name], **options)
         per_skill[name] = round(time.perf_counter() - t, 4)
         chosen_k[name] = report["chosen_k"]
         n_demos[name] = report["n_demonstrations"]

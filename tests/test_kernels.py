@@ -123,3 +123,16 @@ def test_autograd_takes_the_torch_path(gen):
     p = product(f.apply_gaussian(g1), g2, iterations=4)
     p.mean.sum().backward()
     assert mean.grad is not None and torch.isfinite(mean.grad).all() and mean.grad.abs().sum() > 0
+
+
+def test_quaternion_log_kernel_equals_torch(gen, monkeypatch):
+    """S^3 log on broadcast batches, near the identity, at antipodal points and for -q."""
+    Q = UnitQuaternion()
+    x = random_quaternions(40, gen).view(40, 1, 4)
+    small = Q.exp(x[:5, 0], torch.randn(5, 3, generator=gen) * 1e-5)  # Taylor branch
+    far = Q.exp(x[:5, 0], torch.tensor([[0.0, 0.0, 3.14159]]).expand(5, 3))  # near the cut locus
+    y = torch.cat([random_quaternions(7, gen), -x[:1, 0]]).view(1, 8, 4)
+    for a, b in ((x, y), (x[:5, 0], small), (x[:5, 0], far), (x[:5, 0], -x[:5, 0])):
+        (fast, _), (ref, _) = _both(lambda: Q.log(a, b), monkeypatch)
+        assert fast.shape == ref.shape
+        assert torch.allclose(fast, ref, atol=1e-13, rtol=0)

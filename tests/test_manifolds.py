@@ -10,6 +10,9 @@ from tptorch.manifolds import (
 )
 from conftest import random_quaternions
 
+# Every test here runs on the compiled kernels and on the torch path.
+pytestmark = pytest.mark.usefixtures("both_paths")
+
 S3 = UnitQuaternion()
 
 

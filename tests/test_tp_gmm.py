@@ -115,6 +115,27 @@ def test_batched_candidates_equal_separate_runs():
         assert float(resp[i, :, k:].abs().max() if k < 4 else 0.0) == 0.0
 
 
+def test_converged_candidates_stop_independently():
+    """With a tolerance, candidates converge after different numbers of iterations; each batch
+    entry's result equals fitting that candidate alone (so BIC's choice cannot depend on which
+    other candidates were in the batch)."""
+    X = torch.tensor(_blobs(seed=3))[:, None, :]
+    phase = torch.rand(X.shape[0], generator=torch.Generator().manual_seed(1))
+    cands = [2, 3, 5]
+    active = torch.arange(5)[None] < torch.tensor(cands)[:, None]
+    batch = TPGMM(Euclidean(3), 5, 1, batch_shape=(3,), active=active).fit(X, phase=phase, max_iter=300, tol=1e-5)
+    iterations = []
+    for i, k in enumerate(cands):
+        single = TPGMM(Euclidean(3), k, 1).fit(X, phase=phase, max_iter=300, tol=1e-5)
+        iterations.append(single.history.shape[0])
+        sel = batch.select(i)
+        torch.testing.assert_close(sel.means, single.means, atol=1e-10, rtol=0)
+        torch.testing.assert_close(sel.covs, single.covs, atol=1e-10, rtol=0)
+        torch.testing.assert_close(sel.log_weights, single.log_weights, atol=1e-10, rtol=0)
+    assert len(set(iterations)) > 1  # the case is meaningful: they did stop at different times
+    assert batch.history.shape[0] == max(iterations)
+
+
 @pytest.mark.filterwarnings("ignore:TPGMM.fit")
 def test_batched_restarts_equal_separate_runs(gen):
     X = torch.tensor(_blobs(seed=4))[:, None, :]

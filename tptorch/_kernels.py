@@ -1,7 +1,8 @@
 """Compiled (numba) kernels for Gaussian products and frame transforms, used where autograd is not.
 
-Gaussian products on R^n × S^3 × R^m (:func:`newton_product`) and frame rotations of covariances
-or precisions (:func:`rotate_matrices`).
+Gaussian products on R^n × S^3 × R^m (:func:`newton_product`), frame rotations of covariances
+or precisions (:func:`rotate_matrices`) and the S^3 log map (:func:`quaternion_log`, the bulk of
+EM on poses and robot states).
 
 :func:`tptorch.gaussian.product` solves the product's fixed-point equation by Newton's method.
 In torch every step is a few dozen passes over batches of D × D matrices; for the tiny matrices
@@ -13,7 +14,8 @@ the same stopping rules (step below 0.1·√tol; give up after four steps that d
 step). ``tests/test_kernels.py`` checks it against the torch implementation.
 
 The kernels are used only where autograd is not needed (no input requires a gradient, or grad
-mode is off) and for float64 CPU tensors; products also need a manifold with exactly one S^3
+mode is off) and for float64 CPU tensors (numba's numpy error model: a division by zero gives
+inf/NaN as in torch, not an exception); products also need a manifold with exactly one S^3
 factor (poses, robot states, S^3). Set ``tptorch.settings.NUMERICS.compiled_kernels = False`` to
 use the torch path everywhere. Compiled code is cached on disk by numba (first use: seconds).
 """
@@ -27,7 +29,7 @@ import numpy as np
 try:  # numba is a dependency; the torch path is the fallback if it cannot be imported
     import numba
 
-    _jit = numba.njit(cache=True, nogil=True)
+    _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised only without numba
     numba = None
@@ -397,3 +399,11 @@ def rotate_matrices(P, p_index, R, r_index, starts, out):
                 y0, y1, y2 = Y[i, s], Y[i, s + 1], Y[i, s + 2]
                 for j in range(3):
                     O[i, s + j] = y0 * Q[j, 0] + y1 * Q[j, 1] + y2 * Q[j, 2]
+
+
+@_jit
+def quaternion_log(x, y, out):
+    """out[e] = Log(y[e] ⊗ x[e]⁻¹): the world-frame rotation vector of y relative to x, on the
+    hemisphere w ≥ 0 (:meth:`tptorch.manifolds.UnitQuaternion.log`). x, y (n, 4); out (n, 3)."""
+    for e in range(out.shape[0]):
+        _relative_rotvec(x[e], 0, y[e], 0, out[e])

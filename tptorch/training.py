@@ -48,7 +48,7 @@ from torch.utils.data import DataLoader, Dataset
 from .data import Demonstration, load, load_library
 from .manifolds import ROBOT
 from .models.conditions import CONDITION_REGULARIZATION, ConditionRegularization
-from .models.tp_gmm import TPGMM, Regularization, bic, e_step, m_step
+from .models.tp_gmm import TPGMM, Regularization, bic, e_step, keep_converged, m_step
 from .models.tp_hsmm import DEFAULT_SUBSAMPLE, TPHSMM
 from .settings import warn
 from .skill import DEFAULT_CANDIDATES, Skill, SkillSpec, _check_demos, choose_frames, demo_sequences
@@ -391,6 +391,7 @@ class SkillEMModule(L.LightningModule):
         self.em = em
         self._loglik = loglik
         self._history = [loglik.mean(-1)]
+        self._done = torch.zeros(C, restarts, dtype=torch.bool)  # converged entries keep their parameters
 
     def configure_optimizers(self):
         return None  # EM has closed-form updates: no optimizer
@@ -403,11 +404,15 @@ class SkillEMModule(L.LightningModule):
         x = batch
         t0 = time.perf_counter()
         with torch.no_grad():
-            self.em.set_parameters(m_step(self.em, x, self._resp, ridge=self._ridge), validate=False)
+            params = keep_converged(self.em, m_step(self.em, x, self._resp, ridge=self._ridge), self._done)
+            self.em.set_parameters(params, validate=False)
             self._resp, self._loglik = e_step(self.em, x)
         step_s = time.perf_counter() - t0
         mean_ll = self._loglik.mean(-1)  # (C, R)
-        self.loglik_delta = float((mean_ll - self._history[-1]).abs().max())
+        delta = (mean_ll - self._history[-1]).abs()
+        # As TPGMM.fit: an entry whose change fell below tol keeps its parameters from now on.
+        self._done |= delta < self.hparams.tol
+        self.loglik_delta = float(delta.max())
         self._history.append(mean_ll)
         self._log_step(x, mean_ll, step_s)
         return None

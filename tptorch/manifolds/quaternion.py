@@ -119,6 +119,14 @@ class UnitQuaternion(Manifold):
         return quat_multiply(rotvec_to_quat(v), x)
 
     def log(self, x: Tensor, y: Tensor) -> Tensor:
+        if _compiled(x, y):
+            from .. import _kernels
+
+            x, y = torch.broadcast_tensors(x, y)
+            out = torch.empty(*x.shape[:-1], 3, dtype=x.dtype)
+            _kernels.quaternion_log(x.reshape(-1, 4).contiguous().numpy(), y.reshape(-1, 4).contiguous().numpy(),
+                                    out.view(-1, 3).numpy())
+            return out
         return quat_to_rotvec(quat_multiply(y, quat_conjugate(x)))
 
     def transport_matrix(self, x: Tensor, y: Tensor) -> Tensor:
@@ -147,6 +155,15 @@ class UnitQuaternion(Manifold):
         e = torch.zeros(*batch_shape, 4, dtype=dtype, device=device)
         e[..., 0] = 1.0
         return e
+
+
+def _compiled(x: Tensor, y: Tensor) -> bool:
+    """Whether the compiled kernel (same formula, no autograd) may compute a log of x and y."""
+    from .. import _kernels
+
+    return (NUMERICS.compiled_kernels and _kernels.AVAILABLE and x.dtype == torch.float64 and y.dtype == torch.float64
+            and x.device.type == "cpu" and y.device.type == "cpu"
+            and not (torch.is_grad_enabled() and (x.requires_grad or y.requires_grad)))
 
 
 def hat(v: Tensor) -> Tensor:

@@ -48,6 +48,7 @@ __all__ = [
     "bic",
     "e_step",
     "m_step",
+    "keep_converged",
     "manifold_from_name",
     "manifold_name",
     "n_free_parameters",
@@ -333,7 +334,9 @@ class TPGMM(torch.nn.Module):
         Starts from :meth:`initialize` (``init`` = "time" or "kmeans"; None keeps the current
         parameters), then alternates :func:`e_step` and :func:`m_step` until the mean per-sample
         log-likelihood of every batch entry changes by less than ``tol`` (nats per sample) or
-        ``max_iter`` iterations. ``self.history (iters, *batch_shape)`` records the mean per-sample
+        ``max_iter`` iterations. An entry that has converged keeps its parameters while the others
+        go on (:func:`keep_converged`), so each entry's result is what fitting it alone gives,
+        whatever else is in the batch (e.g. the candidate K of :meth:`fit_select`). ``self.history (iters, *batch_shape)`` records the mean per-sample
         log-likelihood at each E-step (of the parameters before that iteration's M-step).
         Non-convergence warns. Returns ``self``.
         """
@@ -348,15 +351,18 @@ class TPGMM(torch.nn.Module):
         history = []
         prev = None
         converged = False
+        done = torch.zeros(self.batch_shape, dtype=torch.bool)
         for _ in range(max_iter):
             resp, loglik = e_step(self, x)
             mean_ll = loglik.mean(-1)
             history.append(mean_ll)
-            if prev is not None and float((mean_ll - prev).abs().max()) < tol:
-                converged = True
-                break
+            if prev is not None:
+                done |= (mean_ll - prev).abs() < tol
+                if bool(done.all()):
+                    converged = True
+                    break
             prev = mean_ll
-            self.set_parameters(m_step(self, x, resp, ridge=ridge), validate=False)
+            self.set_parameters(keep_converged(self, m_step(self, x, resp, ridge=ridge), done), validate=False)
         if not converged:
             resp, loglik = e_step(self, x)
             history.append(loglik.mean(-1))
@@ -496,6 +502,18 @@ def e_step(model: TPGMM, x: Tensor):
     # Negligible responsibilities become exactly 0 (see NUMERICS.log_zero: no subnormals downstream).
     resp = torch.where(log_resp < NUMERICS.log_zero, 0.0, torch.exp(log_resp)) * model.active.unsqueeze(-2)
     return resp, loglik
+
+
+def keep_converged(model: TPGMM, params: TPGMMParameters, done: Tensor) -> TPGMMParameters:
+    """``params`` (e.g. from :func:`m_step`) except where ``done (*batch_shape)`` is True: those
+    batch entries keep ``model``'s current parameters (they have converged)."""
+    if not bool(done.any()):
+        return params
+    lw, mu, cov = params
+    d = done.reshape(*done.shape, 1)
+    return TPGMMParameters(torch.where(d, model.log_weights, lw),
+                           torch.where(d[..., None, None], model.means, mu),
+                           torch.where(d[..., None, None, None], model.covs, cov))
 
 
 def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, warm_start: bool = True,
