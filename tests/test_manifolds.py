@@ -162,3 +162,19 @@ def test_so3_jacobians_match_autograd(gen):
         J2 = torch.autograd.functional.jacobian(g, r)
         assert torch.allclose(J2, -hat(quat_to_matrix(rotvec_to_quat(r)) @ w) @ left_jacobian(r), atol=1e-9)
         assert torch.allclose(left_jacobian(r) @ left_jacobian_inverse(r), torch.eye(3), atol=1e-9)
+
+
+def test_broadcast_shapes_helper_equals_torch():
+    from itertools import product as cartesian
+
+    from tptorch.manifolds.base import broadcast_shapes
+
+    dims = [(), (1,), (3,), (2, 1), (1, 3), (2, 3), (4, 1, 1), (0,), (0, 3)]
+    for a, b in cartesian(dims, dims):
+        try:
+            expect = torch.broadcast_shapes(a, b)
+        except RuntimeError:
+            with pytest.raises(RuntimeError):
+                broadcast_shapes(a, b)
+            continue
+        assert broadcast_shapes(a, b) == expect

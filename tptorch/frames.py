@@ -21,7 +21,7 @@ from torch import Tensor
 
 from .gaussian import Gaussian
 from .manifolds import Euclidean, Manifold, Product, UnitQuaternion, block_diag
-from .manifolds.base import check_trailing
+from .manifolds.base import broadcast_shapes, check_trailing
 from .manifolds.quaternion import quat_conjugate, quat_multiply, quat_to_matrix
 
 _POSE_SIZES = {3: "point", 4: "quaternion", 7: "pose", 8: "robot state"}
@@ -39,6 +39,7 @@ class Frame:
         self.position = position
         self.rotation = rotation
         self._matrix: Optional[Tensor] = None
+        self._batch_shape: Optional[torch.Size] = None
 
     @classmethod
     def from_pose(cls, pose: Tensor, *, validate: bool = True) -> "Frame":
@@ -56,7 +57,9 @@ class Frame:
 
     @property
     def batch_shape(self) -> torch.Size:
-        return torch.broadcast_shapes(self.position.shape[:-1], self.rotation.shape[:-1])
+        if self._batch_shape is None:
+            self._batch_shape = broadcast_shapes(self.position.shape[:-1], self.rotation.shape[:-1])
+        return self._batch_shape
 
     @property
     def rotation_matrix(self) -> Tensor:
@@ -166,7 +169,7 @@ class Frame:
         if (NUMERICS.compiled_kernels and _kernels.AVAILABLE and not needs_grad and X.dtype == torch.float64
                 and R.dtype == torch.float64 and X.device.type == "cpu"):
             D = X.shape[-1]
-            out_batch = torch.broadcast_shapes(batch, self.batch_shape)
+            out_batch = broadcast_shapes(batch, self.batch_shape)
             X = X.expand(*batch, D, D)
             R = R.expand(*self.batch_shape, 3, 3)
             x_index = torch.arange(batch.numel()).reshape(batch).expand(out_batch).reshape(-1)

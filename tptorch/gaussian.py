@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from .manifolds import Manifold
-from .manifolds.base import check_trailing
+from .manifolds.base import broadcast_shapes, check_trailing
 from .settings import NUMERICS, warn
 
 Ridge = Union[float, Tensor, None]
@@ -74,7 +74,7 @@ class Gaussian:
             manifold.check_point(mean, "mean")
             _check_cov(cov, manifold.dim, "cov")
             try:
-                torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+                broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
             except RuntimeError:
                 raise ValueError(
                     f"mean {tuple(mean.shape)} and cov {tuple(cov.shape)}: batch shapes do not broadcast"
@@ -98,7 +98,7 @@ class Gaussian:
     @property
     def batch_shape(self) -> torch.Size:
         m = self._cov if self._cov is not None else self._precision
-        return torch.broadcast_shapes(self.mean.shape[:-1], m.shape[:-2])
+        return broadcast_shapes(self.mean.shape[:-1], m.shape[:-2])
 
     @property
     def scale_tril(self) -> Tensor:
@@ -146,7 +146,7 @@ class Gaussian:
             half_logdet = -torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
         else:
             L = self.scale_tril
-            L = L.expand(*torch.broadcast_shapes(L.shape[:-2], v.shape[:-1]), *L.shape[-2:])
+            L = L.expand(*broadcast_shapes(L.shape[:-2], v.shape[:-1]), *L.shape[-2:])
             z = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)
             half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
         return -0.5 * (z * z).sum(-1) - half_logdet - 0.5 * D * math.log(2 * math.pi)
@@ -297,7 +297,7 @@ def product(
             raise ValueError(f"gaussians[{i}]: manifold {g.manifold} differs from {M} of gaussians[0]")
     if len(gaussians) == 1:
         return gaussians[0]  # the product of one factor is itself
-    batch = torch.broadcast_shapes(*[g.batch_shape for g in gaussians])
+    batch = broadcast_shapes(*[g.batch_shape for g in gaussians])
     A, D = M.ambient_dim, M.dim
     means = [g.mean.expand(*batch, A) for g in gaussians]
     precisions = [g.precision.expand(*batch, D, D) for g in gaussians]
@@ -500,7 +500,7 @@ def _newton_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
 def stack(gaussians: Sequence[Gaussian], dim: int = 0) -> Gaussian:
     """Stack Gaussians of equal batch shape along a new batch dimension ``dim``."""
     M = gaussians[0].manifold
-    b = torch.broadcast_shapes(*[g.batch_shape for g in gaussians])
+    b = broadcast_shapes(*[g.batch_shape for g in gaussians])
     mean = torch.stack([g.mean.expand(*b, M.ambient_dim) for g in gaussians], dim if dim >= 0 else dim - 1)
     cov = torch.stack([g.cov.expand(*b, M.dim, M.dim) for g in gaussians], dim if dim >= 0 else dim - 2)
     return Gaussian(M, mean, cov, validate=False)

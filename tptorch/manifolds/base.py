@@ -78,3 +78,17 @@ def safe_norm(v: Tensor, dim: int = -1) -> Tensor:
     sq = (v * v).sum(dim)
     positive = sq > 0
     return torch.where(positive, torch.sqrt(torch.where(positive, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+def broadcast_shapes(*shapes) -> torch.Size:
+    """``torch.broadcast_shapes`` for shapes (tuples or ``torch.Size``), in plain Python: torch's
+    own takes ~30 µs a call, which adds up when planning calls it thousands of times."""
+    n = max((len(s) for s in shapes), default=0)
+    out = [1] * n
+    for s in shapes:
+        for i, d in enumerate(s, n - len(s)):
+            if d != 1:
+                if out[i] != 1 and out[i] != d:
+                    raise RuntimeError(f"shapes {[tuple(t) for t in shapes]} do not broadcast (dimension {i - n})")
+                out[i] = d
+    return torch.Size(out)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .base import Manifold
+from .base import Manifold, broadcast_shapes
 
 
 class Euclidean(Manifold):
@@ -24,10 +24,10 @@ class Euclidean(Manifold):
         return y - x
 
     def transport(self, x: Tensor, y: Tensor, v: Tensor) -> Tensor:
-        return torch.broadcast_to(v, torch.broadcast_shapes(v.shape, x.shape, y.shape))
+        return torch.broadcast_to(v, broadcast_shapes(v.shape, x.shape, y.shape))
 
     def transport_matrix(self, x: Tensor, y: Tensor) -> Tensor:
-        batch = torch.broadcast_shapes(x.shape[:-1], y.shape[:-1])
+        batch = broadcast_shapes(x.shape[:-1], y.shape[:-1])
         return torch.eye(self.dim, dtype=x.dtype, device=x.device).expand(*batch, self.dim, self.dim)
 
     def transport_bilinear(self, x: Tensor, y: Tensor, P: Tensor) -> Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .base import Manifold, check_trailing
+from .base import Manifold, broadcast_shapes, check_trailing
 from .euclidean import Euclidean
 from .quaternion import UnitQuaternion
 
@@ -62,7 +62,7 @@ class Product(Manifold):
     def transport_bilinear(self, x: Tensor, y: Tensor, P: Tensor) -> Tensor:
         # Only curved factors move: rotate their rows and columns, leave flat blocks alone
         # (cheaper than a full T P Tᵀ with a block-diagonal T).
-        batch = torch.broadcast_shapes(x.shape[:-1], y.shape[:-1], P.shape[:-2])
+        batch = broadcast_shapes(x.shape[:-1], y.shape[:-1], P.shape[:-2])
         out = P.expand(*batch, self.dim, self.dim)
         xs, ys = self.split_point(x), self.split_point(y)
         for f, a, b, s in zip(self.factors, xs, ys, self.tangent_slices):
@@ -100,7 +100,7 @@ class Product(Manifold):
 
 def block_diag(blocks: list[Tensor]) -> Tensor:
     """Batched block-diagonal matrix from blocks ``(..., d_i, d_i)`` → ``(..., D, D)``."""
-    batch = torch.broadcast_shapes(*[b.shape[:-2] for b in blocks])
+    batch = broadcast_shapes(*[b.shape[:-2] for b in blocks])
     D = sum(b.shape[-1] for b in blocks)
     out = blocks[0].new_zeros(*batch, D, D)
     i = 0
