@@ -433,7 +433,7 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
                                             mu.numpy(), lam.numpy(), status.numpy())
     if iterations is None and failed:
         warn(f"Gaussian product on {M}: {failed} of {n} not converged (tol {tol:.0e}, "
-             f"at most {max_iter} iterations; their factors may be near each other's cut locus)")
+             f"at most {max_iter} iterations; their factors may be near each other's cut locus)", stacklevel=4)
     g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
     g._precision_tril = torch.linalg.cholesky(g._precision)
     return g

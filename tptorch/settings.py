@@ -40,5 +40,7 @@ class Numerics:
 NUMERICS = Numerics()
 
 
-def warn(message: str) -> None:
-    warnings.warn(message, NumericalWarning, stacklevel=3)
+def warn(message: str, stacklevel: int = 3) -> None:
+    """Issue a :class:`NumericalWarning` attributed to the caller of the function that warns
+    (``stacklevel`` 3; one more per helper in between)."""
+    warnings.warn(message, NumericalWarning, stacklevel=stacklevel)
