@@ -6,9 +6,15 @@
   physics with the full impedance controller in the loop (kinematics by the numpy evaluation of
   the pytorch-kinematics chain, the default of SimEnv).
 - realtime_factor_single_torch: the same with pytorch-kinematics called every step (baseline).
-- realtime_factor_batch: aggregate over --envs environments stepped together with one batched
-  pytorch-kinematics call per control step (tptorch.sim.track_batch);
-  realtime_factor_batch_numpy: the same with the batched numpy evaluation of the chain.
+- realtime_factor_batch_one_process: aggregate over --envs environments stepped together in
+  this process with one batched pytorch-kinematics call per control step
+  (tptorch.sim.track_batch); realtime_factor_batch_one_process_numpy: the same with the batched
+  numpy evaluation of the chain.
+- realtime_factor_batch: the batched numpy run split over --processes worker processes (default
+  one per core), each stepping its share of the environments together with one batched
+  kinematics call per control step; aggregate simulated seconds per wall-clock second, from a
+  common start to the last finish. One process is bound by PyBullet's own stepping
+  (realtime_factor_physics_only), so the batch scales with cores, not with batching alone.
 - realtime_factor_physics_only: PyBullet's own cost per 1 ms step for one environment (step,
   joint-state read, inverse dynamics), the ceiling for any controller on this machine.
 The null-space posture (one IK per reference) is solved before the clock starts.
@@ -53,10 +59,46 @@ def start_state(ref0: np.ndarray) -> np.ndarray:
     return ref0.copy()
 
 
+def _batch_worker(args) -> tuple[float, float, float]:
+    """One process's share of the batch: (simulated seconds, start, end) on the shared clock."""
+    n, seconds, offset, barrier = args
+    import torch
+
+    torch.set_num_threads(1)
+    envs = [SimEnv() for _ in range(n)]
+    refs = [sweep_reference(seconds, envs[0].reference_rate_hz, phase=0.2 * (offset + b)) for b in range(n)]
+    for e, r in zip(envs, refs):
+        e.reset(robot_state=r[0])
+    postures = np.stack([e.inverse_kinematics(r[-1, :3], r[-1, 3:7]) for e, r in zip(envs, refs)])
+    barrier.wait()
+    t = time.time()
+    track_batch(envs, refs, kinematics="numpy", posture=postures)
+    end = time.time()
+    for e in envs:
+        e.close()
+    return n * seconds, t, end
+
+
+def _batch_processes(n_envs: int, seconds: float, processes: int) -> float:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    manager = ctx.Manager()
+    barrier = manager.Barrier(processes)
+    shares = [n_envs // processes + (1 if i < n_envs % processes else 0) for i in range(processes)]
+    offsets = np.cumsum([0] + shares[:-1])
+    with ctx.Pool(processes) as pool:
+        out = pool.map(_batch_worker, [(n, seconds, int(o), barrier) for n, o in zip(shares, offsets)])
+    manager.shutdown()
+    simulated = sum(o[0] for o in out)
+    return simulated / (max(o[2] for o in out) - min(o[1] for o in out))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--envs", type=int, default=32)
+    ap.add_argument("--processes", type=int, default=os.cpu_count() or 1, help="worker processes of the split batch run")
     args = ap.parse_args()
     try:
         import torch
@@ -109,7 +151,8 @@ def main() -> None:
     for e, r in zip(envs, refs):
         e.reset(robot_state=r[0])
     postures = [e.inverse_kinematics(r[-1, :3], r[-1, 3:7]) for e, r in zip(envs, refs)]  # one-off, not per step
-    for name, backend in (("realtime_factor_batch", "torch"), ("realtime_factor_batch_numpy", "numpy")):
+    for name, backend in (("realtime_factor_batch_one_process", "torch"),
+                          ("realtime_factor_batch_one_process_numpy", "numpy")):
         for e, r in zip(envs, refs):
             e.reset(robot_state=r[0])
         t = time.perf_counter()
@@ -119,6 +162,8 @@ def main() -> None:
         out[name.replace("realtime_factor", "tracking_rms_position_m")] = round(float(np.sqrt(np.mean([r.rms_position_error**2 for r in results]))), 5)
     for e in envs:
         e.close()
+    out["processes"] = args.processes
+    out["realtime_factor_batch"] = round(_batch_processes(args.envs, args.seconds, args.processes), 2)
     print(json.dumps(out))
 
 
