@@ -136,3 +136,15 @@ def test_quaternion_log_kernel_equals_torch(gen, monkeypatch):
         (fast, _), (ref, _) = _both(lambda: Q.log(a, b), monkeypatch)
         assert fast.shape == ref.shape
         assert torch.allclose(fast, ref, atol=1e-13, rtol=0)
+
+
+@pytest.mark.parametrize("manifold", [ROBOT, POSE], ids=["robot", "pose"])
+def test_product_log_kernel_equals_torch(manifold, gen, monkeypatch):
+    """Product.log with one or both sides broadcast, as EM uses it: (K, P, 1, A) against (P, N, A)."""
+    K, P, N = 4, 2, 9
+    mu = _points(manifold, K * P, gen, 0.3).view(K, P, 1, -1)
+    x = _points(manifold, P * N, gen, 0.3).view(P, N, -1)
+    for a, b in ((mu, x), (x, mu), (x[0], x[1]), (mu[:, :, 0], mu[0, 0])):
+        (fast, _), (ref, _) = _both(lambda: manifold.log(a, b), monkeypatch)
+        assert fast.shape == ref.shape
+        assert torch.allclose(fast, ref, atol=1e-13, rtol=0)

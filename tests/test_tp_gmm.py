@@ -92,7 +92,8 @@ def test_em_never_decreases_euclidean_and_robot(gen):
     frames = Frame.from_pose(torch.tensor([[0.0, 0, 0, 1, 0, 0, 0], [0.5, 0.1, 0, 0.8, 0, 0.6, 0]]))
     x = frames.apply_inverse(robot[:, None, :])
     m = TPGMM(ROBOT, 5, 2).fit(x, phase=t.clamp(max=0.999), tol=1e-10, max_iter=60)
-    assert bool((m.history.diff(dim=0) >= -1e-7).all()), m.history.diff(dim=0).min()
+    # Generalised EM on the manifold: monotone up to rounding.
+    assert bool((m.history.diff(dim=0) >= -1e-12).all()), m.history.diff(dim=0).min()
     assert m.history[-1] > m.history[0]
 
 
@@ -155,7 +156,7 @@ def test_flat_fast_path_equals_tangent_path(gen):
     m = TPGMM(Euclidean(3), 3, 1).initialize(X, init="kmeans", generator=gen)
     fast = tp_gmm.component_log_prob(m, X)
     L = torch.linalg.cholesky(m.covs)
-    maha = tp_gmm._tangent_mahalanobis(m.manifold, X, m.means[None], L[None])[0]  # (K, P, N)
+    maha = tp_gmm._tangent_mahalanobis(m.manifold, X, m.means[None], L[None], m.active[None])[0]  # (K, P, N)
     ref = (-0.5 * maha - torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)[..., None]).sum(1).T - 1.5 * math.log(2 * math.pi)
     torch.testing.assert_close(fast, ref, atol=1e-9, rtol=0)
     # and against scipy
@@ -198,3 +199,31 @@ def test_bad_input_raises():
         TPGMM(ROBOT, 0, 2)
     with pytest.raises(ValueError, match="init"):
         m.fit(good, init="bogus")
+
+
+def test_tangent_log_cache_changes_nothing(gen, monkeypatch):
+    """EM on the robot manifold with padded candidates: the same fit with the E-step's tangent
+    vectors reused by the M-step (and padded components skipped) as with every log recomputed."""
+    t = torch.linspace(0, 1, 120)
+    pos = torch.stack([0.3 * torch.cos(2 * t), 0.3 * torch.sin(2 * t), 0.2 * t], -1) + 0.01 * torch.randn(120, 3, generator=gen)
+    from tptorch.manifolds.quaternion import rotvec_to_quat
+
+    quat = rotvec_to_quat(torch.stack([1.5 * t, torch.zeros_like(t), t], -1) + 0.05 * torch.randn(120, 3, generator=gen))
+    robot = torch.cat([pos, quat, 0.04 + 0.01 * torch.randn(120, 1, generator=gen)], -1)
+    x = Frame.from_pose(torch.tensor([[0.0, 0, 0, 1, 0, 0, 0], [0.4, 0.1, 0, 0.8, 0, 0.6, 0]])).apply_inverse(robot[:, None, :])
+    phase = t.clamp(max=0.999)
+
+    def fit():
+        model, _ = TPGMM.fit_select(ROBOT, x, 2, [2, 3, 4], phase=phase, max_iter=15, tol=0.0)
+        return model
+
+    cached = fit()
+
+    class NoStore(dict):
+        def __setitem__(self, key, value):
+            pass
+
+    monkeypatch.setattr(tp_gmm, "_log_cache", NoStore())
+    fresh = fit()
+    torch.testing.assert_close(cached.means, fresh.means, atol=1e-12, rtol=0)
+    torch.testing.assert_close(cached.covs, fresh.covs, atol=1e-12, rtol=0)

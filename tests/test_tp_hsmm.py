@@ -158,3 +158,22 @@ def test_bad_sequences_raise():
     bad[4, 1, 3] = 3.0
     with pytest.raises(ValueError, match="unit norm"):
         model.fit([bad])
+
+
+def test_em_on_shipped_demonstrations_is_monotone():
+    """Every candidate K of a real skill (grasp_side: robot manifold, three frames): the mean
+    log-likelihood never decreases over the EM iterations (generalised EM step on S^3; before
+    it, the tangent-space M-step dipped by up to 0.02 nats per sample here)."""
+    from pathlib import Path
+
+    from tptorch import data
+    from tptorch.skill import Skill, SkillSpec
+
+    root = Path(__file__).resolve().parents[1]
+    spec = SkillSpec.from_config(root / "configs" / "skills" / "grasp_side.yaml")
+    _, report = Skill.fit(spec, data.load(root / "assets" / "demos" / "grasp_side.npz"),
+                          candidates=list(range(3, 13)), tol=1e-6, max_iter=200)
+    history = report["loglik_history"]  # (iterations, candidates, restarts)
+    assert history.shape[0] > 5
+    assert bool((history.diff(dim=0) >= -1e-12).all()), float(history.diff(dim=0).min())
+    assert bool((history[-1] > history[0]).all())

@@ -1,8 +1,8 @@
 """Compiled (numba) kernels for Gaussian products and frame transforms, used where autograd is not.
 
 Gaussian products on R^n × S^3 × R^m (:func:`newton_product`), frame rotations of covariances
-or precisions (:func:`rotate_matrices`) and the S^3 log map (:func:`quaternion_log`, the bulk of
-EM on poses and robot states).
+or precisions (:func:`rotate_matrices`) and log maps of S^3 and of products with it (:func:`manifold_log`,
+the bulk of EM on poses and robot states).
 
 :func:`tptorch.gaussian.product` solves the product's fixed-point equation by Newton's method.
 In torch every step is a few dozen passes over batches of D × D matrices; for the tiny matrices
@@ -402,8 +402,42 @@ def rotate_matrices(P, p_index, R, r_index, starts, out):
 
 
 @_jit
-def quaternion_log(x, y, out):
-    """out[e] = Log(y[e] ⊗ x[e]⁻¹): the world-frame rotation vector of y relative to x, on the
-    hemisphere w ≥ 0 (:meth:`tptorch.manifolds.UnitQuaternion.log`). x, y (n, 4); out (n, 3)."""
-    for e in range(out.shape[0]):
-        _relative_rotvec(x[e], 0, y[e], 0, out[e])
+def manifold_log(x, x_index, y, y_index, qa, qt, flat_a, flat_t, out):
+    """out[e] = log(x[x_index[e]], y[y_index[e]]) on R^n × S^3 × R^m (one S^3 factor at ambient
+    offset ``qa`` and tangent offset ``qt``; flat coordinates ``flat_a`` → ``flat_t``): differences
+    on flat factors, Log(y ⊗ x⁻¹) (world rotation vector, hemisphere w ≥ 0) on S^3 — as
+    :meth:`tptorch.manifolds.Product.log`. An empty index array means the identity (no
+    broadcasting on that side). x (m, A), y (k, A), out (n, D)."""
+    n = out.shape[0]
+    nf = flat_t.shape[0]
+    bx = x_index.shape[0] > 0
+    by = y_index.shape[0] > 0
+    for e in range(n):
+        xe = x[x_index[e]] if bx else x[e]
+        ye = y[y_index[e]] if by else y[e]
+        o = out[e]
+        for k in range(nf):
+            o[flat_t[k]] = ye[flat_a[k]] - xe[flat_a[k]]
+        _relative_rotvec(xe, qa, ye, qa, o[qt:qt + 3])
+
+
+def log(layout, x, y):
+    """:func:`manifold_log` on torch tensors ``x (..., A)``, ``y (..., A)`` that broadcast → ``(..., D)``.
+    ``layout`` = (qa, qt, flat_a, flat_t, D)."""
+    import torch
+
+    qa, qt, flat_a, flat_t, D = layout
+    bx, by = x.shape[:-1], y.shape[:-1]
+    batch = torch.broadcast_shapes(bx, by) if bx != by else bx
+    A = x.shape[-1]
+    xs = x.reshape(-1, A).contiguous()
+    ys = y.reshape(-1, A).contiguous()
+    empty = _EMPTY_INDEX
+    xi = empty if bx == batch else torch.arange(xs.shape[0]).reshape(bx).expand(batch).reshape(-1).numpy()
+    yi = empty if by == batch else torch.arange(ys.shape[0]).reshape(by).expand(batch).reshape(-1).numpy()
+    out = torch.empty(*batch, D, dtype=x.dtype)
+    manifold_log(xs.numpy(), xi, ys.numpy(), yi, qa, qt, flat_a, flat_t, out.view(-1, D).numpy())
+    return out
+
+
+_EMPTY_INDEX = np.zeros(0, dtype=np.int64)

@@ -390,27 +390,14 @@ _LAYOUTS: dict = {}
 
 
 def _layout_of(M: Manifold):
-    from .manifolds import Euclidean, Product, UnitQuaternion
+    from .manifolds import Product, UnitQuaternion
+    from .manifolds.quaternion import _S3_LAYOUT
 
-    factors = M.factors if isinstance(M, Product) else (M,)
-    if sum(isinstance(f, UnitQuaternion) for f in factors) != 1:
-        return None
-    if not all(isinstance(f, (Euclidean, UnitQuaternion)) for f in factors):
-        return None
-    a = t = 0
-    qa = qt = -1
-    flat_a, flat_t = [], []
-    for f in factors:
-        if isinstance(f, UnitQuaternion):
-            qa, qt = a, t
-        else:
-            flat_a += range(a, a + f.dim)
-            flat_t += range(t, t + f.dim)
-        a += f.ambient_dim
-        t += f.dim
-    import numpy as np
-
-    return qa, qt, np.asarray(flat_a, dtype=np.int64), np.asarray(flat_t, dtype=np.int64)
+    if isinstance(M, UnitQuaternion):
+        return _S3_LAYOUT[:4]
+    if isinstance(M, Product) and M._log_layout is not None:
+        return M._log_layout[:4]
+    return None
 
 
 def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter, tol) -> Gaussian:

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from .base import Manifold, broadcast_shapes, check_trailing
 from .euclidean import Euclidean
-from .quaternion import UnitQuaternion
+from .quaternion import UnitQuaternion, compiled_ok
 
 
 class Product(Manifold):
@@ -34,6 +34,7 @@ class Product(Manifold):
             self.tangent_slices.append(slice(t, t + f.dim))
             a += f.ambient_dim
             t += f.dim
+        self._log_layout = _compiled_layout(self.factors, self.dim)
 
     def split_point(self, x: Tensor) -> list[Tensor]:
         return list(torch.split(x, self.ambient_sizes, dim=-1))
@@ -47,6 +48,10 @@ class Product(Manifold):
         )
 
     def log(self, x: Tensor, y: Tensor) -> Tensor:
+        if self._log_layout is not None and compiled_ok(x, y):
+            from .. import _kernels
+
+            return _kernels.log(self._log_layout, x, y)
         return torch.cat(
             [f.log(a, b) for f, a, b in zip(self.factors, self.split_point(x), self.split_point(y))], -1
         )
@@ -96,6 +101,30 @@ class Product(Manifold):
 
     def __hash__(self) -> int:
         return hash(repr(self))
+
+
+def _compiled_layout(factors, dim):
+    """(S^3 ambient offset, S^3 tangent offset, flat ambient indices, flat tangent indices, D) for
+    the compiled log (:func:`tptorch._kernels.log`): products of Euclidean factors and exactly one
+    S^3; None otherwise."""
+    import numpy as np
+
+    if sum(isinstance(f, UnitQuaternion) for f in factors) != 1:
+        return None
+    if not all(isinstance(f, (Euclidean, UnitQuaternion)) for f in factors):
+        return None
+    a = t = 0
+    qa = qt = -1
+    flat_a, flat_t = [], []
+    for f in factors:
+        if isinstance(f, UnitQuaternion):
+            qa, qt = a, t
+        else:
+            flat_a += range(a, a + f.dim)
+            flat_t += range(t, t + f.dim)
+        a += f.ambient_dim
+        t += f.dim
+    return qa, qt, np.asarray(flat_a, dtype=np.int64), np.asarray(flat_t, dtype=np.int64), dim
 
 
 def block_diag(blocks: list[Tensor]) -> Tensor:

@@ -17,6 +17,7 @@ same w-x-y-z order.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from pytorch_kinematics.transforms import (
     quaternion_apply,
@@ -119,14 +120,10 @@ class UnitQuaternion(Manifold):
         return quat_multiply(rotvec_to_quat(v), x)
 
     def log(self, x: Tensor, y: Tensor) -> Tensor:
-        if _compiled(x, y):
+        if compiled_ok(x, y):
             from .. import _kernels
 
-            x, y = torch.broadcast_tensors(x, y)
-            out = torch.empty(*x.shape[:-1], 3, dtype=x.dtype)
-            _kernels.quaternion_log(x.reshape(-1, 4).contiguous().numpy(), y.reshape(-1, 4).contiguous().numpy(),
-                                    out.view(-1, 3).numpy())
-            return out
+            return _kernels.log(_S3_LAYOUT, x, y)
         return quat_to_rotvec(quat_multiply(y, quat_conjugate(x)))
 
     def transport_matrix(self, x: Tensor, y: Tensor) -> Tensor:
@@ -157,8 +154,11 @@ class UnitQuaternion(Manifold):
         return e
 
 
-def _compiled(x: Tensor, y: Tensor) -> bool:
-    """Whether the compiled kernel (same formula, no autograd) may compute a log of x and y."""
+_S3_LAYOUT = (0, 0, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), 3)
+
+
+def compiled_ok(x: Tensor, y: Tensor) -> bool:
+    """Whether the compiled kernels (same formulas, no autograd) may compute a log of x and y."""
     from .. import _kernels
 
     return (NUMERICS.compiled_kernels and _kernels.AVAILABLE and x.dtype == torch.float64 and y.dtype == torch.float64

@@ -450,21 +450,51 @@ def component_log_prob(model: TPGMM, x: Tensor) -> Tensor:
         logp = (feats @ weights).reshape(N, R, K).transpose(0, 1) + const.unsqueeze(1)
         logp = logp - 0.5 * P * D * math.log(2 * math.pi)
     else:
-        maha = _tangent_mahalanobis(model.manifold, x, mu, L)  # (R, K, P, N)
+        maha = _tangent_mahalanobis(model.manifold, x, mu, L, active)  # (R, K, P, N)
         logp = (-0.5 * maha - half_logdet.unsqueeze(-1)).sum(2) - 0.5 * P * D * math.log(2 * math.pi)
         logp = logp.transpose(1, 2)  # (R, N, K)
     logp = logp.masked_fill(~active[:, None, :], -math.inf)
     return logp.reshape(*model.batch_shape, N, K)
 
 
-def _tangent_mahalanobis(manifold: Manifold, x: Tensor, mu: Tensor, L: Tensor) -> Tensor:
+def _tangent_mahalanobis(manifold: Manifold, x: Tensor, mu: Tensor, L: Tensor, active: Tensor) -> Tensor:
     """|L⁻¹ log(μ, x)|² for x (N, P, A), μ (R, K, P, A), L (R, K, P, D, D) → (R, K, P, N)."""
     D = L.shape[-1]
     eye = torch.eye(D, dtype=L.dtype, device=L.device)
     L_inv = torch.linalg.solve_triangular(L, eye.expand_as(L), upper=False)
-    v = manifold.log(mu.unsqueeze(-2), x.transpose(0, 1))  # (R, K, P, N, D)
+    v = _data_logs(manifold, mu, x, active)  # (R, K, P, N, D)
     z = v @ L_inv.transpose(-1, -2)  # rows: L⁻¹ v
     return (z * z).sum(-1)
+
+
+_log_cache: dict = {}
+
+
+def _data_logs(manifold: Manifold, mu: Tensor, x: Tensor, active: Tensor) -> Tensor:
+    """``log(μ_rkp, x_np)`` for μ (R, K, P, A) and x (N, P, A) → (R, K, P, N, D), computed for
+    the active components only (zeros for padded ones). The last result is kept: an E-step and
+    the M-step after it need the same tangent vectors at the same means (read-only)."""
+    R, K, P, A = mu.shape
+    tracked = torch.is_grad_enabled() and (mu.requires_grad or x.requires_grad)
+    key = (repr(manifold), mu.data_ptr(), mu._version, tuple(mu.shape), x.data_ptr(), x._version, tuple(x.shape),
+           active.data_ptr(), active._version)
+    owners = tuple(t if t._base is None else t._base for t in (mu, x))  # views die, their bases persist
+    hit = _log_cache.get("entry")
+    if not tracked and hit is not None and hit[0] == key and all(r() is o for r, o in zip(hit[2], owners)):
+        return hit[1]
+    xt = x.transpose(0, 1)  # (P, N, A)
+    flat_active = active.reshape(R * K)
+    if bool(flat_active.all()):
+        v = manifold.log(mu.unsqueeze(-2), xt)
+    else:
+        idx = flat_active.nonzero().squeeze(-1)
+        v_active = manifold.log(mu.reshape(R * K, P, A)[idx].unsqueeze(-2), xt)  # (n_active, P, N, D)
+        v = v_active.new_zeros(R * K, *v_active.shape[1:]).index_copy(0, idx, v_active).view(R, K, P, *v_active.shape[2:])
+    if not tracked:
+        import weakref
+
+        _log_cache["entry"] = (key, v, tuple(weakref.ref(o) for o in owners))
+    return v
 
 
 _feature_cache: dict = {}
@@ -527,11 +557,12 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     ``mean_iterations`` — default :data:`MEAN_ITERATIONS_PER_M_STEP` warm, NUMERICS.max_iterations cold); Σ_kp = Σ_n w_nk log(μ_kp, x_np) log(...)ᵀ + ridge
     (default :data:`REGULARIZATION`). Padded components keep their parameters.
 
-    On R^n this is the exact M-step (EM never decreases the likelihood, up to the ridge). On
-    curved manifolds the weighted Karcher mean and the covariance in its tangent space are the
-    standard tangent-space approximation of the Riemannian-Gaussian MLE: the log-likelihood can
-    dip by ~1e-5 nats per sample late in a fit (measured on the robot manifold). Returns
-    :class:`TPGMMParameters`; ``model`` is not modified.
+    On R^n this is the exact M-step (EM never decreases the likelihood, up to the ridge, as in
+    scikit-learn). On curved manifolds the weighted Karcher mean and the covariance in its
+    tangent space are the standard tangent-space approximation of the maximiser, so with
+    ``warm_start`` each (component, frame) Gaussian is replaced only where that does not lower
+    its term of the EM objective (a generalised EM step): the log-likelihood never decreases,
+    ridge included. Returns :class:`TPGMMParameters`; ``model`` is not modified.
     """
     M = model.manifold
     R, K, P, A, D, _, mu_old, cov_old, active = _flat(model)
@@ -565,16 +596,29 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
         else:
             max_iter = MEAN_ITERATIONS_PER_M_STEP if warm_start else NUMERICS.max_iterations
         tol = NUMERICS.iteration_tolerance if tol is None else tol
+        v_start = _data_logs(M, mu, x, active)  # (R, K, P, N, D); the E-step's when warm
+        v = v_start
         for _ in range(max_iter):
-            step = (wp.unsqueeze(-2) @ M.log(mu.unsqueeze(-2), xt)).squeeze(-2)  # (R, K, P, D)
+            step = (wp.unsqueeze(-2) @ v).squeeze(-2)  # (R, K, P, D)
             mu = M.exp(mu, step)
+            v = _data_logs(M, mu, x, active)
             if float(step.abs().amax()) < tol:
                 break
-        v = M.log(mu.unsqueeze(-2), xt)  # (R, K, P, N, D)
         cov = (wp.unsqueeze(-1) * v).transpose(-1, -2) @ v
     r = _resolve_ridge(ridge, M, cov)
     cov = cov + torch.diag_embed(r.expand(*cov.shape[:-1]))
     cov = 0.5 * (cov + cov.transpose(-1, -2))
+    if not M.is_flat and warm_start:
+        # Generalised EM: the Karcher step and a ridge make this M-step approximate, so keep a
+        # (component, frame)'s new Gaussian only where it does not lower its term of the EM
+        # objective Q; elsewhere keep the old one. Then Q never decreases, hence neither does
+        # the log-likelihood. Per unit responsibility the term is -log det Σ - tr(Σ⁻¹ S) (+ const),
+        # S the weighted scatter of the data in the tangent space at the mean.
+        scatter_old = (wp.unsqueeze(-1) * v_start).transpose(-1, -2) @ v_start
+        scatter_new = cov - torch.diag_embed(r.expand(*cov.shape[:-1]))
+        better = _gaussian_term(cov, scatter_new) >= _gaussian_term(cov_old, scatter_old)
+        mu = torch.where(better[..., None], mu, mu_old)
+        cov = torch.where(better[..., None, None], cov, cov_old)
     log_w = torch.log(Nk / N)
     act = active
     log_w = torch.where(act, log_w, torch.full_like(log_w, -math.inf))
@@ -583,6 +627,15 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     b = model.batch_shape
     return TPGMMParameters(log_w.reshape(*b, K), M.canonicalize(mu).reshape(*b, K, P, A),
                            cov.reshape(*b, K, P, D, D))
+
+
+def _gaussian_term(cov: Tensor, scatter: Tensor) -> Tensor:
+    """-log det Σ - tr(Σ⁻¹ S) for batches of covariances and scatter matrices ``(..., D, D)``
+    (the expected Gaussian log-density per unit weight, up to constants)."""
+    L, info = torch.linalg.cholesky_ex(cov)
+    logdet = 2.0 * torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+    tr = torch.diagonal(torch.cholesky_solve(scatter, L), dim1=-2, dim2=-1).sum(-1)
+    return torch.where(info == 0, -logdet - tr, torch.full_like(logdet, -math.inf))
 
 
 def n_free_parameters(n_components: Tensor, n_frames: int, manifold: Manifold) -> Tensor:
