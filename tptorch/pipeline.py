@@ -5,7 +5,7 @@ demonstrations in ``assets/demos`` → train the five skills (Fig. 2 table, one 
 in PyBullet → a small validation sweep (a, a' and the planner's choice executed over a grid of
 box poses) → a printed summary. Everything goes under ``--out`` (default ``outputs/``).
 
-    python -m tptorch.pipeline [--out outputs] [--grid 30] [--sweep 4x3] [--workers 2] [--quick]
+    python -m tptorch.pipeline [--out outputs] [--grid 50] [--sweep 5x4] [--workers 2] [--quick]
 
 Each step is the project's own command line (``train.py``, ``plan.py``,
 ``python -m tptorch.experiments.validate``), run in turn; the step that fails stops the job
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="outputs")
     ap.add_argument("--demos", default="assets/demos")
-    ap.add_argument("--grid", type=int, default=30, help="heatmap cells per axis (the paper-size 50 works too)")
+    ap.add_argument("--grid", type=int, default=50, help="heatmap cells per axis (default: the paper's %(default)s)")
     ap.add_argument("--sweep", default="5x4", help="validation grid NXxNY (default: %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a smoke run: tiny heatmap and sweep")
