@@ -39,6 +39,20 @@ except ImportError:  # pragma: no cover - exercised only without numba
         return f
 
 
+def usable(*tensors) -> bool:
+    """Whether the kernels may stand in for torch on these tensors: enabled
+    (``NUMERICS.compiled_kernels``), numba importable, float64 CPU tensors, and no autograd needed."""
+    import torch
+
+    from .settings import NUMERICS
+
+    if not (NUMERICS.compiled_kernels and AVAILABLE):
+        return False
+    if any(t.dtype != torch.float64 or t.device.type != "cpu" for t in tensors):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+
+
 # Taylor thresholds, equal to tptorch.manifolds.quaternion's.
 _SMALL_ANGLE_SQ = 1e-4
 _SMALL_SINE_SQ = 1e-6

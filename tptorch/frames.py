@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from .gaussian import Gaussian
-from .manifolds import Euclidean, Manifold, Product, UnitQuaternion, block_diag
+from .manifolds import Euclidean, Manifold, Product, UnitQuaternion
 from .manifolds.base import broadcast_shapes, check_trailing
 from .manifolds.quaternion import quat_conjugate, quat_multiply, quat_to_matrix
 
@@ -130,22 +130,11 @@ class Frame:
         Euclidean factors (the gripper) are left alone.
         """
         R = self.rotation_matrix
-        if isinstance(manifold, UnitQuaternion) or (isinstance(manifold, Euclidean) and manifold.dim == 3):
-            return R
-        if isinstance(manifold, Product):
-            blocks, seen_position = [], False
-            for f in manifold.factors:
-                if isinstance(f, UnitQuaternion):
-                    blocks.append(R)
-                elif isinstance(f, Euclidean) and f.dim == 3 and not seen_position:
-                    blocks.append(R)
-                    seen_position = True
-                elif isinstance(f, Euclidean):
-                    blocks.append(torch.eye(f.dim, dtype=R.dtype, device=R.device).expand(*R.shape[:-2], f.dim, f.dim))
-                else:
-                    raise ValueError(f"manifold: a Frame cannot act on factor {f} of {manifold}")
-            return block_diag(blocks)
-        raise ValueError(f"manifold: a Frame acts on poses/robot states (R^3 × S^3 [× R^n]), not on {manifold}")
+        D = manifold.dim
+        A = torch.eye(D, dtype=R.dtype, device=R.device).expand(*R.shape[:-2], D, D).clone()
+        for s in _rotated_starts(manifold).tolist():
+            A[..., s : s + 3, s : s + 3] = R
+        return A
 
     def apply_gaussian(self, g: Gaussian) -> Gaussian:
         """A Gaussian in local coordinates → the same Gaussian in the world."""
@@ -162,12 +151,9 @@ class Frame:
     def _rotate(self, manifold: Manifold, X: Tensor, batch) -> Tensor:
         """``A X Aᵀ`` for matrices ``X (..., D, D)`` of a Gaussian of batch shape ``batch``."""
         from . import _kernels
-        from .settings import NUMERICS
 
         R = self.rotation_matrix
-        needs_grad = torch.is_grad_enabled() and (X.requires_grad or R.requires_grad)
-        if (NUMERICS.compiled_kernels and _kernels.AVAILABLE and not needs_grad and X.dtype == torch.float64
-                and R.dtype == torch.float64 and X.device.type == "cpu"):
+        if _kernels.usable(X, R):
             D = X.shape[-1]
             out_batch = broadcast_shapes(batch, self.batch_shape)
             X = X.expand(*batch, D, D)

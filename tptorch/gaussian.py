@@ -374,30 +374,9 @@ def _kernel_layout(M: Manifold, means: Tensor, precisions: Tensor):
     the compiled kernel can take this product (see :mod:`tptorch._kernels`), else None."""
     from . import _kernels
 
-    if not (NUMERICS.compiled_kernels and _kernels.AVAILABLE):
+    if M.kernel_layout is None or not _kernels.usable(means, precisions):
         return None
-    if means.dtype != torch.float64 or precisions.dtype != torch.float64 or means.device.type != "cpu":
-        return None
-    if torch.is_grad_enabled() and (means.requires_grad or precisions.requires_grad):
-        return None
-    key = repr(M)
-    if key not in _LAYOUTS:
-        _LAYOUTS[key] = _layout_of(M)
-    return _LAYOUTS[key]
-
-
-_LAYOUTS: dict = {}
-
-
-def _layout_of(M: Manifold):
-    from .manifolds import Product, UnitQuaternion
-    from .manifolds.quaternion import _S3_LAYOUT
-
-    if isinstance(M, UnitQuaternion):
-        return _S3_LAYOUT[:4]
-    if isinstance(M, Product) and M._log_layout is not None:
-        return M._log_layout[:4]
-    return None
+    return M.kernel_layout[:4]
 
 
 def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter, tol) -> Gaussian:

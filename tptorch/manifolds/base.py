@@ -17,6 +17,10 @@ class Manifold:
     ambient_dim: int
     #: True when exp/log are addition/subtraction, so Gaussian products are exact in one step.
     is_flat: bool = False
+    #: Where the compiled kernels (:mod:`tptorch._kernels`) find the S^3 factor and the flat
+    #: coordinates: (S^3 ambient offset, S^3 tangent offset, flat ambient indices, flat tangent
+    #: indices, tangent size); None when they do not apply (no S^3 factor, or several).
+    kernel_layout = None
 
     def exp(self, x: Tensor, v: Tensor) -> Tensor:
         """Point reached from ``x`` along tangent vector ``v``: ``(..., A), (..., D) -> (..., A)``."""

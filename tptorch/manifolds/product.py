@@ -7,7 +7,7 @@ from torch import Tensor
 
 from .base import Manifold, broadcast_shapes, check_trailing
 from .euclidean import Euclidean
-from .quaternion import UnitQuaternion, compiled_ok
+from .quaternion import UnitQuaternion
 
 
 class Product(Manifold):
@@ -34,7 +34,7 @@ class Product(Manifold):
             self.tangent_slices.append(slice(t, t + f.dim))
             a += f.ambient_dim
             t += f.dim
-        self._log_layout = _compiled_layout(self.factors, self.dim)
+        self.kernel_layout = _compiled_layout(self.factors, self.dim)
 
     def split_point(self, x: Tensor) -> list[Tensor]:
         return list(torch.split(x, self.ambient_sizes, dim=-1))
@@ -48,10 +48,10 @@ class Product(Manifold):
         )
 
     def log(self, x: Tensor, y: Tensor) -> Tensor:
-        if self._log_layout is not None and compiled_ok(x, y):
-            from .. import _kernels
+        from .. import _kernels
 
-            return _kernels.log(self._log_layout, x, y)
+        if self.kernel_layout is not None and _kernels.usable(x, y):
+            return _kernels.log(self.kernel_layout, x, y)
         return torch.cat(
             [f.log(a, b) for f, a, b in zip(self.factors, self.split_point(x), self.split_point(y))], -1
         )

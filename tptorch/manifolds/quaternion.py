@@ -115,15 +115,16 @@ class UnitQuaternion(Manifold):
 
     dim = 3
     ambient_dim = 4
+    kernel_layout = (0, 0, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), 3)
 
     def exp(self, x: Tensor, v: Tensor) -> Tensor:
         return quat_multiply(rotvec_to_quat(v), x)
 
     def log(self, x: Tensor, y: Tensor) -> Tensor:
-        if compiled_ok(x, y):
-            from .. import _kernels
+        from .. import _kernels
 
-            return _kernels.log(_S3_LAYOUT, x, y)
+        if _kernels.usable(x, y):
+            return _kernels.log(self.kernel_layout, x, y)
         return quat_to_rotvec(quat_multiply(y, quat_conjugate(x)))
 
     def transport_matrix(self, x: Tensor, y: Tensor) -> Tensor:
@@ -152,18 +153,6 @@ class UnitQuaternion(Manifold):
         e = torch.zeros(*batch_shape, 4, dtype=dtype, device=device)
         e[..., 0] = 1.0
         return e
-
-
-_S3_LAYOUT = (0, 0, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), 3)
-
-
-def compiled_ok(x: Tensor, y: Tensor) -> bool:
-    """Whether the compiled kernels (same formulas, no autograd) may compute a log of x and y."""
-    from .. import _kernels
-
-    return (NUMERICS.compiled_kernels and _kernels.AVAILABLE and x.dtype == torch.float64 and y.dtype == torch.float64
-            and x.device.type == "cpu" and y.device.type == "cpu"
-            and not (torch.is_grad_enabled() and (x.requires_grad or y.requires_grad)))
 
 
 def hat(v: Tensor) -> Tensor:
