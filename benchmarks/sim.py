@@ -36,7 +36,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tptorch.sim import SimEnv, top_hand_orientation, track_batch  # noqa: E402
-from tptorch.sim import rotations as rot  # noqa: E402
 
 
 def sweep_reference(seconds: float, rate: float, phase: float = 0.0) -> np.ndarray:

@@ -28,3 +28,40 @@ def both_paths(request, monkeypatch):
 
     monkeypatch.setattr(NUMERICS, "compiled_kernels", request.param == "compiled")
     return request.param
+
+
+SKILL_NAMES = ("grasp_top", "grasp_side", "translate", "insert", "drop")
+
+
+def train_shipped_skill(name: str):
+    """One skill from the shipped demonstrations with its config's settings, as train.py does."""
+    from pathlib import Path
+
+    from tptorch import data
+    from tptorch.manifolds import ROBOT
+    from tptorch.models.conditions import ConditionRegularization
+    from tptorch.models.tp_gmm import Regularization
+    from tptorch.skill import Skill, SkillSpec
+    from tptorch.training import read_skill_config
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = read_skill_config(root / "configs" / "skills" / f"{name}.yaml")
+    d, m = cfg["data"], cfg["model"]
+    spec = SkillSpec(name, tuple(d["objects"]), tuple(d.get("free_parameters") or ()), tuple(d["frames"]))
+    kw = {}
+    if m.get("ridge"):
+        kw["ridge"] = Regularization(**m["ridge"]).ridge_for(ROBOT)
+    if m.get("condition_regularization"):
+        kw["condition_regularization"] = ConditionRegularization(**m["condition_regularization"])
+    if m.get("candidates"):
+        kw["candidates"] = tuple(m["candidates"])
+    skill, _ = Skill.fit(spec, data.load(root / "assets" / "demos" / f"{name}.npz"),
+                         subsample=int(d.get("subsample", 10)), tol=float(m.get("tol", 1e-3)),
+                         max_iter=int(cfg["trainer"].get("max_epochs", 100)), **kw)
+    return skill
+
+
+@pytest.fixture(scope="session")
+def shipped_library():
+    """The five skills trained once per test session from assets/demos and configs/skills."""
+    return {n: train_shipped_skill(n) for n in SKILL_NAMES}

@@ -5,20 +5,16 @@ import math
 import pytest
 import torch
 
-from tptorch import data
 from tptorch.experiments.scenes import box_pose, load_config, planning_scene, resting_projection
 from tptorch.planning import load_task, plan_task
-from tptorch.skill import Skill, SkillSpec
 
-NAMES = ("grasp_top", "grasp_side", "translate", "insert", "drop")
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def library():
-    return {n: Skill.fit(SkillSpec.from_config(f"configs/skills/{n}.yaml"), data.load(f"assets/demos/{n}.npz"))[0]
-            for n in NAMES}
+def library(shipped_library):
+    return shipped_library
 
 
 @pytest.fixture(scope="module")

@@ -7,14 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
-from tptorch import data
-from tptorch.manifolds import ROBOT
-from tptorch.models.conditions import ConditionRegularization
-from tptorch.models.tp_gmm import Regularization
-from tptorch.skill import Skill, SkillSpec
-from tptorch.training import read_skill_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SKILLS = ("grasp_top", "grasp_side", "translate", "insert", "drop")
@@ -23,26 +16,9 @@ TRIALS = 3
 pytestmark = pytest.mark.slow
 
 
-def _train(name: str) -> Skill:
-    cfg = read_skill_config(ROOT / "configs" / "skills" / f"{name}.yaml")
-    d, m = cfg["data"], cfg["model"]
-    spec = SkillSpec(name, tuple(d["objects"]), tuple(d.get("free_parameters") or ()), tuple(d["frames"]))
-    kw = {}
-    if m.get("ridge"):
-        kw["ridge"] = Regularization(**m["ridge"]).ridge_for(ROBOT)
-    if m.get("condition_regularization"):
-        kw["condition_regularization"] = ConditionRegularization(**m["condition_regularization"])
-    if m.get("candidates"):
-        kw["candidates"] = tuple(m["candidates"])
-    skill, _ = Skill.fit(spec, data.load(ROOT / "assets" / "demos" / f"{name}.npz"),
-                         subsample=int(d.get("subsample", 10)), tol=float(m.get("tol", 1e-3)),
-                         max_iter=int(cfg["trainer"].get("max_epochs", 100)), **kw)
-    return skill
-
-
 @pytest.fixture(scope="module")
-def library():
-    return {n: _train(n) for n in SKILLS}
+def library(shipped_library):
+    return shipped_library
 
 
 def test_every_learned_skill_reproduces_on_new_scenes(library):

@@ -190,7 +190,7 @@ def test_config_rejects_unknown_and_bad_values(tmp_path):
 
 def test_committed_urdfs_are_current():
     for name, text in scene_urdfs().items():
-        assert (ROOT / "assets" / f"{name}.urdf").read_text() == text, f"regenerate: python -m tptorch.sim.assets --out assets"
+        assert (ROOT / "assets" / f"{name}.urdf").read_text() == text, "regenerate: python -m tptorch.sim.assets --out assets"
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -12,10 +12,9 @@ import torch
 torch.set_num_threads(1)
 
 from tptorch.data import Demonstration
-from tptorch.frames import Frame
-from tptorch.manifolds import POSE, ROBOT
+from tptorch.manifolds import ROBOT
 from tptorch.manifolds.quaternion import quat_multiply, rotvec_to_quat
-from tptorch.skill import Skill, SkillFormatError, SkillSpec, choose_frames, heldout_world_loglik
+from tptorch.skill import Skill, SkillFormatError, SkillSpec, choose_frames
 
 DOWN = torch.tensor([0.0, 1.0, 0.0, 0.0])  # gripper pointing down: 180° about x
 

@@ -189,7 +189,7 @@ class TPGMM(torch.nn.Module):
                 raise ValueError(f"{name}: expected a positive int, got {v!r}")
         self.manifold = manifold
         b = tuple(batch_shape)
-        K, P, A, D = n_components, n_frames, manifold.ambient_dim, manifold.dim
+        K, P, D = n_components, n_frames, manifold.dim
         if active is None:
             active = torch.ones(*b, K, dtype=torch.bool)
         elif tuple(active.shape) != (*b, K):

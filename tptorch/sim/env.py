@@ -30,7 +30,7 @@ from pybullet_utils import bullet_client
 from . import rotations as rot
 from .assets import write_scene_urdfs
 from .config import load_scene_config
-from .controller import ImpedanceGains, densify, gripper_command, impedance_torques, impedance_torques_single
+from .controller import ImpedanceGains, densify, impedance_torques, impedance_torques_single
 from .kinematics import PandaKinematics
 
 ARM_JOINTS = [0, 1, 2, 3, 4, 5, 6]
@@ -325,7 +325,6 @@ class SimEnv:
             for it in range(iterations):
                 p, quat, J = self.kin.tcp(q)
                 e = np.concatenate([target_p - p, rot.relative_rotation_vector(quat, target_q)])
-                err = float(np.linalg.norm(e[:3]) + 0.1 * np.linalg.norm(e[3:]))
                 if np.linalg.norm(e[:3]) < 2e-5 and np.linalg.norm(e[3:]) < 2e-4:
                     break
                 JJt = J @ J.T + 1e-4 * np.eye(6)
@@ -399,7 +398,6 @@ class SimEnv:
         return self.observe()
 
     def _check_placement(self, o_pose: np.ndarray) -> None:
-        c = self._client
         o = self.body_ids["o"]
         if o_pose[2] < self.box_size[2] / 2 - 0.002 - 1e-9 and not self._closest(o, self.table_id) is None:
             pass
