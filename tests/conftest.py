@@ -62,6 +62,14 @@ def train_shipped_skill(name: str):
 
 
 @pytest.fixture(scope="session")
-def shipped_library():
+def library():
     """The five skills trained once per test session from assets/demos and configs/skills."""
     return {n: train_shipped_skill(n) for n in SKILL_NAMES}
+
+
+@pytest.fixture(scope="session")
+def config():
+    """The shipped scene configuration (configs/scene.yaml)."""
+    from tptorch.experiments.scenes import load_config
+
+    return load_config("configs/scene.yaml")

@@ -5,21 +5,10 @@ import math
 import pytest
 import torch
 
-from tptorch.experiments.scenes import box_pose, load_config, planning_scene, resting_projection
+from tptorch.experiments.scenes import box_pose, planning_scene, resting_projection
 from tptorch.planning import load_task, plan_task
 
-
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def library(shipped_library):
-    return shipped_library
-
-
-@pytest.fixture(scope="module")
-def config():
-    return load_config("configs/scene.yaml")
 
 
 def _decide(task_file, library, config, poses):

@@ -16,11 +16,6 @@ TRIALS = 3
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def library(shipped_library):
-    return shipped_library
-
-
 def test_every_learned_skill_reproduces_on_new_scenes(library):
     from tptorch.experiments.reproduce import reproduce
 
