@@ -440,9 +440,11 @@ def log(layout, x, y):
     ``layout`` = (qa, qt, flat_a, flat_t, D)."""
     import torch
 
+    from .manifolds.base import broadcast_shapes
+
     qa, qt, flat_a, flat_t, D = layout
     bx, by = x.shape[:-1], y.shape[:-1]
-    batch = torch.broadcast_shapes(bx, by) if bx != by else bx
+    batch = broadcast_shapes(bx, by) if bx != by else bx
     A = x.shape[-1]
     xs = x.reshape(-1, A).contiguous()
     ys = y.reshape(-1, A).contiguous()

@@ -396,7 +396,7 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     tol = NUMERICS.iteration_tolerance if tol is None else float(tol)
     fixed = -1 if iterations is None else int(iterations)
     failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
-                                            mu.numpy(), lam.numpy(), status.numpy())
+                                     mu.numpy(), lam.numpy(), status.numpy())
     if iterations is None and failed:
         warn(f"Gaussian product on {M}: {failed} of {n} not converged (tol {tol:.0e}, "
              f"at most {max_iter} iterations; their factors may be near each other's cut locus)", stacklevel=4)
