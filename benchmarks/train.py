@@ -36,8 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-import yaml  # noqa: E402
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))

@@ -28,8 +28,7 @@ def _both(fn, monkeypatch):
 
 
 def _points(M, n, gen, spread):
-    parts = []
-    if M is UnitQuaternion or isinstance(M, UnitQuaternion):
+    if isinstance(M, UnitQuaternion):
         return random_quaternions(n, gen)
     parts = [torch.randn(n, 3, generator=gen) * spread, random_quaternions(n, gen)]
     if M.ambient_dim == 8:

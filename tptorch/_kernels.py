@@ -57,9 +57,6 @@ def usable(*tensors) -> bool:
 _SMALL_ANGLE_SQ = 1e-4
 _SMALL_SINE_SQ = 1e-6
 
-STATUS_CONVERGED = 0
-STATUS_FAILED = 1
-
 
 @_jit
 def _relative_rotvec(m, a0, mu, b0, out):
@@ -210,6 +207,10 @@ def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, J
             w[i] = s
         _half_rotation_matrix(rq, R)
         _jacobians(rq, Jinv, Jh)
+        for i in range(3):  # Jh ← J_l(r/2) J_l(r)⁻¹, row by row in place (only the product is needed)
+            a0, a1, a2 = Jh[i, 0], Jh[i, 1], Jh[i, 2]
+            for j in range(3):
+                Jh[i, j] = a0 * Jinv[0, j] + a1 * Jinv[1, j] + a2 * Jinv[2, j]
         # G += T w: flat rows as they are, the S^3 rows rotated by R.
         for k in range(nf):
             G[flat_t[k]] += w[flat_t[k]]
@@ -233,19 +234,15 @@ def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, J
                 H[qt + i, j] += R[i, 0] * P[qt, j] + R[i, 1] * P[qt + 1, j] + R[i, 2] * P[qt + 2, j]
             for j in range(3):  # M3 = R Λ_oo
                 M3[i, j] = R[i, 0] * P[qt, qt + j] + R[i, 1] * P[qt + 1, qt + j] + R[i, 2] * P[qt + 2, qt + j]
-        # Curvature term E = -½ [R w]× J_l(r/2) J_l(r)⁻¹ on the S^3 block.
+        # Curvature term E = -½ [R w]× J_l(r/2) J_l(r)⁻¹ on the S^3 block (Jh holds the product).
         for i in range(3):
             for j in range(3):
-                # (Jh Jinv)[i, j]
-                Jh_Jinv_0 = Jh[0, 0] * Jinv[0, j] + Jh[0, 1] * Jinv[1, j] + Jh[0, 2] * Jinv[2, j]
-                Jh_Jinv_1 = Jh[1, 0] * Jinv[0, j] + Jh[1, 1] * Jinv[1, j] + Jh[1, 2] * Jinv[2, j]
-                Jh_Jinv_2 = Jh[2, 0] * Jinv[0, j] + Jh[2, 1] * Jinv[1, j] + Jh[2, 2] * Jinv[2, j]
                 if i == 0:
-                    e_ij = -Rw2 * Jh_Jinv_1 + Rw1 * Jh_Jinv_2
+                    e_ij = -Rw2 * Jh[1, j] + Rw1 * Jh[2, j]
                 elif i == 1:
-                    e_ij = Rw2 * Jh_Jinv_0 - Rw0 * Jh_Jinv_2
+                    e_ij = Rw2 * Jh[0, j] - Rw0 * Jh[2, j]
                 else:
-                    e_ij = -Rw1 * Jh_Jinv_0 + Rw0 * Jh_Jinv_1
+                    e_ij = -Rw1 * Jh[0, j] + Rw0 * Jh[1, j]
                 H[qt + i, qt + j] += (M3[i, 0] * Jinv[0, j] + M3[i, 1] * Jinv[1, j] + M3[i, 2] * Jinv[2, j]
                                       - 0.5 * e_ij)
     for i in range(D):
@@ -280,15 +277,15 @@ def _exp_inplace(mu, step, qa, qt, flat_a, flat_t):
 
 @_jit
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   mu_out, lam_out, status):
+                   mu_out, lam_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
     S^3 factor; flat_a / flat_t (int64): ambient / tangent index of every flat coordinate.
     ``fixed_iterations`` ≥ 0 runs exactly that many Newton steps on every entry; −1 iterates to
     ``tol`` (at most ``max_iter`` steps). Writes the product mean ``mu_out (n, A)``, its precision
-    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean and ``status (n,)`` (0 converged,
-    1 not converged). Returns the number of entries not converged.
+    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean. Returns the number of entries not
+    converged (with ``fixed_iterations``: those whose Newton system became singular).
     """
     F, n, A = means.shape
     D = precisions.shape[-1]
@@ -339,7 +336,6 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
                     if stalled >= 4:  # the step stopped shrinking: near a cut locus
                         break
                 _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-        status[e] = STATUS_CONVERGED if ok else STATUS_FAILED
         if not ok:
             failed += 1
         for i in range(A):

@@ -390,13 +390,12 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     Ps = precisions.detach().reshape(F, n, D, D).contiguous()
     mu = torch.empty(n, A, dtype=torch.float64)
     lam = torch.empty(n, D, D, dtype=torch.float64)
-    status = torch.empty(n, dtype=torch.int8)
     qa, qt, flat_a, flat_t = layout
     max_iter = NUMERICS.max_iterations if max_iter is None else int(max_iter)
     tol = NUMERICS.iteration_tolerance if tol is None else float(tol)
     fixed = -1 if iterations is None else int(iterations)
     failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
-                                     mu.numpy(), lam.numpy(), status.numpy())
+                                     mu.numpy(), lam.numpy())
     if iterations is None and failed:
         warn(f"Gaussian product on {M}: {failed} of {n} not converged (tol {tol:.0e}, "
              f"at most {max_iter} iterations; their factors may be near each other's cut locus)", stacklevel=4)

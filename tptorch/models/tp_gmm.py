@@ -604,7 +604,8 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
             v = _data_logs(M, mu, x, active)
             if float(step.abs().amax()) < tol:
                 break
-        cov = (wp.unsqueeze(-1) * v).transpose(-1, -2) @ v
+        scatter = (wp.unsqueeze(-1) * v).transpose(-1, -2) @ v
+        cov = scatter
     r = _resolve_ridge(ridge, M, cov)
     cov = cov + torch.diag_embed(r.expand(*cov.shape[:-1]))
     cov = 0.5 * (cov + cov.transpose(-1, -2))
@@ -615,8 +616,7 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
         # the log-likelihood. Per unit responsibility the term is -log det Σ - tr(Σ⁻¹ S) (+ const),
         # S the weighted scatter of the data in the tangent space at the mean.
         scatter_old = (wp.unsqueeze(-1) * v_start).transpose(-1, -2) @ v_start
-        scatter_new = cov - torch.diag_embed(r.expand(*cov.shape[:-1]))
-        better = _gaussian_term(cov, scatter_new) >= _gaussian_term(cov_old, scatter_old)
+        better = _gaussian_term(cov, scatter) >= _gaussian_term(cov_old, scatter_old)
         mu = torch.where(better[..., None], mu, mu_old)
         cov = torch.where(better[..., None, None], cov, cov_old)
     log_w = torch.log(Nk / N)
