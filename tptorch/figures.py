@@ -40,6 +40,7 @@ def _atomic_write(path: Path, write) -> Path:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp files are private; figures and tables are ordinary files
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -174,6 +175,6 @@ def write_fig2_table(rows: Sequence[dict], directory: Union[str, os.PathLike], *
         Path(tmp).write_text(md)
 
     def write_js(tmp):
-        Path(tmp).write_text(json.dumps(payload, indent=2) + "\n")
+        Path(tmp).write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
 
     return (_atomic_write(directory / "table_fig2.md", write_md), _atomic_write(directory / "table_fig2.json", write_js))

@@ -43,6 +43,7 @@ import torch
 from torch import Tensor
 
 from .data import Demonstration, DemonstrationFormatError, validate_set
+from .validation import FILE_MODE, check_skill_state
 from .frames import Frame
 from .gaussian import Gaussian, product
 from .manifolds import POSE, ROBOT
@@ -486,6 +487,7 @@ class Skill(torch.nn.Module):
         try:
             with os.fdopen(fd, "wb") as f:
                 torch.save(payload, f)
+            os.chmod(tmp, FILE_MODE)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -513,23 +515,30 @@ class Skill(torch.nn.Module):
             skill = cls(spec, int(payload["n_components"]))
             skill.load_state_dict(payload["state_dict"], strict=True)
         except (KeyError, TypeError, RuntimeError, ValueError) as exc:
-            raise SkillFormatError(f"{path}: contents do not match a skill ({type(exc).__name__}: {exc})") from None
+            msg = " ".join(str(exc).split())
+            raise SkillFormatError(f"{path}: contents do not match a skill ({type(exc).__name__}: {msg})") from None
+        try:
+            check_skill_state(payload["state_dict"])
+        except ValueError as exc:
+            raise SkillFormatError(f"{path}: {exc}; re-train the skill") from None
         if expected_name is not None and spec.name != expected_name:
             raise SkillFormatError(f"{path}: holds skill {spec.name!r}, expected {expected_name!r}")
         return skill
 
 
 def load_library(directory, names: Optional[Sequence[str]] = None) -> dict[str, "Skill"]:
-    """Every ``*.skill`` file in ``directory`` (or just ``names``) → {skill name: Skill}."""
-    directory = Path(directory)
-    files = sorted(directory.glob("*.skill")) if names is None else [directory / f"{n}.skill" for n in names]
-    if not files:
-        raise FileNotFoundError(
-            f"no trained skills (*.skill) in {directory}; train them first: "
-            f"python train.py library --demos assets/demos --out {directory}"
-        )
-    skills = [Skill.load(f) for f in files]
-    return {s.name: s for s in skills}
+    """The skills in ``directory`` (or just ``names``) → {skill name: Skill}.
+
+    A directory written by ``train.py library`` holds a ``manifest.json`` (see
+    :mod:`tptorch.library`); its skill files must match the manifest's content hashes, and a
+    ``*.skill`` file that the manifest does not list is refused (a library that mixes runs is an
+    error, never a silent mix). A directory without a manifest (skills saved one by one with
+    :meth:`Skill.save` or ``train.py fit``) is loaded file by file; two files holding one skill
+    name are refused, naming both.
+    """
+    from .library import load_library as _load
+
+    return _load(directory, names)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -90,19 +90,10 @@ def load_demonstrations(skill: str, demos: Union[str, os.PathLike], field_name: 
 
 
 def write_json(path: Union[str, os.PathLike], obj) -> Path:
-    """Write ``obj`` as JSON to ``path`` atomically (temporary file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write ``obj`` as strict JSON (no NaN/Infinity) to ``path`` atomically, mode 0644."""
+    from .validation import write_json as _write
+
+    return _write(path, obj)
 
 
 def _ridge(ridge: Optional[dict]) -> Optional[Tensor]:
@@ -624,15 +615,43 @@ def train_library(skill_configs: Sequence[Union[str, os.PathLike]], *, demos_dir
     names = [c["data"]["skill"] for _, c in cfgs]
     if len(set(names)) != len(names):
         raise ValueError(f"skills: skill names repeat across the configs: {names}")
+    from .library import staged_library, write_manifest
+
     torch.manual_seed(seed)
     rows = []
-    bar = tqdm(cfgs, desc="training skills", unit="skill", disable=not progress)
-    t0 = time.perf_counter()
-    for path, cfg in bar:
-        bar.set_postfix_str(cfg["data"]["skill"])
-        rows.append(train_skill(cfg, demos_dir=demos_dir, out_dir=out_dir, figures_dir=figures_dir, seed=seed,
-                                engine=engine, log_dir=log_dir, config_name=path))
-    total = time.perf_counter() - t0
-    write_fig2_table(rows, out_dir, meta={"engine": engine, "seed": seed, "wall_s": total,
-                                          "torch_threads": torch.get_num_threads()})
+    out_dir = Path(out_dir)
+    # Everything is written into a staging directory that replaces out_dir only when complete
+    # (tptorch.library); figures are staged too and moved next to the others afterwards.
+    with staged_library(out_dir) as stage:
+        fig_stage = None if figures_dir is None else stage / ".figures"
+        bar = tqdm(cfgs, desc="training skills", unit="skill", disable=not progress)
+        t0 = time.perf_counter()
+        for path, cfg in bar:
+            bar.set_postfix_str(cfg["data"]["skill"])
+            rows.append(train_skill(cfg, demos_dir=demos_dir, out_dir=stage, figures_dir=fig_stage, seed=seed,
+                                    engine=engine, log_dir=log_dir, config_name=path))
+        total = time.perf_counter() - t0
+        write_fig2_table(rows, stage, meta={"engine": engine, "seed": seed, "wall_s": total,
+                                            "torch_threads": torch.get_num_threads()})
+        write_manifest(stage, {"engine": engine, "seed": seed, "demos": _demo_hashes(cfgs, demos_dir),
+                               "configs": {c["data"]["skill"]: {"file": p, **c} for p, c in cfgs}})
+    if figures_dir is not None:
+        staged = out_dir / ".figures"
+        Path(figures_dir).mkdir(parents=True, exist_ok=True)
+        for f in sorted(staged.glob("*")):
+            os.replace(f, Path(figures_dir) / f.name)
+        staged.rmdir()
     return rows
+
+
+def _demo_hashes(cfgs, demos_dir) -> dict:
+    """SHA-256 of every demonstration file the configs read (for the library manifest)."""
+    from .validation import file_sha256
+
+    out = {}
+    for _, cfg in cfgs:
+        p = Path(demos_dir if demos_dir is not None else cfg["data"]["demos"])
+        for f in (sorted(p.glob("*.npz")) if p.is_dir() else [p]):
+            if f.is_file():
+                out[str(f)] = file_sha256(f)
+    return out
