@@ -30,11 +30,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .settings import NUMERICS
+from .validation import check_positions
+
 FORMAT_VERSION = 1
 ROBOT_DIM = 8
 POSE_DIM = 7
-#: Largest accepted deviation of a stored quaternion's norm from 1.
-QUATERNION_NORM_TOLERANCE = 1e-3
+#: Largest accepted deviation of a stored quaternion's norm from 1 (the default of
+#: ``tptorch.settings.NUMERICS.quaternion_tolerance``, which the checks read, so that loading and
+#: training accept the same quaternions). Accepted quaternions are renormalised on construction.
+QUATERNION_NORM_TOLERANCE = NUMERICS.quaternion_tolerance
 
 
 class DemonstrationFormatError(ValueError):
@@ -60,6 +65,7 @@ class Demonstration:
         }
         self.rate_hz = float(self.rate_hz)
         validate(self)
+        _renormalise_quaternions(self)
 
     @property
     def length(self) -> int:
@@ -73,14 +79,35 @@ class Demonstration:
 
 def _check_quaternions(q: Tensor, where: str) -> None:
     norms = q.norm(dim=-1)
-    bad = (norms - 1.0).abs() > QUATERNION_NORM_TOLERANCE
+    tol = NUMERICS.quaternion_tolerance
+    bad = (norms - 1.0).abs() > tol
     if bool(bad.any()):
         i = int(bad.nonzero()[0, 0]) if bad.dim() > 0 else 0
         raise DemonstrationFormatError(
             f"{where}: quaternion (columns 3:7, w-x-y-z) must have unit norm within "
-            f"{QUATERNION_NORM_TOLERANCE}; row {i} has norm {float(norms.reshape(-1)[i]):.6f}. "
+            f"{tol}; row {i} has norm {float(norms.reshape(-1)[i]):.6f}. "
             "Normalise the quaternions before saving."
         )
+
+
+def _check_positions(p: Tensor, where: str) -> None:
+    try:
+        check_positions(p, where)
+    except ValueError as exc:
+        raise DemonstrationFormatError(str(exc)) from None
+
+
+def _unit(q: Tensor) -> Tensor:
+    # Rows already unit to rounding are kept bit for bit (saving and loading is then exact).
+    n = q.norm(dim=-1, keepdim=True)
+    return torch.where((n - 1).abs() > 1e-12, q / n, q)
+
+
+def _renormalise_quaternions(demo: "Demonstration") -> None:
+    """Make every accepted quaternion exactly unit (training then sees what loading accepted)."""
+    demo.robot = torch.cat([demo.robot[:, :3], _unit(demo.robot[:, 3:7]), demo.robot[:, 7:]], -1)
+    demo.objects = {k: torch.cat([p[:, :3], _unit(p[:, 3:7])], -1) for k, p in demo.objects.items()}
+    demo.free_parameters = {k: torch.cat([p[:3], _unit(p[3:7])]) for k, p in demo.free_parameters.items()}
 
 
 def validate(demo: Demonstration) -> None:
@@ -100,6 +127,7 @@ def validate(demo: Demonstration) -> None:
         raise DemonstrationFormatError(f"robot: a demonstration needs at least 2 samples, got {T}")
     if not bool(torch.isfinite(r).all()):
         raise DemonstrationFormatError("robot: contains NaN or inf; re-record the demonstration")
+    _check_positions(r[:, :3], "robot")
     _check_quaternions(r[:, 3:7], "robot")
     if not isinstance(demo.objects, dict):
         raise DemonstrationFormatError(f"objects: expected a dict name -> (T, 7), got {type(demo.objects)}")
@@ -110,6 +138,7 @@ def validate(demo: Demonstration) -> None:
             )
         if not bool(torch.isfinite(p).all()):
             raise DemonstrationFormatError(f"objects[{name!r}]: contains NaN or inf")
+        _check_positions(p[:, :3], f"objects[{name!r}]")
         _check_quaternions(p[:, 3:7], f"objects[{name!r}]")
     for name, p in demo.free_parameters.items():
         if p.shape != (POSE_DIM,):
@@ -118,6 +147,7 @@ def validate(demo: Demonstration) -> None:
             )
         if not bool(torch.isfinite(p).all()):
             raise DemonstrationFormatError(f"free_parameters[{name!r}]: contains NaN or inf")
+        _check_positions(p[:3], f"free_parameters[{name!r}]")
         _check_quaternions(p[3:7], f"free_parameters[{name!r}]")
     try:
         json.dumps(demo.meta)
@@ -140,6 +170,11 @@ def validate_set(demos: Sequence[Demonstration]) -> None:
             raise DemonstrationFormatError(
                 f"demonstrations[{i}].objects: names {sorted(d.objects)} differ from "
                 f"{sorted(first.objects)} of demonstration 0; record the same objects every time"
+            )
+        if d.rate_hz != first.rate_hz:
+            raise DemonstrationFormatError(
+                f"demonstrations[{i}].rate_hz: {d.rate_hz} Hz differs from {first.rate_hz} Hz of demonstration 0; "
+                "resample to one rate (durations and HSMM state durations assume one rate per skill)"
             )
         if set(d.free_parameters) != set(first.free_parameters):
             raise DemonstrationFormatError(
@@ -213,6 +248,8 @@ def load(path: str | os.PathLike) -> list[Demonstration]:
         header = json.loads(bytes(data["header"]).decode())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DemonstrationFormatError(f"{path}: corrupt header ({exc})") from None
+    if not isinstance(header, dict) or not isinstance(header.get("demos"), list):
+        raise DemonstrationFormatError(f"{path}: corrupt header (expected a mapping with a 'demos' list)")
     version = header.get("format_version")
     if version != FORMAT_VERSION:
         raise DemonstrationFormatError(
@@ -237,9 +274,15 @@ def load(path: str | os.PathLike) -> list[Demonstration]:
         raise DemonstrationFormatError(f"{path}: missing entry {exc}; the file is corrupt") from None
     except DemonstrationFormatError as exc:
         raise DemonstrationFormatError(f"{path}: demonstration {len(demos)}: {exc}") from None
+    except (TypeError, ValueError, AttributeError, RuntimeError) as exc:
+        msg = " ".join(str(exc).split())
+        raise DemonstrationFormatError(f"{path}: demonstration {len(demos)}: corrupt entry ({type(exc).__name__}: {msg})") from None
     if len(demos) != header.get("count"):
         raise DemonstrationFormatError(f"{path}: header says {header.get('count')} demonstrations, found {len(demos)}")
-    validate_set(demos)
+    try:
+        validate_set(demos)
+    except DemonstrationFormatError as exc:
+        raise DemonstrationFormatError(f"{path}: {exc}") from None
     return demos
 
 

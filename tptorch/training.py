@@ -494,15 +494,13 @@ def _init_keys(cls) -> set[str]:
 def read_skill_config(path: Union[str, os.PathLike]) -> dict:
     """Read a LightningCLI skill config (``data``, ``model``, ``trainer``, ``seed_everything``
     sections) and check its keys → the parsed dict. Errors name the file and the key."""
-    import yaml
+    from .validation import check_finite_tree, read_yaml
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"skill config {str(path)!r} does not exist (see configs/skills/ for examples)")
-    try:
-        cfg = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({exc})") from None
+    cfg = read_yaml(path, "skill config") or {}
+    check_finite_tree(cfg, str(path))
     if not isinstance(cfg, dict):
         raise ValueError(f"{path}: expected a mapping with sections data, model, trainer; got {type(cfg).__name__}")
     unknown = set(cfg) - {"data", "model", "trainer", "seed_everything", "ckpt_path"}

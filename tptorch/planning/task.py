@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
-import yaml
+from ..validation import finite_number, read_yaml
 
 
 def _names(value, field_name: str) -> tuple[str, ...]:
@@ -49,18 +49,22 @@ class Task:
         if "sequence" not in d:
             raise ValueError(f"{source}: missing 'sequence' (the requested list of skills)")
         decision = d.get("decision") or {}
+        if not isinstance(decision, Mapping):
+            raise ValueError(f"{source}: decision: expected a mapping {{c_min: ..., alpha: ...}}, got {decision!r}")
         bad = sorted(set(decision) - {"c_min", "alpha"})
         if bad:
             raise ValueError(f"{source}.decision: unknown key(s) {bad}; allowed: c_min, alpha")
-        alpha = float(decision.get("alpha", 10.0))
-        if not alpha > 0:
-            raise ValueError(f"{source}.decision.alpha: must be positive, got {alpha}")
+        alpha = finite_number(decision.get("alpha", 10.0), f"{source}: decision.alpha", positive=True)
+        c_min = finite_number(decision.get("c_min", -10.0), f"{source}: decision.c_min")
+        for key in ("alternatives", "transitions"):
+            if not isinstance(d.get(key) or [], (list, tuple)):
+                raise ValueError(f"{source}: {key}: expected a list of skill sequences, got {d.get(key)!r}")
         return cls(
             name=str(d.get("name", source)),
             sequence=_names(d["sequence"], f"{source}.sequence"),
             alternatives=tuple(_names(a, f"{source}.alternatives[{i}]") for i, a in enumerate(d.get("alternatives") or [])),
             transitions=tuple(_names(a, f"{source}.transitions[{i}]") for i, a in enumerate(d.get("transitions") or [])),
-            c_min=float(decision.get("c_min", -10.0)),
+            c_min=c_min,
             alpha=alpha,
         )
 
@@ -77,11 +81,7 @@ class Task:
 
 
 def load_task(path) -> Task:
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"task file {path} does not exist")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: not valid YAML ({exc})") from None
+    """A task from a YAML file; errors (missing file, a directory, binary or invalid YAML, a
+    non-finite or non-numeric number, an unknown key) are one line naming the file and the key."""
+    d = read_yaml(path, "task file")
     return Task.from_dict(d, source=str(path))

@@ -14,7 +14,6 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
-import yaml
 
 DEFAULTS: dict[str, Any] = {
     "physics": {"time_step": 0.001, "gravity": -9.81, "solver_iterations": 50, "reference_rate_hz": 50},
@@ -130,6 +129,17 @@ def _positive(cfg: dict, path: str) -> None:
 
 
 def load_scene_config(source: str | os.PathLike | Mapping | None = None) -> dict[str, Any]:
+    """Return a complete, validated scene configuration (errors in a file name the file and the
+    key: ``configs/x.yaml: objects.o.mass must be ...``)."""
+    try:
+        return _load_scene_config(source)
+    except ValueError as exc:
+        if isinstance(source, (str, os.PathLike)) and str(exc).startswith("scene config: "):
+            raise ValueError(f"{source}: {str(exc)[len('scene config: '):]}") from None
+        raise
+
+
+def _load_scene_config(source: str | os.PathLike | Mapping | None = None) -> dict[str, Any]:
     """Return a complete, validated scene configuration.
 
     Parameters
@@ -142,11 +152,10 @@ def load_scene_config(source: str | os.PathLike | Mapping | None = None) -> dict
     elif isinstance(source, Mapping):
         update = source
     elif isinstance(source, (str, os.PathLike)):
+        from ..validation import read_yaml  # one-line errors for a directory, binary file, YAML syntax
+
         path = Path(source)
-        if not path.exists():
-            raise FileNotFoundError(f"scene config: file {path} does not exist")
-        with open(path) as f:
-            update = yaml.safe_load(f) or {}
+        update = read_yaml(path, "scene config") or {}
         if not isinstance(update, Mapping):
             raise ValueError(f"scene config: {path} must hold a mapping at top level, got {type(update).__name__}")
     else:
