@@ -23,9 +23,12 @@ from typing import NoReturn
 
 import torch
 
+from tptorch.cli import ArgumentParser, command, num_threads
+from tptorch.validation import json_text
+
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(description="Plan (and execute) skill sequences with learned skills.")
+    ap = ArgumentParser(prog="plan.py", description="Plan (and execute) skill sequences with learned skills.")
     ap.add_argument("--task", help="task YAML (configs/tasks/*.yaml)")
     ap.add_argument("--object-pose", help="initial box pose 'x,y,z[,yaw]' (m, rad)")
     ap.add_argument("--scenes", help="JSON file: a list of box poses [x, y, z(, yaw)] (or {'object_pose': ...})")
@@ -53,36 +56,38 @@ def _fail(msg: str) -> NoReturn:
 
 def _scene_poses(args, config) -> torch.Tensor:
     from tptorch.experiments.scenes import parse_object_pose
+    from tptorch.validation import check_pose_values
 
     if args.scenes:
         p = Path(args.scenes)
         if not p.exists():
             raise ValueError(f"--scenes: file {p} does not exist")
+        if p.is_dir():
+            raise ValueError(f"--scenes: {p} is a directory; expected a JSON file")
         try:
             items = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"--scenes: {p} is not valid JSON ({exc})") from None
         if not isinstance(items, list) or not items:
             raise ValueError(f"--scenes: expected a non-empty JSON list of poses [x, y, z(, yaw)], got {type(items).__name__}")
         poses = []
         for i, it in enumerate(items):
             v = it.get("object_pose") if isinstance(it, dict) else it
-            if not isinstance(v, (list, tuple)):
-                raise ValueError(f"--scenes[{i}]: expected [x, y, z(, yaw)], got {it!r}")
-            poses.append(parse_object_pose(",".join(str(x) for x in v), config))
+            where = f"--scenes: {p} item {i}"
+            check_pose_values(v, where)
+            poses.append(parse_object_pose(",".join(repr(float(x)) for x in v), config, name=where))
         return torch.stack(poses)
     if not args.object_pose:
         raise ValueError("give --object-pose x,y,z[,yaw] or --scenes FILE (or --table1 / --heatmap)")
     return parse_object_pose(args.object_pose, config)[None]
 
 
+@command("plan.py")
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     torch.set_default_dtype(torch.float64)
     # Many small batched ops: one intra-op thread wins on 2 cores (set TPTORCH_NUM_THREADS to change).
-    import os
-
-    torch.set_num_threads(int(os.environ.get("TPTORCH_NUM_THREADS", "1")))
+    torch.set_num_threads(num_threads())
     try:
         from tptorch.experiments.scenes import load_config, planning_scene
         from tptorch.planning import load_task, plan_task
@@ -98,7 +103,7 @@ def main(argv=None) -> int:
                 out["table1"] = paper.table1(skills, config, out_dir=args.out, seed=args.seed)
             if args.heatmap:
                 out["heatmap"] = paper.heatmaps(skills, config, grid=args.grid, out_dir=args.out, seed=args.seed)
-            print(json.dumps(out))
+            print(json_text(out))
             return 0
         if not args.task:
             raise ValueError("--task: give a task file, e.g. --task configs/tasks/task2.yaml")
@@ -127,7 +132,7 @@ def main(argv=None) -> int:
                 js.update(execute_plan(decision, b, skills, config, scene_path=args.scene, gui=args.gui,
                                        gif=args.gif, seed=args.seed))
         for js in results:
-            print(json.dumps(js))
+            print(json_text(js))
         return 0
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))

@@ -25,10 +25,11 @@ program with exit status 2 and a one-line message naming the field and the fix.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
+
+from tptorch.cli import command, num_threads
 
 ROOT = Path(__file__).resolve().parent
 DEFAULT_LIBRARY = "configs/library.yaml"
@@ -44,7 +45,9 @@ def _resolve(path: str) -> Path:
 
 
 def _library_settings(argv: list[str]) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="train.py library", description="Train every skill of the library.")
+    from tptorch.cli import ArgumentParser
+
+    ap = ArgumentParser(prog="train.py library", description="Train every skill of the library.")
     ap.add_argument("--config", default=None, help=f"library config (default {DEFAULT_LIBRARY} if present)")
     ap.add_argument("--demos", default=None, help="directory of demonstration files (*.npz); overrides data.demos")
     ap.add_argument("--out", default=None, help="where skill files and the Fig. 2 table go (outputs/skills)")
@@ -58,15 +61,18 @@ def _library_settings(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
 
-    import yaml
-
     lib = {}
     cfg_path = args.config or (DEFAULT_LIBRARY if _resolve(DEFAULT_LIBRARY).exists() else None)
     if cfg_path is not None:
         p = _resolve(cfg_path)
         if not p.exists():
             raise FileNotFoundError(f"--config: library config {cfg_path!r} does not exist")
-        lib = yaml.safe_load(p.read_text()) or {}
+        from tptorch.validation import check_finite_tree, read_yaml
+
+        lib = read_yaml(p, "library config") or {}
+        if not isinstance(lib, dict):
+            raise ValueError(f"{p}: expected a mapping (skills, demos, out, ...), got {type(lib).__name__}")
+        check_finite_tree(lib, str(p))
         allowed = {"skills", "demos", "out", "figures", "seed", "engine", "log_dir"}
         bad = set(lib) - allowed
         if bad:
@@ -109,18 +115,19 @@ def library(argv: list[str]) -> int:
 def fit_cli(argv: list[str]) -> int:
     from lightning.pytorch.cli import LightningCLI
 
-    from tptorch.training import SkillDataModule, SkillEMModule, quiet_lightning
+    from tptorch.training import SkillDataModule, SkillEMModule, config_saver, quiet_lightning
 
     quiet_lightning()
     # args=None lets LightningCLI read sys.argv itself (it warns when given both).
     LightningCLI(SkillEMModule, SkillDataModule, args=None if argv == sys.argv[1:] else argv, seed_everything_default=0,
-                 save_config_kwargs={"overwrite": True},
+                 save_config_callback=config_saver(), save_config_kwargs={"overwrite": True},
                  trainer_defaults={"enable_checkpointing": False, "num_sanity_val_steps": 0,
                                    "log_every_n_steps": 1, "enable_model_summary": False, "accelerator": "cpu",
                                    "devices": 1})
     return 0
 
 
+@command("train.py")
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     import torch
@@ -132,18 +139,12 @@ def main(argv=None) -> int:
     # - Responsibilities clamped at exp(-700) times small tangent vectors give subnormal floats,
     #   10-100x slower on x86; flushing them to zero (values below 1e-308 only) took grasp_top
     #   from 15 s to 0.65 s. The flag is per thread: with more threads the workers keep them.
-    torch.set_num_threads(int(os.environ.get("TPTORCH_NUM_THREADS", "1")))
+    torch.set_num_threads(num_threads())
     torch.set_flush_denormal(True)
-    from tptorch.skill import SkillFormatError
-    from tptorch.data import DemonstrationFormatError
-
-    try:
-        if argv and argv[0] == "library":
-            return library(argv[1:])
-        return fit_cli(argv)
-    except (ValueError, FileNotFoundError, SkillFormatError, DemonstrationFormatError) as exc:
-        print(f"train.py: error: {exc}", file=sys.stderr)
-        return 2
+    # Errors (exit 2, one line), Ctrl-C (exit 130): tptorch.cli.command.
+    if argv and argv[0] == "library":
+        return library(argv[1:])
+    return fit_cli(argv)
 
 
 if __name__ == "__main__":

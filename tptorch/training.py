@@ -472,6 +472,22 @@ class SkillEMModule(L.LightningModule):
         return summary
 
 
+def config_saver():
+    """LightningCLI's config-saving callback class, except that without a logger
+    (``--trainer.logger false``) it writes nothing: Lightning would write ``config.yaml`` into
+    the working directory, outside every path the user named."""
+    from lightning.pytorch.cli import SaveConfigCallback
+
+    class ConfigNextToLogs(SaveConfigCallback):
+        def setup(self, trainer, pl_module, stage: str) -> None:
+            if trainer.logger is None:
+                self.already_saved = True
+                return
+            super().setup(trainer, pl_module, stage)
+
+    return ConfigNextToLogs
+
+
 def quiet_lightning() -> None:
     """Silence Lightning's advice that does not apply to EM on a one-item data set."""
     for pattern in (".*does not have many workers.*", ".*number of training batches.*",

@@ -38,6 +38,7 @@ __all__ = [
     "POSITION_BOUND_M",
     "atomic_write",
     "check_finite_tree",
+    "check_pose_values",
     "check_positions",
     "check_skill_state",
     "file_sha256",
@@ -119,6 +120,17 @@ def finite_number(value: Any, field: str, *, positive: bool = False) -> float:
     if positive and not x > 0:
         raise ValueError(f"{field}: must be positive, got {x}")
     return x
+
+
+def check_pose_values(values: Any, field: str) -> list[float]:
+    """A pose given as a JSON/YAML list ``[x, y, z(, yaw)]``: 3 or 4 finite numbers (not strings,
+    not booleans) → the list of floats; :class:`ValueError` naming ``field`` otherwise."""
+    if not isinstance(values, (list, tuple)) or len(values) not in (3, 4):
+        raise ValueError(f"{field}: expected a pose [x, y, z(, yaw)] (3 or 4 numbers, m and rad), got {values!r}")
+    for j, v in enumerate(values):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{field}: element {j} of {values!r} is not a finite number; expected [x, y, z(, yaw)]")
+    return [float(v) for v in values]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,7 +243,8 @@ def atomic_write(path: PathLike, write: Callable[[str], Any]) -> Path:
     is untouched."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # The temporary name keeps the suffix: writers that infer the format from it (savefig) work.
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
     try:
         write(tmp)

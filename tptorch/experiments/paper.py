@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Mapping
@@ -22,6 +21,7 @@ from ..planning import Task, load_task
 from ..planning.decision import DecisionRule, _slots, rough_estimate
 from ..planning.optimize import optimize_free_parameters
 from ..planning.sequence import evaluate_sequence
+from ..validation import atomic_write, write_json
 from .scenes import box_pose, planning_scene, platform_corners, resting_projection
 
 #: The paper's five initial box positions (Table 1); z is replaced by the support height here.
@@ -73,8 +73,8 @@ def table1(skills: Mapping, config: Mapping, *, out_dir="outputs", seed: int = 0
     out_dir.mkdir(parents=True, exist_ok=True)
     md = _table1_markdown(rows)
     print(md)
-    (out_dir / "table1.md").write_text(md + "\n")
-    (out_dir / "table1.json").write_text(json.dumps(rows, indent=1))
+    write_json(out_dir / "table1.json", rows, indent=1)  # strict JSON first: a NaN fails before any file
+    atomic_write(out_dir / "table1.md", lambda tmp: Path(tmp).write_text(md + "\n"))
     summary = {}
     for key in tasks:
         for tag in ("ours", "nm"):
@@ -116,6 +116,8 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
     """
     from tqdm import tqdm
 
+    if isinstance(grid, bool) or not isinstance(grid, int) or grid < 2:
+        raise ValueError(f"--grid: expected an integer >= 2 (heatmap cells per axis), got {grid!r}")
     tasks = _tasks()
     xs = torch.linspace(*HEATMAP_X, grid, dtype=torch.float64)
     ys = torch.linspace(*HEATMAP_Y, grid, dtype=torch.float64)
@@ -149,10 +151,10 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
         result[f"{key}_fraction_alternative_chosen"] = float((ri > 1).double().mean())
     result["total_s"] = time.perf_counter() - t_all
     npz = out_dir / "fig3_heatmaps.npz"
-    np.savez_compressed(npz, x=xs.numpy(), y=ys.numpy(),
-                        **{f"{k}_{n}": v for k, m in maps.items() for n, v in m.items()})
+    atomic_write(npz, lambda tmp: np.savez_compressed(tmp, x=xs.numpy(), y=ys.numpy(),
+                                                   **{f"{k}_{n}": v for k, m in maps.items() for n, v in m.items()}))
     png = out_dir / "fig3_heatmaps.png"
-    _plot_heatmaps(maps, xs.numpy(), ys.numpy(), config, png, tasks)
+    atomic_write(png, lambda tmp: _plot_heatmaps(maps, xs.numpy(), ys.numpy(), config, tmp, tasks))
     result["files"] = [str(png), str(npz)]
     return result
 

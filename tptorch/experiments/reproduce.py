@@ -14,14 +14,14 @@ failure's reason and the tracking RMS; a progress bar goes to stderr.
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
+from ..cli import ArgumentParser, command, one_line
+from ..validation import json_text
 from .scenes import stdout_to_stderr
 
 SKILL_NAMES = ("grasp_top", "grasp_side", "translate", "insert", "drop")
@@ -101,7 +101,7 @@ def reproduce(skills: Mapping, trials: int, seed: int, *, scene_path=None, progr
 
 
 def load_skills(directory, names: Optional[Sequence[str]] = None) -> dict:
-    from ..skill import Skill
+    from ..skill import load_library
 
     directory = Path(directory)
     if not directory.is_dir():
@@ -110,16 +110,16 @@ def load_skills(directory, names: Optional[Sequence[str]] = None) -> dict:
     names = list(names) if names else [n for n in SKILL_NAMES if (directory / f"{n}.skill").exists()]
     if not names:
         raise FileNotFoundError(f"--skills: no .skill files of {list(SKILL_NAMES)} in {directory}")
-    out = {}
     for n in names:
         if n not in SKILL_NAMES:
             raise ValueError(f"--skill: unknown skill {n!r}; expected one of {', '.join(SKILL_NAMES)}")
-        out[n] = Skill.load(directory / f"{n}.skill", expected_name=n)
-    return out
+    # Through load_library: a library's manifest is checked (no mix of runs, no edited file).
+    return load_library(directory, names)
 
 
+@command("python -m tptorch.experiments.reproduce")
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tptorch.experiments.reproduce", description=__doc__.split("\n\n")[0])
+    ap = ArgumentParser(prog="python -m tptorch.experiments.reproduce", description=__doc__.split("\n\n")[0])
     ap.add_argument("--skills", default="outputs/skills", help="directory of trained <skill>.skill files")
     ap.add_argument("--skill", nargs="+", default=None, help="only these skills (default: all found)")
     ap.add_argument("--trials", type=int, default=10, help="trials per skill")
@@ -135,10 +135,11 @@ def main(argv=None) -> int:
             raise ValueError(f"--trials: expected a positive number, got {args.trials}")
         skills = load_skills(args.skills, args.skill)
         result = reproduce(skills, args.trials, args.seed, scene_path=args.config, progress=not args.no_progress)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except RuntimeError as exc:  # the simulation could not run the trials (not a user error)
+        print(f"python -m tptorch.experiments.reproduce: error: {one_line(exc)}", file=sys.stderr)
         return 1
-    print(json.dumps(result))
+    # User errors (exit 2) and Ctrl-C (130): tptorch.cli.command.
+    print(json_text(result))
     return 0
 
 

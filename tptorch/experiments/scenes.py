@@ -134,17 +134,17 @@ def planning_scene(config: Mapping, object_poses: Tensor, robot_state: Optional[
     return robot, objects
 
 
-def parse_object_pose(text: str, config: Mapping) -> Tensor:
-    """``"x,y,z[,yaw]"`` → box pose (7,). Raises ValueError with the expected format."""
+def parse_object_pose(text: str, config: Mapping, name: str = "--object-pose") -> Tensor:
+    """``"x,y,z[,yaw]"`` → box pose (7,). Raises ValueError naming ``name`` with the expected format."""
     try:
         values = [float(v) for v in str(text).split(",")]
     except ValueError:
-        raise ValueError(f"--object-pose: expected numbers 'x,y,z[,yaw]' (m, m, m, rad), got {text!r}") from None
+        raise ValueError(f"{name}: expected numbers 'x,y,z[,yaw]' (m, m, m, rad), got {text!r}") from None
     if len(values) not in (3, 4) or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"--object-pose: expected 3 or 4 finite numbers 'x,y,z[,yaw]', got {text!r}")
+        raise ValueError(f"{name}: expected 3 or 4 finite numbers 'x,y,z[,yaw]', got {text!r}")
     x, y, z = values[:3]
     yaw = values[3] if len(values) == 4 else 0.0
-    check_workspace(config, torch.tensor([[x, y, z]]), "--object-pose")
+    check_workspace(config, torch.tensor([[x, y, z]]), name)
     return _yaw_pose(x, y, z, yaw)
 
 

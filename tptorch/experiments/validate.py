@@ -12,8 +12,6 @@ a JSON file. Episodes run in parallel worker processes with a progress bar.
 
 from __future__ import annotations
 
-import argparse
-import json
 import multiprocessing as mp
 import os
 import sys
@@ -23,6 +21,9 @@ from typing import Optional
 
 import numpy as np
 import torch
+
+from ..cli import ArgumentParser, command
+from ..validation import atomic_write, json_text, write_json
 
 TASK_FILES = {"task1": "configs/tasks/task1.yaml", "task2": "configs/tasks/task2.yaml"}
 #: Sweep area (m): the table in front of the robot and the platform.
@@ -169,9 +170,9 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     out_dir = Path(out_dir)
     (out_dir / "figures").mkdir(parents=True, exist_ok=True)
     js = out_dir / "validation.json"
-    js.write_text(json.dumps({"summary": summary, "rows": table, "episodes": results}, indent=1))
+    write_json(js, {"summary": summary, "rows": table, "episodes": results}, indent=1)
     png = out_dir / "figures" / "validation_success_map.png"
-    _plot(table, config, png)
+    atomic_write(png, lambda tmp: _plot(table, config, tmp))
     summary["files"] = [str(js), str(png)]
     return summary
 
@@ -213,8 +214,10 @@ def _plot(table, config, path) -> None:
     plt.close(fig)
 
 
+@command("python -m tptorch.experiments.validate")
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Execute a, a' and the planner's choice over a grid of box poses.")
+    ap = ArgumentParser(prog="python -m tptorch.experiments.validate",
+                        description="Execute a, a' and the planner's choice over a grid of box poses.")
     ap.add_argument("--skills", default="outputs/skills")
     ap.add_argument("--scene", default="configs/scene.yaml")
     ap.add_argument("--grid", default="5x4", help="poses per axis, NXxNY (default: %(default)s)")
@@ -227,15 +230,13 @@ def main(argv=None) -> int:
         if nx < 1 or ny < 1:
             raise ValueError
     except ValueError:
-        print(f"validate: error: --grid: expected NXxNY with positive integers, got {args.grid!r}", file=sys.stderr)
-        return 2
-    try:
-        summary = run_sweep(args.skills, scene=args.scene, nx=nx, ny=ny, workers=args.workers, out_dir=args.out,
-                            seed=args.seed)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"validate: error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
+        raise ValueError(f"--grid: expected NXxNY with positive integers, got {args.grid!r}") from None
+    if args.workers < 1:
+        raise ValueError(f"--workers: expected a positive number of processes, got {args.workers}")
+    # User errors (exit 2) and Ctrl-C (130) end in one line: tptorch.cli.command.
+    summary = run_sweep(args.skills, scene=args.scene, nx=nx, ny=ny, workers=args.workers, out_dir=args.out,
+                        seed=args.seed)
+    print(json_text(summary))
     return 0
 
 

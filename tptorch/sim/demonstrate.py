@@ -4,21 +4,27 @@
     python -m tptorch.sim.demonstrate --all --seed 0 --out assets/demos
     python -m tptorch.sim.demonstrate --skill grasp_top --num 3 --seed 1 --out /tmp/d --object-pose 0.5,0.0,0.01,0.3
 
-Writes ``<out>/<skill>.npz`` (``tptorch.data.save``). Exits with status 1 and a one-line message
-when it cannot produce the requested demonstrations (bad arguments, or every attempt failed).
+Writes ``<out>/<skill>.npz`` (``tptorch.data.save``, atomic). ``--num`` with ``--all`` records
+that many of every skill. A bad argument is one line ``python -m tptorch.sim.demonstrate: error:
+...`` and exit status 2; when the attempts run out before the requested number succeeded, the
+same one line with exit status 1; Ctrl-C exits with 130 (a skill's file is written only when all
+its demonstrations are recorded).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
 
+from ..cli import ArgumentParser, command, one_line
 from ..data import save
 from .demonstrator import DEFAULT_COUNTS, Demonstrator
 from .env import SimEnv
 from .success import SKILLS
+
+
+PROG = "python -m tptorch.sim.demonstrate"
 
 
 class DemonstrationError(RuntimeError):
@@ -64,12 +70,13 @@ def _parse_pose(text: str):
     return vals if len(vals) == 4 else vals + [0.0]
 
 
+@command(PROG)
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tptorch.sim.demonstrate", description=__doc__.split("\n\n")[0])
+    ap = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--skill", help=f"one of {', '.join(SKILLS)}")
     g.add_argument("--all", action="store_true", help="the default set: " + ", ".join(f"{k} {v}" for k, v in DEFAULT_COUNTS.items()))
-    ap.add_argument("--num", type=int, default=None, help="number of demonstrations (default: the skill's default count)")
+    ap.add_argument("--num", type=int, default=None, help="number of demonstrations, per skill with --all (default: the skill's default count)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--object-pose", default=None, help="x,y,z[,yaw]: box pose for grasps, destination d for translate")
@@ -85,7 +92,12 @@ def main(argv=None) -> int:
         pose = _parse_pose(args.object_pose) if args.object_pose else None
         if args.all and pose is not None:
             raise ValueError("object-pose: not allowed with --all")
-        jobs = list(DEFAULT_COUNTS.items()) if args.all else [(args.skill, args.num or DEFAULT_COUNTS[args.skill])]
+        if args.num is not None and args.num < 1:
+            raise ValueError(f"--num: expected a positive number of demonstrations, got {args.num}")
+        if args.all:
+            jobs = [(k, v if args.num is None else args.num) for k, v in DEFAULT_COUNTS.items()]
+        else:
+            jobs = [(args.skill, DEFAULT_COUNTS[args.skill] if args.num is None else args.num)]
         env = SimEnv(args.config, gui=args.gui, seed=args.seed)
         out = Path(args.out)
         for skill, num in jobs:
@@ -97,9 +109,10 @@ def main(argv=None) -> int:
             if log:
                 log(f"{skill}: wrote {len(demos)} demonstrations to {path} in {time.perf_counter() - t0:.1f} s")
         env.close()
-    except (ValueError, FileNotFoundError, DemonstrationError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except DemonstrationError as exc:  # the attempts ran out: not a user error
+        print(f"{PROG}: error: {one_line(exc)}", file=sys.stderr)
         return 1
+    # User errors (exit 2) and Ctrl-C (130): tptorch.cli.command.
     return 0
 
 
