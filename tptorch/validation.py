@@ -156,7 +156,8 @@ def check_skill_state(state: Mapping[str, Tensor], *, active_key: str = "traject
     - ``*log_weights`` / ``*log_initial``: log Σ exp = 0 (within :data:`LOG_PROB_TOLERANCE`), over
       the active components;
     - ``*log_transition``: every row normalises or is all ``-inf`` (a final state);
-    - ``*means`` of poses / robot states: quaternion part (columns 3:7) of unit norm;
+    - ``*means`` of poses / robot states: positions within :data:`POSITION_BOUND_M`, quaternion
+      part (columns 3:7) of unit norm;
     - ``*duration_mean`` > 0, ``*duration_std`` > 0, ``initial_std_*`` ≥ 0.
     """
     from .settings import NUMERICS
@@ -199,6 +200,9 @@ def check_skill_state(state: Mapping[str, Tensor], *, active_key: str = "traject
             if bool(bad.any()):
                 raise ValueError(f"tensor {key!r}: transition row {_first_bad(bad)} does not sum to 1")
         elif leaf == "means" and t.shape[-1] in (7, 8):
+            far = t[..., :3].abs() > POSITION_BOUND_M
+            if bool(far.any()):
+                raise ValueError(f"tensor {key!r}: position {_first_bad(far)} is beyond ±{POSITION_BOUND_M} m")
             norms = t[..., 3:7].norm(dim=-1)
             bad = (norms - 1).abs() > NUMERICS.quaternion_tolerance
             if bool(bad.any()):
