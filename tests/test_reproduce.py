@@ -31,7 +31,7 @@ def test_every_learned_skill_reproduces_on_new_scenes(library):
 def test_cli_errors(tmp_path, capsys):
     from tptorch.experiments.reproduce import main
 
-    assert main(["--skills", str(tmp_path / "missing"), "--trials", "1"]) == 1
+    assert main(["--skills", str(tmp_path / "missing"), "--trials", "1"]) == 2
     assert "--skills" in capsys.readouterr().err
-    assert main(["--skills", str(tmp_path), "--trials", "0"]) == 1
+    assert main(["--skills", str(tmp_path), "--trials", "0"]) == 2
     assert "--trials" in capsys.readouterr().err

@@ -249,11 +249,11 @@ def test_unknown_skill_raises(env):
 def test_cli_errors_exit_nonzero(tmp_path):
     cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "juggle", "--num", "1", "--out", str(tmp_path)]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 1
-    assert r.stderr.strip().splitlines()[-1].startswith("error: skill: unknown skill 'juggle'")
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].startswith("python -m tptorch.sim.demonstrate: error: skill: unknown skill 'juggle'")
     cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "grasp_top", "--num", "1", "--out", str(tmp_path), "--object-pose", "0.35,0.3,0.03"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 1 and "penetrates platform" in r.stderr
+    assert r.returncode == 2 and "penetrates platform" in r.stderr
     assert not list(tmp_path.glob("*.npz"))
 
 
