@@ -150,9 +150,9 @@ def validate(demo: Demonstration) -> None:
         _check_positions(p[:3], f"free_parameters[{name!r}]")
         _check_quaternions(p[3:7], f"free_parameters[{name!r}]")
     try:
-        json.dumps(demo.meta)
-    except TypeError as exc:
-        raise DemonstrationFormatError(f"meta: must be JSON-serialisable ({exc})") from None
+        json.dumps(demo.meta, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise DemonstrationFormatError(f"meta: must be JSON-serialisable without NaN/Infinity ({exc})") from None
 
 
 def validate_set(demos: Sequence[Demonstration]) -> None:
@@ -211,7 +211,7 @@ def save(path: str | os.PathLike, demos: Iterable[Demonstration]) -> Path:
                 "meta": d.meta,
             }
         )
-    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    arrays["header"] = np.frombuffer(json.dumps(header, allow_nan=False).encode(), dtype=np.uint8)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:

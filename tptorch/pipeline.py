@@ -89,7 +89,9 @@ def main(argv=None) -> int:
         "files": sorted(str(p) for p in out.rglob("*") if p.suffix in (".png", ".md", ".json", ".npz")
                         and "lightning_logs" not in p.parts),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    from .validation import write_json
+
+    write_json(out / "summary.json", summary, indent=1)
     print("\n=== summary")
     for s in log:
         print(f"  {s['step']:<45} {s['seconds']:>7.1f} s")

@@ -25,23 +25,46 @@ DOWN = (0.0, 1.0, 0.0, 0.0)
 
 
 @contextlib.contextmanager
-def stdout_to_stderr():
-    """Send file descriptor 1 to stderr for the duration (PyBullet prints banners on stdout when
-    imported and connected, which would break one-JSON-line outputs)."""
+def stdout_to_stderr(discard: bool = False):
+    """Send file descriptor 1 to stderr (or, with ``discard``, to /dev/null) for the duration
+    (PyBullet prints banners on stdout when imported and connected, which would break
+    one-JSON-line outputs)."""
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved, saved_err = os.dup(1), os.dup(2)
     try:
-        os.dup2(2, 1)
+        if discard:  # PyBullet's import banner goes to stderr: discard both
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 1)
+            os.dup2(null, 2)
+            os.close(null)
+        else:
+            os.dup2(2, 1)
         yield
     finally:
         sys.stdout.flush()
+        sys.stderr.flush()
+        _flush_c_stdout()  # C printf output is buffered when stdout is a pipe: flush it here
         os.dup2(saved, 1)
+        os.dup2(saved_err, 2)
         os.close(saved)
+        os.close(saved_err)
+
+
+def _flush_c_stdout() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to reach (not POSIX): nothing buffered there
+        pass
 
 
 def load_config(path=None) -> dict:
-    with stdout_to_stderr():  # importing tptorch.sim imports PyBullet
-        from ..sim.config import load_scene_config  # yaml + validation only
+    # Importing tptorch.sim imports PyBullet, whose build-time banner would be a second line
+    # before any one-line error; the scene config itself is yaml + validation only.
+    with stdout_to_stderr(discard=True):
+        from ..sim.config import load_scene_config
 
     return load_scene_config(path)
 
