@@ -272,6 +272,22 @@ def test_library_refuses_mixed_runs_and_stray_files(tmp_path, monkeypatch):
         load_library(b)
 
 
+def test_refitting_one_skill_into_a_library_updates_its_manifest(tmp_path, monkeypatch):
+    import tptorch.training as training
+    from tptorch.library import record_replacement
+
+    _fake_library_run(monkeypatch, tag=0.01)
+    training.train_library(_configs(), out_dir=tmp_path, figures_dir=None, progress=False)
+    s = Skill(spec_of("drop"), 4)
+    s.final_gripper.fill_(0.03)
+    s.save(tmp_path / "drop.skill")  # as train.py fit --config configs/skills/drop.yaml does
+    with pytest.raises(SkillFormatError, match="content does not match"):
+        load_library(tmp_path)
+    assert record_replacement(tmp_path / "drop.skill", {"by": "test"})
+    assert _tags(tmp_path) == {**{n: 0.01 for n in SKILLS}, "drop": 0.03}
+    assert not record_replacement(Skill(spec_of("drop"), 3).save(tmp_path / "single" / "drop.skill"), {})
+
+
 def test_library_out_with_foreign_files_is_refused(tmp_path, monkeypatch):
     import tptorch.training as training
 

@@ -31,7 +31,7 @@ from typing import Iterator, Mapping, Optional, Sequence
 
 from .validation import file_sha256, write_json
 
-__all__ = ["MANIFEST", "load_library", "staged_library", "write_manifest"]
+__all__ = ["MANIFEST", "load_library", "record_replacement", "staged_library", "write_manifest"]
 
 MANIFEST = "manifest.json"
 _FORMAT = "tptorch.library"
@@ -65,6 +65,28 @@ def write_manifest(directory, training: Mapping) -> Path:
             files[p.name] = file_sha256(p)
     return write_json(directory / MANIFEST, {"format": _FORMAT, "format_version": _FORMAT_VERSION,
                                              "skills": skills, "files": files, "training": dict(training)})
+
+
+def record_replacement(skill_file, training: Mapping) -> bool:
+    """After one skill was re-trained into a library directory (``train.py fit`` with
+    ``model.out`` inside a library): list the new file and its report under their new hashes and
+    record ``training`` under ``replaced.<skill>`` → True; a directory without a manifest is left
+    alone → False. The user chose to replace that skill, so the library stays loadable."""
+    from .skill import Skill
+
+    skill_file = Path(skill_file)
+    directory = skill_file.parent
+    if not (directory / MANIFEST).exists():
+        return False
+    m = _read_manifest(directory)
+    name = Skill.load(skill_file).name
+    m["skills"][name] = {"file": skill_file.name, "sha256": file_sha256(skill_file)}
+    report = skill_file.with_suffix(".json")
+    if report.exists():
+        m.setdefault("files", {})[report.name] = file_sha256(report)
+    m.setdefault("replaced", {})[name] = json.loads(json.dumps(dict(training), default=str))
+    write_json(directory / MANIFEST, m)
+    return True
 
 
 def _read_manifest(directory: Path) -> dict:

@@ -14,13 +14,14 @@ with its exit status.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from .cli import ArgumentParser, command
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,8 +53,9 @@ def _last_json(text: str) -> dict:
     return {}
 
 
+@command("python -m tptorch.pipeline")
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m tptorch.pipeline", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="outputs")
     ap.add_argument("--demos", default="assets/demos")
     ap.add_argument("--grid", type=int, default=50, help="heatmap cells per axis (default: the paper's %(default)s)")

@@ -465,6 +465,10 @@ class SkillEMModule(L.LightningModule):
         path = self.skill.save(out)
         summary = report_json(self.report, self.skill, self.data)
         write_json(path.with_suffix(".json"), summary)
+        from .library import record_replacement
+
+        # Into a trained library's directory: keep its manifest true (else loading refuses it).
+        record_replacement(path, {"by": "train.py fit", "hparams": dict(self.hparams)})
         if figure is not None:
             from .figures import plot_skill
 
