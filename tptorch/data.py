@@ -90,6 +90,11 @@ def _check_quaternions(q: Tensor, where: str) -> None:
         )
 
 
+def _nonfinite_row(x: Tensor) -> str:
+    bad = ~torch.isfinite(x)
+    return f"row {int(bad.nonzero()[0, 0])} " if x.dim() > 1 and bool(bad.any()) else ""
+
+
 def _check_positions(p: Tensor, where: str) -> None:
     try:
         check_positions(p, where)
@@ -126,7 +131,7 @@ def validate(demo: Demonstration) -> None:
     if T < 2:
         raise DemonstrationFormatError(f"robot: a demonstration needs at least 2 samples, got {T}")
     if not bool(torch.isfinite(r).all()):
-        raise DemonstrationFormatError("robot: contains NaN or inf; re-record the demonstration")
+        raise DemonstrationFormatError(f"robot: {_nonfinite_row(r)}contains NaN or inf; re-record the demonstration")
     _check_positions(r[:, :3], "robot")
     _check_quaternions(r[:, 3:7], "robot")
     if not isinstance(demo.objects, dict):
@@ -137,7 +142,7 @@ def validate(demo: Demonstration) -> None:
                 f"objects[{name!r}]: expected shape ({T}, {POSE_DIM}) (same T as robot), got {tuple(p.shape)}"
             )
         if not bool(torch.isfinite(p).all()):
-            raise DemonstrationFormatError(f"objects[{name!r}]: contains NaN or inf")
+            raise DemonstrationFormatError(f"objects[{name!r}]: {_nonfinite_row(p)}contains NaN or inf")
         _check_positions(p[:, :3], f"objects[{name!r}]")
         _check_quaternions(p[:, 3:7], f"objects[{name!r}]")
     for name, p in demo.free_parameters.items():

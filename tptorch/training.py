@@ -498,6 +498,17 @@ def quiet_lightning() -> None:
                     ".*configure_optimizers` returned `None`.*", ".*GPU available but not used.*",
                     ".*LeafSpec.*", ".*Checkpoint directory.*"):
         warnings.filterwarnings("ignore", message=pattern)
+    # Ctrl-C: the command line prints its own one line ("train.py: interrupted", exit 130).
+    import logging
+
+    logger = logging.getLogger("lightning.fabric.utilities.rank_zero")
+    if not any(isinstance(f, _NoInterruptNotice) for f in logger.filters):
+        logger.addFilter(_NoInterruptNotice())
+
+
+class _NoInterruptNotice:
+    def filter(self, record) -> bool:
+        return "Detected KeyboardInterrupt" not in record.getMessage()
 
 
 # ---------------------------------------------------------------------------------------------

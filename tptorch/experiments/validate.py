@@ -34,6 +34,11 @@ _worker: dict = {}
 
 
 def _init_worker(skills_dir: str, scene: Optional[str]) -> None:
+    import signal
+
+    # Ctrl-C reaches the whole process group: the parent stops the pool (one line, exit 130);
+    # workers ignoring it print no tracebacks of their own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
     from ..skill import load_library
