@@ -608,7 +608,7 @@ def test_sigint_during_library_training_keeps_the_previous_library(tmp_path, del
     first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
     assert first.returncode == 0, first.stderr[-2000:]
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    # The second run differs (another seed), so a mix would show in the hashes.
+    # Interrupted, the second run must leave the first run's files byte for byte.
     proc = subprocess.Popen([*cmd, "--seed", "1"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env)
     time.sleep(delay)

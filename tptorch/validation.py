@@ -139,7 +139,6 @@ def check_pose_values(values: Any, field: str) -> list[float]:
 
 #: Suffixes of state-dict keys holding log-probability vectors (last dim) that must normalise.
 _LOG_WEIGHTS = ("log_weights", "log_initial")
-_QUATERNION_TOLERANCE_FACTOR = 1.0
 
 
 def _first_bad(mask: Tensor) -> str:
