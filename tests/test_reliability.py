@@ -614,6 +614,8 @@ def test_sigint_during_library_training_keeps_the_previous_library(tmp_path, del
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=600)
+    if delay < 1.0:  # still importing torch: certainly interrupted
+        assert proc.returncode == 130, stderr[-2000:]
     lib = load_library(out)  # always one consistent library, never a mix
     assert sorted(lib) == ["drop", "insert", "translate"]
     if proc.returncode == 130:
