@@ -127,6 +127,34 @@ def test_corrupt_skill_tensor_is_refused_by_plan(untrained_library, data):
         assert not out.exists()
 
 
+PAYLOAD_EDITS = {
+    "spec name not a string": lambda p: p["spec"].__setitem__("name", 3),
+    "unknown frame": lambda p: p["spec"].__setitem__("frames", ["b2", "zz"]),
+    "no spec": lambda p: p.pop("spec"),
+    "n_components a word": lambda p: p.__setitem__("n_components", "four"),
+    "n_components differs": lambda p: p.__setitem__("n_components", 5),
+    "extra tensor": lambda p: p["state_dict"].__setitem__("bogus", torch.zeros(2)),
+    "missing tensor": lambda p: p["state_dict"].pop("effect.covs"),
+    "tensor a string": lambda p: p["state_dict"].__setitem__("effect.covs", "x"),
+    "int tensor": lambda p: p["state_dict"].__setitem__("effect.covs", torch.zeros(4, 6, 6, dtype=torch.int64)),
+    "version": lambda p: p.__setitem__("format_version", 99),
+    "not a dict": lambda p: p.clear(),
+}
+
+
+@FAST
+@given(edit=st.sampled_from(sorted(PAYLOAD_EDITS)))
+def test_malformed_skill_payload_is_refused(untrained_library, edit):
+    payload = torch.load(untrained_library / "drop.skill", weights_only=True)
+    PAYLOAD_EDITS[edit](payload)
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "drop.skill"
+        torch.save(payload, p)
+        with pytest.raises(SkillFormatError, match=str(p)) as info:
+            Skill.load(p)
+        assert "\n" not in str(info.value)
+
+
 @FAST
 @given(cut=st.floats(0.0, 0.99))
 def test_truncated_skill_file_is_refused(untrained_library, cut):

@@ -513,17 +513,28 @@ class Skill(torch.nn.Module):
         try:
             spec = SkillSpec.from_dict(payload["spec"])
             skill = cls(spec, int(payload["n_components"]))
+            _check_dtypes(payload["state_dict"], skill.state_dict())
             skill.load_state_dict(payload["state_dict"], strict=True)
         except (KeyError, TypeError, RuntimeError, ValueError) as exc:
             msg = " ".join(str(exc).split())
             raise SkillFormatError(f"{path}: contents do not match a skill ({type(exc).__name__}: {msg})") from None
         try:
-            check_skill_state(payload["state_dict"])
+            check_skill_state(skill.state_dict())
         except ValueError as exc:
             raise SkillFormatError(f"{path}: {exc}; re-train the skill") from None
         if expected_name is not None and spec.name != expected_name:
             raise SkillFormatError(f"{path}: holds skill {spec.name!r}, expected {expected_name!r}")
         return skill
+
+
+def _check_dtypes(stored: Mapping, expected: Mapping) -> None:
+    """load_state_dict casts silently (an integer tensor would become a float one): refuse
+    tensors whose kind (floating, bool, integer) differs from the skill's buffers."""
+    for key, want in expected.items():
+        got = stored.get(key)
+        if isinstance(got, Tensor) and (got.is_floating_point() != want.is_floating_point() or
+                                        (got.dtype == torch.bool) != (want.dtype == torch.bool)):
+            raise TypeError(f"tensor {key!r} has dtype {got.dtype}, expected {want.dtype}")
 
 
 def load_library(directory, names: Optional[Sequence[str]] = None) -> dict[str, "Skill"]:
