@@ -486,6 +486,8 @@ def _number_leaves(tree, prefix=()):
             yield from _number_leaves(v, (*prefix, k))
         elif isinstance(v, (int, float)) and not isinstance(v, bool):
             yield (*prefix, k)
+        elif isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
+            yield (*prefix, k, len(v))  # a list of numbers: one element is corrupted
 
 
 @FAST
@@ -496,6 +498,13 @@ def test_bad_scene_numbers_are_refused(data):
     leaf = data.draw(st.sampled_from(sorted(_number_leaves(DEFAULTS))), label="key")
     value = data.draw(st.sampled_from([math.nan, math.inf, -math.inf, "abc", None, [1.0, 2.0]]), label="value")
     cfg = node = {}
+    if isinstance(leaf[-1], int):  # (..., key, length): corrupt element j of that list
+        *leaf, n = leaf
+        j = data.draw(st.integers(0, n - 1), label="element")
+        default = DEFAULTS
+        for k in leaf:
+            default = default[k]
+        value = [value if i == j else x for i, x in enumerate(default)]
     for k in leaf[:-1]:
         node = node.setdefault(k, {})
     node[leaf[-1]] = value
