@@ -16,10 +16,13 @@ Threads: ``TPTORCH_NUM_THREADS`` (default 1, the fastest for these small EM prob
 ``trainer.max_epochs``); ``--engine plain`` (default) trains each with ``Skill.fit`` directly,
 ``--engine lightning`` runs a Lightning Trainer per skill (TensorBoard logs under
 ``outputs/lightning_logs/<skill>``). It writes ``<out>/<skill>.skill`` (+ ``.json`` report),
-``<out>/table_fig2.md`` / ``.json`` and ``<figures>/skill_<skill>.png``.
+``<out>/table_fig2.md`` / ``.json``, ``<out>/manifest.json`` and ``<figures>/skill_<skill>.png``.
+The library is built in a staging directory next to ``<out>`` and replaces ``<out>`` only when
+complete (:mod:`tptorch.library`): an interrupted or failed run leaves the previous library.
 
 Errors in a config or its inputs (unknown frame, missing demonstration file, unknown key) end the
-program with exit status 2 and a one-line message naming the field and the fix.
+program with exit status 2 and a one-line message naming the field and the fix; Ctrl-C with 130
+and one line (:mod:`tptorch.cli`).
 """
 
 from __future__ import annotations
