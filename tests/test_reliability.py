@@ -365,7 +365,7 @@ def corrupt_demos(draw):
         k = draw(st.sampled_from([k for k in keys if arrays[k].ndim == 2]))
         a = arrays[k].copy()
         row = draw(st.integers(0, a.shape[0] - 1))
-        col = draw(st.integers(0, 6))  # pose columns (the gripper opening is not a position)
+        col = draw(st.integers(0, a.shape[1] - 1))
         a[row, col] = draw(BAD_VALUES)
         arrays[k] = a
     elif kind == "shape":

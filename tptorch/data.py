@@ -95,9 +95,9 @@ def _nonfinite_row(x: Tensor) -> str:
     return f"row {int(bad.nonzero()[0, 0])} " if x.dim() > 1 and bool(bad.any()) else ""
 
 
-def _check_positions(p: Tensor, where: str) -> None:
+def _check_positions(p: Tensor, where: str, what: str = "position coordinate") -> None:
     try:
-        check_positions(p, where)
+        check_positions(p, where, what=what)
     except ValueError as exc:
         raise DemonstrationFormatError(str(exc)) from None
 
@@ -133,6 +133,7 @@ def validate(demo: Demonstration) -> None:
     if not bool(torch.isfinite(r).all()):
         raise DemonstrationFormatError(f"robot: {_nonfinite_row(r)}contains NaN or inf; re-record the demonstration")
     _check_positions(r[:, :3], "robot")
+    _check_positions(r[:, 7:], "robot", "gripper opening (column 7)")
     _check_quaternions(r[:, 3:7], "robot")
     if not isinstance(demo.objects, dict):
         raise DemonstrationFormatError(f"objects: expected a dict name -> (T, 7), got {type(demo.objects)}")

@@ -222,16 +222,18 @@ def check_skill_state(state: Mapping[str, Tensor], *, active_key: str = "traject
 # ---------------------------------------------------------------------------------------------
 
 
-def check_positions(positions: Tensor, where: str, bound: Optional[float] = None) -> None:
-    """:class:`ValueError` naming ``where`` and the row if a position ``(..., 3)`` has a
-    coordinate beyond ``bound`` (default :data:`POSITION_BOUND_M`) metres."""
+def check_positions(positions: Tensor, where: str, bound: Optional[float] = None,
+                    what: str = "position coordinate") -> None:
+    """:class:`ValueError` naming ``where`` and the row if a position ``(..., 3)`` (or another
+    length in metres, ``what``) has a coordinate beyond ``bound`` (default
+    :data:`POSITION_BOUND_M`) metres."""
     bound = POSITION_BOUND_M if bound is None else bound
     bad = positions.abs() > bound
     if bool(bad.any()):
         idx = bad.nonzero()[0]
         row = f"row {int(idx[0])}: " if positions.dim() > 1 else ""
         v = float(positions[tuple(idx)])
-        raise ValueError(f"{where}: {row}position coordinate {v:.6g} m is beyond the workspace bound "
+        raise ValueError(f"{where}: {row}{what} {v:.6g} m is beyond the workspace bound "
                          f"±{bound} m (tptorch.validation.POSITION_BOUND_M); positions are in metres")
 
 
