@@ -7,6 +7,7 @@ Examples::
     python plan.py --table1                       # the paper's Table 1, both methods
     python plan.py --heatmap                      # Fig. 3: relative-improvement maps, both tasks
     python plan.py --task configs/tasks/task2.yaml --object-pose 0.5,0.0,0.01 --execute
+    python plan.py --scene my_scene.yaml --task my_task.yaml --skills my_skills --pose cup=0.45,0.1,0.04
 
 Prints one JSON line (``--scenes``: one line per scene). Errors: a one-line message on stderr
 and exit status 2.
@@ -27,8 +28,14 @@ import torch
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description="Plan (and execute) skill sequences with learned skills.")
     ap.add_argument("--task", help="task YAML (configs/tasks/*.yaml)")
-    ap.add_argument("--object-pose", help="initial box pose 'x,y,z[,yaw]' (m, rad)")
-    ap.add_argument("--scenes", help="JSON file: a list of box poses [x, y, z(, yaw)] (or {'object_pose': ...})")
+    ap.add_argument("--object-pose", help="initial pose 'x,y,z[,yaw]' (m, rad) of the scene's single movable object")
+    ap.add_argument("--pose", action="append", default=[], metavar="NAME=x,y,z[,yaw]",
+                    help="initial pose of object NAME (repeatable; overrides the scene file's pose)")
+    ap.add_argument("--robot", metavar="x,y,z,qw,qx,qy,qz,gripper",
+                    help="initial robot state: TCP position (m), hand quaternion w-x-y-z, gripper opening (m); "
+                         "default robot.start of the scene")
+    ap.add_argument("--scenes", help="JSON file: a list of scenes, each [x, y, z(, yaw)] of the single movable object "
+                                     "or {'object_pose': [...], 'poses': {NAME: [x, y, z(, yaw)]}, 'robot': [8 numbers]}")
     ap.add_argument("--scene", default="configs/scene.yaml", help="scene configuration (default: %(default)s)")
     ap.add_argument("--skills", default="outputs/skills", help="directory of trained skill files (default: %(default)s)")
     ap.add_argument("--method", default="search", choices=["search", "gradient", "nelder-mead"],
@@ -51,29 +58,17 @@ def _fail(msg: str) -> NoReturn:
     raise SystemExit(2)
 
 
-def _scene_poses(args, config) -> torch.Tensor:
-    from tptorch.experiments.scenes import parse_object_pose
+def _scenes(args, config):
+    """(robot (B, 8), objects {name: (B, 7)}) from --scenes, or from --object-pose / --pose / --robot."""
+    from tptorch.experiments.scenes import load_scenes, scene_from_arguments
 
     if args.scenes:
-        p = Path(args.scenes)
-        if not p.exists():
-            raise ValueError(f"--scenes: file {p} does not exist")
-        try:
-            items = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--scenes: {p} is not valid JSON ({exc})") from None
-        if not isinstance(items, list) or not items:
-            raise ValueError(f"--scenes: expected a non-empty JSON list of poses [x, y, z(, yaw)], got {type(items).__name__}")
-        poses = []
-        for i, it in enumerate(items):
-            v = it.get("object_pose") if isinstance(it, dict) else it
-            if not isinstance(v, (list, tuple)):
-                raise ValueError(f"--scenes[{i}]: expected [x, y, z(, yaw)], got {it!r}")
-            poses.append(parse_object_pose(",".join(str(x) for x in v), config))
-        return torch.stack(poses)
-    if not args.object_pose:
-        raise ValueError("give --object-pose x,y,z[,yaw] or --scenes FILE (or --table1 / --heatmap)")
-    return parse_object_pose(args.object_pose, config)[None]
+        if args.object_pose or args.pose or args.robot:
+            raise ValueError("--scenes: give the poses in the file, not also --object-pose / --pose / --robot")
+        return load_scenes(args.scenes, config)
+    if not (args.object_pose or args.pose or args.robot):
+        raise ValueError("give --object-pose x,y,z[,yaw], --pose NAME=x,y,z[,yaw] or --scenes FILE (or --table1 / --heatmap)")
+    return scene_from_arguments(config, object_pose=args.object_pose, poses=args.pose, robot=args.robot)
 
 
 def main(argv=None) -> int:
@@ -84,7 +79,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(int(os.environ.get("TPTORCH_NUM_THREADS", "1")))
     try:
-        from tptorch.experiments.scenes import load_config, planning_scene
+        from tptorch.experiments.scenes import check_scene, load_config, main_object
         from tptorch.planning import load_task, plan_task
         from tptorch.skill import load_library as load_skills
 
@@ -103,10 +98,10 @@ def main(argv=None) -> int:
         if not args.task:
             raise ValueError("--task: give a task file, e.g. --task configs/tasks/task2.yaml")
         task = load_task(args.task)
-        poses = _scene_poses(args, config)
+        robot, objects = _scenes(args, config)
+        check_scene(config, objects)
         skills = load_skills(args.skills)
         task.check_skills(list(skills))
-        robot, objects = planning_scene(config, poses)
         t0 = time.perf_counter()
         from tptorch.experiments.scenes import resting_projection
 
@@ -114,11 +109,17 @@ def main(argv=None) -> int:
                              generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config))
         elapsed = time.perf_counter() - t0
         results = []
-        for b in range(poses.shape[0]):
+        B = robot.shape[0]
+        try:
+            main = main_object(config)
+        except ValueError:
+            main = None
+        for b in range(B):
             js = decision.to_json(b)
-            js["object_pose"] = [round(float(x), 5) for x in poses[b]]
+            if main is not None:
+                js["object_pose"] = [round(float(x), 5) for x in objects[main][b]]
             js["method"] = args.method
-            js["time_s"] = elapsed / poses.shape[0] if args.scenes else elapsed
+            js["time_s"] = elapsed / B if args.scenes else elapsed
             results.append(js)
         if args.execute:
             from tptorch.experiments.execute import execute_plan

@@ -1,6 +1,8 @@
-# Scene of the PyBullet Panda harness (DESIGN.md §6). Lengths in m, masses in kg, angles in rad,
+# The paper's scene for the PyBullet Panda harness. Lengths in m, masses in kg, angles in rad,
 # forces in N. World frame = robot base, z up, table top at z = 0. Poses: [x, y, z, yaw].
-# Every key has a built-in default (tptorch/sim/config.py); this file spells them all out.
+# Every key has a built-in default (tptorch/sim/config.py); this file spells them all out. A scene
+# of your own needs only what differs, e.g. just an `objects:` section (which then replaces this
+# object set): see "Your own skills and scene" in the README.
 
 physics:
   time_step: 0.001          # simulation and control both run at 1 kHz
@@ -13,6 +15,8 @@ robot:
   tcp_link: panda_grasptarget          # 0.105 m from panda_hand along its z, 7 mm short of the fingertips
   rest_joints: [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]   # null-space posture and IK seed
   reach: 0.85                          # max distance of the TCP from the shoulder (0, 0, 0.333)
+  start: null               # [x, y, z, qw, qx, qy, qz, gripper] where plans start; null = home:
+                            # centre of demonstrator.start_region, hand down, gripper open
 
 controller:
   position_stiffness: 1500.0       # N/m   (stable range here: 1000-2000)
@@ -31,27 +35,38 @@ gripper:
   squeeze: 0.01             # a reference opening w is commanded as (w - squeeze)·max/(max - squeeze)
   lateral_friction: 1.0
 
-objects:
+objects:                    # by name; shape box | slot | bin | urdf; with `mass` it can move, else static
   o:                        # the box
+    shape: box
     size: [0.06, 0.04, 0.02]
     mass: 0.05
     lateral_friction: 1.0
-    pose: [0.5, 0.0, 0.01, 0.0]
-  platform:                 # static block; side grasps are possible at its edge
+    pose: [0.5, 0.0, 0.01, 0.0]           # box: its centre
+    color: [0.85, 0.35, 0.1, 1.0]
+  platform:                 # static block (a support surface); side grasps are possible at its edge
+    shape: box
     size: [0.20, 0.27, 0.05]
+    lateral_friction: 1.0
     pose: [0.35, 0.315, 0.025, 0.0]
+    color: [0.55, 0.55, 0.6, 1.0]
   b1:                       # tight slot for insert: pedestal + U-shaped walls, open towards -x (local)
+    shape: slot
     pose: [0.55, -0.25, 0.05, -0.43]   # centre of the cavity at floor level; yaw = insertion direction
     inner: [0.045, 0.046]   # depth along the insertion direction, width (3 mm clearance per side)
     wall_height: 0.025
     wall_thickness: 0.01
     lip: 0.015              # floor plate in front of the opening
+    lateral_friction: 0.5
+    color: [0.2, 0.45, 0.8, 1.0]
   b2:                       # open bin for drop
+    shape: bin
     pose: [0.30, -0.40, 0.0, 0.0]      # centre of the floor's underside
     inner: [0.14, 0.14]
     wall_height: 0.05
     wall_thickness: 0.008
     floor_thickness: 0.005
+    lateral_friction: 0.8
+    color: [0.25, 0.65, 0.3, 1.0]
 
 success:
   lift_height: 0.03         # grasped: box raised at least this much
@@ -68,7 +83,7 @@ camera:
   pitch: -35.0
 
 demonstrator:
-  # Regions the scripted demonstrator draws from (DESIGN.md §6): [x_min, x_max], [y_min, y_max].
+  # Regions the scripted demonstrator draws from: [x_min, x_max], [y_min, y_max].
   table_region: {x: [0.38, 0.60], y: [-0.12, 0.10], yaw: [-0.6, 0.6]}
   platform_region: {x: [0.32, 0.40], y: [0.25, 0.38], yaw: [-0.6, 0.6]}
   side_region: {x: [0.30, 0.40], y: [0.209, 0.226], yaw: [1.45, 1.69]}   # at the platform's -y edge, approached along +y

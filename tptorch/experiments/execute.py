@@ -4,7 +4,10 @@ For each skill of the chosen sequence: observe the state, set the skill's free p
 planner's optimum, compute the most likely HSMM state sequence and the LQT reference in the
 observed scene (:func:`tptorch.control.reference_trajectory`), track it with the impedance
 controller, and judge the skill by physics (:meth:`tptorch.sim.SimEnv.check_success`). A failed
-skill stops the sequence; the outcome says which skill failed and why.
+skill stops the sequence; the outcome says which skill failed and why. A skill without a physical
+check (one not among :data:`tptorch.sim.SKILLS`, e.g. a skill of your own) is executed and
+reported with ``success: null``; the sequence's ``success`` is then null too unless a checked
+skill failed.
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
     ``success``, ``executed`` (names run), ``outcomes`` (per skill: success, reason, contacts,
     tracking error) and ``failed_skill`` (or None).
     """
+    from ..sim.success import SKILLS
+
     free = [{} for _ in skills] if free is None else list(free)
     outcomes, executed = [], []
     t0 = time.perf_counter()
@@ -43,17 +48,22 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
         states[:, 7] = np.clip(states[:, 7], 0.0, float(env.config["gripper"]["max_opening"]))
         result = env.track(states)
         destination = fp["d"].numpy() if "d" in fp else None
-        outcome = env.check_success(skill.name, result=result, start_objects=objects, destination=destination)
         executed.append(skill.name)
-        entry = outcome.as_dict()
+        if skill.name in SKILLS:
+            entry = env.check_success(skill.name, result=result, start_objects=objects, destination=destination).as_dict()
+        else:
+            entry = {"success": None, "contacts": [c.as_dict() for c in result.environment_contacts()], "details": {},
+                     "reason": f"no physical success check for skill {skill.name!r} (checks exist for {list(SKILLS)})"}
         entry.update(skill=skill.name, duration_s=ref.duration_s,
                      rms_position_error=result.rms_position_error,
                      rms_orientation_error=result.rms_orientation_error)
         outcomes.append(entry)
-        if not outcome.success:
+        if entry["success"] is False:
             break
-    success = len(executed) == len(skills) and all(o["success"] for o in outcomes)
-    failed = None if success else executed[-1]
+    if any(o["success"] is False for o in outcomes):
+        success, failed = False, executed[-1]
+    else:
+        success, failed = (True if all(o["success"] for o in outcomes) else None), None
     return {"success": success, "executed": executed, "failed_skill": failed, "outcomes": outcomes,
             "execution_s": time.perf_counter() - t0}
 
@@ -64,15 +74,17 @@ def execute_plan(decision, b: int, skills: Mapping, config: Mapping, *, scene_pa
     candidate (or ``candidate``) and return the outcome dict (``success``, ``executed``, ...)."""
     with stdout_to_stderr():
         from ..sim import SimEnv
-    from .scenes import home_state
+    from .scenes import check_scene
 
     cand = decision.chosen(b) if candidate is None else decision.candidates[candidate]
     r0, objs0 = cand.evaluation.states[0]
+    check_scene(config, {n: p[b] for n, p in objs0.items()})  # the same check as before planning
     free = [{k: v[b] for k, v in f.items()} for f in _free_dicts(cand)]
     with stdout_to_stderr():
-        env = SimEnv(scene_path, gui=gui, seed=seed)
+        env = SimEnv(config if scene_path is None else scene_path, gui=gui, seed=seed)
         try:
-            env.reset(object_pose=objs0["o"][b].numpy(), robot_state=home_state(config).numpy())
+            env.reset(object_poses={n: objs0[n][b].numpy() for n in env.movable_names},
+                      robot_state=r0[b].numpy())
             out = execute_sequence(env, [skills[n] for n in cand.sequence], free)
             if gif:
                 out["figure"] = str(_final_snapshot(env, gif))

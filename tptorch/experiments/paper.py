@@ -22,7 +22,7 @@ from ..planning import Task, load_task
 from ..planning.decision import DecisionRule, _slots, rough_estimate
 from ..planning.optimize import optimize_free_parameters
 from ..planning.sequence import evaluate_sequence
-from .scenes import box_pose, planning_scene, platform_corners, resting_projection
+from .scenes import box_pose, planning_scene, resting_projection, static_names, support_footprints
 
 #: The paper's five initial box positions (Table 1); z is replaced by the support height here.
 PAPER_POSES = [(0.5, 0.0), (0.6, 0.1), (0.3, -0.08), (0.4, 0.3), (0.3, 0.4)]
@@ -176,13 +176,15 @@ def _plot_heatmaps(maps, xs, ys, config, path, tasks):
 
     fig, axes = plt.subplots(1, len(maps), figsize=(6 * len(maps), 5.2), constrained_layout=True)
     axes = np.atleast_1d(axes)
-    corners = platform_corners(config)
+    supports = support_footprints(config)
+    markers = [n for n in static_names(config) if n not in supports]
     for ax, (key, m) in zip(axes, maps.items()):
         ri = np.clip(m["ri"], -5, 5)
         im = ax.pcolormesh(xs, ys, ri.T, cmap="RdBu_r", vmin=-5, vmax=5, shading="nearest")
         ax.contour(xs, ys, m["ri"].T, levels=[1.0], colors="k", linewidths=1.0, linestyles="--")
-        ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="k", linewidth=2))
-        for name, colour in (("b1", "tab:green"), ("b2", "tab:purple")):
+        for corners in supports.values():
+            ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="k", linewidth=2))
+        for name, colour in zip(markers, ("tab:green", "tab:purple", "tab:orange", "tab:brown")):
             bx, by = config["objects"][name]["pose"][:2]
             ax.plot(bx, by, "s", color=colour, markersize=9, label=name)
         t = tasks[key]

@@ -179,7 +179,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
 def _plot(table, config, path) -> None:
     import matplotlib
 
-    from .scenes import platform_corners
+    from .scenes import support_footprints
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -187,14 +187,15 @@ def _plot(table, config, path) -> None:
 
     tasks = sorted({r["task"] for r in table})
     fig, axes = plt.subplots(len(tasks), 3, figsize=(12, 4.2 * len(tasks)), constrained_layout=True, squeeze=False)
-    corners = platform_corners(config)
+    supports = list(support_footprints(config).values())
     for i, key in enumerate(tasks):
         rows = [r for r in table if r["task"] == key]
         xy = np.array([r["pose"][:2] for r in rows])
         for j, (kind, title) in enumerate((("a", "requested a"), ("alt", "with transition a'"), ("choice", "planner's choice"))):
             ax = axes[i, j]
             ok = np.array([r[f"success_{kind}"] for r in rows])
-            ax.add_patch(Polygon(corners, closed=True, fill=True, alpha=0.15, color="grey"))
+            for corners in supports:
+                ax.add_patch(Polygon(corners, closed=True, fill=True, alpha=0.15, color="grey"))
             ax.scatter(xy[ok, 0], xy[ok, 1], c="tab:green", marker="o", s=70, label="success")
             ax.scatter(xy[~ok, 0], xy[~ok, 1], c="tab:red", marker="x", s=70, label="failure")
             if kind == "choice":

@@ -4,7 +4,8 @@ Robot state (8,) = TCP position (m; the URDF frame ``panda_grasptarget``, 0.105 
 ``panda_hand`` along its z axis, 7 mm short of the fingertips), hand orientation quaternion
 w-x-y-z, gripper opening (m, distance between the fingers). Object pose (7,) = position of the
 body's frame (the box's centre; b1: centre of its cavity at floor level; b2: centre of the floor's
-underside; platform: its centre) + quaternion w-x-y-z. PyBullet's x-y-z-w order never leaves
+underside; platform: its centre; in general as ``tptorch.sim.config`` describes per shape) +
+quaternion w-x-y-z. PyBullet's x-y-z-w order never leaves
 this package.
 
 Every :meth:`SimEnv.reset` rebuilds the PyBullet world, so what happens after a reset depends
@@ -29,16 +30,17 @@ from pybullet_utils import bullet_client
 
 from . import rotations as rot
 from .assets import write_scene_urdfs
-from .config import load_scene_config
+from .config import DEFAULTS, load_scene_config, main_object, movable_names, object_names, static_names
 from .controller import ImpedanceGains, densify, impedance_torques, impedance_torques_single
 from .kinematics import PandaKinematics
 
 ARM_JOINTS = [0, 1, 2, 3, 4, 5, 6]
 FINGER_JOINTS = [9, 10]
 ALL_JOINTS = ARM_JOINTS + FINGER_JOINTS  # the 9 DoF PyBullet's dynamics calls want
-OBJECT_NAMES = ("o", "platform", "b1", "b2")
-STATIC_NAMES = ("platform", "b1", "b2")
-ENVIRONMENT_NAMES = ("table", "platform", "b1", "b2")
+#: Objects of the default scene (an environment's own are ``SimEnv.object_names``).
+OBJECT_NAMES = object_names(DEFAULTS)
+STATIC_NAMES = static_names(DEFAULTS)
+ENVIRONMENT_NAMES = ("table",) + STATIC_NAMES
 SHOULDER = np.array([0.0, 0.0, 0.333])
 _CONTACT_EVERY = 5  # steps between contact queries (5 ms)
 
@@ -80,6 +82,7 @@ class TrackResult:
     position_error: np.ndarray
     orientation_error: np.ndarray
     contacts: list[Contact] = field(default_factory=list)
+    environment: tuple[str, ...] = ENVIRONMENT_NAMES
 
     @property
     def rms_position_error(self) -> float:
@@ -89,7 +92,9 @@ class TrackResult:
     def rms_orientation_error(self) -> float:
         return float(np.sqrt(np.mean(self.orientation_error**2)))
 
-    def environment_contacts(self, others: Sequence[str] = ENVIRONMENT_NAMES) -> list[Contact]:
+    def environment_contacts(self, others: Sequence[str] | None = None) -> list[Contact]:
+        """Contacts with the table and the static objects (or with ``others``)."""
+        others = self.environment if others is None else others
         return [c for c in self.contacts if c.other in others]
 
 
@@ -129,7 +134,8 @@ def pose_from_xyz_yaw(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndar
 
 
 class SimEnv:
-    """One PyBullet world with the Panda, the box ``o``, the platform, ``b1`` and ``b2``.
+    """One PyBullet world with the Panda and the scene configuration's objects (by default the
+    paper's: the box ``o``, the platform, ``b1`` and ``b2``).
 
     Parameters
     ----------
@@ -165,7 +171,13 @@ class SimEnv:
         self._grip_vmax = float(g["max_velocity"])
         self._grip_max = float(g["max_opening"])
         self._grip_squeeze = float(g["squeeze"])
-        self.box_size = np.asarray(self.config["objects"]["o"]["size"], dtype=np.float64)
+        self.object_names = object_names(self.config)
+        self.static_names = static_names(self.config)
+        self.movable_names = movable_names(self.config)
+        #: The single movable object (the paper's box); None if the scene has none or several.
+        self.main_object = self.movable_names[0] if len(self.movable_names) == 1 else None
+        size = self.config["objects"][self.main_object].get("size") if self.main_object else None
+        self.box_size = None if size is None else np.asarray(size, dtype=np.float64)
         self._client = bullet_client.BulletClient(connection_mode=pb.GUI if self.gui else pb.DIRECT)
         self.time = 0.0
         self._build()
@@ -194,12 +206,13 @@ class SimEnv:
         c.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50)
         objs = self.config["objects"]
         self.body_ids: dict[str, int] = {}
-        for name in STATIC_NAMES:
+        for name in self.static_names + self.movable_names:
             pose = pose_from_xyz_yaw(*objs[name]["pose"])
-            self.body_ids[name] = c.loadURDF(str(self._urdfs[name]), pose[:3], rot.to_pybullet(pose[3:]), useFixedBase=True)
-        pose = pose_from_xyz_yaw(*objs["o"]["pose"])
-        self.body_ids["o"] = c.loadURDF(str(self._urdfs["o"]), pose[:3], rot.to_pybullet(pose[3:]))
-        c.changeDynamics(self.body_ids["o"], -1, lateralFriction=float(objs["o"]["lateral_friction"]), spinningFriction=0.001, rollingFriction=0.0)
+            urdf = objs[name]["urdf"] if objs[name]["shape"] == "urdf" else str(self._urdfs[name])
+            static = name in self.static_names
+            self.body_ids[name] = c.loadURDF(urdf, pose[:3], rot.to_pybullet(pose[3:]), useFixedBase=static)
+            if not static:
+                c.changeDynamics(self.body_ids[name], -1, lateralFriction=float(objs[name]["lateral_friction"]), spinningFriction=0.001, rollingFriction=0.0)
         self.body_names = {v: k for k, v in self.body_ids.items()}
         self.body_names[self.table_id] = "table"
         self.body_names[self.robot_id] = "robot"
@@ -239,25 +252,37 @@ class SimEnv:
         return np.concatenate([pos, rot.canonical(rot.from_pybullet(orn))])
 
     def object_poses(self) -> dict[str, np.ndarray]:
-        return {n: self.object_pose(n) for n in OBJECT_NAMES}
+        return {n: self.object_pose(n) for n in self.object_names}
 
     def observe(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """(robot state (8,), {name: pose (7,)} for o, platform, b1, b2)."""
+        """(robot state (8,), {name: pose (7,)} for every object of the scene)."""
         return self.robot_state(), self.object_poses()
 
-    def object_velocity(self, name: str = "o") -> tuple[np.ndarray, np.ndarray]:
-        lin, ang = self._client.getBaseVelocity(self.body_ids[name])
+    def object_velocity(self, name: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        lin, ang = self._client.getBaseVelocity(self.body_ids[self._object(name)])
         return np.asarray(lin), np.asarray(ang)
 
+    def _object(self, name: str | None) -> str:
+        if name is not None:
+            return name
+        if self.main_object is None:
+            raise ValueError(f"name: this scene has {len(self.movable_names)} movable objects {list(self.movable_names)}; name one")
+        return self.main_object
+
     def support_height(self, x: float, y: float) -> float:
-        """Height of the surface under (x, y): the platform's top or the table (z = 0)."""
-        px, py, _pz, pyaw = self.config["objects"]["platform"]["pose"]
-        sx, sy, sz = self.config["objects"]["platform"]["size"]
-        c, s = math.cos(-pyaw), math.sin(-pyaw)
-        lx, ly = c * (x - px) - s * (y - py), s * (x - px) + c * (y - py)
-        if abs(lx) <= sx / 2 and abs(ly) <= sy / 2:
-            return float(sz)
-        return 0.0
+        """Height of the surface under (x, y): the highest static box's top there, or the table (z = 0)."""
+        h = 0.0
+        for name in self.static_names:
+            obj = self.config["objects"][name]
+            if obj["shape"] != "box" and not (obj["shape"] == "urdf" and obj.get("size") is not None):
+                continue
+            px, py, pz, pyaw = obj["pose"]
+            sx, sy, sz = obj["size"]
+            c, s = math.cos(-pyaw), math.sin(-pyaw)
+            lx, ly = c * (x - px) - s * (y - py), s * (x - px) + c * (y - py)
+            if abs(lx) <= sx / 2 and abs(ly) <= sy / 2:
+                h = max(h, float(pz + sz / 2))
+        return h
 
     def box_pose_on_support(self, x: float, y: float, yaw: float = 0.0) -> np.ndarray:
         """(7,) pose of the box lying flat at (x, y) on whatever supports it there."""
@@ -356,13 +381,16 @@ class SimEnv:
         settle_s: float = 0.3,
         check_overlap: bool = True,
         ik_seed=None,
+        object_poses: Mapping | None = None,
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Rebuild the world and place the robot and the box; returns :meth:`observe`.
 
         Parameters
         ----------
-        object_pose : the box's pose: (7,) position + quaternion w-x-y-z, (4,) x, y, z, yaw, or
-            (3,) x, y, yaw (lying flat on the table or platform); default from the config.
+        object_pose : the single movable object's pose: (7,) position + quaternion w-x-y-z, (4,)
+            x, y, z, yaw, or (3,) x, y, yaw (lying flat on its support); default from the config.
+        object_poses : {name: pose} for any movable objects (same forms), instead of or besides
+            ``object_pose``; the others start at their configured poses.
         robot_state : (8,) TCP pose + gripper opening, solved by IK (nearest the rest posture).
         joints : (9,) or (7,) joint positions, instead of ``robot_state``.
         settle_s : seconds of holding still afterwards (the box settles, transients decay).
@@ -370,11 +398,13 @@ class SimEnv:
         """
         if robot_state is not None and joints is not None:
             raise ValueError("reset: give robot_state or joints, not both")
-        o_pose = (
-            self._parse_object_pose(object_pose)
-            if object_pose is not None
-            else pose_from_xyz_yaw(*self.config["objects"]["o"]["pose"])
-        )
+        placed = {n: pose_from_xyz_yaw(*self.config["objects"][n]["pose"]) for n in self.movable_names}
+        if object_pose is not None:
+            placed[self._object(None)] = self._parse_object_pose(object_pose)
+        for n, p in (object_poses or {}).items():
+            if n not in self.movable_names:
+                raise ValueError(f"object_poses: {n!r} is not a movable object; expected one of {list(self.movable_names)}")
+            placed[n] = self._parse_object_pose(p, f"object_poses[{n!r}]")
         if robot_state is not None:
             rs = self._parse_robot_state(robot_state)
             seed = None if ik_seed is None else _as_array(ik_seed, (7,), "ik_seed")
@@ -388,32 +418,36 @@ class SimEnv:
         c = self._client
         for j, v in zip(ALL_JOINTS, q):
             c.resetJointState(self.robot_id, j, float(v), 0.0)
-        c.resetBasePositionAndOrientation(self.body_ids["o"], o_pose[:3].tolist(), rot.to_pybullet(o_pose[3:]))
+        for n, p in placed.items():
+            c.resetBasePositionAndOrientation(self.body_ids[n], p[:3].tolist(), rot.to_pybullet(p[3:]))
         if check_overlap:
-            self._check_placement(o_pose)
+            for n, p in placed.items():
+                self._check_placement(p, n)
         self._set_gripper(q[7] + q[8], force=True)
         if settle_s > 0:
             self.hold(settle_s)
         self._reset_objects = self.object_poses()
         return self.observe()
 
-    def _check_placement(self, o_pose: np.ndarray) -> None:
-        o = self.body_ids["o"]
-        if o_pose[2] < self.box_size[2] / 2 - 0.002 - 1e-9 and not self._closest(o, self.table_id) is None:
-            pass
-        for name, bid in [("table", self.table_id)] + [(n, self.body_ids[n]) for n in STATIC_NAMES]:
+    def _check_placement(self, o_pose: np.ndarray, name: str) -> None:
+        o = self.body_ids[name]
+        others = [("table", self.table_id)] + [(n, self.body_ids[n]) for n in self.object_names if n != name]
+        size = self.config["objects"][name].get("size")
+        kind = "box" if self.config["objects"][name]["shape"] == "box" else "object"
+        for other, bid in others:
             depth = self._penetration(o, bid)
             if depth > 0.002:
+                hint = (f" (e.g. put it on top: z = {self.support_height(o_pose[0], o_pose[1]) + size[2] / 2:.3f})"
+                        if size is not None else "")
                 raise ValueError(
-                    f"object_pose: box o at {np.round(o_pose[:3], 4).tolist()} penetrates {name} by "
-                    f"{depth * 1000:.1f} mm; objects must not be placed inside each other "
-                    f"(e.g. put it on top: z = {self.support_height(o_pose[0], o_pose[1]) + self.box_size[2] / 2:.3f})"
+                    f"object_pose: {kind} {name} at {np.round(o_pose[:3], 4).tolist()} penetrates {other} by "
+                    f"{depth * 1000:.1f} mm; objects must not be placed inside each other{hint}"
                 )
         depth = self._penetration(o, self.robot_id)
         if depth > 0.002:
             raise ValueError(
-                f"object_pose: box o at {np.round(o_pose[:3], 4).tolist()} overlaps the robot by "
-                f"{depth * 1000:.1f} mm; move the box or the robot"
+                f"object_pose: {kind} {name} at {np.round(o_pose[:3], 4).tolist()} overlaps the robot by "
+                f"{depth * 1000:.1f} mm; move the object or the robot"
             )
 
     def _closest(self, a: int, b: int):
@@ -435,6 +469,7 @@ class SimEnv:
         """
         if grasp not in GRASPS:
             raise ValueError(f"grasp: expected one of {sorted(GRASPS)}, got {grasp!r}")
+        held = self._object(None)
         a = _as_array(robot_state, (7, 8), "robot_state")
         width = float(self.box_size[1])
         rs = self._parse_robot_state(np.concatenate([a[:7], [width]]))
@@ -445,17 +480,17 @@ class SimEnv:
         c = self._client
         for j, v in zip(ALL_JOINTS, q):
             c.resetJointState(self.robot_id, j, float(v), 0.0)
-        c.resetBasePositionAndOrientation(self.body_ids["o"], box[:3].tolist(), rot.to_pybullet(box[3:]))
-        for name in ("table",) + STATIC_NAMES:
+        c.resetBasePositionAndOrientation(self.body_ids[held], box[:3].tolist(), rot.to_pybullet(box[3:]))
+        for name in ("table",) + self.static_names:
             bid = self.table_id if name == "table" else self.body_ids[name]
-            if self._penetration(self.body_ids["o"], bid) > 0.002 or self._penetration(self.robot_id, bid) > 0.002:
+            if self._penetration(self.body_ids[held], bid) > 0.002 or self._penetration(self.robot_id, bid) > 0.002:
                 raise ValueError(
                     f"robot_state: holding the box ({grasp} grasp) at {np.round(rs[:3], 4).tolist()} "
                     f"puts the robot or the box inside {name}"
                 )
         self._set_gripper(width, force=True)
         self.hold(settle_s, gripper=width)
-        if not self.fingers_touch("o"):
+        if not self.fingers_touch(held):
             raise RuntimeError(f"reset_in_hand: the {grasp} grasp set-up did not end with both fingers on the box")
         self._reset_objects = self.object_poses()
         return self.observe()
@@ -523,10 +558,10 @@ class SimEnv:
         zeros9 = [0.0] * 9
         achieved = np.empty((T, 8))
         joints = np.empty((T, 9))
-        obj_ids = [(n, self.body_ids[n]) for n in OBJECT_NAMES]
-        objects = {n: np.empty((T, 7)) for n in OBJECT_NAMES}
+        obj_ids = [(n, self.body_ids[n]) for n in self.object_names]
+        objects = {n: np.empty((T, 7)) for n in self.object_names}
         contacts: dict[tuple[str, str], Contact] = {}
-        env_ids = {self.table_id: "table", **{self.body_ids[n]: n for n in OBJECT_NAMES}}
+        env_ids = {self.table_id: "table", **{self.body_ids[n]: n for n in self.object_names}}
         n_steps = (T - 1) * s
         t0 = self.time
         wall0 = time.perf_counter()
@@ -614,7 +649,8 @@ class SimEnv:
         times = t0 + np.arange(T) / self.reference_rate_hz
         pos_err = np.linalg.norm(ref[:, :3] - achieved[:, :3], axis=1)
         ori_err = rot.angle_between(ref[:, 3:7], achieved[:, 3:7])
-        return TrackResult(times, ref, achieved, objects, joints, pos_err, ori_err, list(contacts.values()))
+        return TrackResult(times, ref, achieved, objects, joints, pos_err, ori_err, list(contacts.values()),
+                           ("table",) + self.static_names)
 
     def _check_reference(self, reference, velocity) -> np.ndarray:
         ref = _as_array(reference, (8,), "reference")
@@ -642,18 +678,18 @@ class SimEnv:
         return ref
 
     # ------------------------------------------------------------------------------- contacts
-    def fingers_touch(self, name: str = "o") -> bool:
-        """Both fingers are in contact with object ``name``."""
-        bid = self.body_ids[name]
+    def fingers_touch(self, name: str | None = None) -> bool:
+        """Both fingers are in contact with object ``name`` (default: the single movable object)."""
+        bid = self.body_ids[self._object(name)]
         c = self._client
         return all(len(c.getContactPoints(self.robot_id, bid, j, -1)) > 0 for j in FINGER_JOINTS)
 
-    def robot_touches(self, name: str = "o") -> bool:
-        return len(self._client.getContactPoints(self.robot_id, self.body_ids[name])) > 0
+    def robot_touches(self, name: str | None = None) -> bool:
+        return len(self._client.getContactPoints(self.robot_id, self.body_ids[self._object(name)])) > 0
 
     def current_contacts(self) -> list[Contact]:
         contacts: dict = {}
-        env_ids = {self.table_id: "table", **{self.body_ids[n]: n for n in OBJECT_NAMES}}
+        env_ids = {self.table_id: "table", **{self.body_ids[n]: n for n in self.object_names}}
         self._collect_contacts(contacts, env_ids)
         return list(contacts.values())
 
@@ -751,7 +787,7 @@ def box_in_hand(tcp_position, tcp_quaternion, grasp: str, config: Mapping) -> np
         q_box = rot.multiply(qh, np.array([0.0, 1.0, 0.0, 0.0]))
         return np.concatenate([p, rot.canonical(q_box)])
     if grasp == "side":
-        size = np.asarray(config["objects"]["o"]["size"], dtype=np.float64)
+        size = np.asarray(config["objects"][main_object(config, "box_in_hand")]["size"], dtype=np.float64)
         pitch = float(config["demonstrator"]["side_pitch"])
         depth = float(config["demonstrator"]["side_grip_depth"])
         # In the hand frame of side_hand_orientation(0, pitch), box axes are world axes.
@@ -812,10 +848,10 @@ def track_batch(envs: Sequence[SimEnv], references, feedforward: bool = True, ki
     zeros9 = [0.0] * 9
     achieved = np.empty((T, B, 8))
     joints = np.empty((T, B, 9))
-    objects = [{n: np.empty((T, 7)) for n in OBJECT_NAMES} for _ in envs]
-    obj_ids = [[(n, e.body_ids[n]) for n in OBJECT_NAMES] for e in envs]
+    objects = [{n: np.empty((T, 7)) for n in e.object_names} for e in envs]
+    obj_ids = [[(n, e.body_ids[n]) for n in e.object_names] for e in envs]
     contacts = [dict() for _ in envs]
-    env_ids = [{e.table_id: "table", **{e.body_ids[n]: n for n in OBJECT_NAMES}} for e in envs]
+    env_ids = [{e.table_id: "table", **{e.body_ids[n]: n for n in e.object_names}} for e in envs]
     t0 = [e.time for e in envs]
     Q = np.empty((B, 9))
     QD = np.empty((B, 9))

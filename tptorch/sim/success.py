@@ -1,4 +1,4 @@
-"""Physical success checks per skill (DESIGN.md §6): judged by physics, never by a region rule.
+"""Physical success checks per skill: judged by physics, never by a region rule.
 
 - grasp_top / grasp_side: the box is lifted (at least ``success.lift_height`` above where it
   started) with both fingers in contact with it.
@@ -7,7 +7,9 @@
   symmetry) and the robot no longer touches it.
 - insert / drop: the box is at rest inside b1 / b2 and the robot no longer touches it.
 
-Every outcome lists the robot's contacts with table, platform, b1 and b2 seen during the run.
+"The box" is the scene's single movable object, b1 its (first) static ``slot`` and b2 its
+(first) static ``bin`` (see :mod:`tptorch.sim.config`). Every outcome lists the robot's contacts
+with the table and the static objects seen during the run.
 """
 
 from __future__ import annotations
@@ -25,31 +27,41 @@ if TYPE_CHECKING:  # pragma: no cover
 SKILLS = ("grasp_top", "grasp_side", "translate", "insert", "drop")
 
 
+def _target(env: "SimEnv", shape: str) -> str:
+    from .config import names_of_shape
+
+    names = names_of_shape(env.config, shape, static=True)
+    if not names:
+        raise ValueError(f"scene: this check needs a static object of shape {shape!r}; the scene has none")
+    return names[0]
+
+
 def _local(env: "SimEnv", name: str, point: np.ndarray) -> np.ndarray:
     pose = env.object_pose(name)
     return rot.rotate(rot.conjugate(pose[3:]), point - pose[:3])
 
 
 def _at_rest(env: "SimEnv") -> tuple[bool, float, float]:
-    lin, ang = env.object_velocity("o")
+    lin, ang = env.object_velocity()
     v, w = float(np.linalg.norm(lin)), float(np.linalg.norm(ang))
     limit = float(env.config["success"]["rest_speed"])
     return (v < limit and w < 10 * limit), v, w
 
 
 def inside_b1(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
-    b1 = env.config["objects"]["b1"]
-    L, W = b1["inner"]
-    local = _local(env, "b1", box_position)
+    slot = _target(env, "slot")
+    L, W = env.config["objects"][slot]["inner"]
+    local = _local(env, slot, box_position)
     h = env.box_size[2] / 2
     ok = abs(local[0]) < L / 2 and abs(local[1]) < W / 2 and abs(local[2] - h) < 0.006
     return bool(ok), local
 
 
 def inside_b2(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
-    b2 = env.config["objects"]["b2"]
+    bin_ = _target(env, "bin")
+    b2 = env.config["objects"][bin_]
     X, Y = b2["inner"]
-    local = _local(env, "b2", box_position)
+    local = _local(env, bin_, box_position)
     ok = abs(local[0]) < X / 2 and abs(local[1]) < Y / 2 and 0.0 < local[2] < b2["floor_thickness"] + b2["wall_height"]
     return bool(ok), local
 
@@ -69,15 +81,16 @@ def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None
         raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
     contacts = result.environment_contacts() if result is not None else []
     start = start_objects if start_objects is not None else env._reset_objects
-    box = env.object_pose("o")
+    held = env._object(None)
+    box = env.object_pose(held)
     touched = ", ".join(f"{c.robot_link}-{c.other} ({c.max_force:.0f} N)" for c in contacts)
     note = f"; robot touched {touched}" if touched else ""
     details: dict = {"box_pose": box.tolist()}
 
     if skill in ("grasp_top", "grasp_side"):
-        z0 = float(np.asarray(start["o"])[2])
+        z0 = float(np.asarray(start[held])[2])
         lift = float(box[2] - z0)
-        both = env.fingers_touch("o")
+        both = env.fingers_touch(held)
         need = float(env.config["success"]["lift_height"])
         details.update(lift=lift, fingers_in_contact=both)
         if lift >= need and both:
@@ -90,7 +103,7 @@ def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None
         return Outcome(False, " and ".join(why) + note, contacts, details)
 
     rest, v, w = _at_rest(env)
-    released = not env.robot_touches("o")
+    released = not env.robot_touches(held)
     details.update(at_rest=rest, speed=v, angular_speed=w, released=released)
     problems = []
     if not rest:
@@ -118,7 +131,7 @@ def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None
         ok_text = f"box at rest {err_p * 1000:.1f} mm from d, released"
     else:
         inside, local = (inside_b1 if skill == "insert" else inside_b2)(env, box[:3])
-        target = "b1" if skill == "insert" else "b2"
+        target = _target(env, "slot" if skill == "insert" else "bin")
         details.update(inside=inside, local_position=local.tolist())
         if not inside:
             problems.append(f"box not inside {target} (at {np.round(local, 4).tolist()} in {target}'s frame)")
