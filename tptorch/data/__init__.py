@@ -254,3 +254,6 @@ def load_library(directory: str | os.PathLike) -> dict[str, list[Demonstration]]
         demos = load(f)
         out.setdefault(demos[0].skill, []).extend(demos)
     return out
+
+
+from .arrays import from_arrays, resample, slerp  # noqa: E402  (arrays imports the names above)
