@@ -42,6 +42,7 @@ from typing import Mapping, Optional, Sequence
 import torch
 from torch import Tensor
 
+from ._boundary import restore, scene_inputs
 from .data import Demonstration, DemonstrationFormatError, validate_set
 from .frames import Frame
 from .gaussian import Gaussian, product
@@ -337,16 +338,22 @@ class Skill(torch.nn.Module):
                    trajectory_weights: str = "priors", validate: bool = True):
         """Eq. (5) for B scenes → ``(B,)``, or :class:`ConfidenceTerms` with ``return_terms``.
 
-        ``robot (B, 8)`` is the robot state at the skill start (ξ), also frame ``r``.
+        ``robot (B, 8)`` is the robot state at the skill start (ξ), also frame ``r``. Any array-like
+        (numpy, lists, float32) and batch shapes that broadcast are accepted, e.g. one robot state
+        ``(8,)`` with object poses ``(B, 7)``; the result has the broadcast batch shape.
         """
+        robot, objects, free, batch = scene_inputs(robot, objects, free)
         terms, _ = self.evaluate(robot, objects, free, product_iterations=product_iterations,
                                  trajectory_weights=trajectory_weights, validate=validate, predict=False)
-        return terms if return_terms else terms.total
+        return restore(terms if return_terms else terms.total, batch)
 
     def predict(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
                 *, product_iterations: Optional[int] = None, validate: bool = True):
         """Eq. (6): ``(robot_final (B, 8), objects_final {name: (B, 7)})``; objects outside O_a are
-        returned unchanged (the same tensors)."""
+        returned unchanged (the same tensors). Inputs as in :meth:`confidence`."""
+        robot, objects, free, batch = scene_inputs(robot, objects, free)
+        if batch is not None:
+            return restore(self.predict(robot, objects, free, product_iterations=product_iterations, validate=validate), batch)
         frames = self.frames(robot, objects, free, validate=validate)
         last = None
         if ROBOT_PREDICTION == "last_component":
@@ -359,7 +366,11 @@ class Skill(torch.nn.Module):
                  validate: bool = True, predict: bool = True):
         """Confidence (eq. 5) and prediction (eq. 6) sharing one computation of the world
         components → ``(ConfidenceTerms, (robot_final, objects_final))`` (the prediction is None
-        with ``predict=False``)."""
+        with ``predict=False``). Inputs as in :meth:`confidence`."""
+        robot, objects, free, batch = scene_inputs(robot, objects, free)
+        if batch is not None:
+            return restore(self.evaluate(robot, objects, free, product_iterations=product_iterations,
+                                         trajectory_weights=trajectory_weights, validate=validate, predict=predict), batch)
         frames = self.frames(robot, objects, free, validate=validate)
         free = {} if free is None else free
         world = self.world_components(robot, objects, free, product_iterations=product_iterations, frames=frames)
