@@ -1,0 +1,75 @@
+# lightning.pytorch==2.6.6
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  strategy: auto
+  devices: 1
+  num_nodes: 1
+  precision: null
+  logger: false
+  callbacks: null
+  fast_dev_run: false
+  max_epochs: 60
+  min_epochs: null
+  max_steps: -1
+  min_steps: null
+  max_time: null
+  limit_train_batches: null
+  limit_val_batches: null
+  limit_test_batches: null
+  limit_predict_batches: null
+  overfit_batches: 0.0
+  val_check_interval: null
+  check_val_every_n_epoch: 1
+  num_sanity_val_steps: 0
+  log_every_n_steps: 1
+  enable_checkpointing: false
+  enable_progress_bar: false
+  enable_model_summary: false
+  accumulate_grad_batches: 1
+  gradient_clip_val: null
+  gradient_clip_algorithm: null
+  deterministic: null
+  benchmark: null
+  inference_mode: true
+  use_distributed_sampler: true
+  profiler: null
+  detect_anomaly: false
+  barebones: false
+  plugins: null
+  sync_batchnorm: false
+  reload_dataloaders_every_n_epochs: 0
+  default_root_dir: null
+  enable_autolog_hparams: true
+  model_registry: null
+model:
+  out: /tmp/pytest-of-root/pytest-24/test_own_skill_example0/skills/lift_mug.skill
+  candidates:
+  - 4
+  - 5
+  - 6
+  n_components: null
+  init: time
+  restarts: 1
+  tol: 0.001
+  ridge: null
+  condition_regularization: null
+  seed: null
+  figure: null
+data:
+  skill: lift_mug
+  demos: /tmp/pytest-of-root/pytest-24/test_own_skill_example0/demos/lift_mug.npz
+  objects:
+  - mug
+  free_parameters: []
+  frames:
+  - mug
+  - r
+  frame_candidates: null
+  frame_folds: 3
+  frame_n_components: null
+  subsample: 10
+optimizer: null
+lr_scheduler: null
+ckpt_path: null
+weights_only: null
