@@ -304,7 +304,7 @@ def test_snapshot_writes_png(env, tmp_path):
 
 
 def test_demonstrated_starts_are_where_the_previous_skills_end(env):
-    """Each skill starts where the skills before it in the paper's sequences end (DESIGN.md §6)."""
+    """Each skill starts where the skills before it in the paper's sequences end (docs/design.md, "Demonstrations")."""
     from tptorch.sim.demonstrator import Demonstrator
 
     dm = Demonstrator(env)

@@ -193,7 +193,7 @@ def test_lightning_stops_on_convergence_and_writes_files(lightning_run):
 # configs
 # ---------------------------------------------------------------------------------------------
 
-DESIGN_TABLE = {  # DESIGN.md §6: O_a, F_a, TP_a
+PAPER_TABLE = {  # the paper's §6 table: O_a, F_a, TP_a (see docs/design.md)
     "grasp_top": (["o"], [], ["o", "r"]),
     # deliberate deviation (see configs/skills/grasp_side.yaml): the platform as object and frame
     "grasp_side": (["o", "platform"], [], ["o", "r", "platform"]),
@@ -205,8 +205,8 @@ DESIGN_TABLE = {  # DESIGN.md §6: O_a, F_a, TP_a
 
 def test_shipped_skill_configs_follow_design():
     lib = yaml.safe_load((ROOT / "configs" / "library.yaml").read_text())
-    assert [Path(p).stem for p in lib["skills"]] == list(DESIGN_TABLE)
-    for name, (objects, free, frames) in DESIGN_TABLE.items():
+    assert [Path(p).stem for p in lib["skills"]] == list(PAPER_TABLE)
+    for name, (objects, free, frames) in PAPER_TABLE.items():
         cfg = read_skill_config(ROOT / "configs" / "skills" / f"{name}.yaml")
         d = cfg["data"]
         assert (d["skill"], d["objects"], d["free_parameters"], d["frames"]) == (name, objects, free, frames)

@@ -1,6 +1,6 @@
 """A skill: its spec (objects, free parameters, frames), trajectory model (TP-HSMM) and conditions.
 
-Batched and differentiable evaluation in new scenes (DESIGN §4):
+Batched and differentiable evaluation in new scenes (docs/design.md, "Equations"):
 
 - :meth:`Skill.frames` builds the task parameters TP_a from a scene: an object's or free
   parameter's frame is its pose; ``r`` is the robot's end-effector pose (position + orientation of

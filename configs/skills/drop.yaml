@@ -1,4 +1,4 @@
-# Skill 'drop' (DESIGN.md §6: O_a = {o, b2}, F_a = {}, TP_a = {b2, r}; o in hand (top grasp) -> into b2).
+# Skill 'drop' (O_a = {o, b2}, F_a = {}, TP_a = {b2, r}; o in hand (top grasp) -> into b2).
 #   python train.py fit --config configs/skills/drop.yaml
 # `python train.py library` reads the data and model sections and trainer.max_epochs of this file.
 seed_everything: 0

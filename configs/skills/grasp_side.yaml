@@ -1,4 +1,4 @@
-# Skill 'grasp_side' (DESIGN.md §6 lists O_a = {o}, TP_a = {o, r}; o on the platform only).
+# Skill 'grasp_side' (the paper lists O_a = {o}, TP_a = {o, r}; o on the platform only).
 # We add the platform as an object and a frame: a side grasp works only at the platform's edge
 # (on the table the arm hits it), a fact about the box relative to the platform that frames
 # {o, r} cannot express — with them a destination on the table next to the platform looks as

@@ -1,4 +1,4 @@
-# Skill 'grasp_top' (DESIGN.md §6: O_a = {o}, F_a = {}, TP_a = {o, r}; o on table and platform, broad central region).
+# Skill 'grasp_top' (O_a = {o}, F_a = {}, TP_a = {o, r}; o on table and platform, broad central region).
 #   python train.py fit --config configs/skills/grasp_top.yaml
 # `python train.py library` reads the data and model sections and trainer.max_epochs of this file.
 seed_everything: 0

@@ -1,4 +1,4 @@
-# Skill 'insert' (DESIGN.md §6: O_a = {o, b1}, F_a = {}, TP_a = {b1, r}; o in hand (side grasp) -> into b1).
+# Skill 'insert' (O_a = {o, b1}, F_a = {}, TP_a = {b1, r}; o in hand (side grasp) -> into b1).
 #   python train.py fit --config configs/skills/insert.yaml
 # `python train.py library` reads the data and model sections and trainer.max_epochs of this file.
 seed_everything: 0

@@ -1,4 +1,4 @@
-# Skill 'translate' (DESIGN.md §6: O_a = {o}, F_a = {d}, TP_a = {d, r}; o in hand -> placed at a freely chosen d, released).
+# Skill 'translate' (O_a = {o}, F_a = {d}, TP_a = {d, r}; o in hand -> placed at a freely chosen d, released).
 #   python train.py fit --config configs/skills/translate.yaml
 # `python train.py library` reads the data and model sections and trainer.max_epochs of this file.
 seed_everything: 0

@@ -1,4 +1,4 @@
-"""Precondition and effect models: task-parameterized Gaussians of object poses (paper §4.2, DESIGN §3).
+"""Precondition and effect models: task-parameterized Gaussians of object poses (paper §4.2; docs/design.md).
 
 - Precondition γ_1 ("initial-to-initial"): for each target o ∈ O_a ∪ F_a and each frame
   p ∈ TP_a \\ {o}, a Gaussian on R^3 × S^3 of o's initial pose expressed in p's initial frame —

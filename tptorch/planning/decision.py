@@ -1,4 +1,4 @@
-"""Whether, where and how to use a transition skill (paper §6.2, DESIGN §5).
+"""Whether, where and how to use a transition skill (paper §6.2; docs/design.md).
 
 The rule: prefer an alternative a' over the requested a when its relative improvement
 

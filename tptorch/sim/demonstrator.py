@@ -1,4 +1,4 @@
-"""Scripted demonstrator: a stand-in for kinesthetic teaching (DESIGN.md §6).
+"""Scripted demonstrator: a stand-in for kinesthetic teaching (docs/design.md, "Demonstrations").
 
 Each attempt draws a scene and a "teacher's style" from a seeded generator — start pose, approach
 path (via-point offsets, heights), timing (overall tempo and per-segment jitter) and small smooth
@@ -108,7 +108,7 @@ class Demonstrator:
     # ------------------------------------------------------------------ scene / style sampling
     # Skills are chained by the planner: the state where one skill ends is where the next one
     # starts, and a skill is confident only near its demonstrated starts. So each skill's
-    # demonstrations start where the skills before it in the paper's sequences (DESIGN.md §6:
+    # demonstrations start where the skills before it in the paper's sequences (docs/design.md:
     # grasp_top·drop, grasp_top·translate·grasp_top·drop, grasp_side·insert,
     # grasp_top·translate·grasp_side·insert) end, drawn from that skill's own scene distribution
     # and its end pose worked out analytically (lift/retreat heights as in ``waypoints``), plus a
