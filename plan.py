@@ -49,7 +49,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default="outputs", help="where tables and figures go (default: %(default)s)")
     ap.add_argument("--execute", action="store_true", help="run the chosen sequence in PyBullet (headless)")
     ap.add_argument("--gui", action="store_true", help="with --execute: open the PyBullet window")
-    ap.add_argument("--gif", help="with --execute: write a PNG strip / GIF of the run to this path")
+    ap.add_argument("--gif", help="with --execute: write an animated GIF of the run to this path (.gif; "
+                                  "plus the final frame as .png beside it)")
     return ap
 
 

@@ -10,12 +10,17 @@ The whole library (all five skills, the Fig. 2 table and one check figure per sk
                             [--out outputs/skills] [--figures outputs/figures] [--seed 0]
                             [--engine plain|lightning] [--skills grasp_top drop ...]
 
+Lightning's other subcommands (``validate``, ``test``, ``predict``) do not apply: EM has no
+validation, test or prediction loop. Skills are evaluated by planning (``plan.py``) and in
+simulation (``python -m tptorch.experiments.validate``).
+
 Threads: ``TPTORCH_NUM_THREADS`` (default 1, the fastest for these small EM problems; see main()).
 
 ``library`` reads the same skill configs as ``fit`` (their ``data`` and ``model`` sections and
 ``trainer.max_epochs``); ``--engine plain`` (default) trains each with ``Skill.fit`` directly,
-``--engine lightning`` runs a Lightning Trainer per skill (TensorBoard logs under
-``outputs/lightning_logs/<skill>``). It writes ``<out>/<skill>.skill`` (+ ``.json`` report),
+``--engine lightning`` runs a Lightning Trainer per skill; both write TensorBoard logs under
+``outputs/lightning_logs/<skill>`` (the EM scalars, the skill's figure, ``hp_metric`` = the chosen
+model's final mean log-likelihood per sample). It writes ``<out>/<skill>.skill`` (+ ``.json`` report),
 ``<out>/table_fig2.md`` / ``.json`` and ``<figures>/skill_<skill>.png``.
 
 Errors in a config or its inputs (unknown frame, missing demonstration file, unknown key) end the
@@ -52,7 +57,7 @@ def _library_settings(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--seed", type=int, default=None, help="random seed (0)")
     ap.add_argument("--engine", choices=("plain", "lightning"), default=None, help="training loop (plain)")
-    ap.add_argument("--log-dir", default=None, help="TensorBoard logs of --engine lightning (outputs/lightning_logs)")
+    ap.add_argument("--log-dir", default=None, help="TensorBoard logs (outputs/lightning_logs)")
     ap.add_argument("--skills", nargs="+", default=None,
                     help="skill config files, or skill names from the library config")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -106,14 +111,32 @@ def library(argv: list[str]) -> int:
     return 0
 
 
+USAGE = """usage: train.py {fit,library} ...
+
+Train skills from demonstrations.
+
+subcommands:
+  fit        one skill through LightningCLI: train.py fit --config configs/skills/<skill>.yaml [--help]
+  library    every skill of the library: train.py library [--config configs/library.yaml] [--help]
+
+Lightning's validate, test and predict do not apply (EM has no such loops): evaluate skills with
+plan.py or python -m tptorch.experiments.validate.
+"""
+
+
 def fit_cli(argv: list[str]) -> int:
     from lightning.pytorch.cli import LightningCLI
 
     from tptorch.training import SkillDataModule, SkillEMModule, quiet_lightning
 
+    class FitOnlyCLI(LightningCLI):
+        @staticmethod
+        def subcommands():
+            return {"fit": LightningCLI.subcommands()["fit"]}
+
     quiet_lightning()
     # args=None lets LightningCLI read sys.argv itself (it warns when given both).
-    LightningCLI(SkillEMModule, SkillDataModule, args=None if argv == sys.argv[1:] else argv, seed_everything_default=0,
+    FitOnlyCLI(SkillEMModule, SkillDataModule, args=None if argv == sys.argv[1:] else argv, seed_everything_default=0,
                  save_config_kwargs={"overwrite": True},
                  trainer_defaults={"enable_checkpointing": False, "num_sanity_val_steps": 0,
                                    "log_every_n_steps": 1, "enable_model_summary": False, "accelerator": "cpu",
@@ -137,8 +160,19 @@ def main(argv=None) -> int:
     from tptorch.skill import SkillFormatError
     from tptorch.data import DemonstrationFormatError
 
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE, end="")
+        return 0 if argv else 2
+    if argv[0] in ("validate", "test", "predict"):
+        print(f"train.py: error: {argv[0]!r} does not apply: EM training has no {argv[0]} loop; use "
+              "`train.py fit --config ...` or `train.py library`, and evaluate skills with plan.py or "
+              "`python -m tptorch.experiments.validate`", file=sys.stderr)
+        return 2
+    if argv[0] not in ("fit", "library"):
+        print(f"train.py: error: unknown subcommand {argv[0]!r}; expected fit or library (train.py --help)", file=sys.stderr)
+        return 2
     try:
-        if argv and argv[0] == "library":
+        if argv[0] == "library":
             return library(argv[1:])
         return fit_cli(argv)
     except (ValueError, FileNotFoundError, SkillFormatError, DemonstrationFormatError) as exc:

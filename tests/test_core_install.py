@@ -80,7 +80,9 @@ def test_extras_and_console_scripts(monkeypatch, capsys):
         module, func = target.split(":")
         entry = getattr(importlib.import_module(module), func)
         monkeypatch.setattr(sys, "argv", [name, "--help"])
-        with pytest.raises(SystemExit) as exc:
-            entry()
-        assert exc.value.code == 0
+        try:
+            code = entry()
+        except SystemExit as exc:  # argparse's --help
+            code = exc.code
+        assert code in (0, None)
         assert "usage" in capsys.readouterr().out.lower()

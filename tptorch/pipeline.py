@@ -75,7 +75,7 @@ def main(argv=None) -> int:
                                             str(skills), "--out", str(out)], log))
     ex = _last_json(_run("plan and execute task 2, box on the table", [
         py, "plan.py", "--task", "configs/tasks/task2.yaml", "--object-pose", "0.5,0.0,0.01", "--skills", str(skills),
-        "--execute", "--gif", str(out / "figures" / "execution_task2.png")], log))
+        "--execute", "--gif", str(out / "figures" / "execution_task2.gif")], log))
     va = _last_json(_run("validation sweep", [py, "-m", "tptorch.experiments.validate", "--skills", str(skills),
                                               "--grid", args.sweep, "--workers", str(args.workers), "--out", str(out)], log))
     summary = {

@@ -450,10 +450,16 @@ class SkillEMModule(L.LightningModule):
             metrics.update({f"duration_std_s/{k}": float(v)
                             for k, v in enumerate(self.skill.dynamics.duration_std / rate)})
             metrics.update(chosen_k=float(self.skill.n_components), train_s=self.report["train_s"])
+            # hp_metric (TensorBoard's HPARAMS tab): the chosen model's final mean log-likelihood per sample
+            hist = self.report["loglik_history"]
+            k_idx = list(self.report["candidates"]).index(self.report["chosen_k"])
+            metrics["hp_metric"] = float(hist[-1, k_idx].reshape(-1).max())
             self.logger.log_metrics(metrics, step=step)
             self.logger.save()
         if hp.out is not None:
             self.save_outputs(hp.out, hp.figure)
+            if self.logger is not None:
+                _log_figure(self.logger, hp.figure, len(self._history) - 1)
 
     def finish(self) -> Skill:
         """Model selection, dynamics and conditions from the current EM state → the skill."""
@@ -479,6 +485,49 @@ class SkillEMModule(L.LightningModule):
 
             plot_skill(self.skill, self.data.demos, figure, subsample=self.data.subsample)
         return summary
+
+
+def _log_figure(logger, figure, step: int) -> None:
+    """Each skill's check figure as an image in TensorBoard (tag ``figure``)."""
+    if logger is None or figure is None or not Path(figure).exists():
+        return
+    import matplotlib.image
+
+    img = matplotlib.image.imread(str(figure))
+    if img.dtype != "uint8":
+        img = (img * 255).clip(0, 255).astype("uint8")
+    logger.experiment.add_image("figure", img[..., :3], global_step=step, dataformats="HWC")
+
+
+def log_report_to_tensorboard(log_dir, name: str, report: dict, summary: dict, figure=None, hparams=None) -> str:
+    """TensorBoard logs of a plain (``Skill.fit``) training with the scalars the Lightning module
+    logs: per EM iteration ``loglik`` (chosen K) and ``loglik_k/<K>``; at the end ``bic_k/<K>``,
+    ``duration_s/<k>``, ``duration_std_s/<k>``, ``chosen_k``, ``train_s``; the figure as an image;
+    ``hp_metric`` = the chosen model's final mean log-likelihood per sample. Returns the run's directory."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    logger = TensorBoardLogger(str(log_dir), name=name, default_hp_metric=False)
+    hist = report["loglik_history"]  # (iterations, candidates, restarts)
+    hist = hist.reshape(hist.shape[0], hist.shape[1], -1)
+    cands = list(report["candidates"])
+    for i in range(hist.shape[0]):
+        m = {"loglik": float(hist[i, cands.index(report["chosen_k"])].max())}
+        m.update({f"loglik_k/{k}": float(hist[i, j].max()) for j, k in enumerate(cands)})
+        logger.log_metrics(m, step=i)
+    last = hist.shape[0] - 1
+    bic_values = torch.as_tensor(report["bic"], dtype=torch.float64).reshape(len(cands), -1)
+    end = {f"bic_k/{k}": float(bic_values[j].min()) for j, k in enumerate(cands)}
+    end.update({f"duration_s/{k}": float(v) for k, v in enumerate(summary["duration_mean_s"])})
+    end.update({f"duration_std_s/{k}": float(v) for k, v in enumerate(summary["duration_std_s"])})
+    end.update(chosen_k=float(report["chosen_k"]), train_s=float(summary.get("train_s", 0.0)))
+    logger.log_metrics(end, step=last)
+    hp = {"skill": name, "frames": ",".join(summary["frames"]), "candidates": ",".join(map(str, cands)),
+          "chosen_k": int(report["chosen_k"]), **(hparams or {})}
+    logger.log_hyperparams(hp, {"hp_metric": m["loglik"]})
+    _log_figure(logger, figure, last)
+    logger.save()
+    logger.finalize("success")
+    return logger.log_dir
 
 
 def quiet_lightning() -> None:
@@ -590,6 +639,8 @@ def train_skill(cfg: dict, *, demos_dir: Optional[str] = None, out_dir: Union[st
             from .figures import plot_skill
 
             plot_skill(skill, data.demos, figure, subsample=data.subsample)
+        if log_dir is not None:
+            log_report_to_tensorboard(log_dir, name, report, summary, figure, {"engine": "plain", "seed": seed})
     elif engine == "lightning":
         quiet_lightning()
         L.seed_everything(seed, verbose=False)
@@ -597,13 +648,14 @@ def train_skill(cfg: dict, *, demos_dir: Optional[str] = None, out_dir: Union[st
         module = SkillEMModule(**model_cfg)
         from lightning.pytorch.loggers import TensorBoardLogger
 
-        trainer = L.Trainer(max_epochs=max_iter, logger=TensorBoardLogger(str(log_dir), name=name),
+        trainer = L.Trainer(max_epochs=max_iter, logger=TensorBoardLogger(str(log_dir), name=name, default_hp_metric=False),
                             enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=False,
                             log_every_n_steps=1, num_sanity_val_steps=0, accelerator="cpu", devices=1)
         t0 = time.perf_counter()
         trainer.fit(module, datamodule=dm)
         train_s = time.perf_counter() - t0
         summary = module.save_outputs(str(out), None if figure is None else str(figure))
+        _log_figure(trainer.logger, figure, max(0, len(module._history) - 1))
     else:
         raise ValueError(f"engine: expected 'plain' or 'lightning', got {engine!r}")
     return _fig2_row(summary, train_s)

@@ -27,12 +27,14 @@ def _t(x) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=torch.float64)
 
 
-def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = None) -> dict:
+def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = None,
+                     recordings: Optional[list] = None) -> dict:
     """Run ``skills`` one after another in ``env`` from its current state.
 
     ``free``: per skill, free parameters {name: pose (7,)}. Returns a JSON-ready dict with
     ``success``, ``executed`` (names run), ``outcomes`` (per skill: success, reason, contacts,
-    tracking error) and ``failed_skill`` (or None).
+    tracking error) and ``failed_skill`` (or None). ``recordings``: a list that receives each
+    skill's :class:`tptorch.sim.TrackResult` (for :func:`write_gif`).
     """
     from ..sim.success import SKILLS
 
@@ -47,6 +49,8 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
         # LQT may overshoot the gripper's mechanical range slightly: clip to it.
         states[:, 7] = np.clip(states[:, 7], 0.0, float(env.config["gripper"]["max_opening"]))
         result = env.track(states)
+        if recordings is not None:
+            recordings.append(result)
         destination = fp["d"].numpy() if "d" in fp else None
         executed.append(skill.name)
         if skill.name in SKILLS:
@@ -85,9 +89,13 @@ def execute_plan(decision, b: int, skills: Mapping, config: Mapping, *, scene_pa
         try:
             env.reset(object_poses={n: objs0[n][b].numpy() for n in env.movable_names},
                       robot_state=r0[b].numpy())
-            out = execute_sequence(env, [skills[n] for n in cand.sequence], free)
+            runs: list = []
+            out = execute_sequence(env, [skills[n] for n in cand.sequence], free, recordings=runs)
             if gif:
-                out["figure"] = str(_final_snapshot(env, gif))
+                png = Path(gif).with_suffix(".png")
+                env.snapshot(png)
+                out["figure"] = str(png)
+                out["animation"] = str(write_gif(env, runs, gif))
             return out
         finally:
             env.close()
@@ -103,7 +111,20 @@ def _free_dicts(cand) -> list[dict]:
     return out
 
 
-def _final_snapshot(env, path) -> Path:
-    path = Path(path)
+def write_gif(env, recordings: Sequence, path, fps: float = 10.0, width: int = 320, height: int = 240) -> Path:
+    """An animated GIF (``path`` with suffix ``.gif``) of recorded runs, replayed in ``env`` at
+    ``fps`` frames per second of simulated time (the env's state is changed: reset it afterwards)."""
+    from PIL import Image  # Pillow comes with matplotlib
+
+    path = Path(path).with_suffix(".gif")
     path.parent.mkdir(parents=True, exist_ok=True)
-    return env.snapshot(path.with_suffix(".png"))
+    frames = []
+    for result in recordings:
+        step = max(1, int(round(env.reference_rate_hz / fps)))
+        for i in list(range(0, len(result.times), step)) + [len(result.times) - 1]:
+            env.show_recorded(result, i)
+            frames.append(Image.fromarray(env.render(width, height)))
+    if not frames:
+        raise ValueError("write_gif: nothing was executed, no frames to write")
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0)
+    return path

@@ -705,6 +705,13 @@ class SimEnv:
         """Render the scene with the configured camera and save it as PNG."""
         import matplotlib.image
 
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        matplotlib.image.imsave(path, self.render(width, height))
+        return path
+
+    def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """The scene seen by the configured camera: an RGB image (height, width, 3) uint8."""
         cam = self.config["camera"]
         w = int(width or cam["width"])
         h = int(height or cam["height"])
@@ -714,10 +721,17 @@ class SimEnv:
         renderer = pb.ER_BULLET_HARDWARE_OPENGL if self.gui else pb.ER_TINY_RENDERER
         img = c.getCameraImage(w, h, view, proj, renderer=renderer)
         rgba = np.reshape(np.asarray(img[2], dtype=np.uint8), (h, w, 4))
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        matplotlib.image.imsave(path, rgba[:, :, :3])
-        return path
+        return np.ascontiguousarray(rgba[:, :, :3])
+
+    def show_recorded(self, result: TrackResult, i: int) -> None:
+        """Put the robot and the objects where ``result`` recorded them at sample ``i`` (for replays;
+        velocities are zeroed, so call :meth:`reset` before simulating again)."""
+        c = self._client
+        for j, v in zip(ALL_JOINTS, result.joints[i]):
+            c.resetJointState(self.robot_id, j, float(v), 0.0)
+        for n, poses in result.objects.items():
+            if n in self.body_ids:
+                c.resetBasePositionAndOrientation(self.body_ids[n], poses[i, :3].tolist(), rot.to_pybullet(poses[i, 3:]))
 
 
 class _RawClient:
