@@ -180,3 +180,38 @@ def test_skills_on_renamed_objects_plan_like_the_originals():
     cb = evaluate_sequence(ren, *sc.planning_scene(b, sc.box_pose(b, x, y))).confidence
     assert torch.allclose(ca, cb, rtol=1e-9, atol=1e-9)
     assert float(ca[0]) > float(ca[2])  # drop was shown from central boxes, not from the platform
+
+
+def test_execution_refuses_impossible_scenes_with_the_same_check():
+    from tptorch.experiments.execute import execute_plan
+    from tptorch.planning import Task, plan_task
+
+    cfg = load_scene_config()
+    demos = data.load(ROOT / "assets" / "demos" / "grasp_top.npz")[:8]
+    skill, _ = Skill.fit(SkillSpec("grasp_top", ("o",), (), ("o", "r")), demos, 4)
+    robot, objects = sc.planning_scene(cfg, sc.box_pose(cfg, 0.36, 0.3, z=0.03)[None])
+    decision = plan_task(Task("t", ("grasp_top",)), {"grasp_top": skill}, robot, objects)  # planning itself does not check
+    with pytest.raises(ValueError, match="physically impossible scene: object 'o' penetrates 'platform' by 30.0 mm"):
+        execute_plan(decision, 0, {"grasp_top": skill}, cfg)
+
+
+@pytest.mark.slow
+def test_simulator_builds_a_renamed_scene_and_checks_by_shape():
+    from tptorch.experiments.scenes import stdout_to_stderr
+
+    with stdout_to_stderr():
+        from tptorch.sim import SimEnv
+
+        env = SimEnv(renamed_config())
+    try:
+        robot, objects = env.reset(object_pose=[0.36, 0.3, 0.0])  # x, y, yaw: lying on its support
+        assert set(objects) == set(RENAME.values()) and env.main_object == "parcel"
+        assert objects["parcel"][2] == pytest.approx(0.06, abs=2e-3)  # on the shelf (top at 0.05)
+        with pytest.raises(ValueError, match="box parcel .* penetrates shelf"):
+            env.reset(object_pose=[0.36, 0.3, 0.03, 0.0])
+        from tptorch.sim.success import inside_b1, inside_b2
+
+        dock = env.object_pose("dock")
+        assert inside_b1(env, dock[:3] + [0, 0, 0.01])[0] and not inside_b2(env, dock[:3])[0]
+    finally:
+        env.close()

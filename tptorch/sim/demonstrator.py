@@ -21,7 +21,6 @@ import numpy as np
 from ..data import Demonstration
 from . import rotations as rot
 from .env import (
-    OBJECT_NAMES,
     SimEnv,
     TrackResult,
     box_in_hand,
@@ -252,7 +251,7 @@ class Demonstrator:
             return dur(i, base) * float(np.clip(0.35 + far / 0.25 * 0.65, 0.35, 1.0))
 
         robot, objects = env.observe()
-        box = objects["o"]
+        box = objects[env._object(None)]  # the scene's single movable object
         if skill == "grasp_top":
             yaw = _hand_yaw_for_box(float(rot.yaw_of(box[3:])))
             q = top_hand_orientation(yaw)
@@ -310,9 +309,11 @@ class Demonstrator:
                 Waypoint(retreat, qp, OPEN, 0.3, precise=True),
             ]
         if skill == "insert":
-            b1 = self.cfg["objects"]["b1"]
+            from .success import _target
+
+            b1 = self.cfg["objects"][_target(env, "slot")]
             L = b1["inner"][0]
-            b1_pose = env.object_pose("b1")
+            b1_pose = env.object_pose(_target(env, "slot"))
             axis = rot.rotate(b1_pose[3:], [1.0, 0.0, 0.0])
             gap = 0.003
             # Slide the box in a few mm above b1's floor (and over the pedestal's front edge) and let
@@ -340,8 +341,10 @@ class Demonstrator:
                 Waypoint(up, qi, OPEN, 0.3, precise=True),
             ]
         if skill == "drop":
-            b2 = self.cfg["objects"]["b2"]
-            b2_pose = env.object_pose("b2")
+            from .success import _target
+
+            b2 = self.cfg["objects"][_target(env, "bin")]
+            b2_pose = env.object_pose(_target(env, "bin"))
             rim = b2_pose[2] + b2["floor_thickness"] + b2["wall_height"]
             centre = b2_pose[:3] + np.array([params["drop_offset"][0], params["drop_offset"][1], 0.0])
             target_box = np.array([centre[0], centre[1], rim + params["drop_height"] + env.box_size[2] / 2])
@@ -420,7 +423,7 @@ class Demonstrator:
         demo = Demonstration(
             skill=skill,
             robot=result.achieved.copy(),
-            objects={n: result.objects[n].copy() for n in OBJECT_NAMES},
+            objects={n: result.objects[n].copy() for n in self.env.object_names},
             rate_hz=self.env.reference_rate_hz,
             free_parameters=free,
             meta=meta,
