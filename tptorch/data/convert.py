@@ -3,7 +3,7 @@
 ::
 
     python -m tptorch.data.convert csv rec/*.csv --skill pour --out demos [--rate-hz 50]
-    python -m tptorch.data.convert hdf5 demo.hdf5 --skill lift --out demos --object cube=obs/object[0:7]
+    python -m tptorch.data.convert hdf5 demo.hdf5 --skill lift --out demos --object 'cube=obs/object[0:7]'
     python -m tptorch.data.convert export-csv assets/demos/grasp_top.npz --out csv/grasp_top
 
 ``csv``: one file per demonstration. The header row names the columns; their order does not
