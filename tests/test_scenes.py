@@ -215,3 +215,41 @@ def test_simulator_builds_a_renamed_scene_and_checks_by_shape():
         assert inside_b1(env, dock[:3] + [0, 0, 0.01])[0] and not inside_b2(env, dock[:3])[0]
     finally:
         env.close()
+
+
+def test_urdf_object_path_is_relative_to_the_scene_file(tmp_path):
+    from tptorch.sim.assets import scene_urdfs
+
+    (tmp_path / "meshes").mkdir()
+    (tmp_path / "meshes" / "mug.urdf").write_text(scene_urdfs()["o"])
+    scene = tmp_path / "scene.yaml"
+    scene.write_text("objects:\n  mug: {urdf: meshes/mug.urdf, size: [0.06, 0.04, 0.02], mass: 0.05}\n"
+                     "  shelf: {size: [0.2, 0.2, 0.05], pose: [0.5, 0.2, 0.025, 0.0]}\n")
+    cfg = load_scene_config(scene)
+    assert cfg["objects"]["mug"]["shape"] == "urdf"
+    assert cfg["objects"]["mug"]["urdf"] == str((tmp_path / "meshes" / "mug.urdf").resolve())
+    # with a size it takes part in the checks like a box
+    _, objects = sc.scene_from_arguments(cfg, object_pose="0.5,0.2,0.04")
+    assert sc.scene_violations(cfg, objects) == ["object 'mug' penetrates 'shelf' by 20.0 mm; objects must not be placed inside each other"]
+    assert "mug" not in scene_urdfs(cfg)  # loaded from its own file, not generated
+
+
+@pytest.mark.slow
+def test_simulator_loads_a_urdf_object(tmp_path):
+    from tptorch.experiments.scenes import stdout_to_stderr
+    from tptorch.sim.assets import scene_urdfs
+
+    (tmp_path / "mug.urdf").write_text(scene_urdfs()["o"])
+    scene = tmp_path / "scene.yaml"
+    scene.write_text("objects:\n  mug: {urdf: mug.urdf, size: [0.06, 0.04, 0.02], mass: 0.05}\n"
+                     "  shelf: {size: [0.2, 0.2, 0.05], pose: [0.5, 0.2, 0.025, 0.0]}\n")
+    with stdout_to_stderr():
+        from tptorch.sim import SimEnv
+
+        env = SimEnv(scene)
+    try:
+        _, objects = env.reset(object_pose=[0.5, 0.2, 0.07, 0.0])  # dropped from 1 cm above the shelf
+        assert set(objects) == {"mug", "shelf"}
+        assert objects["mug"][2] == pytest.approx(0.06, abs=2e-3)  # came to rest on the shelf's top
+    finally:
+        env.close()
