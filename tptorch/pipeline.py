@@ -86,7 +86,7 @@ def main(argv=None) -> int:
         "execution_task2_table": {"chosen": ex.get("chosen"), "success": ex.get("success"),
                                   "failed_skill": ex.get("failed_skill")},
         "validation": {k: v for k, v in va.items() if k != "files"},
-        "files": sorted(str(p) for p in out.rglob("*") if p.suffix in (".png", ".md", ".json", ".npz")
+        "files": sorted(str(p) for p in out.rglob("*") if p.suffix in (".png", ".gif", ".md", ".json", ".npz")
                         and "lightning_logs" not in p.parts),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
