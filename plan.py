@@ -7,6 +7,7 @@ Examples::
     python plan.py --table1                       # the paper's Table 1, both methods
     python plan.py --heatmap                      # Fig. 3: relative-improvement maps, both tasks
     python plan.py --task configs/tasks/task2.yaml --object-pose 0.5,0.0,0.01 --execute
+    python plan.py --scene my_scene.yaml --task my_task.yaml --skills my_skills --pose cup=0.45,0.1,0.04
 
 Prints one JSON line (``--scenes``: one line per scene). Errors: a one-line message on stderr
 and exit status 2.
@@ -30,8 +31,14 @@ from tptorch.validation import json_text
 def _parser() -> argparse.ArgumentParser:
     ap = ArgumentParser(prog="plan.py", description="Plan (and execute) skill sequences with learned skills.")
     ap.add_argument("--task", help="task YAML (configs/tasks/*.yaml)")
-    ap.add_argument("--object-pose", help="initial box pose 'x,y,z[,yaw]' (m, rad)")
-    ap.add_argument("--scenes", help="JSON file: a list of box poses [x, y, z(, yaw)] (or {'object_pose': ...})")
+    ap.add_argument("--object-pose", help="initial pose 'x,y,z[,yaw]' (m, rad) of the scene's single movable object")
+    ap.add_argument("--pose", action="append", default=[], metavar="NAME=x,y,z[,yaw]",
+                    help="initial pose of object NAME (repeatable; overrides the scene file's pose)")
+    ap.add_argument("--robot", metavar="x,y,z,qw,qx,qy,qz,gripper",
+                    help="initial robot state: TCP position (m), hand quaternion w-x-y-z, gripper opening (m); "
+                         "default robot.start of the scene")
+    ap.add_argument("--scenes", help="JSON file: a list of scenes, each [x, y, z(, yaw)] of the single movable object "
+                                     "or {'object_pose': [...], 'poses': {NAME: [x, y, z(, yaw)]}, 'robot': [8 numbers]}")
     ap.add_argument("--scene", default="configs/scene.yaml", help="scene configuration (default: %(default)s)")
     ap.add_argument("--skills", default="outputs/skills", help="directory of trained skill files (default: %(default)s)")
     ap.add_argument("--method", default="search", choices=["search", "gradient", "nelder-mead"],
@@ -45,7 +52,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", default="outputs", help="where tables and figures go (default: %(default)s)")
     ap.add_argument("--execute", action="store_true", help="run the chosen sequence in PyBullet (headless)")
     ap.add_argument("--gui", action="store_true", help="with --execute: open the PyBullet window")
-    ap.add_argument("--gif", help="with --execute: write a PNG strip / GIF of the run to this path")
+    ap.add_argument("--gif", help="with --execute: write an animated GIF of the run to this path (.gif; "
+                                  "plus the final frame as .png beside it)")
     return ap
 
 
@@ -54,32 +62,17 @@ def _fail(msg: str) -> NoReturn:
     raise SystemExit(2)
 
 
-def _scene_poses(args, config) -> torch.Tensor:
-    from tptorch.experiments.scenes import parse_object_pose
-    from tptorch.validation import check_pose_values
+def _scenes(args, config):
+    """(robot (B, 8), objects {name: (B, 7)}) from --scenes, or from --object-pose / --pose / --robot."""
+    from tptorch.experiments.scenes import load_scenes, scene_from_arguments
 
     if args.scenes:
-        p = Path(args.scenes)
-        if not p.exists():
-            raise ValueError(f"--scenes: file {p} does not exist")
-        if p.is_dir():
-            raise ValueError(f"--scenes: {p} is a directory; expected a JSON file")
-        try:
-            items = json.loads(p.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"--scenes: {p} is not valid JSON ({exc})") from None
-        if not isinstance(items, list) or not items:
-            raise ValueError(f"--scenes: expected a non-empty JSON list of poses [x, y, z(, yaw)], got {type(items).__name__}")
-        poses = []
-        for i, it in enumerate(items):
-            v = it.get("object_pose") if isinstance(it, dict) else it
-            where = f"--scenes: {p} item {i}"
-            check_pose_values(v, where)
-            poses.append(parse_object_pose(",".join(repr(float(x)) for x in v), config, name=where))
-        return torch.stack(poses)
-    if not args.object_pose:
-        raise ValueError("give --object-pose x,y,z[,yaw] or --scenes FILE (or --table1 / --heatmap)")
-    return parse_object_pose(args.object_pose, config)[None]
+        if args.object_pose or args.pose or args.robot:
+            raise ValueError("--scenes: give the poses in the file, not also --object-pose / --pose / --robot")
+        return load_scenes(args.scenes, config)
+    if not (args.object_pose or args.pose or args.robot):
+        raise ValueError("give --object-pose x,y,z[,yaw], --pose NAME=x,y,z[,yaw] or --scenes FILE (or --table1 / --heatmap)")
+    return scene_from_arguments(config, object_pose=args.object_pose, poses=args.pose, robot=args.robot)
 
 
 @command("plan.py")
@@ -89,7 +82,7 @@ def main(argv=None) -> int:
     # Many small batched ops: one intra-op thread wins on 2 cores (set TPTORCH_NUM_THREADS to change).
     torch.set_num_threads(num_threads())
     try:
-        from tptorch.experiments.scenes import load_config, planning_scene
+        from tptorch.experiments.scenes import check_scene, load_config, main_object
         from tptorch.planning import load_task, plan_task
         from tptorch.skill import load_library as load_skills
 
@@ -108,10 +101,10 @@ def main(argv=None) -> int:
         if not args.task:
             raise ValueError("--task: give a task file, e.g. --task configs/tasks/task2.yaml")
         task = load_task(args.task)
-        poses = _scene_poses(args, config)
+        robot, objects = _scenes(args, config)
+        check_scene(config, objects)
         skills = load_skills(args.skills)
         task.check_skills(list(skills))
-        robot, objects = planning_scene(config, poses)
         t0 = time.perf_counter()
         from tptorch.experiments.scenes import resting_projection
 
@@ -119,11 +112,17 @@ def main(argv=None) -> int:
                              generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config))
         elapsed = time.perf_counter() - t0
         results = []
-        for b in range(poses.shape[0]):
+        B = robot.shape[0]
+        try:
+            main = main_object(config)
+        except ValueError:
+            main = None
+        for b in range(B):
             js = decision.to_json(b)
-            js["object_pose"] = [round(float(x), 5) for x in poses[b]]
+            if main is not None:
+                js["object_pose"] = [round(float(x), 5) for x in objects[main][b]]
             js["method"] = args.method
-            js["time_s"] = elapsed / poses.shape[0] if args.scenes else elapsed
+            js["time_s"] = elapsed / B if args.scenes else elapsed
             results.append(js)
         if args.execute:
             from tptorch.experiments.execute import execute_plan

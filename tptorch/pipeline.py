@@ -77,7 +77,7 @@ def main(argv=None) -> int:
                                             str(skills), "--out", str(out)], log))
     ex = _last_json(_run("plan and execute task 2, box on the table", [
         py, "plan.py", "--task", "configs/tasks/task2.yaml", "--object-pose", "0.5,0.0,0.01", "--skills", str(skills),
-        "--execute", "--gif", str(out / "figures" / "execution_task2.png")], log))
+        "--execute", "--gif", str(out / "figures" / "execution_task2.gif")], log))
     va = _last_json(_run("validation sweep", [py, "-m", "tptorch.experiments.validate", "--skills", str(skills),
                                               "--grid", args.sweep, "--workers", str(args.workers), "--out", str(out)], log))
     summary = {
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
         "execution_task2_table": {"chosen": ex.get("chosen"), "success": ex.get("success"),
                                   "failed_skill": ex.get("failed_skill")},
         "validation": {k: v for k, v in va.items() if k != "files"},
-        "files": sorted(str(p) for p in out.rglob("*") if p.suffix in (".png", ".md", ".json", ".npz")
+        "files": sorted(str(p) for p in out.rglob("*") if p.suffix in (".png", ".gif", ".md", ".json", ".npz")
                         and "lightning_logs" not in p.parts),
     }
     from .validation import write_json

@@ -4,7 +4,10 @@ For each skill of the chosen sequence: observe the state, set the skill's free p
 planner's optimum, compute the most likely HSMM state sequence and the LQT reference in the
 observed scene (:func:`tptorch.control.reference_trajectory`), track it with the impedance
 controller, and judge the skill by physics (:meth:`tptorch.sim.SimEnv.check_success`). A failed
-skill stops the sequence; the outcome says which skill failed and why.
+skill stops the sequence; the outcome says which skill failed and why. A skill without a physical
+check (one not among :data:`tptorch.sim.SKILLS`, e.g. a skill of your own) is executed and
+reported with ``success: null``; the sequence's ``success`` is then null too unless a checked
+skill failed.
 """
 
 from __future__ import annotations
@@ -24,13 +27,17 @@ def _t(x) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=torch.float64)
 
 
-def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = None) -> dict:
+def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = None,
+                     recordings: Optional[list] = None) -> dict:
     """Run ``skills`` one after another in ``env`` from its current state.
 
     ``free``: per skill, free parameters {name: pose (7,)}. Returns a JSON-ready dict with
     ``success``, ``executed`` (names run), ``outcomes`` (per skill: success, reason, contacts,
-    tracking error) and ``failed_skill`` (or None).
+    tracking error) and ``failed_skill`` (or None). ``recordings``: a list that receives each
+    skill's :class:`tptorch.sim.TrackResult` (for :func:`write_gif`).
     """
+    from ..sim.success import SKILLS
+
     free = [{} for _ in skills] if free is None else list(free)
     outcomes, executed = [], []
     t0 = time.perf_counter()
@@ -42,18 +49,25 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
         # LQT may overshoot the gripper's mechanical range slightly: clip to it.
         states[:, 7] = np.clip(states[:, 7], 0.0, float(env.config["gripper"]["max_opening"]))
         result = env.track(states)
+        if recordings is not None:
+            recordings.append(result)
         destination = fp["d"].numpy() if "d" in fp else None
-        outcome = env.check_success(skill.name, result=result, start_objects=objects, destination=destination)
         executed.append(skill.name)
-        entry = outcome.as_dict()
+        if skill.name in SKILLS:
+            entry = env.check_success(skill.name, result=result, start_objects=objects, destination=destination).as_dict()
+        else:
+            entry = {"success": None, "contacts": [c.as_dict() for c in result.environment_contacts()], "details": {},
+                     "reason": f"no physical success check for skill {skill.name!r} (checks exist for {list(SKILLS)})"}
         entry.update(skill=skill.name, duration_s=ref.duration_s,
                      rms_position_error=result.rms_position_error,
                      rms_orientation_error=result.rms_orientation_error)
         outcomes.append(entry)
-        if not outcome.success:
+        if entry["success"] is False:
             break
-    success = len(executed) == len(skills) and all(o["success"] for o in outcomes)
-    failed = None if success else executed[-1]
+    if any(o["success"] is False for o in outcomes):
+        success, failed = False, executed[-1]
+    else:
+        success, failed = (True if all(o["success"] for o in outcomes) else None), None
     return {"success": success, "executed": executed, "failed_skill": failed, "outcomes": outcomes,
             "execution_s": time.perf_counter() - t0}
 
@@ -64,18 +78,24 @@ def execute_plan(decision, b: int, skills: Mapping, config: Mapping, *, scene_pa
     candidate (or ``candidate``) and return the outcome dict (``success``, ``executed``, ...)."""
     with stdout_to_stderr():
         from ..sim import SimEnv
-    from .scenes import home_state
+    from .scenes import check_scene
 
     cand = decision.chosen(b) if candidate is None else decision.candidates[candidate]
     r0, objs0 = cand.evaluation.states[0]
+    check_scene(config, {n: p[b] for n, p in objs0.items()})  # the same check as before planning
     free = [{k: v[b] for k, v in f.items()} for f in _free_dicts(cand)]
     with stdout_to_stderr():
-        env = SimEnv(scene_path, gui=gui, seed=seed)
+        env = SimEnv(config if scene_path is None else scene_path, gui=gui, seed=seed)
         try:
-            env.reset(object_pose=objs0["o"][b].numpy(), robot_state=home_state(config).numpy())
-            out = execute_sequence(env, [skills[n] for n in cand.sequence], free)
+            env.reset(object_poses={n: objs0[n][b].numpy() for n in env.movable_names},
+                      robot_state=r0[b].numpy())
+            runs: list = []
+            out = execute_sequence(env, [skills[n] for n in cand.sequence], free, recordings=runs)
             if gif:
-                out["figure"] = str(_final_snapshot(env, gif))
+                png = Path(gif).with_suffix(".png")
+                env.snapshot(png)
+                out["figure"] = str(png)
+                out["animation"] = str(write_gif(env, runs, gif))
             return out
         finally:
             env.close()
@@ -91,7 +111,20 @@ def _free_dicts(cand) -> list[dict]:
     return out
 
 
-def _final_snapshot(env, path) -> Path:
-    path = Path(path)
+def write_gif(env, recordings: Sequence, path, fps: float = 10.0, width: int = 320, height: int = 240) -> Path:
+    """An animated GIF (``path`` with suffix ``.gif``) of recorded runs, replayed in ``env`` at
+    ``fps`` frames per second of simulated time (the env's state is changed: reset it afterwards)."""
+    from PIL import Image  # Pillow comes with matplotlib
+
+    path = Path(path).with_suffix(".gif")
     path.parent.mkdir(parents=True, exist_ok=True)
-    return env.snapshot(path.with_suffix(".png"))
+    frames = []
+    for result in recordings:
+        step = max(1, int(round(env.reference_rate_hz / fps)))
+        for i in list(range(0, len(result.times), step)) + [len(result.times) - 1]:
+            env.show_recorded(result, i)
+            frames.append(Image.fromarray(env.render(width, height)))
+    if not frames:
+        raise ValueError("write_gif: nothing was executed, no frames to write")
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0)
+    return path
