@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .settings import NUMERICS
-from .validation import check_positions
+from ..settings import NUMERICS
+from ..validation import check_positions
 
 FORMAT_VERSION = 1
 ROBOT_DIM = 8
