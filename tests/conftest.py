@@ -73,3 +73,12 @@ def config():
     from tptorch.experiments.scenes import load_config
 
     return load_config("configs/scene.yaml")
+
+
+@pytest.fixture(autouse=True)
+def _ieee_subnormals():
+    """train.py's main flushes subnormal floats to zero for speed (a process-wide CPU flag); tests
+    that call it in-process must not leave that flag to later tests (hypothesis refuses to draw
+    floats with it set)."""
+    yield
+    torch.set_flush_denormal(False)

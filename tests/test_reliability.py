@@ -496,7 +496,10 @@ def test_bad_scene_numbers_are_refused(data):
     from tptorch.sim.config import DEFAULTS
 
     leaf = data.draw(st.sampled_from(sorted(_number_leaves(DEFAULTS))), label="key")
-    value = data.draw(st.sampled_from([math.nan, math.inf, -math.inf, "abc", None, [1.0, 2.0]]), label="value")
+    bad = [math.nan, math.inf, -math.inf, "abc", None, [1.0, 2.0]]
+    if leaf[-1] == "mass":
+        bad.remove(None)  # `mass: null` is valid: it makes the object static (no movable object left)
+    value = data.draw(st.sampled_from(bad), label="value")
     cfg = node = {}
     if isinstance(leaf[-1], int):  # (..., key, length): corrupt element j of that list
         *leaf, n = leaf
