@@ -14,16 +14,15 @@ import dataclasses
 import math
 from typing import Any, Mapping, Optional
 
+import numpy as np
 import torch
-from torch import Tensor
-
-from torch import broadcast_shapes
+from torch import Tensor, broadcast_shapes
 
 
 def _tensor(x: Any, what: str, dim: int) -> Tensor:
     if not isinstance(x, Tensor):
         try:
-            x = torch.as_tensor(x if not hasattr(x, "__array__") else __import__("numpy").asarray(x))
+            x = torch.as_tensor(np.asarray(x))
         except (TypeError, ValueError, RuntimeError):
             raise ValueError(f"{what}: expected an array of numbers, got {type(x).__name__}") from None
     if not (x.is_floating_point() or x.dtype in (torch.int32, torch.int64)):
