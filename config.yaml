@@ -43,7 +43,7 @@ trainer:
   enable_autolog_hparams: true
   model_registry: null
 model:
-  out: /tmp/pytest-of-root/pytest-24/test_own_skill_example0/skills/lift_mug.skill
+  out: /tmp/pytest-of-root/pytest-70/test_own_skill_example0/skills/lift_mug.skill
   candidates:
   - 4
   - 5
@@ -58,7 +58,7 @@ model:
   figure: null
 data:
   skill: lift_mug
-  demos: /tmp/pytest-of-root/pytest-24/test_own_skill_example0/demos/lift_mug.npz
+  demos: /tmp/pytest-of-root/pytest-70/test_own_skill_example0/demos/lift_mug.npz
   objects:
   - mug
   free_parameters: []

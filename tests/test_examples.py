@@ -26,3 +26,14 @@ def test_own_skill_example(tmp_path):
     # the x-y-z-w columns were read by name: the hand points down, (w, x, y, z) ~ (0, cos, sin, 0)
     q = demos[0].robot[0, 3:7]
     assert abs(float(q[0])) < 1e-6 and abs(float(q[3])) < 1e-6
+    # --execute on the example's own scene: the skill has no physical check of its own (success
+    # null), but the simulation shows what it did: the learned lift_mug lifted the mug off the tray
+    r = subprocess.run([sys.executable, "plan.py", "--scene", str(tmp_path / "scene.yaml"), "--task", str(tmp_path / "task.yaml"),
+                        "--skills", str(tmp_path / "skills"), "--pose", "mug=0.47,0.01,0.06,0.2", "--execute",
+                        "--gif", str(tmp_path / "run.gif")], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    ex = json.loads(r.stdout.strip().splitlines()[-1])
+    assert ex["executed"] == ["lift_mug"] and ex["success"] is None and ex["failed_skill"] is None
+    mug = ex["outcomes"][0]["details"]["final_poses"]["mug"]
+    assert mug[2] > 0.06 + 0.10  # lifted at least 10 cm
+    assert (tmp_path / "run.gif").stat().st_size > 0

@@ -56,7 +56,9 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
         if skill.name in SKILLS:
             entry = env.check_success(skill.name, result=result, start_objects=objects, destination=destination).as_dict()
         else:
-            entry = {"success": None, "contacts": [c.as_dict() for c in result.environment_contacts()], "details": {},
+            moved = {n: env.object_pose(n).round(4).tolist() for n in env.movable_names}
+            entry = {"success": None, "contacts": [c.as_dict() for c in result.environment_contacts()],
+                     "details": {"final_poses": moved},
                      "reason": f"no physical success check for skill {skill.name!r} (checks exist for {list(SKILLS)})"}
         entry.update(skill=skill.name, duration_s=ref.duration_s,
                      rms_position_error=result.rms_position_error,
