@@ -49,7 +49,8 @@ def test_train_help_lists_the_subcommands():
         assert r.returncode == 2 and "train.py" in r.stderr and "fit" in r.stderr, (gone, r.stderr)
 
 
-def test_library_logs_scalars_figure_and_a_real_hp_metric(tmp_path):
+@pytest.mark.parametrize("engine", ["plain", "lightning"])
+def test_library_logs_scalars_figure_and_a_real_hp_metric(tmp_path, engine):
     import json
 
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -58,7 +59,7 @@ def test_library_logs_scalars_figure_and_a_real_hp_metric(tmp_path):
 
     train_library([ROOT / "configs" / "skills" / "drop.yaml"], demos_dir=str(ROOT / "assets" / "demos"),
                   out_dir=tmp_path / "skills", figures_dir=tmp_path / "figures", log_dir=tmp_path / "logs",
-                  progress=False)
+                  progress=False, engine=engine)
     (run,) = (tmp_path / "logs" / "drop").glob("version_*")
     ea = EventAccumulator(str(run), size_guidance={"images": 0, "scalars": 0})
     ea.Reload()
@@ -68,7 +69,8 @@ def test_library_logs_scalars_figure_and_a_real_hp_metric(tmp_path):
         assert tag in tags["scalars"], tag
     report = json.loads((tmp_path / "skills" / "drop.json").read_text())
     curve = [s.value for s in ea.Scalars("loglik")]
-    assert curve == pytest.approx(report["loglik_curve"], rel=1e-6)  # float32 in the event file
+    if engine == "plain":  # (the Lightning module logs the best-BIC candidate's curve while EM runs)
+        assert curve == pytest.approx(report["loglik_curve"], rel=1e-6)  # float32 in the event file
     hp = ea.Scalars("hp_metric")[-1].value
     assert hp == pytest.approx(report["loglik_curve"][-1], rel=1e-6) and hp != -1
     assert ea.Scalars("chosen_k")[-1].value == report["chosen_k"]

@@ -487,16 +487,18 @@ class SkillEMModule(L.LightningModule):
         return summary
 
 
-def _log_figure(logger, figure, step: int) -> None:
-    """Each skill's check figure as an image in TensorBoard (tag ``figure``)."""
-    if logger is None or figure is None or not Path(figure).exists():
+def _log_figure(writer, figure, step: int) -> None:
+    """Each skill's check figure as an image in TensorBoard (tag ``figure``); ``writer``: a
+    Lightning logger or a ``SummaryWriter``."""
+    if writer is None or figure is None or not Path(figure).exists():
         return
     import matplotlib.image
 
     img = matplotlib.image.imread(str(figure))
     if img.dtype != "uint8":
         img = (img * 255).clip(0, 255).astype("uint8")
-    logger.experiment.add_image("figure", img[..., :3], global_step=step, dataformats="HWC")
+    writer = getattr(writer, "experiment", writer)
+    writer.add_image("figure", img[..., :3], global_step=step, dataformats="HWC")
 
 
 def log_report_to_tensorboard(log_dir, name: str, report: dict, summary: dict, figure=None, hparams=None) -> str:
@@ -648,14 +650,19 @@ def train_skill(cfg: dict, *, demos_dir: Optional[str] = None, out_dir: Union[st
         module = SkillEMModule(**model_cfg)
         from lightning.pytorch.loggers import TensorBoardLogger
 
-        trainer = L.Trainer(max_epochs=max_iter, logger=TensorBoardLogger(str(log_dir), name=name, default_hp_metric=False),
+        trainer = L.Trainer(max_epochs=max_iter, logger=TensorBoardLogger(str(log_dir), name=name),
                             enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=False,
                             log_every_n_steps=1, num_sanity_val_steps=0, accelerator="cpu", devices=1)
         t0 = time.perf_counter()
         trainer.fit(module, datamodule=dm)
         train_s = time.perf_counter() - t0
         summary = module.save_outputs(str(out), None if figure is None else str(figure))
-        _log_figure(trainer.logger, figure, max(0, len(module._history) - 1))
+        if figure is not None:  # the Trainer has closed its writer by now: a new one in the same run directory
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(trainer.logger.log_dir)
+            _log_figure(writer, figure, max(0, len(module._history) - 1))
+            writer.close()
     else:
         raise ValueError(f"engine: expected 'plain' or 'lightning', got {engine!r}")
     return _fig2_row(summary, train_s)
