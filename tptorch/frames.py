@@ -1,4 +1,16 @@
-"""Task parameters: coordinate frames built from poses.
+"""Task parameters: coordinate frames built from poses, or affine maps of R^n.
+
+Two kinds of frame, with the same interface (``apply``, ``apply_inverse``, ``apply_gaussian``,
+``apply_inverse_gaussian``, ``inverse``, ``compose``, batching):
+
+- :class:`Frame` — a rigid frame of 3-D space, acting on points, quaternions, poses and robot
+  states (below);
+- :class:`LinearFrame` (``Frame.from_matrix(A, b)``) — ``x ↦ A x + b`` on R^n for any n, A
+  invertible: a 2-D rigid frame, a frame with time as an extra untouched coordinate
+  (``A = blockdiag(1, R)``, ``b = (0, t)``), a scaling. It acts on ``Euclidean(n)`` data only;
+  ``Σ ↦ A Σ Aᵀ``.
+
+A frame applied to data of the wrong manifold raises an error naming the frame and the data.
 
 A :class:`Frame` with position ``t (..., 3)`` and orientation ``a (..., 4)`` (unit quaternion,
 w-x-y-z) maps local coordinates to the world:
@@ -23,6 +35,7 @@ from .gaussian import Gaussian
 from .manifolds import Euclidean, Manifold, Product, UnitQuaternion
 from .manifolds.base import broadcast_shapes, check_trailing
 from .manifolds.quaternion import quat_conjugate, quat_multiply, quat_to_matrix
+from .settings import NUMERICS
 
 _POSE_SIZES = {3: "point", 4: "quaternion", 7: "pose", 8: "robot state"}
 
@@ -100,14 +113,30 @@ class Frame:
         """Local points ``(..., 3)`` → world points."""
         return (self.rotation_matrix @ p.unsqueeze(-1)).squeeze(-1) + self.position
 
-    def apply(self, x: Tensor) -> Tensor:
-        """Local coordinates → world, for points (3), quaternions (4), poses (7), robot states (8)."""
+    def apply(self, x: Tensor, manifold: Optional[Manifold] = None) -> Tensor:
+        """Local coordinates → world, for points (3), quaternions (4), poses (7), robot states (8).
+
+        ``manifold`` (optional) names what ``x`` is; a manifold a pose frame cannot act on (e.g.
+        ``Euclidean(2)`` or ``Euclidean(4)``) raises. Without it the trailing size decides, and a
+        4-vector must be a unit quaternion: (x, y, vx, vy) data raise instead of being rotated as
+        one (use :meth:`Frame.from_matrix` for R^n).
+        """
         n = x.shape[-1]
+        if manifold is not None:
+            _check_pose_manifold(self, manifold)
+            check_trailing(x, manifold.ambient_dim, "x", f"points of {manifold}")
         if n not in _POSE_SIZES:
             raise ValueError(
-                f"x: expected trailing size 3 (point), 4 (quaternion), 7 (pose) or 8 (robot state), "
-                f"got shape {tuple(x.shape)}"
+                f"x: a pose {self!r} acts on trailing size 3 (point), 4 (quaternion), 7 (pose) or 8 "
+                f"(robot state), got shape {tuple(x.shape)}; for R^n data use Frame.from_matrix(A, b)"
             )
+        if n == 4 and manifold is None:
+            dev = float((x.norm(dim=-1) - 1).abs().amax()) if x.numel() else 0.0
+            if dev > NUMERICS.quaternion_tolerance:
+                raise ValueError(
+                    f"x: a pose {self!r} treats 4-vectors as unit quaternions (S^3), but |x| deviates from 1 "
+                    f"by {dev:.3g}; for data on Euclidean(4) use Frame.from_matrix(A, b)"
+                )
         if n == 3:
             return self.apply_points(x)
         if n == 4:
@@ -119,9 +148,23 @@ class Frame:
             parts.append(x[..., 7:].expand(*pos.shape[:-1], 1))
         return torch.cat(parts, -1)
 
-    def apply_inverse(self, x: Tensor) -> Tensor:
+    def apply_inverse(self, x: Tensor, manifold: Optional[Manifold] = None) -> Tensor:
         """World coordinates → this frame's local coordinates (inverse of :meth:`apply`)."""
-        return self.inverse().apply(x)
+        return self.inverse().apply(x, manifold)
+
+    @classmethod
+    def from_matrix(cls, A: Tensor, b: Optional[Tensor] = None, *, validate: bool = True) -> "LinearFrame":
+        """The affine frame ``x ↦ A x + b`` of R^n: ``A (..., n, n)`` invertible, ``b (..., n)``
+        (default 0). See :class:`LinearFrame`."""
+        return LinearFrame(A, b, validate=validate)
+
+    def unsqueeze(self, dim: int = -1) -> "Frame":
+        """The same frames with a batch dimension of size 1 inserted at ``dim`` (< 0 counts from
+        the end of the batch shape), e.g. to broadcast against a batch of K components."""
+        b = self.batch_shape
+        d = dim if dim >= 0 else len(b) + 1 + dim
+        return Frame(self.position.expand(*b, 3).unsqueeze(d), self.rotation.expand(*b, 4).unsqueeze(d),
+                     validate=False)
 
     def tangent_map(self, manifold: Manifold) -> Tensor:
         """The linear map of tangent vectors of ``manifold`` under this frame, ``(..., D, D)``.
@@ -138,7 +181,7 @@ class Frame:
 
     def apply_gaussian(self, g: Gaussian) -> Gaussian:
         """A Gaussian in local coordinates → the same Gaussian in the world."""
-        mean = self.apply(g.mean)
+        mean = self.apply(g.mean, g.manifold)  # raises unless a pose frame can act on g.manifold
         # Rotate the precision when it is known or cheap to get (a local model seen from more
         # frames than it has entries): products and densities need only the precision, and the
         # covariance stays lazy. Otherwise rotate the covariance.
@@ -173,6 +216,17 @@ class Frame:
         return self.inverse().apply_gaussian(g)
 
 
+def _check_pose_manifold(frame: "Frame", manifold: Manifold) -> None:
+    """Raise unless a pose frame can act on ``manifold`` (R^3, S^3, R^3 × S^3 [× R^n])."""
+    try:
+        _rotated_starts(manifold)
+    except ValueError:
+        raise ValueError(
+            f"manifold: a pose {frame!r} (rigid frame of 3-D space) cannot act on data on {manifold}; it acts on "
+            f"Euclidean(3), S^3, poses and robot states. For R^n data use Frame.from_matrix(A, b)"
+        ) from None
+
+
 def _rotated_starts(manifold: Manifold):
     """Tangent offsets of the 3 × 3 blocks a frame rotates (see :meth:`Frame.tangent_map`)."""
     import numpy as np
@@ -197,3 +251,174 @@ def _rotated_starts(manifold: Manifold):
 
 
 _STARTS: dict = {}
+
+
+class LinearFrame(Frame):
+    """A batch of affine frames of R^n: local ``x`` ↦ world ``A x + b``.
+
+    ``A (..., n, n)`` invertible (any n ≥ 1; a rotation for a rigid frame, any invertible matrix
+    otherwise), ``b (..., n)``; the batch shapes broadcast. Acts on points ``(..., n)`` of
+    ``Euclidean(n)`` and on Gaussians on ``Euclidean(n)`` (mean ``A μ + b``, covariance
+    ``A Σ Aᵀ``, precision ``A⁻ᵀ Λ A⁻¹``). Build with :meth:`Frame.from_matrix` or
+    :meth:`LinearFrame.rigid_2d`.
+    """
+
+    def __init__(self, A: Tensor, b: Optional[Tensor] = None, *, validate: bool = True):
+        if validate:
+            if not isinstance(A, Tensor) or A.dim() < 2 or A.shape[-1] != A.shape[-2]:
+                raise ValueError(f"A: expected a square matrix (..., n, n), got "
+                                 f"{tuple(A.shape) if isinstance(A, Tensor) else type(A).__name__}")
+            if not bool(torch.isfinite(A).all()):
+                raise ValueError("A: contains NaN or inf")
+        n = A.shape[-1]
+        if b is None:
+            b = A.new_zeros(*A.shape[:-2], n)
+        if validate:
+            check_trailing(b, n, "b", f"offsets of a frame of R^{n} (A is {n} x {n})")
+            if not bool(torch.isfinite(b).all()):
+                raise ValueError("b: contains NaN or inf")
+            try:
+                broadcast_shapes(A.shape[:-2], b.shape[:-1])
+            except RuntimeError:
+                raise ValueError(f"A {tuple(A.shape)} and b {tuple(b.shape)}: batch shapes do not broadcast") from None
+            sv = torch.linalg.svdvals(A)
+            if bool((sv[..., -1] <= 1e-12 * sv[..., 0].clamp_min(1e-300)).any()):
+                raise ValueError("A: must be invertible (a singular value is ~0); a frame maps local "
+                                 "coordinates one-to-one to the world")
+        self.A = A
+        self.b = b
+        self._inv: Optional[Tensor] = None
+        self._batch_shape = None
+        self._matrix = None
+
+    @classmethod
+    def rigid_2d(cls, angle, translation) -> "LinearFrame":
+        """Planar rigid frames: rotation by ``angle (...)`` (radians), origin at ``translation (..., 2)``."""
+        angle = torch.as_tensor(angle, dtype=torch.float64)
+        c, s = torch.cos(angle), torch.sin(angle)
+        R = torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+        return cls(R, torch.as_tensor(translation, dtype=R.dtype))
+
+    @classmethod
+    def identity(cls, n: int = 3, batch_shape=(), dtype=torch.float64, device=None) -> "LinearFrame":
+        A = torch.eye(n, dtype=dtype, device=device).expand(*batch_shape, n, n)
+        return cls(A, torch.zeros(*batch_shape, n, dtype=dtype, device=device), validate=False)
+
+    @property
+    def dim(self) -> int:
+        return int(self.A.shape[-1])
+
+    @property
+    def position(self) -> Tensor:
+        """The frame origin in the world, ``b``."""
+        return self.b
+
+    @property
+    def rotation(self):
+        raise AttributeError("rotation: a LinearFrame has a matrix A (frame.A), not a quaternion")
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        if self._batch_shape is None:
+            self._batch_shape = broadcast_shapes(self.A.shape[:-2], self.b.shape[:-1])
+        return self._batch_shape
+
+    @property
+    def rotation_matrix(self) -> Tensor:
+        return self.A
+
+    @property
+    def inverse_matrix(self) -> Tensor:
+        """``A⁻¹`` (cached)."""
+        if self._inv is None:
+            self._inv = torch.linalg.inv(self.A)
+        return self._inv
+
+    def to_pose(self) -> Tensor:
+        raise TypeError(f"to_pose: {self!r} is a frame of R^{self.dim}, not a 3-D pose; use frame.A and frame.b")
+
+    def to_matrix(self) -> Tensor:
+        """Homogeneous matrices ``(..., n+1, n+1)``."""
+        b, n = self.batch_shape, self.dim
+        M = torch.zeros(*b, n + 1, n + 1, dtype=self.A.dtype, device=self.A.device)
+        M[..., :n, :n] = self.A
+        M[..., :n, n] = self.b
+        M[..., n, n] = 1.0
+        return M
+
+    def __getitem__(self, index) -> "LinearFrame":
+        b, n = self.batch_shape, self.dim
+        return LinearFrame(self.A.expand(*b, n, n)[index], self.b.expand(*b, n)[index], validate=False)
+
+    def unsqueeze(self, dim: int = -1) -> "LinearFrame":
+        b, n = self.batch_shape, self.dim
+        d = dim if dim >= 0 else len(b) + 1 + dim
+        return LinearFrame(self.A.expand(*b, n, n).unsqueeze(d), self.b.expand(*b, n).unsqueeze(d), validate=False)
+
+    def __repr__(self) -> str:
+        return f"LinearFrame(R^{self.dim}, batch_shape={tuple(self.batch_shape)})"
+
+    # -- algebra ------------------------------------------------------------------------------
+    def inverse(self) -> "LinearFrame":
+        Ai = self.inverse_matrix
+        out = LinearFrame(Ai, -(Ai @ self.b.unsqueeze(-1)).squeeze(-1), validate=False)
+        out._inv = self.A
+        return out
+
+    def compose(self, other: "LinearFrame") -> "LinearFrame":
+        """``self ∘ other``: first ``other``'s local-to-parent map, then this one's."""
+        if not isinstance(other, LinearFrame) or other.dim != self.dim:
+            raise ValueError(f"other: {self!r} composes with a LinearFrame of R^{self.dim}, got {other!r}")
+        return LinearFrame(self.A @ other.A, (self.A @ other.b.unsqueeze(-1)).squeeze(-1) + self.b, validate=False)
+
+    __matmul__ = compose
+
+    # -- acting on points and Gaussians ---------------------------------------------------------
+    def _check(self, manifold: Optional[Manifold], x: Optional[Tensor] = None) -> None:
+        n = self.dim
+        if manifold is not None and not (isinstance(manifold, Euclidean) and manifold.dim == n):
+            raise ValueError(f"manifold: {self!r} acts on Euclidean({n}) data, not on {manifold}; "
+                             f"build a frame of the data's dimension (or a pose Frame for 3-D poses)")
+        if x is not None and (not isinstance(x, Tensor) or x.dim() < 1 or x.shape[-1] != n):
+            raise ValueError(f"x: {self!r} maps points of Euclidean({n}) (trailing size {n}), got shape "
+                             f"{tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__}")
+
+    def apply_points(self, p: Tensor) -> Tensor:
+        return (self.A @ p.unsqueeze(-1)).squeeze(-1) + self.b
+
+    def apply(self, x: Tensor, manifold: Optional[Manifold] = None) -> Tensor:
+        """Local points ``(..., n)`` → world points ``A x + b``."""
+        self._check(manifold, x)
+        return self.apply_points(x)
+
+    def apply_inverse(self, x: Tensor, manifold: Optional[Manifold] = None) -> Tensor:
+        """World points ``(..., n)`` → local ``A⁻¹ (x − b)``."""
+        self._check(manifold, x)
+        return (self.inverse_matrix @ (x - self.b).unsqueeze(-1)).squeeze(-1)
+
+    def tangent_map(self, manifold: Manifold) -> Tensor:
+        self._check(manifold)
+        return self.A
+
+    def apply_gaussian(self, g: Gaussian) -> Gaussian:
+        """A Gaussian on Euclidean(n) in local coordinates → the same Gaussian in the world."""
+        self._check(g.manifold)
+        mean = self.apply_points(g.mean)
+        if g._cov is not None:
+            A = self.A
+            return Gaussian(g.manifold, mean, A @ g._cov @ A.transpose(-1, -2), validate=False)
+        Ai = self.inverse_matrix
+        return Gaussian(g.manifold, mean, None, precision=Ai.transpose(-1, -2) @ g._precision @ Ai, validate=False)
+
+    def apply_inverse_gaussian(self, g: Gaussian) -> Gaussian:
+        return self.inverse().apply_gaussian(g)
+
+
+def local_coordinates(frames, x: Tensor, manifold: Optional[Manifold] = None) -> Tensor:
+    """World data ``x (N, A)`` seen from each of P frames → ``(N, P, A)``, the layout TP-GMMs fit.
+
+    ``frames``: a sequence of P frames, each of batch shape ``()`` or ``(N,)`` (e.g. the frames of
+    the demonstration each sample belongs to)."""
+    if isinstance(frames, Frame):
+        frames = [frames]
+    return torch.stack([f.apply_inverse(x, manifold) for f in frames], -2)

@@ -44,3 +44,25 @@ def warn(message: str, stacklevel: int = 3) -> None:
     """Issue a :class:`NumericalWarning` attributed to the caller of the function that warns
     (``stacklevel`` 3; one more per helper in between)."""
     warnings.warn(message, NumericalWarning, stacklevel=stacklevel)
+
+
+def apply_thread_setting() -> None:
+    """``TPTORCH_NUM_THREADS`` (environment), when set: torch's intra-op threads for the library
+    (read once, when tptorch is imported; small batched ops often run faster on one thread)."""
+    import os
+
+    value = os.environ.get("TPTORCH_NUM_THREADS")
+    if value is None or value.strip() == "":
+        return
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"TPTORCH_NUM_THREADS: expected a positive int (torch intra-op threads), got {value!r}")
+    import torch
+
+    torch.set_num_threads(n)
+
+
+apply_thread_setting()

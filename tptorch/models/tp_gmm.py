@@ -46,6 +46,7 @@ __all__ = [
     "TPGMM",
     "TPGMMParameters",
     "bic",
+    "demonstration_phase",
     "e_step",
     "m_step",
     "keep_converged",
@@ -260,6 +261,7 @@ class TPGMM(torch.nn.Module):
 
     def log_prob(self, x: Tensor) -> Tensor:
         """Per-sample log-likelihoods: ``x (N, P, A) -> (*batch_shape, N)``."""
+        x = self._as_data(x)
         self._check_x(x)
         return e_step(self, x)[1]
 
@@ -300,6 +302,7 @@ class TPGMM(torch.nn.Module):
         (quaternions on the w ≥ 0 hemisphere), independently per batch entry, random draws from
         ``generator``. Then one M-step from the hard responsibilities.
         """
+        x = self._as_data(x)
         self._check_x(x)
         N = x.shape[0]
         R, K = int(math.prod(self.batch_shape)), self.n_components
@@ -328,7 +331,8 @@ class TPGMM(torch.nn.Module):
 
     def fit(self, x: Tensor, *, init: Optional[str] = "time", phase: Optional[Tensor] = None,
             max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
-            generator: Optional[torch.Generator] = None) -> "TPGMM":
+            generator: Optional[torch.Generator] = None, lengths: Optional[Sequence[int]] = None,
+            n_init: int = 1) -> "TPGMM":
         """EM on ``x (N, P, A)``, all batch entries at once.
 
         Starts from :meth:`initialize` (``init`` = "time" or "kmeans"; None keeps the current
@@ -339,7 +343,17 @@ class TPGMM(torch.nn.Module):
         whatever else is in the batch (e.g. the candidate K of :meth:`fit_select`). ``self.history (iters, *batch_shape)`` records the mean per-sample
         log-likelihood at each E-step (of the parameters before that iteration's M-step).
         Non-convergence warns. Returns ``self``.
+
+        ``x`` may also be a numpy array, float32, ``(N, A)`` when P = 1, or a list of
+        demonstrations (each ``(T_m, P, A)``; then ``lengths`` follows). With ``lengths`` (samples
+        per demonstration, in order) the time start uses each sample's phase within its own
+        demonstration. ``n_init > 1`` (unbatched models, ``init="kmeans"``): that many restarts
+        fitted as one batch, the best final log-likelihood kept (scikit-learn's ``n_init``).
         """
+        x, phase = self._prepare(x, phase, lengths, init)
+        if n_init != 1:
+            return self._fit_restarts(x, n_init, init=init, max_iter=max_iter, tol=tol, ridge=ridge,
+                                      generator=generator)
         self._check_x(x)
         N = x.shape[0]
         K_act = self.active.reshape(-1, self.n_components).sum(-1)
@@ -371,6 +385,151 @@ class TPGMM(torch.nn.Module):
                      f"{float((history[-1] - history[-2]).abs().max()):.2e} >= tol {tol:.0e} nats per sample)")
         self.history = torch.stack(history)
         return self
+
+    # -- input conversion and scikit-learn-style methods ------------------------------------------
+    def _as_data(self, x, name: str = "x") -> Tensor:
+        """``x`` as a tensor of the model's dtype: numpy arrays, float32 and, for P = 1, ``(N, A)``
+        are accepted."""
+        if not isinstance(x, Tensor):
+            import numpy as np
+
+            try:
+                arr = np.asarray(x, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise TypeError(f"{name}: expected a tensor or array (N, {self.n_frames}, {self.manifold.ambient_dim}), "
+                                f"got {type(x).__name__}") from None
+            x = torch.from_numpy(arr)
+        if not (x.is_floating_point()):
+            x = x.to(torch.float64)
+        x = x.to(dtype=self.means.dtype, device=self.means.device)
+        if x.dim() == 2 and self.n_frames == 1:
+            x = x.unsqueeze(1)
+        return x
+
+    def _prepare(self, x, phase, lengths, init):
+        """(x (N, P, A), phase) from the accepted inputs of :meth:`fit` (see there)."""
+        if isinstance(x, (list, tuple)):
+            if not x:
+                raise ValueError("x: expected a non-empty list of demonstrations (T_m, P, A)")
+            demos = [self._as_data(d, f"x[{m}]") for m, d in enumerate(x)]
+            for m, d in enumerate(demos):
+                if d.dim() != 3:
+                    raise ValueError(f"x[{m}]: expected shape (T_m, {self.n_frames}, {self.manifold.ambient_dim}), "
+                                     f"got {tuple(d.shape)}")
+            if lengths is not None and [int(v) for v in lengths] != [d.shape[0] for d in demos]:
+                raise ValueError("lengths: given together with a list of demonstrations, it must match their lengths")
+            lengths = [d.shape[0] for d in demos]
+            x = torch.cat(demos)
+        else:
+            x = self._as_data(x)
+        if lengths is not None:
+            lengths = [int(v) for v in lengths]
+            if any(v < 1 for v in lengths) or sum(lengths) != x.shape[0]:
+                raise ValueError(f"lengths: expected positive demonstration lengths summing to the {x.shape[0]} "
+                                 f"samples of x, got {lengths} (sum {sum(lengths)})")
+            if phase is not None:
+                raise ValueError("phase: give either phase or lengths (lengths computes each demonstration's phase)")
+            phase = demonstration_phase(lengths, dtype=x.dtype, device=x.device)
+        elif phase is None and init == "time":
+            import warnings
+
+            warnings.warn("TPGMM.fit: init='time' without phase= or lengths= treats x as ONE demonstration "
+                          "(phase = sample index / N); if x concatenates several, pass lengths=[T_1, ...] "
+                          "or a list of demonstrations", UserWarning, stacklevel=3)
+        elif phase is not None:
+            phase = torch.as_tensor(phase, dtype=x.dtype, device=x.device)
+        return x, phase
+
+    def _fit_restarts(self, x: Tensor, n_init: int, *, init, max_iter, tol, ridge, generator) -> "TPGMM":
+        if isinstance(n_init, bool) or not isinstance(n_init, int) or n_init < 1:
+            raise ValueError(f"n_init: expected a positive int (number of restarts), got {n_init!r}")
+        if len(self.batch_shape):
+            raise ValueError("n_init: restarts are for unbatched models; a batched model already holds its restarts")
+        if init != "kmeans":
+            raise ValueError(f"n_init: restarts need a random start (init='kmeans'); init={init!r} is deterministic "
+                             f"or keeps the current parameters")
+        batch = TPGMM(self.manifold, self.n_components, self.n_frames, batch_shape=(n_init,), dtype=self.means.dtype)
+        batch.fit(x, init=init, max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
+        final = batch.history[-1]
+        best = int(torch.where(torch.isfinite(final), final, torch.full_like(final, -math.inf)).argmax())
+        chosen = batch.select(best)
+        self.set_parameters(chosen.parameters_, validate=False)
+        self.history = chosen.history
+        #: mean log-likelihood per sample of every restart at the end of :meth:`fit` (n_init,)
+        self.restart_scores = final
+        return self
+
+    def predict_proba(self, x) -> Tensor:
+        """Posterior component probabilities ``(*batch_shape, N, K)`` of samples ``x (N, P, A)``."""
+        x = self._as_data(x)
+        self._check_x(x)
+        return e_step(self, x)[0]
+
+    def predict(self, x) -> Tensor:
+        """Most probable component of each sample, ``(*batch_shape, N)`` int64."""
+        return self.predict_proba(x).argmax(-1)
+
+    def score_samples(self, x) -> Tensor:
+        """Per-sample log-likelihoods ``(*batch_shape, N)`` (same as :meth:`log_prob`)."""
+        return self.log_prob(x)
+
+    def score(self, x) -> Tensor:
+        """Mean log-likelihood per sample, ``(*batch_shape)``."""
+        return self.log_prob(x).mean(-1)
+
+    def n_parameters(self) -> Tensor:
+        """Free parameters of each batch entry, ``(*batch_shape)`` int64 (see :func:`n_free_parameters`)."""
+        return n_free_parameters(self.active.sum(-1), self.n_frames, self.manifold)
+
+    def bic(self, x) -> Tensor:
+        """Bayesian information criterion on ``x`` (lower is better), ``(*batch_shape)``."""
+        ll = self.log_prob(x)
+        return -2.0 * ll.sum(-1) + self.n_parameters().to(ll) * math.log(ll.shape[-1])
+
+    def aic(self, x) -> Tensor:
+        """Akaike information criterion on ``x`` (lower is better), ``(*batch_shape)``."""
+        ll = self.log_prob(x)
+        return -2.0 * ll.sum(-1) + 2.0 * self.n_parameters().to(ll)
+
+    def world(self, frames=None):
+        """The mixture in the world for the given frames: ``(log_weights (K,), Gaussian (*B, K))``.
+
+        ``frames``: P frames (pose :class:`~tptorch.frames.Frame` or
+        :class:`~tptorch.frames.LinearFrame`), each of batch shape ``()`` or a common ``(*B)``;
+        each component's frame-local Gaussians are mapped to the world and multiplied over frames
+        (:func:`tptorch.gaussian.product`). ``None`` with P = 1: the model itself (a plain GMM)."""
+        from ..gaussian import product
+
+        if len(self.batch_shape):
+            raise ValueError("world: only for unbatched models (use select(...) first)")
+        local = self.component_gaussians()  # (K, P)
+        if frames is None:
+            if self.n_frames != 1:
+                raise ValueError(f"frames: a TP-GMM with {self.n_frames} frames needs {self.n_frames} frames "
+                                 f"to be placed in the world")
+            return self.log_weights, local[:, 0]
+        frames = list(frames)
+        if len(frames) != self.n_frames:
+            raise ValueError(f"frames: expected {self.n_frames} frames (one per task parameter), got {len(frames)}")
+        parts = [f.unsqueeze(-1).apply_gaussian(local[:, p]) for p, f in enumerate(frames)]
+        return self.log_weights, product(*parts)
+
+    def sample(self, n: int, frames=None, generator: Optional[torch.Generator] = None):
+        """``n`` samples of the world mixture for ``frames`` (see :meth:`world`): ``(samples
+        (n, *B, A), components (n, *B))``."""
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"n: expected a positive int (number of samples), got {n!r}")
+        log_w, g = self.world(frames)
+        B = g.batch_shape[:-1]
+        nb = int(math.prod(B))
+        k = torch.multinomial(log_w.exp().expand(nb, -1), n, replacement=True, generator=generator)  # (nb, n)
+        k = k.T.reshape(n, *B)
+        z = torch.randn(n, *B, self.manifold.dim, dtype=self.means.dtype, generator=generator)
+        L = g.scale_tril  # (*B, K, D, D)
+        Lk = torch.gather(L.expand(n, *L.shape), -3, k[..., None, None, None].expand(n, *B, 1, *L.shape[-2:])).squeeze(-3)
+        mean = g.mean.expand(*B, *g.mean.shape[-2:])
+        mk = torch.gather(mean.expand(n, *mean.shape), -2, k[..., None, None].expand(n, *B, 1, mean.shape[-1])).squeeze(-2)
+        return self.manifold.exp(mk, (Lk @ z.unsqueeze(-1)).squeeze(-1)), k
 
     @classmethod
     def fit_select(cls, manifold: Manifold, x: Tensor, n_frames: int, candidates: Sequence[int], *,
@@ -685,3 +844,9 @@ def timed_fit(model: TPGMM, x: Tensor, **kw):
     t0 = time.perf_counter()
     model.fit(x, **kw)
     return model, time.perf_counter() - t0
+
+
+def demonstration_phase(lengths: Sequence[int], dtype=torch.float64, device=None) -> Tensor:
+    """Each sample's position in time within its own demonstration, in [0, 1): for demonstrations
+    of ``lengths`` T_1, …, T_M concatenated, ``t / T_m`` for t = 0..T_m−1 → ``(Σ T_m,)``."""
+    return torch.cat([torch.arange(int(T), dtype=dtype, device=device) / int(T) for T in lengths])

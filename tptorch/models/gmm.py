@@ -1,0 +1,186 @@
+"""A Gaussian mixture model with the scikit-learn interface, on R^n or any tptorch manifold.
+
+:class:`GMM` is a TP-GMM with one frame (the identity): the same batched EM
+(:mod:`tptorch.models.tp_gmm`), so it fits on ``Euclidean(n)`` exactly as scikit-learn's
+``GaussianMixture(covariance_type="full")`` does, and on curved manifolds (S^3, poses) with
+Riemannian Gaussians. ``fit`` returns ``self``; ``n_init`` restarts run as ONE batched EM;
+inputs may be numpy arrays or tensors of any float dtype, shaped ``(N, A)``. Results are float64
+tensors (``.numpy()`` for arrays).
+
+Differences from scikit-learn worth knowing: the k-means start is k-means++ seeding and 10 Lloyd
+iterations on standardised coordinates (batched over restarts); ``init="time"`` (components
+cut along the time order of the samples, per demonstration with ``lengths=``) is offered too.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from ..manifolds import Euclidean, Manifold
+from .tp_gmm import TPGMM
+
+__all__ = ["GMM"]
+
+
+class GMM:
+    """Gaussian mixture with full covariances.
+
+    Parameters
+    ----------
+    n_components : int — K.
+    manifold : Manifold, optional — where the samples live (default ``Euclidean(A)`` from the
+        data of the first :meth:`fit`).
+    n_init : int — restarts (fitted as one batch; the best final log-likelihood wins).
+    init : "kmeans" (default) or "time".
+    max_iter, tol — EM stops when the mean log-likelihood per sample changes by less than ``tol``
+        (scikit-learn's default 1e-3) or after ``max_iter`` iterations.
+    reg_covar : float — ridge on every covariance's diagonal (tangent units squared; scikit-learn's
+        default 1e-6).
+    random_state : int or torch.Generator, optional — seeds the k-means starts.
+
+    Attributes after :meth:`fit`: ``weights_ (K,)``, ``means_ (K, A)``, ``covariances_ (K, D, D)``,
+    ``converged_``, ``n_iter_``, ``lower_bound_`` (final mean log-likelihood per sample),
+    ``model_`` (the underlying one-frame :class:`~tptorch.models.tp_gmm.TPGMM`).
+    """
+
+    def __init__(self, n_components: int = 1, *, manifold: Optional[Manifold] = None, n_init: int = 1,
+                 init: str = "kmeans", max_iter: int = 100, tol: float = 1e-3, reg_covar: float = 1e-6,
+                 random_state=None):
+        if isinstance(n_components, bool) or not isinstance(n_components, int) or n_components < 1:
+            raise ValueError(f"n_components: expected a positive int, got {n_components!r}")
+        if isinstance(n_init, bool) or not isinstance(n_init, int) or n_init < 1:
+            raise ValueError(f"n_init: expected a positive int (number of restarts), got {n_init!r}")
+        if init not in ("kmeans", "time"):
+            raise ValueError(f"init: expected 'kmeans' or 'time', got {init!r}")
+        if init == "time" and n_init > 1:
+            raise ValueError("n_init: init='time' is deterministic, restarts would be identical; use n_init=1 "
+                             "or init='kmeans'")
+        if not (isinstance(reg_covar, (int, float)) and reg_covar >= 0):
+            raise ValueError(f"reg_covar: expected a non-negative float, got {reg_covar!r}")
+        if manifold is not None and not isinstance(manifold, Manifold):
+            raise TypeError(f"manifold: expected a tptorch Manifold, got {type(manifold).__name__}")
+        self.n_components = n_components
+        self.manifold = manifold
+        self.n_init = n_init
+        self.init = init
+        self.max_iter = max_iter
+        self.tol = tol
+        self.reg_covar = reg_covar
+        self.random_state = random_state
+        self.model_: Optional[TPGMM] = None
+
+    def __repr__(self) -> str:
+        return (f"GMM(n_components={self.n_components}, manifold={self.manifold}, n_init={self.n_init}, "
+                f"init={self.init!r})")
+
+    # -- fitting ------------------------------------------------------------------------------
+    def _generator(self) -> Optional[torch.Generator]:
+        r = self.random_state
+        if r is None or isinstance(r, torch.Generator):
+            return r
+        if isinstance(r, bool) or not isinstance(r, int):
+            raise ValueError(f"random_state: expected None, an int seed or a torch.Generator, got {r!r}")
+        return torch.Generator().manual_seed(r)
+
+    def fit(self, X, lengths: Optional[Sequence[int]] = None) -> "GMM":
+        """EM on samples ``X (N, A)`` (numpy or torch). ``lengths``: samples per demonstration,
+        for ``init="time"`` on concatenated demonstrations. Returns ``self``."""
+        x = _as_samples(X)
+        if self.manifold is None:
+            self.manifold = Euclidean(int(x.shape[-1]))
+        model = TPGMM(self.manifold, self.n_components, 1)
+        if self.init == "time" and lengths is None:
+            lengths = [x.shape[0]]  # one demonstration: say so, TPGMM warns otherwise
+        model.fit(x, init=self.init, lengths=lengths if self.init == "time" else None, max_iter=self.max_iter,
+                  tol=self.tol, ridge=float(self.reg_covar), generator=self._generator(), n_init=self.n_init)
+        self.model_ = model
+        h = model.history
+        self.n_iter_ = int(h.shape[0]) - 1
+        self.lower_bound_ = float(h[-1])
+        self.converged_ = bool(h.shape[0] >= 2 and abs(float(h[-1] - h[-2])) < self.tol)
+        return self
+
+    def fit_predict(self, X) -> Tensor:
+        return self.fit(X).predict(X)
+
+    # -- fitted parameters --------------------------------------------------------------------
+    def _fitted(self) -> TPGMM:
+        if self.model_ is None:
+            raise RuntimeError("GMM: not fitted yet; call fit(X) first")
+        return self.model_
+
+    @property
+    def weights_(self) -> Tensor:
+        return self._fitted().log_weights.exp()
+
+    @property
+    def means_(self) -> Tensor:
+        return self._fitted().means[:, 0]
+
+    @property
+    def covariances_(self) -> Tensor:
+        return self._fitted().covs[:, 0]
+
+    def gaussians(self):
+        """The components as one :class:`~tptorch.gaussian.Gaussian` batch ``(K,)``."""
+        return self._fitted().component_gaussians()[:, 0]
+
+    # -- inference ----------------------------------------------------------------------------
+    def _x(self, X) -> Tensor:
+        return _as_samples(X).unsqueeze(1)
+
+    def predict_proba(self, X) -> Tensor:
+        """Posterior component probabilities ``(N, K)``."""
+        return self._fitted().predict_proba(self._x(X))
+
+    def predict(self, X) -> Tensor:
+        """Most probable component of each sample ``(N,)``."""
+        return self.predict_proba(X).argmax(-1)
+
+    def score_samples(self, X) -> Tensor:
+        """log p(x_n) of each sample ``(N,)``."""
+        return self._fitted().log_prob(self._x(X))
+
+    def score(self, X) -> float:
+        """Mean log-likelihood per sample."""
+        return float(self.score_samples(X).mean())
+
+    def n_parameters(self) -> int:
+        return int(self._fitted().n_parameters())
+
+    def bic(self, X) -> float:
+        """−2 log L + n_params log N (lower is better)."""
+        return float(self._fitted().bic(self._x(X)))
+
+    def aic(self, X) -> float:
+        """−2 log L + 2 n_params (lower is better)."""
+        return float(self._fitted().aic(self._x(X)))
+
+    def sample(self, n_samples: int = 1, generator: Optional[torch.Generator] = None):
+        """``(X (n, A), components (n,))`` drawn from the fitted mixture."""
+        return self._fitted().sample(n_samples, generator=generator)
+
+
+def _as_samples(X) -> Tensor:
+    if isinstance(X, Tensor):
+        x = X
+    else:
+        import numpy as np
+
+        try:
+            x = torch.from_numpy(np.asarray(X, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise TypeError(f"X: expected an array or tensor (N, A), got {type(X).__name__}") from None
+    x = x.to(torch.float64)
+    if x.dim() == 1:
+        raise ValueError(f"X: expected shape (N, A) (samples × coordinates), got {tuple(x.shape)}; "
+                         "reshape a single feature with X.reshape(-1, 1)")
+    if x.dim() != 2:
+        raise ValueError(f"X: expected shape (N, A) (samples × coordinates), got {tuple(x.shape)}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError("X: contains NaN or inf")
+    return x
