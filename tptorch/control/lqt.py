@@ -11,6 +11,8 @@ V_t(z) = zᵀ P_t z − 2 zᵀ p_t + const:
 
 from __future__ import annotations
 
+from typing import NamedTuple, Optional
+
 import torch
 from torch import Tensor
 
@@ -52,3 +54,120 @@ def lqt(A: Tensor, B: Tensor, Q: Tensor, targets: Tensor, R: Tensor, z0: Tensor)
         u.append(ut)
         z.append(A @ z[-1] + B @ ut)
     return torch.stack(z), torch.stack(u) if u else z0.new_zeros(0, B.shape[1])
+
+
+# ---------------------------------------------------------------------------------------------
+# tracking a sequence of Gaussians on a manifold, and reproduction for any TP-HSMM
+# ---------------------------------------------------------------------------------------------
+
+#: Default smoothing time of :func:`track_gaussians`, as a fraction of the mean time spent in a
+#: state along the tracked sequence (see :func:`default_control_cost`).
+CONTROL_TIME_FRACTION = 0.2
+
+
+class Tracking(NamedTuple):
+    """``states (T, A)`` on the manifold, ``velocities (T, D)`` (tangent at the chart's base,
+    units per second), the HSMM ``state_sequence (T,)`` tracked, and the control cost used."""
+
+    states: Tensor
+    velocities: Tensor
+    state_sequence: Tensor
+    control_cost: float
+
+
+def default_control_cost(precisions: Tensor, state_sequence: Tensor, dt: float,
+                         time_fraction: Optional[float] = None) -> float:
+    """The control cost r of :func:`track_gaussians` (R = r I) by a scale-free rule.
+
+    For a double integrator tracking a target with precision q at control cost r, the closed loop
+    has natural frequency (q / r)^¼, i.e. it smooths over a time τ = (r / q)^¼. The rule sets τ
+    to ``time_fraction`` of the mean time spent in a state along ``state_sequence`` (in seconds:
+    steps × ``dt``) and q to the mean diagonal of the tracked precisions, so r = q̄ τ⁴. It depends
+    neither on the units of the data nor on the sampling rate, only on how long the model stays
+    in each state: the reference settles on each Gaussian within a fifth of its stay and blends
+    into the next one instead of jumping (0.2 was chosen on LASA shapes; 0.15-0.25 give RMSEs
+    within a few per cent of each other there, 0.05 or 0.5 are clearly worse).
+    """
+    if time_fraction is None:
+        time_fraction = CONTROL_TIME_FRACTION
+    seq = state_sequence
+    changes = int((seq[1:] != seq[:-1]).sum()) + 1
+    mean_stay = seq.shape[0] / changes * dt
+    q = float(precisions[seq].diagonal(dim1=-2, dim2=-1).mean())
+    tau = time_fraction * mean_stay
+    return q * tau ** 4
+
+
+def track_gaussians(manifold, means: Tensor, precisions: Tensor, state_sequence: Tensor, x0: Tensor, *,
+                    dt: float = 1.0, control_cost: Optional[float] = None, velocity_cost: float = 1.0,
+                    v0: Optional[Tensor] = None) -> Tracking:
+    """Linear-quadratic tracking of a sequence of Gaussians on ``manifold`` from ``x0``.
+
+    ``means (K, A)`` and ``precisions (K, D, D)`` (tangent space at each mean) of K Gaussians,
+    ``state_sequence (T,)`` which one to track at each step. A double integrator in the tangent
+    space at ``x0`` (one chart: accurate while the motion stays well inside it, which on R^n is
+    always true): targets ``log(x0, μ_k)``, precisions moved to ``x0`` by parallel transport,
+    control cost ``R = r I`` with ``r = control_cost`` or, by default,
+    :func:`default_control_cost`; ``velocity_cost`` (× the mean precision) brings the last step to
+    rest. The start state ``x0`` (velocity ``v0``, default 0) is pinned. Returns :class:`Tracking`.
+    """
+    means = torch.as_tensor(means, dtype=torch.float64)
+    precisions = torch.as_tensor(precisions, dtype=torch.float64)
+    x0 = torch.as_tensor(x0, dtype=torch.float64)
+    seq = torch.as_tensor(state_sequence, dtype=torch.int64)
+    K, D = means.shape[0], manifold.dim
+    if means.shape != (K, manifold.ambient_dim) or precisions.shape != (K, D, D):
+        raise ValueError(f"means / precisions: expected ({K}, {manifold.ambient_dim}) and ({K}, {D}, {D}) "
+                         f"for {manifold}, got {tuple(means.shape)} and {tuple(precisions.shape)}")
+    if seq.dim() != 1 or seq.numel() < 2 or bool((seq < 0).any()) or bool((seq >= K).any()):
+        raise ValueError(f"state_sequence: expected (T,) with T >= 2 and values in 0..{K - 1}")
+    manifold.check_point(x0, "x0")
+    if not (dt > 0):
+        raise ValueError(f"dt: expected a positive time step (s), got {dt!r}")
+    targets = manifold.log(x0.expand(K, -1), means)  # (K, D)
+    prec = manifold.transport_bilinear(means, x0.expand(K, -1), precisions)
+    prec = 0.5 * (prec + prec.transpose(-1, -2))
+    if control_cost is None:
+        control_cost = default_control_cost(prec, seq, dt)
+    if not (control_cost > 0):
+        raise ValueError(f"control_cost: expected a positive float, got {control_cost!r}")
+    T = seq.shape[0]
+    A, B = double_integrator(D, dt)
+    Q = torch.zeros(T, 2 * D, 2 * D, dtype=torch.float64)
+    Q[:, :D, :D] = prec[seq]
+    q_mean = float(prec.diagonal(dim1=-2, dim2=-1).mean())
+    Q[-1, D:, D:] = velocity_cost * q_mean * torch.eye(D, dtype=torch.float64)
+    z_target = torch.zeros(T, 2 * D, dtype=torch.float64)
+    z_target[:, :D] = targets[seq]
+    z0 = torch.zeros(2 * D, dtype=torch.float64)
+    if v0 is not None:
+        z0[D:] = torch.as_tensor(v0, dtype=torch.float64)
+    z, _ = lqt(A, B, Q, z_target, control_cost * torch.eye(D, dtype=torch.float64), z0)
+    states = manifold.canonicalize(manifold.exp(x0.expand(T, -1), z[:, :D]))
+    return Tracking(states, z[:, D:], seq, float(control_cost))
+
+
+def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: float = 1.0,
+              control_cost: Optional[float] = None, velocity_cost: float = 1.0) -> Tracking:
+    """A TP-HSMM's reproduction in new frames: world Gaussians → state sequence → LQT.
+
+    ``model``: a fitted :class:`~tptorch.models.tp_hsmm.TPHSMM` on any manifold (R^n with
+    :class:`~tptorch.frames.LinearFrame`, poses or robot states with pose frames); ``frames``: its
+    P frames (batch ``()``); ``x0 (A,)`` the start. Each component's frame-local Gaussians are mapped
+    to the world and multiplied (:meth:`~tptorch.models.tp_gmm.TPGMM.world`); the observation-free
+    most likely state sequence of ``horizon`` steps (default: the sum of the states' mean
+    durations, in the model's time steps of ``dt`` seconds) ends in the last state; then
+    :func:`track_gaussians`.
+    """
+    _, world = model.gmm.world(frames)
+    if len(world.batch_shape) != 1:
+        raise ValueError(f"frames: expected unbatched frames (one scene), got a world batch {tuple(world.batch_shape)}")
+    K = model.n_components
+    if horizon is None:
+        horizon = int(round(float(model.dynamics.duration_mean.clamp_min(1.0).sum())))
+    horizon = max(int(horizon), K)
+    seq = model.most_likely_states(horizon, final_state=K - 1)
+    if bool((seq < 0).any()):
+        raise ValueError(f"horizon: no state sequence of {horizon} steps reaches the last state")
+    return track_gaussians(model.manifold, world.mean, world.precision, seq, x0, dt=dt, control_cost=control_cost,
+                           velocity_cost=velocity_cost)

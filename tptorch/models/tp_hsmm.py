@@ -3,14 +3,15 @@
 Spatial part: :class:`~tptorch.models.tp_gmm.TPGMM` (one Gaussian per component and frame, in the
 frame's local coordinates). Temporal part: :class:`~tptorch.models.hsmm.HSMMDynamics` with a
 left-to-right transition matrix and a Gaussian duration per state, in time steps of the
-demonstrations (50 Hz for the default library).
+demonstrations.
 
 Training (:meth:`TPHSMM.fit` / :meth:`TPHSMM.fit_select`), per the usual TP-HSMM practice:
 
 1. every demonstration, seen from every frame, is a sequence ``(T_m, P, A)``; the sequences are
-   concatenated after keeping every ``subsample``-th step (default 10: 50 Hz → 5 Hz; consecutive
-   samples at 50 Hz are nearly identical, so EM sees the same shape at a tenth of the cost; the
-   dynamics are still fitted on the full-rate state sequences);
+   concatenated after keeping every ``subsample``-th step. The default 1 keeps every sample;
+   subsampling is a choice of the caller (the robot skills use :data:`DEFAULT_SUBSAMPLE` = 10 on
+   50 Hz demonstrations: consecutive samples are nearly identical, so EM sees the same shape at a
+   tenth of the cost). The dynamics are always fitted on the full-rate state sequences;
 2. EM of the TP-GMM from a *time-based* start (each demonstration cut into K equal segments) or a
    k-means-like start; candidate K × restarts as one padded batch, chosen by BIC;
 3. components are sorted by their mean phase (position in time within the demonstrations), so
@@ -36,7 +37,8 @@ from .tp_gmm import TPGMM, RidgeLike, component_log_prob, e_step
 
 __all__ = ["TPHSMM", "DEFAULT_SUBSAMPLE"]
 
-#: Default temporal subsampling factor of the EM data (50 Hz demonstrations → 5 Hz).
+#: Temporal subsampling of the EM data the robot skills use (:mod:`tptorch.skill`, 50 Hz → 5 Hz).
+#: :class:`TPHSMM` itself subsamples only when asked (``subsample=``, default 1).
 DEFAULT_SUBSAMPLE = 10
 
 
@@ -45,9 +47,22 @@ def _check_sequences(sequences, manifold: Manifold, n_frames: Optional[int]) -> 
         raise ValueError("sequences: expected a non-empty list of tensors (T_m, P, A), one per demonstration, "
                          f"got {type(sequences).__name__}")
     A = manifold.ambient_dim
-    P = n_frames if n_frames is not None else sequences[0].shape[1] if sequences[0].dim() == 3 else None
+    conv = []
+    for s in sequences:
+        if not isinstance(s, Tensor):
+            import numpy as np
+
+            try:
+                s = torch.from_numpy(np.asarray(s, dtype=np.float64))
+            except (TypeError, ValueError):
+                pass
+        if isinstance(s, Tensor) and s.is_floating_point() and s.dtype != torch.float64:
+            s = s.to(torch.float64)  # float32 / numpy input
+        conv.append(s)
+    s0 = conv[0]
+    P = n_frames if n_frames is not None else s0.shape[1] if isinstance(s0, Tensor) and s0.dim() == 3 else None
     out = []
-    for m, s in enumerate(sequences):
+    for m, s in enumerate(conv):
         if not isinstance(s, Tensor) or s.dim() != 3 or s.shape[1] != P or s.shape[2] != A:
             raise ValueError(f"sequences[{m}]: expected shape (T_m, {P}, {A}) (time, frames, ambient), "
                              f"got {tuple(s.shape) if isinstance(s, Tensor) else type(s).__name__}")
@@ -103,7 +118,7 @@ class TPHSMM(torch.nn.Module):
         return hsmm.most_likely_states(self.dynamics, horizon, **kw)
 
     # -- training ------------------------------------------------------------------------------
-    def fit(self, sequences: Sequence[Tensor], *, subsample: int = DEFAULT_SUBSAMPLE, init: str = "time",
+    def fit(self, sequences: Sequence[Tensor], *, subsample: int = 1, init: str = "time",
             max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
             generator: Optional[torch.Generator] = None) -> "TPHSMM":
         """Fit with the number of components fixed at construction (see the module docstring)."""
@@ -115,7 +130,7 @@ class TPHSMM(torch.nn.Module):
 
     @classmethod
     def fit_select(cls, manifold: Manifold, sequences: Sequence[Tensor], candidates: Sequence[int], *,
-                   subsample: int = DEFAULT_SUBSAMPLE, init: str = "time", restarts: int = 1,
+                   subsample: int = 1, init: str = "time", restarts: int = 1,
                    max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
                    generator: Optional[torch.Generator] = None):
         """Fit every candidate K (× restarts) in one padded EM batch, choose by BIC, then fit the

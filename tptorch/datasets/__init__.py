@@ -1,0 +1,1 @@
+"""Public demonstration data sets (optional dependencies, loaded on demand)."""
