@@ -25,8 +25,9 @@ from torch import Tensor
 
 from ..frames import LinearFrame
 
-__all__ = ["DIRECTION_WINDOW", "Demonstration", "Shape", "load", "names", "random_rigid", "start_end_frames",
-           "with_time"]
+__all__ = ["DIRECTION_WINDOW", "N_COMPONENTS", "SUBSAMPLE", "Demonstration", "Shape", "fit_tp_gmr", "fit_tp_hsmm",
+           "load", "moved_demonstrations", "names", "predict_tp_gmr", "random_rigid", "reproduce_tp_hsmm", "rmse",
+           "start_end_frames", "with_time"]
 
 #: Fraction of a demonstration's samples over which the start / end direction is measured.
 DIRECTION_WINDOW = 0.5
@@ -127,3 +128,73 @@ def random_rigid(n: int, generator: Optional[torch.Generator] = None, translatio
     angle = (torch.rand(n, generator=generator, dtype=torch.float64) * 2 - 1) * math.pi
     b = (torch.rand(n, 2, generator=generator, dtype=torch.float64) * 2 - 1) * translation
     return LinearFrame.rigid_2d(angle, b)
+
+
+# ---------------------------------------------------------------------------------------------
+# the reference pipelines of the example, the benchmark and the tests
+# ---------------------------------------------------------------------------------------------
+
+#: Number of components and EM subsampling of the LASA pipelines (1000 samples → 100 per demo).
+N_COMPONENTS = 10
+SUBSAMPLE = 10
+
+
+def moved_demonstrations(shape: Shape, generator: Optional[torch.Generator] = None,
+                         translation: float = 100.0) -> list:
+    """Each demonstration of ``shape`` moved by its own random rigid transform (:func:`random_rigid`)."""
+    moves = random_rigid(len(shape.demos), generator, translation)
+    return [d.transformed(moves[m]) for m, d in enumerate(shape.demos)]
+
+
+def _time(n: int, dt: float) -> Tensor:
+    return torch.arange(n, dtype=torch.float64) * dt
+
+
+def fit_tp_gmr(demos: list, dt: float, n_components: int = N_COMPONENTS, subsample: int = SUBSAMPLE, **fit_kw):
+    """A TP-GMM on (time, x, y) in the start and end frames of each demonstration (time-extended
+    by :func:`with_time`), fitted from the time start with per-demonstration phase. Time is the
+    sample index × ``dt`` (s)."""
+    from ..frames import local_coordinates
+    from ..manifolds import Euclidean
+    from ..models.tp_gmm import TPGMM
+
+    data = []
+    for d in demos:
+        frames = [with_time(f) for f in start_end_frames(d.position)]
+        X = torch.cat([_time(d.position.shape[0], dt)[:, None], d.position], -1)
+        data.append(local_coordinates(frames, X)[::subsample])
+    fit_kw.setdefault("tol", 1e-6)
+    return TPGMM(Euclidean(3), n_components, 2).fit(data, init="time", **fit_kw)
+
+
+def predict_tp_gmr(model, start: LinearFrame, end: LinearFrame, n_steps: int, dt: float):
+    """GMR of positions on time for the (R^2) start and end frames of a new situation:
+    :class:`~tptorch.models.gmr.GMRResult` with ``mean (n_steps, 2)``, ``cov (n_steps, 2, 2)``."""
+    from ..models.gmr import GMR
+
+    return GMR(model, [0]).predict(_time(n_steps, dt)[:, None], [with_time(start), with_time(end)])
+
+
+def fit_tp_hsmm(demos: list, n_components: int = N_COMPONENTS, subsample: int = SUBSAMPLE, **fit_kw):
+    """A TP-HSMM on positions in the start and end frames, on the demonstrations resampled every
+    ``subsample``-th step (its time step is then ``subsample × dt``)."""
+    from ..frames import local_coordinates
+    from ..manifolds import Euclidean
+    from ..models.tp_hsmm import TPHSMM
+
+    seqs = [local_coordinates(list(start_end_frames(d.position)), d.position)[::subsample] for d in demos]
+    fit_kw.setdefault("tol", 1e-6)
+    return TPHSMM(Euclidean(2), n_components, 2).fit(seqs, **fit_kw)
+
+
+def reproduce_tp_hsmm(model, start: LinearFrame, end: LinearFrame, x0: Tensor, n_steps: int, dt: float, **kw):
+    """The TP-HSMM's LQT reproduction (:func:`tptorch.control.reproduce`) from ``x0`` for
+    ``n_steps`` steps of ``dt`` s (the model's time step)."""
+    from ..control.lqt import reproduce
+
+    return reproduce(model, [start, end], x0, horizon=n_steps, dt=dt, **kw)
+
+
+def rmse(a: Tensor, b: Tensor) -> float:
+    """Root mean squared Euclidean distance between two trajectories ``(T, 2)`` (mm)."""
+    return float(((a - b) ** 2).sum(-1).mean().sqrt())

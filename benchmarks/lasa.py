@@ -1,0 +1,150 @@
+"""LASA handwriting: TP-GMR and TP-HSMM + LQT against the `gmr` library, and fit time against
+scikit-learn, measured in the same run.
+
+For every shape given (default: all 30), each of the 7 demonstrations is first moved by its own
+random rigid transform of the plane (angle uniform, offset up to ±100 mm), so that no single
+coordinate system explains all of them. Leave-one-out over the demonstrations, the RMSE (mm)
+between the held-out demonstration and
+
+- ``tp_gmr``: a TP-GMM on (time, x, y) in the start and end frames
+  (:func:`tptorch.datasets.lasa.start_end_frames`, time-extended), conditioned on time for the
+  held-out demonstration's frames (:class:`tptorch.models.gmr.GMR`);
+- ``tp_hsmm_lqt``: a TP-HSMM on (x, y) in the same frames, reproduced by its most likely state
+  sequence and LQT from the held-out start (:func:`tptorch.control.reproduce`, default control cost
+  rule), at the model's rate (every ``subsample``-th sample);
+- ``gmr_end_frame``: the `gmr` library's GMM (same K, k-means++ start) on (time, x, y) in the end
+  frame only, its GMR mapped back with the held-out end frame.
+
+Fit quality and time: on 80 % of each shape's original (unmoved, full-rate) (time, x, y)
+samples, drawn at random, tptorch's :class:`~tptorch.models.gmm.GMM` and scikit-learn's
+``GaussianMixture`` (same K, tol 1e-3, k-means starts, ``--n-init`` restarts: batched in tptorch, one after the
+other in scikit-learn; 1 thread each); held-out log-likelihood per sample on the other
+20 % and fit seconds.
+
+Prints one JSON line.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("TPTORCH_NUM_THREADS", "1")
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from tptorch.datasets import lasa  # noqa: E402
+from tptorch.models.gmm import GMM  # noqa: E402
+
+
+def gmr_end_frame(train, held_out, dt, K, subsample, seed):
+    from gmr import GMM as GmrGMM
+
+    X = []
+    for d in train:
+        end = lasa.start_end_frames(d.position)[1]
+        t = torch.arange(d.position.shape[0], dtype=torch.float64)[:, None] * dt
+        X.append(torch.cat([t, end.apply_inverse(d.position)], -1)[::subsample].numpy())
+    gm = GmrGMM(n_components=K, random_state=np.random.RandomState(seed))
+    gm.from_samples(np.concatenate(X), init_params="kmeans++")
+    T = held_out.position.shape[0]
+    t = np.arange(T, dtype=np.float64)[:, None] * dt
+    local = torch.from_numpy(gm.predict(np.array([0]), t))
+    end = lasa.start_end_frames(held_out.position)[1]
+    return lasa.rmse(end.apply(local), held_out.position)
+
+
+def fit_quality(shape, K, seed, n_init):
+    from sklearn.mixture import GaussianMixture
+
+    T = shape.demos[0].position.shape[0]
+    t = np.arange(T)[:, None] * shape.dt
+    data = np.concatenate([np.concatenate([t, d.position.numpy()], 1) for d in shape.demos])
+    perm = np.random.default_rng(seed).permutation(len(data))
+    cut = int(0.8 * len(data))
+    train, test = data[perm[:cut]], data[perm[cut:]]
+    t0 = time.perf_counter()
+    ours = GMM(K, tol=1e-3, max_iter=200, n_init=n_init, random_state=seed).fit(train)
+    t_ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sk = GaussianMixture(K, covariance_type="full", tol=1e-3, max_iter=200, n_init=n_init, random_state=seed).fit(train)
+    t_sk = time.perf_counter() - t0
+    return {
+        "heldout_loglik_tptorch": ours.score(test), "heldout_loglik_sklearn": float(sk.score(test)),
+        "train_loglik_tptorch": ours.score(train), "train_loglik_sklearn": float(sk.score(train)),
+        "fit_s_tptorch": t_ours, "fit_s_sklearn": t_sk,
+        "n_init": n_init,
+        "iterations_tptorch": ours.n_iter_, "iterations_sklearn": int(sk.n_iter_),
+    }
+
+
+def run_shape(name, K, subsample, seed, folds, n_init):
+    shape = lasa.load(name)
+    demos = lasa.moved_demonstrations(shape, torch.Generator().manual_seed(seed))
+    dt = shape.dt
+    out = {"tp_gmr": [], "tp_hsmm_lqt": [], "gmr_end_frame": []}
+    t_fit = []
+    for j in range(min(folds, len(demos))):
+        held = demos[j]
+        train = [d for m, d in enumerate(demos) if m != j]
+        start, end = lasa.start_end_frames(held.position)
+        T = held.position.shape[0]
+        t0 = time.perf_counter()
+        tpgmm = lasa.fit_tp_gmr(train, dt, K, subsample)
+        t_fit.append(time.perf_counter() - t0)
+        out["tp_gmr"].append(lasa.rmse(lasa.predict_tp_gmr(tpgmm, start, end, T, dt).mean, held.position))
+        hsmm = lasa.fit_tp_hsmm(train, K, subsample)
+        rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], T // subsample, dt * subsample)
+        out["tp_hsmm_lqt"].append(lasa.rmse(rep.states, held.position[::subsample][: rep.states.shape[0]]))
+        out["gmr_end_frame"].append(gmr_end_frame(train, held, dt, K, subsample, seed))
+    res = {f"{k}_rmse_mm": float(np.mean(v)) for k, v in out.items()}
+    res["tp_gmm_fit_s"] = float(np.mean(t_fit))
+    res["fit_vs_sklearn"] = fit_quality(shape, K, seed, n_init)
+    return res
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--shapes", nargs="*", default=None, help="LASA shape names (default: all)")
+    ap.add_argument("--components", type=int, default=lasa.N_COMPONENTS)
+    ap.add_argument("--subsample", type=int, default=lasa.SUBSAMPLE)
+    ap.add_argument("--folds", type=int, default=7, help="held-out demonstrations per shape (first n)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--n-init", type=int, default=5, help="EM restarts of the GMM fit-quality comparison")
+    args = ap.parse_args(argv)
+    names = args.shapes or lasa.names()
+    t0 = time.perf_counter()
+    shapes = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # EM convergence notes of individual folds
+        for n in names:
+            shapes[n] = run_shape(n, args.components, args.subsample, args.seed, args.folds, args.n_init)
+    keys = ("tp_gmr_rmse_mm", "tp_hsmm_lqt_rmse_mm", "gmr_end_frame_rmse_mm")
+    mean = {k: float(np.mean([s[k] for s in shapes.values()])) for k in keys}
+    fq = [s["fit_vs_sklearn"] for s in shapes.values()]
+    ll_gap = [f["heldout_loglik_tptorch"] - f["heldout_loglik_sklearn"] for f in fq]
+    speed = [f["fit_s_sklearn"] / f["fit_s_tptorch"] for f in fq]
+    summary = {
+        "benchmark": "lasa", "n_shapes": len(names), "components": args.components, "subsample": args.subsample,
+        "folds": args.folds, "seed": args.seed, "torch_threads": torch.get_num_threads(),
+        "mean": mean,
+        "tp_gmr_beats_gmr_end_frame": mean["tp_gmr_rmse_mm"] < mean["gmr_end_frame_rmse_mm"],
+        "tp_hsmm_lqt_over_tp_gmr": mean["tp_hsmm_lqt_rmse_mm"] / mean["tp_gmr_rmse_mm"],
+        "heldout_loglik_gap_nats_min": float(np.min(ll_gap)), "heldout_loglik_gap_nats_max": float(np.max(ll_gap)),
+        "fit_speedup_vs_sklearn_median": float(np.median(speed)),
+        "wall_s": time.perf_counter() - t0,
+        "shapes": shapes,
+    }
+    print(json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
