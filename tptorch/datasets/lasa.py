@@ -163,7 +163,8 @@ def fit_tp_gmr(demos: list, dt: float, n_components: int = N_COMPONENTS, subsamp
         frames = [with_time(f) for f in start_end_frames(d.position)]
         X = torch.cat([_time(d.position.shape[0], dt)[:, None], d.position], -1)
         data.append(local_coordinates(frames, X)[::subsample])
-    fit_kw.setdefault("tol", 1e-6)
+    fit_kw.setdefault("tol", 1e-5)
+    fit_kw.setdefault("max_iter", 200)
     return TPGMM(Euclidean(3), n_components, 2).fit(data, init="time", **fit_kw)
 
 
@@ -183,7 +184,8 @@ def fit_tp_hsmm(demos: list, n_components: int = N_COMPONENTS, subsample: int = 
     from ..models.tp_hsmm import TPHSMM
 
     seqs = [local_coordinates(list(start_end_frames(d.position)), d.position)[::subsample] for d in demos]
-    fit_kw.setdefault("tol", 1e-6)
+    fit_kw.setdefault("tol", 1e-5)
+    fit_kw.setdefault("max_iter", 200)
     return TPHSMM(Euclidean(2), n_components, 2).fit(seqs, **fit_kw)
 
 

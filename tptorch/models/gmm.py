@@ -104,6 +104,26 @@ class GMM:
         self.converged_ = bool(h.shape[0] >= 2 and abs(float(h[-1] - h[-2])) < self.tol)
         return self
 
+    @classmethod
+    def from_parameters(cls, weights, means, covariances, *, manifold: Optional[Manifold] = None) -> "GMM":
+        """A fitted GMM from given parameters ``weights (K,)``, ``means (K, A)``, ``covariances
+        (K, D, D)`` (numpy or torch; e.g. another library's fit)."""
+        from .tp_gmm import TPGMMParameters
+
+        w = torch.as_tensor(weights, dtype=torch.float64)
+        mu = torch.as_tensor(means, dtype=torch.float64)
+        cov = torch.as_tensor(covariances, dtype=torch.float64)
+        if w.dim() != 1 or bool((w < 0).any()) or abs(float(w.sum()) - 1.0) > 1e-6:
+            raise ValueError(f"weights: expected K non-negative values summing to 1, got shape {tuple(w.shape)}")
+        if mu.dim() != 2 or mu.shape[0] != w.shape[0]:
+            raise ValueError(f"means: expected shape ({w.shape[0]}, A), got {tuple(mu.shape)}")
+        out = cls(int(w.shape[0]), manifold=manifold or Euclidean(int(mu.shape[1])))
+        model = TPGMM(out.manifold, out.n_components, 1)
+        model.set_parameters(TPGMMParameters(w.log(), mu[:, None], cov[:, None]))
+        out.model_ = model
+        out.n_iter_, out.lower_bound_, out.converged_ = 0, float("nan"), True
+        return out
+
     def fit_predict(self, X) -> Tensor:
         return self.fit(X).predict(X)
 
