@@ -1,0 +1,160 @@
+"""tptorch.models.GMM and the scikit-learn-style TP-GMM methods, with scikit-learn as the oracle."""
+
+import os
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from sklearn.mixture import GaussianMixture
+
+from tptorch.control.lqt import default_control_cost, reproduce, track_gaussians
+from tptorch.frames import Frame, local_coordinates
+from tptorch.manifolds import POSE, Euclidean
+from tptorch.models.gmm import GMM
+from tptorch.models.tp_gmm import TPGMM, demonstration_phase
+from tptorch.models.tp_hsmm import TPHSMM
+
+
+def _blobs(n, seed):
+    rng = np.random.default_rng(seed)
+    centres = np.array([[0.0, 0, 0], [4, 1, 0], [0, 5, 2], [3, -3, 4]])
+    X = np.concatenate([rng.normal(size=(n, 3)) @ rng.normal(size=(3, 3)) * 0.7 + c for c in centres])
+    return X[rng.permutation(len(X))]
+
+
+def test_fit_quality_matches_sklearn_held_out():
+    X = _blobs(300, 0)
+    train, test = X[:900], X[900:]
+    ours = GMM(4, n_init=3, random_state=0).fit(train)
+    sk = GaussianMixture(4, n_init=3, random_state=0).fit(train)
+    assert abs(ours.score(test) - sk.score(test)) < 0.05
+    assert ours.converged_ and 0 < ours.n_iter_ < 100
+
+
+def test_predict_proba_score_bic_equal_sklearn_for_the_same_parameters():
+    X = _blobs(100, 1)
+    sk = GaussianMixture(4, random_state=0).fit(X)
+    ours = GMM.from_parameters(sk.weights_, sk.means_, sk.covariances_)
+    np.testing.assert_allclose(ours.predict_proba(X).numpy(), sk.predict_proba(X), atol=1e-9)
+    np.testing.assert_allclose(ours.score_samples(X).numpy(), sk.score_samples(X), atol=1e-9)
+    assert ours.score(X) == pytest.approx(sk.score(X), abs=1e-10)
+    assert ours.bic(X) == pytest.approx(sk.bic(X), rel=1e-12)
+    assert ours.aic(X) == pytest.approx(sk.aic(X), rel=1e-12)
+    np.testing.assert_array_equal(ours.predict(X).numpy(), sk.predict(X))
+
+
+def test_accepts_numpy_float32_and_tensors_alike():
+    X = _blobs(60, 2)
+    a = GMM(3, random_state=5).fit(X.astype(np.float32))
+    b = GMM(3, random_state=5).fit(torch.tensor(X.astype(np.float32)).double())
+    torch.testing.assert_close(a.means_, b.means_)
+    assert a.means_.dtype == torch.float64
+    with pytest.raises(ValueError, match=r"X: expected shape \(N, A\)"):
+        GMM(2).fit(X[:, 0])
+
+
+def test_n_init_restarts_run_as_one_batch_and_keep_the_best():
+    X = _blobs(80, 3)
+    g = GMM(4, n_init=6, random_state=1).fit(X)
+    scores = g.model_.restart_scores
+    assert scores.shape == (6,)
+    assert g.lower_bound_ == pytest.approx(float(scores.max()), abs=1e-12)
+    assert g.score(X) == pytest.approx(float(scores.max()), abs=1e-6)
+    with pytest.raises(ValueError, match="n_init"):
+        GMM(2, n_init=2, init="time")
+
+
+def test_sample_matches_the_mixture_moments():
+    X = _blobs(100, 4)
+    g = GMM(4, random_state=0).fit(X)
+    x, k = g.sample(40000, generator=torch.Generator().manual_seed(0))
+    w, mu, S = g.weights_, g.means_, g.covariances_
+    mean = (w[:, None] * mu).sum(0)
+    cov = (w[:, None, None] * (S + mu[:, :, None] * mu[:, None, :])).sum(0) - torch.outer(mean, mean)
+    counts = torch.bincount(k, minlength=4).double() / 40000
+    assert torch.allclose(counts, w, atol=0.01)
+    assert torch.allclose(x.mean(0), mean, atol=0.05 * float(cov.diagonal().sqrt().max()))
+    assert torch.allclose(torch.cov(x.T), cov, rtol=0.05, atol=0.05)
+
+
+def test_time_init_uses_each_demonstrations_phase():
+    # two demonstrations of different length: per-demonstration phase, not index / N
+    assert torch.allclose(demonstration_phase([2, 4]), torch.tensor([0, 0.5, 0, 0.25, 0.5, 0.75]))
+    gen = torch.Generator().manual_seed(0)
+    t1, t2 = torch.linspace(0, 1, 30), torch.linspace(0, 1, 90)
+    d1 = torch.stack([t1, torch.sin(3 * t1)], -1)[:, None] + 0.01 * torch.randn(30, 1, 2, generator=gen)
+    d2 = torch.stack([t2, torch.sin(3 * t2)], -1)[:, None] + 0.01 * torch.randn(90, 1, 2, generator=gen)
+    a = TPGMM(Euclidean(2), 3, 1).initialize(torch.cat([d1, d2]), phase=demonstration_phase([30, 90]))
+    b = TPGMM(Euclidean(2), 3, 1).fit([d1, d2], max_iter=1)  # a list of demonstrations
+    c = TPGMM(Euclidean(2), 3, 1).fit(torch.cat([d1, d2]), lengths=[30, 90], max_iter=1)
+    torch.testing.assert_close(b.history[0], c.history[0])
+    assert float(b.history[0]) == pytest.approx(float(a.score(torch.cat([d1, d2]))), abs=1e-12)
+    # with the global index the first component would hold all of d1 and d2's beginning instead
+    assert torch.allclose(a.means[:, 0, 0], torch.tensor([1 / 6, 0.5, 5 / 6]), atol=0.03)
+    with pytest.warns(UserWarning, match="ONE demonstration"):
+        TPGMM(Euclidean(2), 3, 1).fit(torch.cat([d1, d2]), max_iter=2)
+
+
+def test_tp_hsmm_subsamples_only_when_asked():
+    gen = torch.Generator().manual_seed(1)
+    seqs = [torch.cumsum(torch.ones(40, 1, 2) * 0.1, 0) + 0.01 * torch.randn(40, 1, 2, generator=gen) for _ in range(3)]
+    _, rep = TPHSMM.fit_select(Euclidean(2), seqs, [3])
+    assert rep["n_samples"] == 120 and rep["subsample"] == 1
+    _, rep = TPHSMM.fit_select(Euclidean(2), [s.numpy().astype(np.float32) for s in seqs], [3], subsample=4)
+    assert rep["n_samples"] == 30
+
+
+def test_lqt_reaches_a_held_target_and_the_cost_rule_is_scale_free():
+    means = torch.tensor([[1.0, 2.0], [3.0, -1.0]])
+    prec = torch.stack([torch.eye(2) * 4.0, torch.diag(torch.tensor([1.0, 9.0]))])
+    seq = torch.cat([torch.zeros(30, dtype=torch.long), torch.ones(60, dtype=torch.long)])
+    x0 = torch.zeros(2)
+    tr = track_gaussians(Euclidean(2), means, prec, seq, x0, dt=0.1)
+    assert torch.allclose(tr.states[-1], means[1], atol=0.15)  # settles near the last target
+    assert torch.allclose(tr.states[0], x0)
+    assert tr.control_cost == pytest.approx(default_control_cost(prec, seq, 0.1))
+    # data in other units (× 1000): the same motion, scaled — the default cost follows the units
+    big = track_gaussians(Euclidean(2), 1000 * means, prec / 1e6, seq, x0, dt=0.1)
+    torch.testing.assert_close(big.states, 1000 * tr.states, rtol=1e-8, atol=1e-8)
+    # a slower sampling of the same sequence (every 2nd step, dt doubled) gives nearly the same path
+    half = track_gaussians(Euclidean(2), means, prec, seq[::2], x0, dt=0.2)
+    assert float((half.states - tr.states[::2]).norm(dim=-1).max()) < 0.15
+
+
+def test_reproduce_any_tp_hsmm_on_poses():
+    """A TP-HSMM on poses with pose frames, reproduced by LQT from the demonstrations' start:
+    the reference follows the demonstrated path (positions and orientations)."""
+    gen = torch.Generator().manual_seed(2)
+    f1 = Frame.from_pose(torch.tensor([0.2, 0.0, 0.1, 1.0, 0, 0, 0]))
+    f2 = Frame.from_pose(torch.tensor([0.5, 0.3, 0.1, 0.9238795, 0, 0, 0.3826834]))
+    seqs, worlds = [], []
+    for _ in range(3):
+        s = torch.linspace(0, 1, 40)[:, None]
+        pos = torch.cat([0.2 + 0.3 * s, 0.3 * s ** 2, 0.1 + 0.0 * s], -1) + 0.003 * torch.randn(40, 3, generator=gen)
+        quat = torch.cat([torch.cos(0.3 * s), 0 * s, 0 * s, torch.sin(0.3 * s)], -1)
+        world = torch.cat([pos, quat], -1)
+        worlds.append(world)
+        seqs.append(local_coordinates([f1, f2], world, POSE))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = TPHSMM(POSE, 5, 2).fit(seqs)
+        out = reproduce(m, [f1, f2], worlds[0][0], horizon=40, dt=0.02)
+    assert out.states.shape == (40, 7) and out.state_sequence[-1] == 4
+    assert torch.allclose(out.states[0], worlds[0][0])
+    mean_demo = torch.stack(worlds).mean(0)
+    err = POSE.dist(out.states, POSE.canonicalize(mean_demo))
+    # the path spans 0.4 m and 0.6 rad; the end lags (the last state is the mean of the last segment)
+    assert float(err.mean()) < 0.03 and float(err[:30].max()) < 0.05
+
+
+def test_library_reads_tptorch_num_threads():
+    code = "import torch; import tptorch.gaussian; print(torch.get_num_threads())"
+    env = dict(os.environ, TPTORCH_NUM_THREADS="1", PYTHONPATH=os.getcwd())
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"
+    env["TPTORCH_NUM_THREADS"] = "many"
+    bad = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert bad.returncode != 0 and "TPTORCH_NUM_THREADS" in bad.stderr
