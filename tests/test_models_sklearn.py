@@ -158,3 +158,31 @@ def test_library_reads_tptorch_num_threads():
     env["TPTORCH_NUM_THREADS"] = "many"
     bad = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert bad.returncode != 0 and "TPTORCH_NUM_THREADS" in bad.stderr
+
+
+def test_tp_models_have_the_scikit_learn_methods():
+    gen = torch.Generator().manual_seed(3)
+    frames = [Frame.from_matrix(torch.tensor([[0.0, -1.0], [1.0, 0.0]]), torch.tensor([1.0, 2.0])),
+              Frame.from_matrix(2 * torch.eye(2), torch.tensor([-1.0, 0.0]))]
+    seqs = []
+    for _ in range(3):
+        s = torch.linspace(0, 1, 50)[:, None]
+        world = torch.cat([s, torch.sin(3 * s)], -1) + 0.02 * torch.randn(50, 2, generator=gen)
+        seqs.append(local_coordinates(frames, world).numpy().astype(np.float32))  # numpy float32 accepted
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = TPHSMM(Euclidean(2), 3, 2)
+        assert m.fit(seqs) is m
+        x = torch.cat([torch.from_numpy(s).double() for s in seqs])
+        torch.testing.assert_close(m.predict_proba(x).sum(-1), torch.ones(150))
+        assert float(m.score(x)) == pytest.approx(float(m.score_samples(x).mean()))
+        k = 3 + 2 * (2 + 3) * 3 - 1  # free parameters: 2 priors + K P (D + D(D+1)/2)
+        assert float(m.bic(x)) == pytest.approx(-2 * float(m.score_samples(x).sum()) + k * np.log(150))
+        with pytest.raises(ValueError, match="n_init"):
+            m.fit(seqs, n_init=2)
+        m.fit(seqs, init="kmeans", n_init=3, generator=gen)
+    # samples of the world mixture for the frames: their mean is the mixture's
+    xs, comp = m.sample(20000, frames, generator=gen)
+    lw, world = m.gmm.world(frames)
+    expected = (lw.exp()[:, None] * world.mean).sum(0)
+    assert xs.shape == (20000, 2) and torch.allclose(xs.mean(0), expected, atol=0.02)

@@ -117,13 +117,38 @@ class TPHSMM(torch.nn.Module):
         """Observation-free most likely state sequence of length ``horizon`` (50 Hz steps) → ``(horizon,)``."""
         return hsmm.most_likely_states(self.dynamics, horizon, **kw)
 
+    # -- scikit-learn-style views of the spatial model (see TPGMM) ------------------------------
+    def predict_proba(self, x) -> Tensor:
+        """Posterior component probabilities of samples ``x (N, P, A)`` (time ignored) → ``(N, K)``."""
+        return self.gmm.predict_proba(x)
+
+    def score_samples(self, x) -> Tensor:
+        return self.gmm.score_samples(x)
+
+    def score(self, x) -> Tensor:
+        return self.gmm.score(x)
+
+    def bic(self, x) -> Tensor:
+        return self.gmm.bic(x)
+
+    def sample(self, n: int, frames=None, generator: Optional[torch.Generator] = None):
+        """Samples of the spatial mixture in the world for ``frames`` (see :meth:`TPGMM.sample`)."""
+        return self.gmm.sample(n, frames, generator)
+
     # -- training ------------------------------------------------------------------------------
     def fit(self, sequences: Sequence[Tensor], *, subsample: int = 1, init: str = "time",
             max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
-            generator: Optional[torch.Generator] = None) -> "TPHSMM":
-        """Fit with the number of components fixed at construction (see the module docstring)."""
+            generator: Optional[torch.Generator] = None, n_init: int = 1) -> "TPHSMM":
+        """Fit with the number of components fixed at construction (see the module docstring).
+        ``n_init > 1`` (with ``init="kmeans"``): restarts in one batch, the best by BIC kept.
+        Returns ``self``."""
+        if isinstance(n_init, bool) or not isinstance(n_init, int) or n_init < 1:
+            raise ValueError(f"n_init: expected a positive int (number of restarts), got {n_init!r}")
+        if n_init > 1 and init != "kmeans":
+            raise ValueError(f"n_init: restarts need a random start (init='kmeans'); init={init!r} is deterministic")
         model, _ = TPHSMM.fit_select(self.manifold, sequences, [self.n_components], subsample=subsample,
-                                     init=init, max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
+                                     init=init, restarts=n_init, max_iter=max_iter, tol=tol, ridge=ridge,
+                                     generator=generator)
         self.gmm = model.gmm
         self.dynamics = model.dynamics
         return self
