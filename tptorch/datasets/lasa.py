@@ -23,7 +23,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from ..frames import LinearFrame  # noqa: F401 (re-exported for users building planar frames)
+from ..frames import LinearFrame
 
 __all__ = ["DIRECTION_WINDOW", "N_COMPONENTS", "SUBSAMPLE", "Demonstration", "Shape", "fit_tp_gmr", "fit_tp_hsmm",
            "load", "moved_demonstrations", "names", "predict_tp_gmr", "random_rigid", "reproduce_tp_hsmm", "rmse",

@@ -14,7 +14,6 @@ cut along the time order of the samples, per demonstration with ``lengths=``) is
 
 from __future__ import annotations
 
-import math
 from typing import Optional, Sequence
 
 import torch
