@@ -186,3 +186,26 @@ def test_tp_models_have_the_scikit_learn_methods():
     lw, world = m.gmm.world(frames)
     expected = (lw.exp()[:, None] * world.mean).sum(0)
     assert xs.shape == (20000, 2) and torch.allclose(xs.mean(0), expected, atol=0.02)
+
+
+def test_chain_dynamics_visit_every_state_and_add_up_to_a_demonstration():
+    """A stroke that returns over itself: with left-to-right dynamics a demonstration may skip
+    states; the chain fit sees every state in every demonstration, so the mean durations add up to
+    the demonstrations' length and the planned sequence visits all states."""
+    gen = torch.Generator().manual_seed(4)
+    seqs = []
+    for T in (60, 66, 72):
+        s = torch.linspace(0, 1, T)[:, None]
+        xy = torch.cat([torch.sin(2 * np.pi * s), torch.sin(4 * np.pi * s)], -1)  # a figure eight
+        seqs.append((xy + 0.01 * torch.randn(T, 2, generator=gen))[:, None])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = TPHSMM(Euclidean(2), 6, 1).fit(seqs, topology="chain")
+    d = m.dynamics
+    assert float(d.duration_mean.sum()) == pytest.approx(66.0, abs=1e-9)  # the mean length, exactly
+    trans = d.log_transition.exp()
+    torch.testing.assert_close(trans[:-1].argmax(-1), torch.arange(1, 6))
+    seq = m.most_likely_states(66, final_state=5)
+    assert torch.equal(torch.unique_consecutive(seq), torch.arange(6))
+    with pytest.raises(ValueError, match="topology"):
+        m.fit_dynamics(seqs, topology="ring")

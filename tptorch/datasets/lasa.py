@@ -178,7 +178,9 @@ def predict_tp_gmr(model, start: LinearFrame, end: LinearFrame, n_steps: int, dt
 
 def fit_tp_hsmm(demos: list, n_components: int = N_COMPONENTS, subsample: int = SUBSAMPLE, **fit_kw):
     """A TP-HSMM on positions in the start and end frames, on the demonstrations resampled every
-    ``subsample``-th step (its time step is then ``subsample × dt``)."""
+    ``subsample``-th step (its time step is then ``subsample × dt``), with chain dynamics (every
+    state visited in order, see :meth:`~tptorch.models.tp_hsmm.TPHSMM.fit_dynamics`): strokes
+    that cross themselves otherwise get demonstrations that skip states and distorted durations."""
     from ..frames import local_coordinates
     from ..manifolds import Euclidean
     from ..models.tp_hsmm import TPHSMM
@@ -186,6 +188,7 @@ def fit_tp_hsmm(demos: list, n_components: int = N_COMPONENTS, subsample: int = 
     seqs = [local_coordinates(list(start_end_frames(d.position)), d.position)[::subsample] for d in demos]
     fit_kw.setdefault("tol", 1e-5)
     fit_kw.setdefault("max_iter", 200)
+    fit_kw.setdefault("topology", "chain")
     return TPHSMM(Euclidean(2), n_components, 2).fit(seqs, **fit_kw)
 
 

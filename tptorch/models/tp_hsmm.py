@@ -25,12 +25,14 @@ Training (:meth:`TPHSMM.fit` / :meth:`TPHSMM.fit_select`), per the usual TP-HSMM
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional, Sequence
 
 import torch
 from torch import Tensor
 
 from ..manifolds import Manifold
+from ..settings import NumericalWarning
 from . import hsmm
 from .hsmm import HSMMDynamics
 from .tp_gmm import TPGMM, RidgeLike, component_log_prob, e_step
@@ -138,17 +140,17 @@ class TPHSMM(torch.nn.Module):
     # -- training ------------------------------------------------------------------------------
     def fit(self, sequences: Sequence[Tensor], *, subsample: int = 1, init: str = "time",
             max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
-            generator: Optional[torch.Generator] = None, n_init: int = 1) -> "TPHSMM":
+            generator: Optional[torch.Generator] = None, n_init: int = 1, topology: str = "left_to_right") -> "TPHSMM":
         """Fit with the number of components fixed at construction (see the module docstring).
         ``n_init > 1`` (with ``init="kmeans"``): restarts in one batch, the best by BIC kept.
-        Returns ``self``."""
+        ``topology``: see :meth:`fit_dynamics`. Returns ``self``."""
         if isinstance(n_init, bool) or not isinstance(n_init, int) or n_init < 1:
             raise ValueError(f"n_init: expected a positive int (number of restarts), got {n_init!r}")
         if n_init > 1 and init != "kmeans":
             raise ValueError(f"n_init: restarts need a random start (init='kmeans'); init={init!r} is deterministic")
         model, _ = TPHSMM.fit_select(self.manifold, sequences, [self.n_components], subsample=subsample,
                                      init=init, restarts=n_init, max_iter=max_iter, tol=tol, ridge=ridge,
-                                     generator=generator)
+                                     generator=generator, topology=topology)
         self.gmm = model.gmm
         self.dynamics = model.dynamics
         return self
@@ -157,9 +159,9 @@ class TPHSMM(torch.nn.Module):
     def fit_select(cls, manifold: Manifold, sequences: Sequence[Tensor], candidates: Sequence[int], *,
                    subsample: int = 1, init: str = "time", restarts: int = 1,
                    max_iter: int = 100, tol: float = 1e-6, ridge: RidgeLike = None,
-                   generator: Optional[torch.Generator] = None):
+                   generator: Optional[torch.Generator] = None, topology: str = "left_to_right"):
         """Fit every candidate K (× restarts) in one padded EM batch, choose by BIC, then fit the
-        dynamics. ``sequences``: list of M tensors ``(T_m, P, A)``.
+        dynamics (``topology``: see :meth:`fit_dynamics`). ``sequences``: list of M tensors ``(T_m, P, A)``.
 
         Returns ``(model, report)``; report has ``candidates``, ``bic``, ``loglik``, ``chosen_k``,
         ``history`` (EM mean log-likelihood per sample, per iteration and candidate),
@@ -181,12 +183,13 @@ class TPHSMM(torch.nn.Module):
         phase = torch.cat([torch.arange(s.shape[0], dtype=x.dtype) / s.shape[0] for s in sub])
         gmm, report = TPGMM.fit_select(manifold, x, P, candidates, restarts=restarts, init=init, phase=phase,
                                        max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
-        model = cls.from_mixture(gmm, x, phase, seqs)
+        model = cls.from_mixture(gmm, x, phase, seqs, topology=topology)
         report.update(n_samples=int(x.shape[0]), subsample=subsample)
         return model, report
 
     @classmethod
-    def from_mixture(cls, gmm: TPGMM, x: Tensor, phase: Tensor, seqs: list[Tensor]) -> "TPHSMM":
+    def from_mixture(cls, gmm: TPGMM, x: Tensor, phase: Tensor, seqs: list[Tensor], *,
+                     topology: str = "left_to_right") -> "TPHSMM":
         """A TP-HSMM from a fitted TP-GMM (unbatched): components put in temporal order (mean phase
         of ``x (N, P, A)`` under the posterior, ``phase (N,)`` in [0, 1)), then transitions and
         durations fitted to the demonstrations ``seqs`` (each ``(T_m, P, A)``) by
@@ -196,13 +199,24 @@ class TPHSMM(torch.nn.Module):
         gmm.permute_components(torch.argsort(mean_phase))
         model = cls(gmm.manifold, gmm.n_components, gmm.n_frames, dtype=x.dtype)
         model.gmm = gmm
-        model.dynamics = model.fit_dynamics(seqs)
+        model.dynamics = model.fit_dynamics(seqs, topology=topology)
         return model
 
-    def fit_dynamics(self, seqs: list[Tensor]) -> HSMMDynamics:
-        """Left-to-right transitions and Gaussian durations from the demonstrations ``seqs`` (each
-        ``(T_m, P, A)``): a monotone arg-max segmentation gives rough dynamics, Viterbi under them
-        the final state sequences."""
+    def fit_dynamics(self, seqs: list[Tensor], *, topology: str = "left_to_right") -> HSMMDynamics:
+        """Transitions and Gaussian durations from the demonstrations ``seqs`` (each ``(T_m, P, A)``).
+
+        ``topology="left_to_right"`` (default): a monotone arg-max segmentation gives rough
+        dynamics, Viterbi under them the final state sequences; a demonstration may skip states.
+        ``topology="chain"``: every demonstration visits every state in order (0 → 1 → … → K−1):
+        explicit-duration Viterbi under a chain with broad durations (mean and std T/K), then
+        once more under the chain fitted to that segmentation. Each state's duration is then seen
+        in every demonstration, so the mean durations add up to a demonstration's length, and an
+        observation-free state sequence is not squeezed unevenly (drawn trajectories, LASA).
+        """
+        if topology == "chain":
+            return self._fit_chain(seqs)
+        if topology != "left_to_right":
+            raise ValueError(f"topology: expected 'left_to_right' or 'chain', got {topology!r}")
         K = self.n_components
         emissions = [component_log_prob(self.gmm, s) for s in seqs]  # (T_m, K) each, full rate
         log_w = self.gmm.log_weights
@@ -218,3 +232,22 @@ class TPHSMM(torch.nn.Module):
         if any(bool((r < 0).any()) for r in refined):
             refined = first  # no admissible segmentation under the rough model: keep the monotone argmax
         return HSMMDynamics.fit(refined, K, left_to_right=True)
+
+    def _fit_chain(self, seqs: list[Tensor]) -> HSMMDynamics:
+        K = self.n_components
+        short = [m for m, q in enumerate(seqs) if q.shape[0] < K]
+        if short:
+            raise ValueError(f"sequences: demonstrations {short} have fewer than K = {K} steps; a chain visits every state")
+        emissions = [component_log_prob(self.gmm, q) for q in seqs]
+        longest = max(q.shape[0] for q in seqs)
+        dyn = HSMMDynamics.left_to_right(K, longest / K, longest / K)
+        for _ in range(2):
+            segs = [hsmm.viterbi(dyn, e, max_duration=longest).states for e in emissions]
+            if any(bool((q < 0).any()) for q in segs):
+                raise ValueError("sequences: no segmentation of a demonstration visits every state in order")
+            durs = torch.stack([torch.bincount(q, minlength=K).to(torch.float64) for q in segs])  # (M, K)
+            std = durs.std(0, unbiased=False) if durs.shape[0] > 1 else torch.ones(K, dtype=torch.float64)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", NumericalWarning)  # stds below the floor are raised, as documented
+                dyn = HSMMDynamics.left_to_right(K, durs.mean(0).clamp_min(1.0), std.clamp_min(hsmm.MIN_DURATION_STD))
+        return dyn
