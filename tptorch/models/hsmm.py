@@ -68,8 +68,8 @@ DURATION_SUPPORT_STDS: float = 4.0
 #: left-to-right model), so that a transition unseen in a handful of demonstrations is unlikely,
 #: not impossible.
 TRANSITION_PSEUDOCOUNT: float = 1e-2
-#: Pseudocount added by :meth:`HSMMDynamics.fit` to the initial-state counts (every state; state 0
-#: only for a left-to-right model).
+#: Pseudocount added by :meth:`HSMMDynamics.fit` to the initial-state counts of every state (a
+#: left-to-right model always starts in state 0 and does not use it).
 INITIAL_PSEUDOCOUNT: float = 1e-2
 #: Accepted deviation of a probability vector's sum from 1 at the public boundary.
 STOCHASTIC_TOLERANCE: float = 1e-6
@@ -321,7 +321,7 @@ class HSMMDynamics(torch.nn.Module):
         Each sequence is cut into segments (maximal runs of one state). Then:
 
         - initial distribution: counts of each demonstration's first state + ``initial_pseudocount``
-          (on every state; on state 0 only when ``left_to_right``), normalised;
+          on every state, normalised; a ``left_to_right`` model starts in state 0 (π = e_0);
         - transitions: counts of state changes i → j between consecutive segments of a
           demonstration + ``transition_pseudocount`` on every allowed j ≠ i (only j > i when
           ``left_to_right``; observed backward changes are then dropped, with a warning), rows
@@ -385,7 +385,11 @@ class HSMMDynamics(torch.nn.Module):
         # --- initial distribution
         initial_counts = torch.bincount(segment_state[segment_first_in_demo], minlength=K).to(torch.float64)
         if left_to_right:
-            initial_counts[0] += initial_pseudocount
+            # A left-to-right chain starts in its first state: a demonstration whose first
+            # samples fall in a later state (a short or missed first segment) does not license
+            # skipping state 0, and Viterbi under this model re-segments it from state 0.
+            initial_counts = torch.zeros(K, dtype=torch.float64)
+            initial_counts[0] = 1.0
         else:
             initial_counts += initial_pseudocount
         initial = initial_counts / initial_counts.sum()

@@ -2,17 +2,24 @@
 
 Two methods behind :func:`optimize_free_parameters`:
 
-- ``"nelder-mead"`` — the paper's baseline: scipy's Nelder–Mead, one scene at a time, free
+- ``"nelder-mead"`` — the paper's baseline: scipy's Nelder–Mead with the adaptive,
+  dimension-dependent coefficients of Gao & Han (2012) (reflection 1, expansion 1 + 2/n,
+  contraction 0.75 − 1/(2n), shrink 1 − 1/n for n searched coordinates), one scene at a time, free
   parameters optimised one after another, and within a free parameter first along the coordinate
-  with the largest demonstrated variance, then the two largest, and so on (each stage warm-started
-  from the last), every evaluation iterating the Gaussian products to convergence.
+  with the largest *scaled* demonstrated variance (variance relative to the square of the
+  coordinate's search range, so that metres and radians compare), then the two largest, and so
+  on (each stage warm-started from the last), over the searched coordinates only (a coordinate
+  fixed by the bounds or overwritten by ``project``, like a resting z, is not a stage), every
+  evaluation iterating the Gaussian products to convergence.
 - ``"gradient"`` — ours: all scenes × several starts in one batch, Adam on the free parameters
   with gradients through a fixed number of Newton iterations of every Gaussian product (the
   paper calls these gradients intractable; autograd makes them routine), best-so-far kept per
   start, and the winner of each scene re-evaluated with converged products.
 
 Free parameters are vectors ``(x, y, z, yaw)`` (see :mod:`.free_parameters`), scaled by the
-demonstrated standard deviation of each coordinate (``scale``) and kept inside ``bounds``.
+demonstrated standard deviation of each coordinate (``scale``) and kept inside ``bounds``: x, y, z
+clamped, yaw wrapped (a heading is periodic; clamping it would put a wall at ±π that the
+optimisers cannot cross, :func:`constrain`).
 """
 
 from __future__ import annotations
@@ -35,6 +42,48 @@ from .sequence import evaluate_sequence, soft_minimum
 DEFAULT_SCALE = (0.05, 0.05, 0.01, 0.3)
 #: Default box bounds of (x, y, z, yaw): the reachable table area, yaw in [-π, π].
 DEFAULT_BOUNDS = ((0.15, -0.6, 0.0, -math.pi), (0.8, 0.6, 0.2, math.pi))
+
+
+#: Index of yaw in a free-parameter vector.
+YAW = 3
+
+
+def wrap_angle(a: Tensor, centre=0.0) -> Tensor:
+    """``a`` wrapped into ``[centre − π, centre + π)`` (differentiable, gradient 1 a.e.)."""
+    return centre + torch.remainder(a - centre + math.pi, 2 * math.pi) - math.pi
+
+
+def constrain(v: Tensor, low: Tensor, high: Tensor) -> Tensor:
+    """Vectors ``(..., 4)`` inside the bounds ``low, high (4,)``: x, y, z clamped; yaw wrapped into
+    the turn centred on the middle of its bounds, then clamped (a no-op when the bounds span a full
+    turn, as the default [−π, π] does)."""
+    centre = 0.5 * (low[YAW] + high[YAW])
+    yaw = wrap_angle(v[..., YAW : YAW + 1], centre)
+    v = torch.cat([v[..., :YAW], yaw, v[..., YAW + 1 :]], -1)
+    return torch.maximum(torch.minimum(v, high), low)
+
+
+def searched_coordinates(low: Tensor, high: Tensor, n_slots: int, project=None) -> Tensor:
+    """Which coordinates of each free slot are searched: bool ``(S, 4)``.
+
+    A coordinate is not searched when its bounds pin it (``low == high``) or when ``project``
+    overwrites it (its output does not move when its input does, like the resting z of
+    :func:`tptorch.experiments.scenes.resting_projection`), probed at a few points inside the bounds.
+    """
+    mask = (high > low).expand(n_slots, 4).clone()
+    if project is None:
+        return mask
+    span = torch.where(high > low, high - low, torch.ones_like(high))
+    moves = torch.zeros(n_slots, 4, dtype=torch.bool)
+    with torch.no_grad():
+        for frac in (0.31, 0.5, 0.77):  # a few interior points (a projection may be piecewise)
+            base = (low + frac * span).expand(1, n_slots, 4).clone()
+            out = project(base)
+            for k in range(4):
+                step = base.clone()
+                step[..., k] = step[..., k] + 1e-3 * span[k]
+                moves[:, k] |= (project(step)[0, :, k] - out[0, :, k]).abs() > 1e-9 * span[k]
+    return mask & moves
 
 
 @dataclass
@@ -167,6 +216,8 @@ def optimize_free_parameters(
     candidates : (C, S, 4), optional — shared candidate vectors (e.g. optima of neighbouring scenes);
         with ``method="search"`` the best of them and ``init`` starts each scene's search.
     spread : initial search spread of ``"search"``, in units of ``scale``.
+    nm_max_evaluations : the baseline's budget of objective evaluations per scene and free
+        parameter, split evenly over its stages; ``nm_tolerance`` its xatol and fatol.
     project : optional map of vectors ``(..., S, 4) → (..., S, 4)`` applied to every candidate,
         e.g. setting z to the height of the surface at (x, y) so that a destination is always a
         place where the object can rest (see :func:`tptorch.experiments.scenes.resting_projection`).
@@ -183,7 +234,7 @@ def optimize_free_parameters(
         raise ValueError(f"scale: every coordinate's scale must be positive, got {scale_t.tolist()}")
     low = torch.as_tensor(bounds[0], dtype=dtype)
     high = torch.as_tensor(bounds[1], dtype=dtype)
-    init = torch.maximum(torch.minimum(init.to(dtype), high), low)
+    init = constrain(init.to(dtype), low, high)
     if method not in ("search", "gradient", "nelder-mead", "nelder_mead", "baseline"):
         raise ValueError(f"method: expected 'search', 'gradient' or 'nelder-mead', got {method!r}")
     t0 = time.perf_counter()
@@ -204,7 +255,8 @@ def optimize_free_parameters(
         best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
                                   learning_rate, product_iterations, chunk_size, generator)
     else:
-        best_v, evals = _nelder_mead(objective, init, scale_t, low, high, nm_max_evaluations, nm_tolerance)
+        searched = searched_coordinates(low, high, S, project)
+        best_v, evals = _nelder_mead(objective, init, scale_t, low, high, nm_max_evaluations, nm_tolerance, searched)
         method = "nelder-mead"
     if project is not None:
         best_v = project(best_v)
@@ -223,7 +275,7 @@ def _best_candidate(objective, init, candidates, low, high, chunk_size):
     """The best of the start and shared ``candidates (C, S, 4)`` per scene, evaluated in batches."""
     B, S, _ = init.shape
     cand = torch.cat([init.unsqueeze(1), candidates.to(init).expand(B, -1, S, 4)], 1)
-    cand = torch.maximum(torch.minimum(cand, high), low)
+    cand = constrain(cand, low, high)
     C = cand.shape[1]
     c = torch.empty(B, C, dtype=init.dtype)
     per_chunk = max(1, chunk_size // C)
@@ -260,7 +312,7 @@ def _batched_search(objective, init, scale, low, high, population, generations, 
         for _ in range(generations):
             z = torch.randn(B, population, S, 4, generator=generator, dtype=init.dtype)
             z[:, 0] = 0.0  # the current mean is always a candidate
-            cand = torch.maximum(torch.minimum(mean.unsqueeze(1) + z * std.unsqueeze(1), high), low)
+            cand = constrain(mean.unsqueeze(1) + z * std.unsqueeze(1), low, high)
             c = torch.empty(B, population, dtype=init.dtype)
             for b0 in range(0, B, per_chunk):
                 b1 = min(B, b0 + per_chunk)
@@ -289,7 +341,7 @@ def _gradient(objective, init, scale, low, high, n_starts, steps, lr, product_it
     # Starts: the given estimate, then draws around it with the demonstrated spread.
     noise = torch.randn(B, n_starts - 1, S, 4, generator=generator, dtype=init.dtype)
     starts = torch.cat([init.unsqueeze(1), init.unsqueeze(1) + noise * scale], 1)  # (B, n, S, 4)
-    starts = torch.maximum(torch.minimum(starts, high), low)
+    starts = constrain(starts, low, high)
     per_chunk = max(1, chunk_size // n_starts)
     out = []
     evals = 0
@@ -302,7 +354,7 @@ def _gradient(objective, init, scale, low, high, n_starts, steps, lr, product_it
         best_c = torch.full((v0.shape[0],), -math.inf, dtype=v0.dtype)
         best_v = v0.clone()
         for _ in range(steps):
-            v = torch.maximum(torch.minimum(v0 + z * scale, high), low)
+            v = constrain(v0 + z * scale, low, high)
             c = sub(v, product_iterations=product_iterations)
             evals += v.shape[0]
             with torch.no_grad():
@@ -319,38 +371,59 @@ def _gradient(objective, init, scale, low, high, n_starts, steps, lr, product_it
     return torch.cat(out, 0), evals
 
 
-def _nelder_mead(objective, init, scale, low, high, max_evals, tol):
+def nelder_mead_stages(scale: Tensor, low: Tensor, high: Tensor, searched: Tensor) -> list[list[list[int]]]:
+    """The baseline's stages per free slot: ``[[c1], [c1, c2], …]`` over the searched coordinates of
+    ``scale (S, 4)``, ordered by scaled variance ``(scale / (high − low))²`` (largest first; the
+    demonstrated spread as a fraction of the search range, comparable across metres and radians)."""
+    span = torch.where(high > low, high - low, torch.ones_like(high))
+    stages = []
+    for s in range(scale.shape[0]):
+        score = (scale[s] / span) ** 2
+        order = [k for k in torch.argsort(score, descending=True).tolist() if bool(searched[s, k])]
+        stages.append([order[:k] for k in range(1, len(order) + 1)])
+    return stages
+
+
+def _nelder_mead(objective, init, scale, low, high, max_evals, tol, searched):
     from scipy.optimize import minimize
 
     B, S, _ = init.shape
     result = init.clone()
     evals = 0
+    stages = nelder_mead_stages(scale, low, high, searched)
+    full_turn = float(high[YAW] - low[YAW]) >= 2 * math.pi - 1e-9
     for b in range(B):
         one = objective.select(torch.tensor([b]))
         v = init[b].clone()
         for s in range(S):  # free parameters one after another
-            order = torch.argsort(scale[s], descending=True).tolist()
-            for k in range(1, 5):  # first the most-varied coordinate, then the top two, ...
-                dims = order[:k]
+            for dims in stages[s]:  # first the most-varied coordinate, then the top two, ...
+                k = len(dims)
                 x0 = ((v[s, dims] - init[b, s, dims]) / scale[s, dims]).numpy()
 
-                def f(x, s=s, dims=dims):
+                def point(x, s=s, dims=dims):
                     w = v.clone()
                     w[s, dims] = init[b, s, dims] + torch.from_numpy(np.asarray(x)).to(w.dtype) * scale[s, dims]
+                    return constrain(w, low, high)
+
+                def f(x):
                     with torch.no_grad():
-                        c = one(w.unsqueeze(0))
-                    c = float(c[0])
+                        c = float(one(point(x).unsqueeze(0))[0])
                     return -c if math.isfinite(c) else 1e300
 
                 lo = ((low[dims] - init[b, s, dims]) / scale[s, dims]).numpy()
                 hi = ((high[dims] - init[b, s, dims]) / scale[s, dims]).numpy()
+                # A heading is periodic: no bounds on yaw (``point`` wraps it), the others clipped.
+                box = [(None, None) if (d == YAW and full_turn) else (float(a), float(c))
+                       for d, a, c in zip(dims, lo, hi)]
+                lo_c = np.array([-np.inf if a is None else a for a, _ in box])
+                hi_c = np.array([np.inf if c is None else c for _, c in box])
                 # Initial simplex: one demonstrated standard deviation along each coordinate.
                 simplex = np.vstack([x0] + [x0 + np.eye(k)[i] for i in range(k)])
-                simplex = np.clip(simplex, lo, hi)
-                res = minimize(f, x0, method="Nelder-Mead", bounds=list(zip(lo, hi)),
-                               options={"maxfev": max_evals // 4, "xatol": tol, "fatol": tol,
-                                        "initial_simplex": simplex})
+                simplex = np.clip(simplex, lo_c, hi_c)
+                res = minimize(f, x0, method="Nelder-Mead", bounds=box,
+                               options={"maxfev": max(1, max_evals // max(1, len(stages[s]))), "xatol": tol, "fatol": tol,
+                                        "initial_simplex": simplex, "adaptive": True})
                 evals += int(res.nfev)
-                v[s, dims] = init[b, s, dims] + torch.from_numpy(res.x).to(v.dtype) * scale[s, dims]
+                v = point(res.x)
         result[b] = v
     return result, evals
