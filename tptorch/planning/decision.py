@@ -9,6 +9,15 @@ The paper prints ``min{c_min, c_a}``; a lower bound clamps from below, so it mus
 an alternative must beat the requested sequence by α, and a hopeless requested sequence
 (c_a ≪ c_min) is only compared against c_min, so RI stays on a readable scale.
 
+The paper's rule can lose to the fixed alternative where a is hopeless: with c_a ≪ c_min and
+c_a' just above c_min (c_a = −3000, c_a' = −5: RI = 0.5) it keeps a, which then fails while a'
+succeeds. :class:`DecisionRule`'s default ``mode="floor"`` therefore also takes a' when the
+requested sequence is below the floor and the alternative beats it by the same margin α:
+
+    choose a'  ⇔  RI > 1   or   (c_a < c_min  and  (c_a' − c_a) / α > 1).
+
+Above the floor both modes agree; ``mode="paper"`` is the rule as printed (with ``max``).
+
 Beyond the paper's fixed pair (a, a'), :func:`plan_task` also searches *where* to insert each
 transition macro of the task into the requested sequence, optimises every candidate's free
 parameters, and keeps the best.
@@ -29,13 +38,50 @@ from .sequence import SequenceEvaluation, evaluate_sequence
 from .task import Task
 
 
+#: Default tolerance (confidence units) of :func:`plan_task`'s largest-margin choice of free
+#: parameters (:func:`tptorch.planning.optimize.robust_refinement`); None turns it off.
+ROBUST_TOLERANCE = 1.0
+
+#: Modes of :class:`DecisionRule`.
+RULE_MODES = ("floor", "paper")
+
+
 @dataclass(frozen=True)
 class DecisionRule:
+    """When to use an alternative a' instead of the requested a (see the module docstring).
+
+    ``mode="paper"``: RI > 1. ``mode="floor"`` (default): RI > 1, or a below ``c_min`` and a'
+    above it by more than ``alpha`` — a hopeless request never beats a far better alternative.
+    """
+
     c_min: float = -10.0
     alpha: float = 10.0
+    mode: str = "floor"
+
+    def __post_init__(self):
+        if self.mode not in RULE_MODES:
+            raise ValueError(f"mode: expected one of {RULE_MODES}, got {self.mode!r}")
+        if not self.alpha > 0:
+            raise ValueError(f"alpha: must be positive, got {self.alpha}")
 
     def relative_improvement(self, c_alternative: Tensor, c_requested: Tensor) -> Tensor:
         return relative_improvement(c_alternative, c_requested, self.c_min, self.alpha)
+
+    def prefer_alternative(self, c_alternative: Tensor, c_requested: Tensor) -> Tensor:
+        """bool, elementwise: whether the rule takes the alternative."""
+        c_alternative = torch.as_tensor(c_alternative)
+        c_requested = torch.as_tensor(c_requested, dtype=c_alternative.dtype)
+        take = self.relative_improvement(c_alternative, c_requested) > 1
+        if self.mode == "floor":
+            take = take | ((c_requested < self.c_min) & ((c_alternative - c_requested) / self.alpha > 1))
+        return take
+
+    @property
+    def description(self) -> str:
+        paper = "(c_alt - max(c_min, c_requested)) / alpha > 1"
+        if self.mode == "paper":
+            return paper
+        return paper + " or (c_requested < c_min and (c_alt - c_requested) / alpha > 1)"
 
 
 def relative_improvement(c_alternative, c_requested, c_min: float = -10.0, alpha: float = 10.0):
@@ -119,7 +165,8 @@ class Decision:
                 "best_alternative": list(alt.sequence) if alt else None,
                 "best_alternative_confidence": float(alt.confidence[b]) if alt else None,
                 "relative_improvement": float(self.relative_improvement[b]) if alt else None,
-                "rule": "(c_alt - max(c_min, c_requested)) / alpha > 1",
+                "rule": self.rule.description,
+                "rule_mode": self.rule.mode,
                 "c_min": self.rule.c_min,
                 "alpha": self.rule.alpha,
             },
@@ -187,10 +234,15 @@ def plan_task(
     method: str = "search",
     search: bool = True,
     rule: Optional[DecisionRule] = None,
+    robust_tolerance: Optional[float] = ROBUST_TOLERANCE,
     **optimizer_options,
 ) -> Decision:
     """Evaluate the requested sequence, its alternatives and (``search``) every insertion of each
     transition macro, optimise free parameters (``method``), and decide per scene.
+
+    ``robust_tolerance``: among free parameters within this much confidence of the optimum, take
+    the ones with the largest margin (:func:`~tptorch.planning.optimize.robust_refinement`);
+    None keeps the plain optimum. ``rule`` defaults to the task's c_min and α in ``"floor"`` mode.
 
     ``robot (B, 8)``, ``objects {name: (B, 7)}``; ``skills`` maps names to trained skills.
     """
@@ -212,7 +264,7 @@ def plan_task(
         if slots:
             init, scale = rough_estimate(sks, slots, robot, objects)
             res = optimize_free_parameters(sks, robot, objects, slots, init, method=method, scale=scale,
-                                           **optimizer_options)
+                                           robust_tolerance=robust_tolerance, **optimizer_options)
             free = res.free_dicts(len(sks))
             vectors = res.vectors
         else:
@@ -228,7 +280,7 @@ def plan_task(
         best = alt_conf.argmax(-1)
         best_c = alt_conf.gather(-1, best[:, None]).squeeze(-1)
         ri = rule.relative_improvement(best_c, base)
-        chosen = torch.where(ri > 1, best + 1, torch.zeros_like(best))
+        chosen = torch.where(rule.prefer_alternative(best_c, base), best + 1, torch.zeros_like(best))
         best_index = best + 1
     else:
         ri = torch.zeros(B, dtype=base.dtype)

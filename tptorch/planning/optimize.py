@@ -147,7 +147,8 @@ class _Objective:
         out.objects = {k: v[index] for k, v in self.objects.items()}
         return out
 
-    def __call__(self, vectors: Tensor, product_iterations=None) -> Tensor:
+    def terms(self, vectors: Tensor, product_iterations=None) -> tuple[Tensor, Tensor]:
+        """``(c_a (B,), per-skill confidences from the first free step on (B, H − first))``."""
         if self.project is not None:
             vectors = self.project(vectors)
         free = [{} for _ in self.skills]
@@ -156,7 +157,10 @@ class _Objective:
             free[slot.step][slot.name] = poses[:, s]
         ev = evaluate_sequence(self.skills[self.first :], self.robot, self.objects, free[self.first :],
                                product_iterations=product_iterations, validate=False)
-        return soft_minimum(torch.cat([self.prefix, ev.per_skill], -1))
+        return soft_minimum(torch.cat([self.prefix, ev.per_skill], -1)), ev.per_skill
+
+    def __call__(self, vectors: Tensor, product_iterations=None) -> Tensor:
+        return self.terms(vectors, product_iterations)[0]
 
 
 def _check(skills, robot, objects, slots, init):
@@ -198,6 +202,7 @@ def optimize_free_parameters(
     candidates: Optional[Tensor] = None,
     spread: float = 2.0,
     project=None,
+    robust_tolerance: Optional[float] = None,
 ) -> OptimizationResult:
     """Maximise the sequence confidence over the free parameters, for B scenes.
 
@@ -221,6 +226,12 @@ def optimize_free_parameters(
     project : optional map of vectors ``(..., S, 4) → (..., S, 4)`` applied to every candidate,
         e.g. setting z to the height of the surface at (x, y) so that a destination is always a
         place where the object can rest (see :func:`tptorch.experiments.scenes.resting_projection`).
+    robust_tolerance : optional; when given, a second search (:func:`robust_refinement`) moves
+        each optimum to the destination with the largest *margin* — the lowest per-skill
+        confidence from the first free skill on — among those whose c_a is within this tolerance
+        of the optimum's. Once the later skills are confident c_a is flat in the free parameters
+        (it equals the fixed first skill's confidence), so the optimum alone does not say which
+        destination to use; the margin picks the one furthest from every later skill's edge.
     """
     slots = list(slots)
     robot = robot.detach()
@@ -267,8 +278,55 @@ def optimize_free_parameters(
         worse = c < c0
         best_v = torch.where(worse[:, None, None], init, best_v)
         c = torch.where(worse, c0, c)
+    if robust_tolerance is not None:
+        if not robust_tolerance >= 0:
+            raise ValueError(f"robust_tolerance: expected a confidence difference >= 0 (or None), got {robust_tolerance}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)  # as in the search; re-evaluated below
+            best_v, more = robust_refinement(objective, best_v, c, float(robust_tolerance), scale_t, low, high,
+                                             population=population, generations=generations, elites=elites,
+                                             chunk_size=chunk_size, generator=generator)
+        evals += more
+        if project is not None:
+            best_v = project(best_v)
+        with torch.no_grad():
+            c = objective(best_v)
     return OptimizationResult(slots, best_v, pose_from_vector(best_v), c, c0, evals,
                               time.perf_counter() - t0, method)
+
+
+def robust_refinement(objective, vectors: Tensor, confidence: Tensor, tolerance: float, scale: Tensor, low: Tensor,
+                      high: Tensor, *, population: int = 32, generations: int = 6, elites: int = 6,
+                      spread: float = 1.0, chunk_size: int = 4096, generator=None) -> tuple[Tensor, int]:
+    """Largest-margin free parameters among the near-optimal ones, for B scenes.
+
+    Maximises the margin m(v) = min_h c_{a_h}(v) over the skills from the first free step on,
+    subject to c_a(v) ≥ c_a(v*) − ``tolerance`` (``vectors (B, S, 4)`` = v*, ``confidence (B,)`` =
+    c_a(v*)), by the same batched cross-entropy search as ``method="search"`` started at v* with
+    ``spread`` demonstrated standard deviations. Candidates that break the constraint rank below
+    every one that keeps it (among themselves by c_a); v* keeps it, so the result never has a
+    smaller margin than v*, nor a c_a below the tolerance. Returns ``(vectors (B, S, 4),
+    evaluations)``.
+    """
+    c_floor = confidence - tolerance
+
+    class _Margin:
+        def __init__(self, obj, floor):
+            self.obj, self.floor = obj, floor
+
+        def select(self, index):
+            return _Margin(self.obj.select(index), self.floor[index])
+
+        def __call__(self, v, product_iterations=None):
+            c, per_skill = self.obj.terms(v, product_iterations)
+            margin = per_skill.min(-1).values
+            ok = torch.isfinite(c) & (c >= self.floor) & torch.isfinite(margin)
+            below = -1e12 + torch.clamp(torch.nan_to_num(c, nan=-1e11, neginf=-1e11), min=-1e11, max=0.0)
+            return torch.where(ok, margin, below)
+
+    margin_objective = _Margin(objective, c_floor)
+    return _batched_search(margin_objective, vectors, scale, low, high, population, generations, elites, None,
+                           chunk_size, generator, spread)
 
 
 def _best_candidate(objective, init, candidates, low, high, chunk_size):
