@@ -110,8 +110,11 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         from tptorch.experiments.scenes import resting_projection
 
+        from tptorch.calibration import load_calibration
+
         decision = plan_task(task, skills, robot, objects, method=args.method, search=not args.no_search,
-                             generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config))
+                             generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config),
+                             calibration=load_calibration(args.skills))
         elapsed = time.perf_counter() - t0
         results = []
         for b in range(poses.shape[0]):

@@ -93,3 +93,21 @@ def test_robust_refinement_finds_the_largest_margin_destination(gen):
     assert bool((torch.minimum(place_c, pick_c) < margin_mid - 0.5).any())
     with pytest.raises(ValueError, match="robust_tolerance"):
         optimize_free_parameters(skills, robot, objects, [FreeSlot(1, "d")], init, robust_tolerance=-1.0, **kw)
+
+
+def test_decision_json_reports_calibrated_success_probability(gen):
+    from tptorch.calibration import SuccessCalibration
+
+    skills = {"pick": Pick([0.45, 0.25], 0.01, c0=5.0), "place": Place([0.45, 0.25], 0.0, sigma=0.3, c0=5.0)}
+    task = Task(name="t", sequence=("pick",), transitions=(("place",),))
+    robot, _ = _scene(2, gen)
+    o = pose_from_vector(torch.tensor([[0.2, -0.3, 0.01, 0.0], [0.45, 0.25, 0.01, 0.0]]))
+    cal = SuccessCalibration.fit([-50.0, -20.0, -5.0, 0.0, 3.0, 5.0], [False, False, True, False, True, True])
+    d = plan_task(task, skills, robot, {"o": o}, method="search", calibration=cal)
+    for b in range(2):
+        for js in d.to_json(b)["candidates"]:
+            assert js["success_probability"] == pytest.approx(float(cal.predict(js["confidence"])), abs=1e-4)
+    # the far box's requested pick is hopeless, its calibrated probability the lowest block's
+    assert d.to_json(0)["candidates"][0]["success_probability"] == pytest.approx(float(cal.probability[0]), abs=1e-4)
+    plain = plan_task(task, skills, robot, {"o": o}, method="search")
+    assert all(js["success_probability"] is None for js in plain.to_json(0)["candidates"])

@@ -8,6 +8,15 @@ and per support (table/platform), the ROC AUC of confidence vs. success, a succe
 a JSON file. Episodes run in parallel worker processes with a progress bar.
 
     python -m tptorch.experiments.validate --skills outputs/skills --grid 5x4 --workers 2
+    python -m tptorch.experiments.validate --poses random --n 100 --seed 1 --calibrate   # held-out sweep
+
+``--poses random`` draws box poses uniformly over the sweep area (table and platform) with
+headings uniform over the demonstrated range of the box's support (:func:`random_poses`).
+``--calibrate`` fits the confidence → success-probability map on the sweep's episodes and stores
+it with the library (``<skills>/calibration.json``, :mod:`tptorch.calibration`); without it, a
+stored map is scored on the sweep (Brier score against the base-rate predictor) and drawn in a
+reliability diagram. ``--compare-robust`` also executes a' at the plain optimum of its free
+parameters (without the largest-margin choice) where that differs.
 """
 
 from __future__ import annotations
@@ -23,6 +32,8 @@ from typing import Optional
 
 import numpy as np
 import torch
+
+from ..planning.free_parameters import vector_from_pose
 
 TASK_FILES = {"task1": "configs/tasks/task1.yaml", "task2": "configs/tasks/task2.yaml"}
 #: Sweep area (m): the table in front of the robot and the platform.
@@ -93,8 +104,53 @@ def grid_poses(config, nx: int, ny: int) -> tuple[torch.Tensor, list]:
     return box_pose(config, X[ok], Y[ok]), skipped
 
 
+def random_poses(config, n: int, seed: int) -> torch.Tensor:
+    """``n`` box poses (n, 7) drawn uniformly over the sweep area (x in :data:`SWEEP_X`, y up to
+    the platform's far rim), each with a heading uniform over the demonstrator's range for the
+    support it lands on (``table_region`` / ``platform_region`` yaw), kept only where the box rests
+    on one surface (rejection sampling, so area-uniform over table and platform)."""
+    from .scenes import box_pose, platform_corners, rests_on_one_surface, support_height
+
+    if n < 1:
+        raise ValueError(f"--n: expected a positive number of poses, got {n}")
+    g = torch.Generator().manual_seed(int(seed))
+    demo = config["demonstrator"]
+    y_hi = max(SWEEP_Y[1], float(platform_corners(config)[:, 1].max()))
+    xs, ys, yaws = [], [], []
+    while len(xs) < n:
+        u = torch.rand(4 * n, 3, generator=g, dtype=torch.float64)
+        x = SWEEP_X[0] + u[:, 0] * (SWEEP_X[1] - SWEEP_X[0])
+        y = SWEEP_Y[0] + u[:, 1] * (y_hi - SWEEP_Y[0])
+        on_platform = support_height(config, x, y) > 0
+        lo = torch.where(on_platform, float(demo["platform_region"]["yaw"][0]), float(demo["table_region"]["yaw"][0]))
+        hi = torch.where(on_platform, float(demo["platform_region"]["yaw"][1]), float(demo["table_region"]["yaw"][1]))
+        yaw = lo + u[:, 2] * (hi - lo)
+        ok = rests_on_one_surface(config, x, y, yaw)
+        xs += x[ok].tolist()
+        ys += y[ok].tolist()
+        yaws += yaw[ok].tolist()
+    t = torch.tensor
+    return box_pose(config, t(xs[:n]), t(ys[:n]), t(yaws[:n]))
+
+
+def _jobs(key, d, poses, candidates, first_index=0):
+    from ..planning.free_parameters import pose_from_vector
+
+    jobs = []
+    for b in range(poses.shape[0]):
+        for ci, cand in enumerate(candidates, start=first_index):
+            free = [{} for _ in cand.sequence]
+            for s, slot in enumerate(cand.slots):
+                free[slot.step][slot.name] = pose_from_vector(cand.free_vectors[b, s]).tolist()
+            jobs.append({"task": key, "pose_index": b, "candidate": ci, "sequence": list(cand.sequence),
+                         "object_pose": poses[b].tolist(), "free": free,
+                         "confidence": float(cand.confidence[b])})
+    return jobs
+
+
 def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 4, workers: int = 2,
-              out_dir="outputs", seed: int = 0, progress: bool = True) -> dict:
+              out_dir="outputs", seed: int = 0, progress: bool = True, poses: str = "grid", n: int = 100,
+              calibrate: bool = False, compare_robust: bool = False) -> dict:
     from tqdm import tqdm
 
     from ..planning import load_task, plan_task
@@ -105,12 +161,17 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     from ..skill import load_library
 
     skills = load_library(skills_dir)
-    poses, skipped = grid_poses(config, nx, ny)
+    if poses == "random":
+        mode, poses, skipped = "random", random_poses(config, n, seed), []
+    elif poses == "grid":
+        mode, (poses, skipped) = "grid", grid_poses(config, nx, ny)
+    else:
+        raise ValueError(f"--poses: expected 'grid' or 'random', got {poses!r}")
     if skipped:
         print(f"validate: {len(skipped)} grid point(s) left out, the box would straddle the platform's rim: {skipped}",
               file=sys.stderr)
     support = ["platform" if float(p[2]) > 0.03 else "table" for p in poses]
-    jobs, plans = [], {}
+    jobs, plans, plain = [], {}, {}
     t0 = time.perf_counter()
     for key, path in TASK_FILES.items():
         task = load_task(path)
@@ -118,16 +179,13 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
         d = plan_task(task, skills, robot, objects, search=False, generator=torch.Generator().manual_seed(seed),
                       project=resting_projection(config))
         plans[key] = d
-        for b in range(poses.shape[0]):
-            for ci, cand in enumerate(d.candidates[:2]):
-                free = [{} for _ in cand.sequence]
-                for s, slot in enumerate(cand.slots):
-                    from ..planning.free_parameters import pose_from_vector
-
-                    free[slot.step][slot.name] = pose_from_vector(cand.free_vectors[b, s]).tolist()
-                jobs.append({"task": key, "pose_index": b, "candidate": ci, "sequence": list(cand.sequence),
-                             "object_pose": poses[b].tolist(), "free": free,
-                             "confidence": float(cand.confidence[b])})
+        jobs += _jobs(key, d, poses, d.candidates[:2])
+        if compare_robust:  # a' at the plain optimum, executed only where it differs from the robust one
+            p = plan_task(task, skills, robot, objects, search=False, generator=torch.Generator().manual_seed(seed),
+                          project=resting_projection(config), robust_tolerance=None)
+            plain[key] = p
+            jobs += [j for j in _jobs(key, p, poses, p.candidates[1:2], first_index=2)
+                     if _moved(j["free"], _job(jobs, key, j["pose_index"], 1)["free"])]
     plan_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     results = []
@@ -141,21 +199,30 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     summary = {"poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
                "episodes_per_minute": 60 * len(results) / max(exec_s, 1e-9)}
     by = {(r["task"], r["pose_index"], r["candidate"]): r for r in results}
+    from ..planning import DecisionRule
+
     table = []
     for key, d in plans.items():
         rows = []
+        paper = DecisionRule(d.rule.c_min, d.rule.alpha, mode="paper")
         for b in range(poses.shape[0]):
             chosen = int(d.chosen_index[b])
             ra, ralt = by[(key, b, 0)], by[(key, b, 1)]
+            paper_alt = bool(paper.prefer_alternative(torch.tensor(ralt["confidence"]), torch.tensor(ra["confidence"])))
             rows.append({"pose": [round(float(v), 3) for v in poses[b, :3]], "support": support[b],
+                         "yaw": round(float(vector_from_pose(poses[b])[3]), 3),
                          "c_a": ra["confidence"], "c_alt": ralt["confidence"],
                          "ri": float(d.relative_improvement[b]), "chosen": "alternative" if chosen else "requested",
                          "success_a": ra["success"], "success_alt": ralt["success"],
                          "success_choice": (ralt if chosen else ra)["success"],
+                         "success_choice_paper": (ralt if paper_alt else ra)["success"],
                          "failed_a": ra.get("failed_skill"), "failed_alt": ralt.get("failed_skill"),
                          "d": ralt["free"][1].get("d") if len(ralt["free"]) > 1 else None})
+            if key in plain:
+                rows[-1]["success_alt_plain"] = by.get((key, b, 2), ralt)["success"]
         table.extend({"task": key, **r} for r in rows)
-        for kind in ("a", "alt", "choice"):
+        kinds = ("a", "alt", "choice", "choice_paper") + (("alt_plain",) if key in plain else ())
+        for kind in kinds:
             summary[f"{key}_success_{kind}"] = float(np.mean([r[f"success_{kind}"] for r in rows]))
             for sup in ("table", "platform"):
                 sel = [r[f"success_{kind}"] for r in rows if r["support"] == sup]
@@ -165,15 +232,57 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
         conf = [r["c_a"] for r in rows] + [r["c_alt"] for r in rows]
         succ = [r["success_a"] for r in rows] + [r["success_alt"] for r in rows]
         summary[f"{key}_roc_auc"] = roc_auc(conf, succ)
-    summary["roc_auc_all"] = roc_auc([r["confidence"] for r in results], [r["success"] for r in results])
+    fixed = [r for r in results if r["candidate"] < 2]  # a and a' (not the plain-optimum comparison)
+    summary["roc_auc_all"] = roc_auc([r["confidence"] for r in fixed], [r["success"] for r in fixed])
+    summary["poses_mode"], summary["seed"] = mode, seed
     out_dir = Path(out_dir)
     (out_dir / "figures").mkdir(parents=True, exist_ok=True)
+    summary["calibration"] = _calibration(fixed, skills_dir, calibrate, out_dir, mode, seed)
     js = out_dir / "validation.json"
     js.write_text(json.dumps({"summary": summary, "rows": table, "episodes": results}, indent=1))
     png = out_dir / "figures" / "validation_success_map.png"
     _plot(table, config, png)
     summary["files"] = [str(js), str(png)]
     return summary
+
+
+def _job(jobs, key, b, candidate):
+    return next(j for j in jobs if j["task"] == key and j["pose_index"] == b and j["candidate"] == candidate)
+
+
+def _moved(free_a, free_b, position_tol=0.002, yaw_tol=0.02) -> bool:
+    """Whether two jobs' free parameters differ by more than 2 mm or 0.02 rad in any slot."""
+    for fa, fb in zip(free_a, free_b):
+        for k in fa:
+            va, vb = vector_from_pose(torch.tensor(fa[k])), vector_from_pose(torch.tensor(fb[k]))
+            dyaw = float(torch.remainder(va[3] - vb[3] + np.pi, 2 * np.pi) - np.pi)
+            if float((va[:3] - vb[:3]).norm()) > position_tol or abs(dyaw) > yaw_tol:
+                return True
+    return False
+
+
+def _calibration(episodes, skills_dir, calibrate, out_dir, mode, seed) -> Optional[dict]:
+    """Fit (``calibrate``) or score the library's confidence → success map on ``episodes``;
+    reliability diagram in ``<out>/figures/reliability.png``."""
+    from .. import calibration as cal
+
+    conf = np.array([r["confidence"] for r in episodes], dtype=float)
+    succ = np.array([bool(r["success"]) for r in episodes])
+    finite = np.isfinite(conf)
+    if calibrate:
+        fitted = cal.SuccessCalibration.fit(conf[finite], succ[finite],
+                                            source={"poses": mode, "seed": seed, "episodes": int(finite.sum())})
+        path = cal.save(fitted, skills_dir)
+        out = {"fitted": str(path), "in_sample": True}
+    else:
+        fitted = cal.load_calibration(skills_dir)
+        if fitted is None:
+            return None
+        out = {"fitted": None, "in_sample": False, "source": fitted.source}
+    ev = cal.evaluate(fitted, conf, succ)
+    png = out_dir / "figures" / "reliability.png"
+    cal.plot_reliability(fitted, conf, succ, png, title=("in-sample" if calibrate else "held-out") + f" ({mode}, seed {seed}):")
+    return {**out, **ev, "figure": str(png)}
 
 
 def _plot(table, config, path) -> None:
@@ -220,7 +329,14 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", default="5x4", help="poses per axis, NXxNY (default: %(default)s)")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--out", default="outputs")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="planner seed, and with --poses random the poses' seed")
+    ap.add_argument("--poses", default="grid", choices=["grid", "random"],
+                    help="box poses: the --grid, or --n random ones (seed --seed) over table and platform")
+    ap.add_argument("--n", type=int, default=100, help="number of random poses (default: %(default)s)")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="fit the confidence -> success-probability map on this sweep and store it in --skills")
+    ap.add_argument("--compare-robust", action="store_true",
+                    help="also execute a' at the plain optimum of its free parameters where it differs")
     args = ap.parse_args(argv)
     try:
         nx, ny = (int(v) for v in args.grid.lower().split("x"))
@@ -231,7 +347,8 @@ def main(argv=None) -> int:
         return 2
     try:
         summary = run_sweep(args.skills, scene=args.scene, nx=nx, ny=ny, workers=args.workers, out_dir=args.out,
-                            seed=args.seed)
+                            seed=args.seed, poses=args.poses, n=args.n, calibrate=args.calibrate,
+                            compare_robust=args.compare_robust)
     except (ValueError, FileNotFoundError) as exc:
         print(f"validate: error: {exc}", file=sys.stderr)
         return 2

@@ -149,6 +149,7 @@ class Decision:
     relative_improvement: Tensor  # (B,)
     rule: DecisionRule
     time_s: float = 0.0
+    calibration: Optional[object] = None  # tptorch.calibration.SuccessCalibration
 
     def chosen(self, b: int) -> PlanCandidate:
         return self.candidates[int(self.chosen_index[b])]
@@ -156,10 +157,16 @@ class Decision:
     def to_json(self, b: int = 0) -> dict:
         base = self.candidates[0]
         alt = self.candidates[int(self.best_alternative_index[b])] if len(self.candidates) > 1 else None
+        candidates = [c.to_json(b) for c in self.candidates]
+        for js in candidates:
+            # P(success) from the library's calibration (None without one: the confidence alone
+            # is not a probability)
+            js["success_probability"] = (None if self.calibration is None
+                                         else round(float(self.calibration.predict(js["confidence"])), 4))
         return {
             "task": self.task.name,
             "chosen": list(self.chosen(b).sequence),
-            "candidates": [c.to_json(b) for c in self.candidates],
+            "candidates": candidates,
             "decision": {
                 "requested_confidence": float(base.confidence[b]),
                 "best_alternative": list(alt.sequence) if alt else None,
@@ -235,6 +242,7 @@ def plan_task(
     search: bool = True,
     rule: Optional[DecisionRule] = None,
     robust_tolerance: Optional[float] = ROBUST_TOLERANCE,
+    calibration=None,
     **optimizer_options,
 ) -> Decision:
     """Evaluate the requested sequence, its alternatives and (``search``) every insertion of each
@@ -243,6 +251,8 @@ def plan_task(
     ``robust_tolerance``: among free parameters within this much confidence of the optimum, take
     the ones with the largest margin (:func:`~tptorch.planning.optimize.robust_refinement`);
     None keeps the plain optimum. ``rule`` defaults to the task's c_min and α in ``"floor"`` mode.
+    ``calibration`` (a :class:`tptorch.calibration.SuccessCalibration`, optional) makes the JSON
+    report each candidate's ``success_probability``.
 
     ``robot (B, 8)``, ``objects {name: (B, 7)}``; ``skills`` maps names to trained skills.
     """
@@ -286,4 +296,4 @@ def plan_task(
         ri = torch.zeros(B, dtype=base.dtype)
         chosen = torch.zeros(B, dtype=torch.long)
         best_index = torch.zeros(B, dtype=torch.long)
-    return Decision(task, candidates, chosen, best_index, ri, rule, time.perf_counter() - t0)
+    return Decision(task, candidates, chosen, best_index, ri, rule, time.perf_counter() - t0, calibration)
