@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from tptorch.calibration import (
-    CALIBRATION_FILE, SuccessCalibration, brier_score, evaluate, load_calibration, pool_adjacent_violators,
-    reliability_table, save,
+    CALIBRATION_FILE, SuccessCalibration, brier_score, evaluate, interpolation_axis, load_calibration,
+    pool_adjacent_violators, reliability_table, save,
 )
 
 sklearn_isotonic = pytest.importorskip("sklearn.isotonic")
@@ -33,9 +33,10 @@ def test_fit_without_pseudocount_is_scikit_learns_isotonic_regression():
     c = np.round(rng.normal(0, 20, size=300), 0)  # rounded: many ties
     s = rng.random(300) < 1 / (1 + np.exp(-c / 8))
     cal = SuccessCalibration.fit(c, s, pseudocount=0.0)
-    ref = sklearn_isotonic.IsotonicRegression(out_of_bounds="clip").fit(c, s.astype(float))
+    # same fit; interpolation on the asinh axis (isotonic regression is invariant to monotone maps)
+    ref = sklearn_isotonic.IsotonicRegression(out_of_bounds="clip").fit(interpolation_axis(c), s.astype(float))
     grid = np.linspace(-80, 80, 1001)
-    np.testing.assert_allclose(cal.predict(grid), ref.predict(grid), atol=1e-12)
+    np.testing.assert_allclose(cal.predict(grid), ref.predict(interpolation_axis(grid)), atol=1e-12)
     assert np.all(np.diff(cal.predict(grid)) >= 0)
 
 
@@ -43,8 +44,9 @@ def test_pseudocount_shrinks_blocks_towards_the_base_rate():
     cal = SuccessCalibration.fit([0.0, 1.0, 2.0, 3.0], [False, False, True, True], pseudocount=1.0)
     # blocks {0, 1} → 0 and {2, 3} → 1, two episodes each; base rate 1/2: (0 + 1/2)/3 and (2 + 1/2)/3
     np.testing.assert_allclose(cal.predict([-5.0, 0.5, 2.5, 9.0]), [1 / 6, 1 / 6, 5 / 6, 5 / 6])
-    # between the blocks: linear from 1/6 at c = 1 to 5/6 at c = 2
-    assert float(cal.predict(1.5)) == pytest.approx(0.5)
+    # between the blocks: linear in asinh(c / 10) from 1/6 at c = 1 to 5/6 at c = 2
+    t = (np.arcsinh(0.15) - np.arcsinh(0.1)) / (np.arcsinh(0.2) - np.arcsinh(0.1))
+    assert float(cal.predict(1.5)) == pytest.approx(1 / 6 + t * 4 / 6)
     assert float(cal.predict(np.nan)) == pytest.approx(0.5)
     assert float(cal.predict(-np.inf)) == pytest.approx(1 / 6)
     # a small block shrunk below a large one is pooled back into order

@@ -5,8 +5,11 @@ both mean "fails", 20 and 60 both "succeeds". :class:`SuccessCalibration` fits a
 map c ↦ p from executed episodes (confidence, success) by isotonic regression (the pool-adjacent-
 violators algorithm, weighted), shrinks each pooled block towards the overall success rate by a
 pseudocount (a block of two episodes does not make a probability of exactly 0 or 1), and
-interpolates linearly between the blocks' confidence ranges (constant beyond the ends), as
-scikit-learn's ``IsotonicRegression(out_of_bounds="clip")`` does.
+interpolates between the blocks' confidence ranges (constant beyond the ends), as scikit-learn's
+``IsotonicRegression(out_of_bounds="clip")`` does — but linearly in asinh(c / :data:`SCALE`),
+not in c: confidences span −1e4 … 1e2, and a linear ramp from a failure at −3000 to a success at
+20 would call −100 nearly certain. The fit itself does not depend on this choice (isotonic
+regression is invariant to monotone maps of c); only values between two blocks do.
 
 It is stored next to the skills of a library as ``calibration.json`` (:func:`save` /
 :func:`load_calibration`); ``python -m tptorch.experiments.validate --calibrate`` fits it from a
@@ -28,6 +31,13 @@ import numpy as np
 CALIBRATION_FILE = "calibration.json"
 #: Default pseudocount: each pooled block's rate is (successes + k·base) / (n + k).
 DEFAULT_PSEUDOCOUNT = 1.0
+#: Confidence scale of the interpolation axis asinh(c / SCALE): linear within ±SCALE, logarithmic beyond.
+SCALE = 10.0
+
+
+def interpolation_axis(confidence) -> np.ndarray:
+    """asinh(c / :data:`SCALE`), the axis on which the calibration interpolates."""
+    return np.arcsinh(np.asarray(confidence, dtype=float) / SCALE)
 
 
 def pool_adjacent_violators(y: np.ndarray, w: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -109,11 +119,12 @@ class SuccessCalibration:
     def predict(self, confidence) -> np.ndarray:
         """P(success) for confidences of any shape (NaN → the base rate, ±inf → the ends)."""
         c = np.asarray(confidence, dtype=float)
-        p = np.interp(np.where(np.isnan(c), 0.0, c), self.confidence, self.probability)  # ±inf → the ends
+        p = np.interp(interpolation_axis(np.where(np.isnan(c), 0.0, c)), interpolation_axis(self.confidence),
+                      self.probability)  # ±inf → the ends
         return np.where(np.isnan(c), self.base_rate, p)
 
     def to_dict(self) -> dict:
-        return {"method": "isotonic", "confidence": self.confidence.tolist(), "probability": self.probability.tolist(),
+        return {"method": "isotonic", "interpolation": f"linear in asinh(c / {SCALE})", "confidence": self.confidence.tolist(), "probability": self.probability.tolist(),
                 "base_rate": self.base_rate, "episodes": self.episodes, "pseudocount": self.pseudocount,
                 "source": self.source}
 
