@@ -105,3 +105,28 @@ def test_fit_and_score_input_errors():
     assert brier_score([0.2, 0.9], [0, 1]) == pytest.approx((0.04 + 0.01) / 2)
     table = reliability_table([0.05, 0.07, 0.95], [0, 1, 1], bins=10)
     assert [t["episodes"] for t in table] == [2, 1] and table[0]["observed"] == pytest.approx(0.5)
+
+
+def test_cli_fit_and_evaluate_on_sweep_files(tmp_path, capsys):
+    from tptorch.calibration import main
+
+    rng = np.random.default_rng(5)
+
+    def sweep(path, n):
+        c = rng.normal(0, 30, n)
+        s = rng.random(n) < 1 / (1 + np.exp(-np.clip(c / 5, -50, 50)))
+        eps = [{"candidate": i % 2, "confidence": float(x), "success": bool(y)} for i, (x, y) in enumerate(zip(c, s))]
+        eps.append({"candidate": 2, "confidence": 1e3, "success": False})  # the plain-optimum comparison: left out
+        path.write_text(json.dumps({"episodes": eps}))
+
+    sweep(tmp_path / "fit.json", 120)
+    sweep(tmp_path / "test.json", 120)
+    assert main(["fit", "--sweep", str(tmp_path / "fit.json"), "--calibration", str(tmp_path)]) == 0
+    fit = json.loads(capsys.readouterr().out)
+    assert load_calibration(tmp_path).episodes == 120 and fit["episodes"] == 120
+    assert main(["evaluate", "--sweep", str(tmp_path / "test.json"), "--calibration", str(tmp_path),
+                 "--figure", str(tmp_path / "rel.png")]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["brier"] < ev["brier_base_rate"] and (tmp_path / "rel.png").exists()
+    assert main(["evaluate", "--sweep", str(tmp_path / "missing.json"), "--calibration", str(tmp_path)]) == 2
+    assert "--sweep" in capsys.readouterr().err

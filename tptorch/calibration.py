@@ -252,3 +252,55 @@ def plot_reliability(calibration: SuccessCalibration, confidence, success, path,
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
+
+
+def sweep_episodes(path) -> tuple[np.ndarray, np.ndarray]:
+    """``(confidence (N,), success (N,))`` of the a and a' episodes of a sweep's ``validation.json``
+    (finite confidences only)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"--sweep: {path} does not exist; run python -m tptorch.experiments.validate first")
+    try:
+        episodes = json.loads(path.read_text())["episodes"]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"--sweep: {path} is not a validation.json with 'episodes' ({exc})") from None
+    rows = [e for e in episodes if e.get("candidate", 0) < 2]
+    c = np.array([float(e["confidence"]) for e in rows])
+    s = np.array([bool(e["success"]) for e in rows])
+    keep = np.isfinite(c)
+    return c[keep], s[keep]
+
+
+def main(argv=None) -> int:
+    """``python -m tptorch.calibration fit|evaluate --sweep validation.json --calibration DIR_OR_FILE``."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(description="Fit or score the confidence -> success-probability map of a library.")
+    ap.add_argument("command", choices=["fit", "evaluate"])
+    ap.add_argument("--sweep", required=True, help="a sweep's validation.json")
+    ap.add_argument("--calibration", default="outputs/skills", help="library directory or calibration file")
+    ap.add_argument("--figure", help="evaluate: write a reliability diagram here (PNG)")
+    args = ap.parse_args(argv)
+    try:
+        c, s = sweep_episodes(args.sweep)
+        if args.command == "fit":
+            fitted = SuccessCalibration.fit(c, s, source={"sweep": str(args.sweep), "episodes": int(c.size)})
+            out = {"fitted": str(save(fitted, args.calibration)), **evaluate(fitted, c, s)}
+        else:
+            fitted = load_calibration(args.calibration)
+            if fitted is None:
+                raise FileNotFoundError(f"--calibration: no {CALIBRATION_FILE} in {args.calibration}; fit one first")
+            out = evaluate(fitted, c, s)
+            if args.figure:
+                plot_reliability(fitted, c, s, args.figure, title="held-out:")
+                out["figure"] = args.figure
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"calibration: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
