@@ -15,8 +15,8 @@ headings uniform over the demonstrated range of the box's support (:func:`random
 ``--calibrate`` fits the confidence → success-probability map on the sweep's episodes and stores
 it with the library (``<skills>/calibration.json``, :mod:`tptorch.calibration`); without it, a
 stored map is scored on the sweep (Brier score against the base-rate predictor) and drawn in a
-reliability diagram. ``--compare-robust`` also executes a' at the plain optimum of its free
-parameters (without the largest-margin choice) where that differs.
+reliability diagram. ``--compare-robust`` also executes a' at the largest-margin destination
+(:func:`tptorch.planning.optimize.robust_refinement`) where it differs from the plain optimum.
 """
 
 from __future__ import annotations
@@ -154,6 +154,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     from tqdm import tqdm
 
     from ..planning import load_task, plan_task
+    from ..planning.decision import MARGIN_TOLERANCE
     from .scenes import load_config, planning_scene, resting_projection
 
     torch.set_default_dtype(torch.float64)
@@ -171,7 +172,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
         print(f"validate: {len(skipped)} grid point(s) left out, the box would straddle the platform's rim: {skipped}",
               file=sys.stderr)
     support = ["platform" if float(p[2]) > 0.03 else "table" for p in poses]
-    jobs, plans, plain = [], {}, {}
+    jobs, plans, margin = [], {}, {}
     t0 = time.perf_counter()
     for key, path in TASK_FILES.items():
         task = load_task(path)
@@ -180,10 +181,10 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
                       project=resting_projection(config))
         plans[key] = d
         jobs += _jobs(key, d, poses, d.candidates[:2])
-        if compare_robust:  # a' at the plain optimum, executed only where it differs from the robust one
+        if compare_robust:  # a' at the largest-margin destination, executed only where it differs
             p = plan_task(task, skills, robot, objects, search=False, generator=torch.Generator().manual_seed(seed),
-                          project=resting_projection(config), robust_tolerance=None)
-            plain[key] = p
+                          project=resting_projection(config), robust_tolerance=MARGIN_TOLERANCE)
+            margin[key] = p
             jobs += [j for j in _jobs(key, p, poses, p.candidates[1:2], first_index=2)
                      if _moved(j["free"], _job(jobs, key, j["pose_index"], 1)["free"])]
     plan_s = time.perf_counter() - t0
@@ -218,10 +219,10 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
                          "success_choice_paper": (ralt if paper_alt else ra)["success"],
                          "failed_a": ra.get("failed_skill"), "failed_alt": ralt.get("failed_skill"),
                          "d": ralt["free"][1].get("d") if len(ralt["free"]) > 1 else None})
-            if key in plain:
-                rows[-1]["success_alt_plain"] = by.get((key, b, 2), ralt)["success"]
+            if key in margin:
+                rows[-1]["success_alt_margin"] = by.get((key, b, 2), ralt)["success"]
         table.extend({"task": key, **r} for r in rows)
-        kinds = ("a", "alt", "choice", "choice_paper") + (("alt_plain",) if key in plain else ())
+        kinds = ("a", "alt", "choice", "choice_paper") + (("alt_margin",) if key in margin else ())
         for kind in kinds:
             summary[f"{key}_success_{kind}"] = float(np.mean([r[f"success_{kind}"] for r in rows]))
             for sup in ("table", "platform"):
@@ -232,7 +233,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
         conf = [r["c_a"] for r in rows] + [r["c_alt"] for r in rows]
         succ = [r["success_a"] for r in rows] + [r["success_alt"] for r in rows]
         summary[f"{key}_roc_auc"] = roc_auc(conf, succ)
-    fixed = [r for r in results if r["candidate"] < 2]  # a and a' (not the plain-optimum comparison)
+    fixed = [r for r in results if r["candidate"] < 2]  # a and a' (not the largest-margin comparison)
     summary["roc_auc_all"] = roc_auc([r["confidence"] for r in fixed], [r["success"] for r in fixed])
     summary["poses_mode"], summary["seed"] = mode, seed
     out_dir = Path(out_dir)
@@ -336,7 +337,7 @@ def main(argv=None) -> int:
     ap.add_argument("--calibrate", action="store_true",
                     help="fit the confidence -> success-probability map on this sweep and store it in --skills")
     ap.add_argument("--compare-robust", action="store_true",
-                    help="also execute a' at the plain optimum of its free parameters where it differs")
+                    help="also execute a' at the largest-margin destination where it differs from the optimum")
     args = ap.parse_args(argv)
     try:
         nx, ny = (int(v) for v in args.grid.lower().split("x"))

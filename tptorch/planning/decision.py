@@ -38,9 +38,16 @@ from .sequence import SequenceEvaluation, evaluate_sequence
 from .task import Task
 
 
-#: Default tolerance (confidence units) of :func:`plan_task`'s largest-margin choice of free
-#: parameters (:func:`tptorch.planning.optimize.robust_refinement`); None turns it off.
-ROBUST_TOLERANCE = 1.0
+#: Tolerance (confidence units) of the largest-margin choice of free parameters
+#: (:func:`tptorch.planning.optimize.robust_refinement`) when it is turned on.
+MARGIN_TOLERANCE = 1.0
+#: :func:`plan_task`'s default: off (None). Measured on a 15-pose random sweep (seed 1), task 2's
+#: a' succeeded at 13 of 15 poses at the plain optimum and at 9 with the largest-margin
+#: destinations: the learned models rate destinations 2-7 mm further onto the platform as safer,
+#: where the side grasp then holds the box so that insert misses b1. On the plateau the plain
+#: search keeps the rough estimate (the centre of grasp_side's demonstrations), since it only
+#: replaces its best on a strict improvement.
+ROBUST_TOLERANCE = None
 
 #: Modes of :class:`DecisionRule`.
 RULE_MODES = ("floor", "paper")
