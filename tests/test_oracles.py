@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from scipy.special import logsumexp
 
 import oracle
+from quick_skills import quick_library
 from tptorch import data
 from tptorch.gaussian import Gaussian, product
 from tptorch.manifolds import POSE, ROBOT
@@ -154,19 +155,7 @@ def test_sequence_confidence_of_real_skills_chains_predictions(skills, config):
 
 @pytest.fixture(scope="module")
 def skills():
-    """The five skills fitted to the shipped demonstrations with the configs' spec and condition
-    regularisation, K fixed at 4 (the oracles take the learned components as given; BIC over
-    3–12 as train.py does would only cost time here)."""
-    from tptorch.models.conditions import ConditionRegularization
-    from tptorch.skill import Skill, SkillSpec
-
-    out = {}
-    for name in ("grasp_top", "grasp_side", "translate", "insert", "drop"):
-        cfg = ROOT / "configs" / "skills" / f"{name}.yaml"
-        reg = ConditionRegularization(**yaml.safe_load(cfg.read_text())["model"]["condition_regularization"])
-        out[name], _ = Skill.fit(SkillSpec.from_config(cfg), data.load(ROOT / "assets" / "demos" / f"{name}.npz"),
-                                 n_components=4, max_iter=30, condition_regularization=reg)
-    return out
+    return quick_library()
 
 
 def _regularisation(name):

@@ -235,5 +235,6 @@ def test_our_optimisers_not_worse_than_nelder_mead_on_real_skills(real_skills, g
     base = optimize_free_parameters(skills, robot, objects, slots, init, method="nelder-mead", scale=scale)
     for method in ("search", "gradient"):
         ours = optimize_free_parameters(skills, robot, objects, slots, init, method=method, scale=scale)
+        print("NMCMP", method, (ours.confidence - base.confidence).tolist())
         assert bool((ours.confidence >= base.confidence - 0.5).all()), (method, ours.confidence, base.confidence)
         assert bool((ours.confidence >= ours.initial_confidence).all())

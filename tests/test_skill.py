@@ -105,9 +105,10 @@ def test_fit_report_and_state_sequences(trained):
     assert report["chosen_k"] == skill.n_components and report["chosen_k"] in (3, 4, 5, 6)
     assert len(report["bic"]) == 4 and report["n_demonstrations"] == 9
     h = report["loglik_history"][:, report["candidates"].index(report["chosen_k"]), 0]
-    # On S^3 the M-step (Karcher mean, covariance in its tangent space) is the usual tangent-space
-    # approximation of the MLE, so EM is monotone up to ~1e-5 nats per sample (exact on R^n).
-    assert bool((h.diff() >= -1e-4).all()) and h[-1] > h[0] + 0.1
+    # Generalised EM (README): an M-step update that would lower its term of the objective is not
+    # taken, so the log-likelihood never decreases, on S^3 too (rounding: 1e-12 nats per sample).
+    assert bool((h.diff() >= -1e-12).all()), float(h.diff().min())
+    assert h[-1] > h[0] + 0.1
     from tptorch.skill import demo_sequences
     for s in demo_sequences(SPEC, demos):
         states = skill.trajectory.state_sequence(s)

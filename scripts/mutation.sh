@@ -1,0 +1,81 @@
+#!/usr/bin/env bash
+# Mutation testing of the numerical core with mutmut (not part of CI; see docs/testing.md).
+#
+#   bash scripts/mutation.sh                     # the default scope below
+#   bash scripts/mutation.sh tptorch/frames.py   # only these files (globs relative to the repo)
+#
+# Runs in a copy of the working tree (under $MUTATION_DIR, default /tmp/tptorch-mutation), so the
+# checkout itself is never mutated. mutmut first runs the fast suite once and records which tests
+# reach which function; every mutant is then tested only by the fast tests that reach its function
+# (coverage-selected). One worker, niced: the development machine has two shared cores.
+# Needs the `mutation` extra: pip install -e ".[test,mutation]".
+# Results: the score and every surviving mutant are printed and written to
+# $MUTATION_DIR/work/mutation-report.txt (survivors with their diffs).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+PY=${PYTHON:-$ROOT/.venv/bin/python}
+[ -x "$PY" ] || PY=python
+MUTMUT=$(dirname "$PY")/mutmut
+[ -x "$MUTMUT" ] || MUTMUT=mutmut
+DIR=${MUTATION_DIR:-/tmp/tptorch-mutation}
+WORKERS=${MUTATION_WORKERS:-1}
+TESTS=${MUTATION_TESTS:-"tests/test_manifolds.py tests/test_gaussian.py tests/test_kernels.py tests/test_frames.py
+    tests/test_hsmm.py tests/test_tp_gmm.py tests/test_tp_hsmm.py tests/test_conditions.py tests/test_skill.py
+    tests/test_planning.py tests/test_control.py tests/test_data.py tests/test_oracles.py tests/test_mutants.py"}
+NICE=${MUTATION_NICE:-15}
+
+if [ "$#" -gt 0 ]; then
+    SCOPE=("$@")
+else
+    SCOPE=(tptorch/gaussian.py "tptorch/manifolds/*.py" tptorch/frames.py "tptorch/models/*.py"
+           tptorch/skill.py "tptorch/planning/*.py" "tptorch/control/*.py")
+fi
+
+rm -rf "$DIR"
+mkdir -p "$DIR/work"
+# The working tree as it is (tracked and untracked, not ignored files), without build outputs.
+git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$DIR/work"
+cd "$DIR/work"
+{
+    echo "[mutmut]"
+    echo "source_paths = tptorch"
+    echo "only_mutate ="
+    for s in "${SCOPE[@]}"; do echo "    $s"; done
+    # numba-compiled twins and import-time glue are not mutated (mutmut skips decorated functions).
+    echo "do_not_mutate ="
+    echo "    tptorch/_kernels.py"
+    echo "    */__init__.py"
+    echo "also_copy ="
+    echo "    assets"
+    echo "    configs"
+    echo "    plan.py"
+    echo "    train.py"
+    echo "    benchmarks"
+    printf 'pytest_add_cli_args =\n    -m\n    not slow\n    -p\n    no:cacheprovider\n'
+
+    # The fast unit and oracle tests (command-line and training tests spawn processes: minutes).
+    echo "pytest_add_cli_args_test_selection ="
+    for t in $TESTS; do echo "    $t"; done
+    echo "process_isolation = forkserver"
+    echo "timeout_multiplier = 5.0"
+    echo "timeout_constant = 20.0"
+} > setup.cfg
+export PYTHONPATH=$DIR/work/mutants TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+start=$(date +%s)
+nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" || true
+end=$(date +%s)
+status=$(nice -n "$NICE" "$MUTMUT" results --all true 2>/dev/null || true)
+{
+    echo "scope: ${SCOPE[*]}"
+    echo "wall time: $((end - start)) s"
+    echo "$status" | awk -F': ' 'NF>1 {n[$NF]++} END {for (k in n) printf "%s: %d\n", k, n[k]}' | sort
+    echo
+    echo "== surviving mutants (with diffs) =="
+    for m in $(echo "$status" | awk -F': ' '$NF=="survived" {print $1}' | tr -d ' '); do
+        echo "--- $m"
+        "$MUTMUT" show "$m" 2>/dev/null || true
+    done
+} > mutation-report.txt
+head -20 mutation-report.txt
+echo "full report: $DIR/work/mutation-report.txt"
