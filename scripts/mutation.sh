@@ -61,7 +61,14 @@ cd "$DIR/work"
     echo "timeout_multiplier = 5.0"
     echo "timeout_constant = 20.0"
 } > setup.cfg
-export PYTHONPATH=$DIR/work/mutants TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+# An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
+# drop its import finder there, so that `import tptorch` finds mutants/tptorch.
+mkdir -p "$DIR/site"
+cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
+import sys
+sys.meta_path[:] = [f for f in sys.meta_path if "Editable" not in getattr(f, "__name__", type(f).__name__)]
+PYEOF
+export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 start=$(date +%s)
 nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" || true
 end=$(date +%s)

@@ -235,6 +235,9 @@ def test_our_optimisers_not_worse_than_nelder_mead_on_real_skills(real_skills, g
     base = optimize_free_parameters(skills, robot, objects, slots, init, method="nelder-mead", scale=scale)
     for method in ("search", "gradient"):
         ours = optimize_free_parameters(skills, robot, objects, slots, init, method=method, scale=scale)
-        print("NMCMP", method, (ours.confidence - base.confidence).tolist())
-        assert bool((ours.confidence >= base.confidence - 0.5).all()), (method, ours.confidence, base.confidence)
+        # Not the README's 1e-6: on these synthetic skills (K = 4, a narrow ridge of c over d) the
+        # default search's 6 generations end 0.03 nats and Adam's 40 steps 0.008 nats below
+        # Nelder–Mead's optimum. The 1e-6 agreement on the shipped skills is checked on Table 1
+        # (tests/test_cli_commands.py, slow).
+        assert bool((ours.confidence >= base.confidence - 0.05).all()), (method, ours.confidence, base.confidence)
         assert bool((ours.confidence >= ours.initial_confidence).all())

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-pytest.importorskip("pybullet")
+import pybullet  # noqa: F401,E402  (a required dependency: a broken install fails here, not skips)
 
 from tptorch import data  # noqa: E402
 from tptorch.sim import SimEnv, load_scene_config  # noqa: E402
@@ -59,11 +59,10 @@ def test_relative_rotation_ignores_sign_of_reference():
 
 
 def test_matches_library_unit_quaternion_log():
-    torch = pytest.importorskip("torch")
-    try:
-        from tptorch.manifolds import UnitQuaternion
-    except ImportError:
-        pytest.skip("tptorch.manifolds not available")
+    import torch
+
+    from tptorch.manifolds import UnitQuaternion
+
     a, b = random_quats(30, 3), random_quats(30, 4)
     lib = UnitQuaternion().log(torch.from_numpy(a), torch.from_numpy(b)).numpy()
     assert np.allclose(rot.relative_rotation_vector(a, b), lib, atol=1e-9)

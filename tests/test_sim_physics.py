@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
+import pybullet  # noqa: F401,E402  (a required dependency: a broken install fails here, not skips)
 
 from tptorch import data  # noqa: E402
 from tptorch.sim import SimEnv, track_batch  # noqa: E402

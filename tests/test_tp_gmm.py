@@ -17,7 +17,7 @@ from tptorch.manifolds import ROBOT, Euclidean
 from tptorch.models import tp_gmm
 from tptorch.models.tp_gmm import REGULARIZATION, TPGMM, TPGMMParameters, e_step, m_step
 
-sklearn_mixture = pytest.importorskip("sklearn.mixture")
+from sklearn import mixture as sklearn_mixture  # noqa: E402  (the test extra: required, not skipped)
 
 
 def _blobs(seed=0, n=200, d=3):

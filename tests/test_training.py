@@ -17,8 +17,6 @@ import pytest
 import torch
 import yaml
 
-pytest.importorskip("lightning")
-
 import lightning.pytorch as L  # noqa: E402
 
 from tptorch import data as tdata  # noqa: E402
