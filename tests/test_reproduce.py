@@ -19,13 +19,22 @@ pytestmark = pytest.mark.slow
 def test_every_learned_skill_reproduces_on_new_scenes(library):
     from tptorch.experiments.reproduce import reproduce
 
+    from tptorch import data
+
     result = reproduce(library, TRIALS, seed=100)
     json.dumps(result)  # JSON-ready
     for name in SKILLS:
         r = result["skills"][name]
         assert r["trials"] == TRIALS
-        assert r["successes"] >= 2, (name, r["failures"])
-        assert r["tracking_rms_position_m"]["mean"] < 0.03, (name, r["tracking_rms_position_m"])
+        # README: 10/10 for every skill with --trials 10, so every one of these trials succeeds.
+        assert r["successes"] == TRIALS, (name, r["failures"])
+        # Tracking: the README's ~2 mm (benchmarks/sim.py) is free motion; in contact (a box pushed
+        # into a 3 mm-clearance slot, fingers closing on it) the hand stays off the reference, and
+        # the scripted demonstrations themselves track at up to ~1.4 cm RMS. Bound: no worse than
+        # the worst demonstration of the skill plus 5 mm.
+        demos = data.load(ROOT / "assets" / "demos" / f"{name}.npz")
+        worst_demo = max(d.meta["tracking_rms_position_m"] for d in demos)
+        assert r["tracking_rms_position_m"]["mean"] < worst_demo + 0.005, (name, r["tracking_rms_position_m"], worst_demo)
 
 
 def test_cli_errors(tmp_path, capsys):

@@ -76,11 +76,10 @@ def test_side_grasp_starts_top_down_from_home_and_from_translates_end(env, index
 
 @pytest.mark.parametrize("skill", ["insert", "drop", "translate"])
 def test_in_hand_skills_end_with_the_box_in_place(env, skill):
-    dm = Demonstrator(env)
-    for k in range(4):
-        demo, outcome, _ = dm.attempt(skill, seed=0, index=k)
-        if demo is not None:
-            break
+    # The attempt that gave the first shipped demonstration (physics is deterministic, so it must
+    # succeed again; other attempts may fail, as a teacher's do, and are not retried here).
+    attempt = data.load(DEMOS / f"{skill}.npz")[0].meta["attempt"]
+    demo, outcome, _ = Demonstrator(env).attempt(skill, seed=0, index=attempt)
     assert demo is not None, outcome.reason
     box = env.object_pose("o")
     if skill == "insert":
