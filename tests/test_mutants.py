@@ -1,1 +1,104 @@
-"""Tests written to kill mutants that survived scripts/mutation.sh (see docs/testing.md)."""
+"""Tests written to kill mutants that survived scripts/mutation.sh (see docs/testing.md).
+
+The S^3 maps switch to Taylor series below a small angle. Near the switch both branches must agree
+with the exact functions to a few ulps (the series' next term is < 1e-16 there): checked against
+mpmath at 40 digits on both sides of each threshold, so a changed coefficient or threshold fails.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mpmath
+import pytest
+import torch
+
+from tptorch.manifolds import quaternion as Q
+
+mpmath.mp.dps = 40
+
+
+def _directions(n=5):
+    g = torch.Generator().manual_seed(5)
+    d = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+# angles on both sides of the switches: |v|² = 1e-4 (Exp, Jacobians) and |u|² = 1e-6 (Log)
+ANGLES = [1e-9, 1e-5, 3e-3, 0.0099, 0.00999999, 0.01, 0.0100001, 0.0101, 0.05, 1.0, 2.5]
+
+
+@pytest.mark.parametrize("theta", ANGLES)
+def test_exp_at_identity_is_exact_near_the_series_switch(theta):
+    v = theta * _directions()
+    q = Q.rotvec_to_quat(v)
+    h = mpmath.mpf(theta) / 2
+    w = float(mpmath.cos(h))
+    s = float(mpmath.sin(h) / mpmath.mpf(theta))  # |u| / θ
+    torch.testing.assert_close(q[:, 0], torch.full((5,), w, dtype=torch.float64), rtol=0, atol=2.3e-16)
+    torch.testing.assert_close(q[:, 1:], s * v, rtol=4e-16, atol=1e-300)
+
+
+@pytest.mark.parametrize("theta", [1e-9, 1e-5, 1.9e-3, 1.99999e-3, 2e-3, 2.00001e-3, 2.1e-3, 0.05, 1.0, 3.0])
+def test_log_at_identity_is_exact_near_the_series_switch(theta):
+    """|u| = sin(θ/2): the switch |u|² = 1e-6 is at θ ≈ 2e-3."""
+    d = _directions()
+    h = mpmath.mpf(theta) / 2
+    w, s = float(mpmath.cos(h)), float(mpmath.sin(h))
+    q = torch.cat([torch.full((5, 1), w, dtype=torch.float64), s * d], -1)
+    v = Q.quat_to_rotvec(q)
+    # the exact rotation vector of this (rounded) quaternion: 2 atan2(|u|, w) û, in 40 digits
+    for i in range(5):
+        u = [mpmath.mpf(float(x)) for x in q[i, 1:]]
+        n = mpmath.sqrt(sum(x * x for x in u))
+        angle = 2 * mpmath.atan2(n, mpmath.mpf(float(q[i, 0])))
+        ref = torch.tensor([float(angle * x / n) for x in u], dtype=torch.float64)
+        torch.testing.assert_close(v[i], ref, rtol=4e-16, atol=1e-300)
+    # and -q is the same rotation (the hemisphere is picked first)
+    torch.testing.assert_close(Q.quat_to_rotvec(-q), v, rtol=0, atol=0)
+
+
+def _coefficients_mp(theta):
+    t = mpmath.mpf(theta)
+    a = (1 - mpmath.cos(t)) / t**2
+    b = (t - mpmath.sin(t)) / t**3
+    c = 1 / t**2 - (1 + mpmath.cos(t)) / (2 * t * mpmath.sin(t))
+    return float(a), float(b), float(c)
+
+
+@pytest.mark.parametrize("theta", ANGLES)
+def test_jacobian_coefficients_are_exact_near_the_series_switch(theta):
+    """J_l = I + a [v]× + b [v]×² and J_l⁻¹ = I − ½ [v]× + c [v]×² with the exact a, b, c."""
+    v = theta * _directions()
+    a, b, c = _coefficients_mp(theta)
+    H = Q.hat(v)
+    H2 = H @ H
+    eye = torch.eye(3, dtype=torch.float64)
+    # large-angle branches lose digits in (1 − cos θ) and (θ − sin θ): a few ulps of the result
+    tol = 1e-15 if theta < 0.01 else 1e-13
+    torch.testing.assert_close(Q.left_jacobian(v), eye + a * H + b * H2, rtol=0, atol=tol)
+    torch.testing.assert_close(Q.left_jacobian_inverse(v), eye - 0.5 * H + c * H2, rtol=0, atol=tol)
+    # the coefficients themselves (in J a changed series coefficient moves entries by only
+    # ~θ⁴·1e-8, below any tolerance): the series to a few ulps, the closed forms to 1e-9 relative
+    got = Q._angle_coefficients(v)
+    for g, ref in zip(got, (a, b, c)):
+        torch.testing.assert_close(g.reshape(-1), torch.full((5,), ref, dtype=torch.float64),
+                                   rtol=4e-16 if theta < 0.01 else 1e-9, atol=0)
+    # and they are inverses of each other
+    torch.testing.assert_close(Q.left_jacobian(v) @ Q.left_jacobian_inverse(v), eye.expand(5, 3, 3),
+                               rtol=0, atol=1e-13)
+
+
+def test_hat_is_the_cross_product():
+    g = torch.Generator().manual_seed(1)
+    v, w = torch.randn(2, 7, 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close((Q.hat(v) @ w.unsqueeze(-1)).squeeze(-1), torch.linalg.cross(v, w))
+    torch.testing.assert_close(Q._hat_squared(v), Q.hat(v) @ Q.hat(v))
+
+
+def test_canonicalize_keeps_w_nonnegative_and_the_rotation():
+    q = torch.tensor([[-0.5, 0.5, -0.5, 0.5], [0.0, -1.0, 0.0, 0.0], [0.6, 0.0, 0.8, 0.0]], dtype=torch.float64)
+    c = Q.canonicalize_quaternion(q)
+    torch.testing.assert_close(c, torch.tensor([[0.5, -0.5, 0.5, -0.5], [0.0, -1.0, 0.0, 0.0], [0.6, 0.0, 0.8, 0.0]],
+                                               dtype=torch.float64))
+    assert math.isclose(float(Q.UnitQuaternion().dist(q[:1], c[:1])), 0.0, abs_tol=1e-12)
