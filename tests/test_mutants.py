@@ -102,3 +102,111 @@ def test_canonicalize_keeps_w_nonnegative_and_the_rotation():
     torch.testing.assert_close(c, torch.tensor([[0.5, -0.5, 0.5, -0.5], [0.0, -1.0, 0.0, 0.0], [0.6, 0.0, 0.8, 0.0]],
                                                dtype=torch.float64))
     assert math.isclose(float(Q.UnitQuaternion().dist(q[:1], c[:1])), 0.0, abs_tol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# planning/sequence.py: evaluate_sequence passes its options on, and checks its input
+# ---------------------------------------------------------------------------------------------
+
+
+class _Recorder:
+    """A skill without ``evaluate`` (the confidence + predict path) that records its keywords."""
+
+    def __init__(self, value):
+        self.value, self.calls = value, []
+
+    def confidence(self, robot, objects, free=None, **kw):
+        from tptorch.skill import ConfidenceTerms
+
+        self.calls.append(("confidence", robot, dict(objects), free, kw))
+        c = torch.full((robot.shape[0],), self.value, dtype=torch.float64)
+        return ConfidenceTerms(c, c, {}) if kw.get("return_terms") else c
+
+    def predict(self, robot, objects, free=None, **kw):
+        self.calls.append(("predict", robot, dict(objects), free, kw))
+        return robot + 1.0, {**objects, "o": objects["o"] + 2.0}
+
+
+class _EvaluateRecorder(_Recorder):
+    """The same with ``evaluate`` (what tptorch.skill.Skill offers)."""
+
+    def evaluate(self, robot, objects, free=None, **kw):
+        self.calls.append(("evaluate", robot, dict(objects), free, kw))
+        c = torch.full((robot.shape[0],), self.value, dtype=torch.float64)
+        from tptorch.skill import ConfidenceTerms
+
+        return ConfidenceTerms(c, c, {}), (robot + 1.0, {**objects, "o": objects["o"] + 2.0})
+
+
+@pytest.mark.parametrize("kind", [_Recorder, _EvaluateRecorder])
+@pytest.mark.parametrize("iterations, validate", [(None, True), (3, False)])
+def test_evaluate_sequence_passes_state_free_parameters_and_options(kind, iterations, validate):
+    from tptorch.manifolds import ROBOT
+    from tptorch.planning import evaluate_sequence
+
+    robot = ROBOT.identity((2,)).clone()
+    objects = {"o": torch.zeros(2, 7, dtype=torch.float64)}
+    a, b = kind(1.0), kind(2.0)
+    free = [{"d": torch.ones(2, 7)}, {}]
+    ev = evaluate_sequence([a, b], robot, objects, free, product_iterations=iterations, validate=validate)
+    for skill, h in ((a, 0), (b, 1)):
+        assert skill.calls, "every skill is evaluated"
+        for name, r, objs, f, kw in skill.calls:
+            assert kw["product_iterations"] == iterations and kw["validate"] is validate, (name, kw)
+            torch.testing.assert_close(r, robot + h)  # the state predicted by the skills before
+            torch.testing.assert_close(objs["o"], objects["o"] + 2.0 * h)
+            assert f is free[h]
+    torch.testing.assert_close(ev.per_skill, torch.tensor([[1.0, 2.0]] * 2, dtype=torch.float64))
+    assert len(ev.states) == 3 and len(ev.terms) == 2
+    torch.testing.assert_close(ev.states[2][0], robot + 2.0)
+
+
+def test_evaluate_sequence_rejects_bad_input_with_the_field_named():
+    from tptorch.manifolds import ROBOT
+    from tptorch.planning import evaluate_sequence
+
+    robot = ROBOT.identity((2,)).clone()
+    objects = {"o": torch.zeros(2, 7, dtype=torch.float64)}
+    with pytest.raises(ValueError, match="^skills: a sequence needs at least one skill$"):
+        evaluate_sequence([], robot, objects)
+    with pytest.raises(ValueError, match=r"^free: expected one dict per skill \(2\), got 1$"):
+        evaluate_sequence([_Recorder(0.0), _Recorder(0.0)], robot, objects, [{}])
+    # validate defaults to True and reaches the skills
+    rec = _EvaluateRecorder(0.0)
+    evaluate_sequence([rec], robot, objects)
+    assert rec.calls[0][4]["validate"] is True
+
+
+# ---------------------------------------------------------------------------------------------
+# manifolds: identities, dtypes and batch shapes
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_identities_are_the_identity_in_the_requested_dtype(dtype):
+    from tptorch.manifolds import Euclidean, UnitQuaternion
+
+    e = UnitQuaternion().identity((2, 3), dtype=dtype)
+    assert e.dtype == dtype and e.shape == (2, 3, 4)
+    torch.testing.assert_close(e, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=dtype).expand(2, 3, 4))
+    # exp at the identity is the rotation vector's own quaternion
+    v = torch.tensor([0.3, -0.2, 0.5], dtype=dtype)
+    torch.testing.assert_close(UnitQuaternion().exp(e[0, 0], v), Q.rotvec_to_quat(v))
+    z = Euclidean(4).identity((3,), dtype=dtype)
+    assert z.dtype == dtype and z.shape == (3, 4) and not bool(z.any())
+    x = torch.zeros(2, 1, 4, dtype=dtype)
+    y = torch.ones(1, 5, 4, dtype=dtype)
+    T = Euclidean(4).transport_matrix(x, y)
+    assert T.dtype == dtype and T.shape == (2, 5, 4, 4)
+    torch.testing.assert_close(T, torch.eye(4, dtype=dtype).expand(2, 5, 4, 4))
+
+
+def test_quat_rotate_broadcasts_over_any_batch():
+    g = torch.Generator().manual_seed(2)
+    q = torch.randn(2, 1, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    v = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    out = Q.quat_rotate(q, v)
+    assert out.shape == (2, 5, 3)
+    torch.testing.assert_close(out, (Q.quat_to_matrix(q) @ v.unsqueeze(-1)).squeeze(-1))
+    torch.testing.assert_close(Q.quat_rotate(q[0, 0], v[0]), Q.quat_to_matrix(q[0, 0]) @ v[0])
