@@ -97,11 +97,14 @@ def test_hat_is_the_cross_product():
 
 
 def test_canonicalize_keeps_w_nonnegative_and_the_rotation():
+    """Only w < 0 is flipped: canonical points (w ≥ 0, also w = 0) are left alone, so the map is
+    idempotent."""
     q = torch.tensor([[-0.5, 0.5, -0.5, 0.5], [0.0, -1.0, 0.0, 0.0], [0.6, 0.0, 0.8, 0.0]], dtype=torch.float64)
     c = Q.canonicalize_quaternion(q)
     torch.testing.assert_close(c, torch.tensor([[0.5, -0.5, 0.5, -0.5], [0.0, -1.0, 0.0, 0.0], [0.6, 0.0, 0.8, 0.0]],
                                                dtype=torch.float64))
     assert math.isclose(float(Q.UnitQuaternion().dist(q[:1], c[:1])), 0.0, abs_tol=1e-12)
+    torch.testing.assert_close(Q.canonicalize_quaternion(c), c, rtol=0, atol=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -210,3 +213,13 @@ def test_quat_rotate_broadcasts_over_any_batch():
     assert out.shape == (2, 5, 3)
     torch.testing.assert_close(out, (Q.quat_to_matrix(q) @ v.unsqueeze(-1)).squeeze(-1))
     torch.testing.assert_close(Q.quat_rotate(q[0, 0], v[0]), Q.quat_to_matrix(q[0, 0]) @ v[0])
+
+
+def test_jacobians_keep_the_input_dtype():
+    """float32 in, float32 out (the test session's default dtype is float64)."""
+    v = torch.tensor([[0.3, -0.2, 0.5], [1e-4, 0.0, 0.0]], dtype=torch.float32)
+    for f in (Q.hat, Q._hat_squared, Q.left_jacobian, Q.left_jacobian_inverse, Q.rotvec_to_quat):
+        assert f(v).dtype == torch.float32, f.__name__
+    J = Q.left_jacobian(v.double())
+    torch.testing.assert_close(Q.left_jacobian(v), J.float())
+    torch.testing.assert_close(Q.left_jacobian_inverse(v), torch.linalg.inv(J).float(), rtol=1e-5, atol=1e-6)
