@@ -223,3 +223,29 @@ def test_jacobians_keep_the_input_dtype():
     J = Q.left_jacobian(v.double())
     torch.testing.assert_close(Q.left_jacobian(v), J.float())
     torch.testing.assert_close(Q.left_jacobian_inverse(v), torch.linalg.inv(J).float(), rtol=1e-5, atol=1e-6)
+
+
+def test_unit_quaternion_checks_name_the_argument_and_the_fix():
+    from tptorch.manifolds import Euclidean, UnitQuaternion
+
+    S3 = UnitQuaternion()
+    with pytest.raises(ValueError, match=r"^q: .*unit quaternions \(w, x, y, z\)"):
+        S3.check_point(torch.zeros(2, 3), "q")
+    with pytest.raises(ValueError, match=r"^q: contains NaN or inf \(unit quaternions w, x, y, z\)$"):
+        S3.check_point(torch.tensor([[1.0, float("nan"), 0.0, 0.0]]), "q")
+    with pytest.raises(ValueError, match=r"^q: quaternions must have unit norm within .*; the worst has norm "
+                                         r"1\.1 or 0\.9\. Normalise them"):
+        S3.check_point(torch.tensor([[1.1, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]]), "q")
+    S3.check_point(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), "q")  # a unit quaternion passes
+    q = torch.tensor([[-0.6, 0.0, 0.8, 0.0]])
+    torch.testing.assert_close(S3.canonicalize(q), -q)
+    # R^n: transport is the identity, broadcast over the batch
+    v = torch.tensor([1.0, 2.0])
+    out = Euclidean(2).transport(torch.zeros(3, 2), torch.ones(1, 2), v)
+    assert out.shape == (3, 2)
+    torch.testing.assert_close(out, v.expand(3, 2))
+    P = torch.eye(2) * 3.0
+    assert Euclidean(2).transport_bilinear(torch.zeros(2), torch.ones(2), P) is P
+    with pytest.raises(ValueError, match=r"^n: expected a positive int"):
+        Euclidean(0)
+    assert repr(Euclidean(3)) == "Euclidean(3)"
