@@ -160,7 +160,7 @@ def test_evaluate_sequence_passes_state_free_parameters_and_options(kind, iterat
             torch.testing.assert_close(objs["o"], objects["o"] + 2.0 * h)
             assert f is free[h]
     torch.testing.assert_close(ev.per_skill, torch.tensor([[1.0, 2.0]] * 2, dtype=torch.float64))
-    assert len(ev.states) == 3 and len(ev.terms) == 2
+    assert len(ev.states) == 3 and [float(t.total[0]) for t in ev.terms] == [1.0, 2.0]
     torch.testing.assert_close(ev.states[2][0], robot + 2.0)
 
 
