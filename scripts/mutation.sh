@@ -72,17 +72,35 @@ export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THRE
 start=$(date +%s)
 nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" || true
 end=$(date +%s)
-status=$(nice -n "$NICE" "$MUTMUT" results --all true 2>/dev/null || true)
 {
     echo "scope: ${SCOPE[*]}"
-    echo "wall time: $((end - start)) s"
-    echo "$status" | awk -F': ' 'NF>1 {n[$NF]++} END {for (k in n) printf "%s: %d\n", k, n[k]}' | sort
+    echo "tests: $TESTS" | tr -s ' \n' ' '
     echo
-    echo "== surviving mutants (with diffs) =="
-    for m in $(echo "$status" | awk -F': ' '$NF=="survived" {print $1}' | tr -d ' '); do
+    echo "wall time: $((end - start)) s"
+    # Per-mutant results from mutmut's own records (mutants/**/*.meta): counts, then every
+    # survivor and every mutant no selected test reaches, with its diff.
+    "$PY" - <<'PYEOF'
+import collections, glob, json
+names = {0: "survived", 1: "killed", 3: "killed", 33: "no tests", 5: "no tests", None: "not checked",
+         36: "timeout", 24: "timeout", -24: "timeout", 152: "timeout", 255: "timeout"}
+result = {}
+for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):
+    for k, v in json.load(open(f))["exit_code_by_key"].items():
+        result[k] = names.get(v, f"exit {v}")
+count = collections.Counter(result.values())
+for k in sorted(count):
+    print(f"{k}: {count[k]}")
+tested = len(result) - count["not checked"]
+print(f"score (killed + timeout) / checked: {(count['killed'] + count['timeout']) / max(tested, 1):.1%}")
+open("mutants-to-show.txt", "w").write("\n".join(k for k, v in result.items() if v in ("survived", "no tests")))
+PYEOF
+    echo
+    echo "== surviving mutants and mutants without tests (with diffs) =="
+    while read -r m; do
+        [ -n "$m" ] || continue
         echo "--- $m"
-        "$MUTMUT" show "$m" 2>/dev/null || true
-    done
+        "$MUTMUT" show "$m" 2>/dev/null | grep '^[-+][^-+]' || true
+    done < mutants-to-show.txt
 } > mutation-report.txt
-head -20 mutation-report.txt
+head -12 mutation-report.txt
 echo "full report: $DIR/work/mutation-report.txt"
