@@ -162,3 +162,14 @@ def test_hdf5_robomimic_layout(tmp_path):
     assert np.allclose(demos[1].objects["cube"].numpy(), want_o, atol=1e-12)
     bad = convert.main(["hdf5", str(path), "--skill", "lift", "--out", str(tmp_path / "o2"), "--object", "cube=obs/object"])
     assert bad == 2 and not (tmp_path / "o2" / "lift.npz").exists()
+
+
+def test_convert_user_errors_are_one_line(tmp_path, capsys):
+    missing = tmp_path / "nope.csv"
+    assert convert.main(["csv", str(missing), "--skill", "s", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("python -m tptorch.data.convert: error: ") and "nope.csv" in err[0]
+    assert not (tmp_path / "o").exists()
+    assert convert.main(["csv"]) == 2  # argparse's own error: one line too
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error:" in err[0]

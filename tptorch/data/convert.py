@@ -185,7 +185,9 @@ def read_hdf5(path, skill: str, rate_hz: float = 50.0, objects: Sequence[str] = 
 
 def _parser() -> argparse.ArgumentParser:
     doc = __doc__.split("::", 1)[1].strip()
-    ap = argparse.ArgumentParser(prog="python -m tptorch.data.convert", description="Convert recordings into tptorch "
+    from ..cli import ArgumentParser
+
+    ap = ArgumentParser(prog="python -m tptorch.data.convert", description="Convert recordings into tptorch "
                                  "demonstration files (DIR/NAME.npz).", epilog=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
     c = sub.add_parser("csv", help="one CSV file per demonstration -> OUT/SKILL.npz", epilog=doc,
@@ -210,24 +212,30 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """User errors end with exit status 2 and one line, Ctrl-C with 130 (:func:`tptorch.cli.command`)."""
+    from ..cli import command
+
+    return command("python -m tptorch.data.convert")(_main)(argv)
+
+
+def _main(argv: Optional[Sequence[str]] = None) -> int:
     args = _parser().parse_args(argv)
-    try:
-        if args.command == "export-csv":
-            demos = load(args.file)
-            for i, d in enumerate(demos):
-                write_csv(Path(args.out) / f"{d.skill}_{i:03d}.csv", d)
-            print(f"wrote {len(demos)} CSV files to {args.out}")
-            return 0
-        if args.command == "csv":
-            demos = [read_csv(p, args.skill, args.rate_hz) for p in args.files]
-        else:
-            demos = read_hdf5(args.file, args.skill, args.rate_hz, args.object, args.source_rate_hz)
-        out = save(Path(args.out) / f"{args.skill}.npz", demos)
-        print(f"wrote {len(demos)} demonstrations of {args.skill!r} to {out}")
+    if args.command == "export-csv":
+        demos = load(args.file)
+        for i, d in enumerate(demos):
+            write_csv(Path(args.out) / f"{d.skill}_{i:03d}.csv", d)
+        print(f"wrote {len(demos)} CSV files to {args.out}")
         return 0
-    except (ValueError, FileNotFoundError, ImportError, DemonstrationFormatError, OSError) as exc:
-        print(f"convert: error: {exc}", file=sys.stderr)
-        return 2
+    if args.command == "csv":
+        demos = [read_csv(p, args.skill, args.rate_hz) for p in args.files]
+    else:
+        try:
+            demos = read_hdf5(args.file, args.skill, args.rate_hz, args.object, args.source_rate_hz)
+        except ImportError as exc:
+            raise ValueError(str(exc)) from None
+    out = save(Path(args.out) / f"{args.skill}.npz", demos)
+    print(f"wrote {len(demos)} demonstrations of {args.skill!r} to {out}")
+    return 0
 
 
 if __name__ == "__main__":
