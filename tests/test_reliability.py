@@ -536,7 +536,7 @@ def test_bad_scenes_items_name_their_index(untrained_library, good, bad):
         p = Path(d) / "scenes.json"
         p.write_text(json.dumps(items))
         rc, o, e = run(PLAN, ["--task", TASK, "--scenes", p, "--skills", untrained_library])
-        assert_one_line_error(rc, o, e, "plan.py", "--scenes", f"item {good}")
+        assert_one_line_error(rc, o, e, "plan.py", f"--scenes[{good}]", p)
         assert "--object-pose" not in e
 
 

@@ -351,7 +351,7 @@ def scenes_from_items(config: Mapping, items, source: str = "--scenes") -> tuple
     robots, per_object = [], {}
     allowed = {"object_pose", "poses", "robot"}
     for i, it in enumerate(items):
-        where = f"{source} {i}" if source.endswith(" item") else f"{source}[{i}]"
+        where = f"{source}[{i}]"
         given: dict[str, Tensor] = {}
         robot = None
         if isinstance(it, dict):
@@ -395,7 +395,10 @@ def load_scenes(path, config: Mapping) -> tuple[Tensor, dict[str, Tensor]]:
         items = json.loads(p.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"--scenes: {p} is not valid JSON ({exc})") from None
-    return scenes_from_items(config, items, f"--scenes: {p} item")
+    try:
+        return scenes_from_items(config, items)
+    except ValueError as exc:
+        raise ValueError(f"{exc} (in {p})") from None
 
 
 #: Workspace in which poses are accepted: a box around the robot's reachable table area (m).
