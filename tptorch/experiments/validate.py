@@ -114,13 +114,14 @@ def random_poses(config, n: int, seed: int) -> torch.Tensor:
     the platform's far rim), each with a heading uniform over the demonstrator's range for the
     support it lands on (``table_region`` / ``platform_region`` yaw), kept only where the box rests
     on one surface (rejection sampling, so area-uniform over table and platform)."""
-    from .scenes import box_pose, platform_corners, rests_on_one_surface, support_height
+    from .scenes import box_pose, rests_on_one_surface, support_footprints, support_height
 
     if n < 1:
         raise ValueError(f"--n: expected a positive number of poses, got {n}")
     g = torch.Generator().manual_seed(int(seed))
     demo = config["demonstrator"]
-    y_hi = max(SWEEP_Y[1], float(platform_corners(config)[:, 1].max()))
+    rims = [float(fp[:, 1].max()) for fp in support_footprints(config).values()]
+    y_hi = max([SWEEP_Y[1], *rims])  # up to the far rim of the supports (the platform)
     xs, ys, yaws = [], [], []
     while len(xs) < n:
         u = torch.rand(4 * n, 3, generator=g, dtype=torch.float64)
