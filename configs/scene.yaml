@@ -58,6 +58,9 @@ success:
   rest_speed: 0.02          # m/s; at rest below this (and below 10x this in rad/s)
   place_position_tolerance: 0.02
   place_yaw_tolerance: 0.26
+  max_contact_force: 25.0   # N; a skill fails if the robot presses on anything (bar its fingers on
+                            # the box) harder: peak over the run of the normal force summed per
+                            # (robot link, body) pair at each 1 ms step
 
 camera:
   width: 640
@@ -74,6 +77,9 @@ demonstrator:
   side_region: {x: [0.30, 0.40], y: [0.209, 0.226], yaw: [1.45, 1.69]}   # at the platform's -y edge, approached along +y
   start_region: {x: [0.30, 0.50], y: [-0.15, 0.15], z: [0.25, 0.40]}
   central_start_region: {x: [0.38, 0.46], y: [-0.06, 0.06], yaw: [-0.6, 0.6]}   # drop starts where grasp_top ends for a box here
+  top_grasp_height: 0.006   # top grasp: TCP this far above the box's centre. The fingers' collision
+                            # meshes reach 8.25 mm past the TCP, so a box lying on a surface is
+                            # gripped with its fingertips 7.75 mm clear of that surface
   side_pitch: 0.07          # side grasp: approach pitched down by this angle
   side_grip_depth: 0.015    # side grasp: fingertips this far past the box's rear face
   noise: 0.002              # amplitude of smooth path noise (m)

@@ -323,7 +323,8 @@ def test_demonstrated_starts_are_where_the_previous_skills_end(env):
         for skill in ("translate", "drop"):  # where grasp_top ends: lifted above the grasped box
             p = dm.sample_parameters(skill, np.random.default_rng((1, k)))
             s, box = np.asarray(p["start_position"]), np.asarray(p["grasped_at"])
-            assert np.linalg.norm(s[:2] - box[:2]) < 0.006 and 0.075 < s[2] - box[2] < 0.125
+            h = dc["top_grasp_height"]  # grasp_top holds the TCP this far above the box centre
+            assert np.linalg.norm(s[:2] - box[:2]) < 0.006 and 0.075 + h < s[2] - box[2] < 0.125 + h
             if skill == "drop":
                 reg = dc["central_start_region"]
                 assert reg["x"][0] <= box[0] <= reg["x"][1] and reg["y"][0] <= box[1] <= reg["y"][1]

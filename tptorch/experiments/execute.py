@@ -29,7 +29,9 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
 
     ``free``: per skill, free parameters {name: pose (7,)}. Returns a JSON-ready dict with
     ``success``, ``executed`` (names run), ``outcomes`` (per skill: success, reason, contacts,
-    tracking error) and ``failed_skill`` (or None).
+    peak contact force, collision, tracking error), ``failed_skill`` (or None), and per executed
+    skill ``peak_contact_force`` (N) with their maximum and ``collision`` (any skill pressed above
+    the limit; such a skill has failed).
     """
     free = [{} for _ in skills] if free is None else list(free)
     outcomes, executed = [], []
@@ -54,7 +56,12 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
             break
     success = len(executed) == len(skills) and all(o["success"] for o in outcomes)
     failed = None if success else executed[-1]
+    # Safety next to success: the peak contact force (N) of each executed skill, and whether
+    # any of them pressed above the scene's success.max_contact_force.
+    peaks = [float(o.get("peak_contact_force", 0.0)) for o in outcomes]
     return {"success": success, "executed": executed, "failed_skill": failed, "outcomes": outcomes,
+            "peak_contact_force": peaks, "max_peak_contact_force": max(peaks, default=0.0),
+            "collision": any(o.get("collision", False) for o in outcomes),
             "execution_s": time.perf_counter() - t0}
 
 

@@ -9,7 +9,9 @@ demonstration attempt ``k`` with ``--seed``, so use a seed other than the demons
 (:func:`tptorch.experiments.execute.execute_sequence`; translate gets the sampled destination
 ``d`` as its free parameter) and judges it physically. A draw whose set-up is impossible (e.g.
 unreachable) is skipped and counted. Prints one JSON line: per skill the success rate, each
-failure's reason and the tracking RMS; a progress bar goes to stderr.
+failure's reason, the tracking RMS and the peak contact force of every trial (success is safe
+success: a trial that pressed on anything above ``success.max_contact_force`` has failed, see
+:mod:`tptorch.sim.success`); a progress bar goes to stderr.
 """
 
 from __future__ import annotations
@@ -59,8 +61,10 @@ def reproduce_skill(env, skill, trials: int, seed: int, *, progress: bool = Fals
                 o = out["outcomes"][0]
             except ValueError as exc:  # the learned reference itself is not executable (e.g. below the table)
                 o = {"success": False, "reason": f"reference rejected: {exc}", "rms_position_error": float("nan"),
-                     "rms_orientation_error": float("nan"), "duration_s": float("nan")}
+                     "rms_orientation_error": float("nan"), "duration_s": float("nan"),
+                     "peak_contact_force": 0.0, "collision": False}
             rows.append({"index": k, "success": bool(o["success"]), "reason": o["reason"],
+                         "peak_contact_force": float(o["peak_contact_force"]), "collision": bool(o["collision"]),
                          "rms_position_error": float(o["rms_position_error"]),
                          "rms_orientation_error": float(o["rms_orientation_error"]),
                          "duration_s": float(o["duration_s"])})
@@ -77,6 +81,10 @@ def reproduce_skill(env, skill, trials: int, seed: int, *, progress: bool = Fals
         "successes": int(ok),
         "success_rate": ok / max(1, len(rows)),
         "failures": [{"index": r["index"], "reason": r["reason"]} for r in rows if not r["success"]],
+        # Safety: trials that failed by pressing above success.max_contact_force, and every
+        # trial's peak contact force (N; the fingers on the box do not count).
+        "collisions": int(sum(r["collision"] for r in rows)),
+        "peak_contact_force": [round(r["peak_contact_force"], 2) for r in rows],
         "tracking_rms_position_m": {"mean": float(rms_p.mean()), "max": float(rms_p.max())},
         "tracking_rms_orientation_rad": {"mean": float(rms_o.mean()), "max": float(rms_o.max())},
         "setups_skipped": skipped,
@@ -96,7 +104,10 @@ def reproduce(skills: Mapping, trials: int, seed: int, *, scene_path=None, progr
             env.close()
     return {"seed": int(seed), "trials": int(trials),
             "success_rate": {n: r["success_rate"] for n, r in results.items()},
+            "collisions": {n: r["collisions"] for n, r in results.items()},
+            "max_peak_contact_force": {n: max(r["peak_contact_force"], default=0.0) for n, r in results.items()},
             "all_at_least_90": all(r["success_rate"] >= 0.9 for r in results.values()),
+            "all_at_least_95": all(r["success_rate"] >= 0.95 for r in results.values()),
             "skills": results}
 
 

@@ -56,14 +56,17 @@ def _episode(job: dict) -> dict:
     try:
         env.reset(object_pose=np.asarray(job["object_pose"]), robot_state=home_state(cfg).numpy())
     except (ValueError, RuntimeError) as exc:
-        return {**job, "success": False, "executed": [], "failed_skill": None, "error": f"reset: {exc}"}
+        return {**job, "success": False, "executed": [], "failed_skill": None, "error": f"reset: {exc}",
+                "collision": False, "max_peak_contact_force": 0.0, "peak_contact_force": []}
     skills = [_worker["skills"][n] for n in job["sequence"]]
     free = [{k: np.asarray(v) for k, v in f.items()} for f in job["free"]]
     try:
         out = execute_sequence(env, skills, free)
     except (ValueError, RuntimeError) as exc:
-        out = {"success": False, "executed": [], "failed_skill": job["sequence"][0], "error": str(exc), "outcomes": []}
-    out["outcomes"] = [{k: o[k] for k in ("skill", "success", "reason")} for o in out.get("outcomes", [])]
+        out = {"success": False, "executed": [], "failed_skill": job["sequence"][0], "error": str(exc), "outcomes": [],
+               "collision": False, "max_peak_contact_force": 0.0, "peak_contact_force": []}
+    out["outcomes"] = [{k: o[k] for k in ("skill", "success", "reason", "peak_contact_force", "collision")}
+                       for o in out.get("outcomes", [])]
     return {**job, **out}
 
 
@@ -153,6 +156,9 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
                          "success_a": ra["success"], "success_alt": ralt["success"],
                          "success_choice": (ralt if chosen else ra)["success"],
                          "failed_a": ra.get("failed_skill"), "failed_alt": ralt.get("failed_skill"),
+                         "collision_a": ra["collision"], "collision_alt": ralt["collision"],
+                         "collision_choice": (ralt if chosen else ra)["collision"],
+                         "peak_force_a": ra["max_peak_contact_force"], "peak_force_alt": ralt["max_peak_contact_force"],
                          "d": ralt["free"][1].get("d") if len(ralt["free"]) > 1 else None})
         table.extend({"task": key, **r} for r in rows)
         for kind in ("a", "alt", "choice"):
@@ -166,6 +172,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
         succ = [r["success_a"] for r in rows] + [r["success_alt"] for r in rows]
         summary[f"{key}_roc_auc"] = roc_auc(conf, succ)
     summary["roc_auc_all"] = roc_auc([r["confidence"] for r in results], [r["success"] for r in results])
+    summary["safety"] = safety_summary(results)
     out_dir = Path(out_dir)
     (out_dir / "figures").mkdir(parents=True, exist_ok=True)
     js = out_dir / "validation.json"
@@ -174,6 +181,26 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     _plot(table, config, png)
     summary["files"] = [str(js), str(png)]
     return summary
+
+
+def safety_summary(results) -> dict:
+    """Peak contact forces of every executed skill of the episodes (N), the episodes that failed
+    by pressing above the limit, and the skill outcomes that would have counted as successes
+    without the limit."""
+    outcomes = [o for r in results for o in r.get("outcomes", [])]
+    peaks = np.array([float(o["peak_contact_force"]) for o in outcomes] or [0.0])
+    per_skill = {}
+    for o in outcomes:
+        per_skill.setdefault(o["skill"], []).append(float(o["peak_contact_force"]))
+    q = [0.5, 0.9, 0.95, 1.0]
+    return {
+        "skill_outcomes": len(outcomes),
+        "collisions": int(sum(o["collision"] for o in outcomes)),
+        "episodes_failed_by_collision": int(sum(bool(r.get("collision")) for r in results)),
+        "peak_force_quantiles_N": dict(zip(("median", "p90", "p95", "max"), np.quantile(peaks, q).round(2).tolist())),
+        "peak_force_above_5N": int((peaks > 5.0).sum()),
+        "peak_force_max_per_skill_N": {k: round(max(v), 2) for k, v in sorted(per_skill.items())},
+    }
 
 
 def _plot(table, config, path) -> None:
@@ -194,9 +221,11 @@ def _plot(table, config, path) -> None:
         for j, (kind, title) in enumerate((("a", "requested a"), ("alt", "with transition a'"), ("choice", "planner's choice"))):
             ax = axes[i, j]
             ok = np.array([r[f"success_{kind}"] for r in rows])
+            hit = np.array([bool(r.get(f"collision_{kind}")) for r in rows]) & ~ok
             ax.add_patch(Polygon(corners, closed=True, fill=True, alpha=0.15, color="grey"))
             ax.scatter(xy[ok, 0], xy[ok, 1], c="tab:green", marker="o", s=70, label="success")
-            ax.scatter(xy[~ok, 0], xy[~ok, 1], c="tab:red", marker="x", s=70, label="failure")
+            ax.scatter(xy[~ok & ~hit, 0], xy[~ok & ~hit, 1], c="tab:red", marker="x", s=70, label="failure")
+            ax.scatter(xy[hit, 0], xy[hit, 1], c="tab:orange", marker="^", s=70, label="collision (> force limit)")
             if kind == "choice":
                 for r in rows:
                     if r["chosen"] == "alternative":

@@ -58,6 +58,7 @@ DEFAULTS: dict[str, Any] = {
         "rest_speed": 0.02,
         "place_position_tolerance": 0.02,
         "place_yaw_tolerance": 0.26,
+        "max_contact_force": 25.0,
     },
     "camera": {"width": 640, "height": 480, "target": [0.4, 0.0, 0.1], "distance": 1.1, "yaw": 50.0, "pitch": -35.0},
     "demonstrator": {
@@ -66,6 +67,7 @@ DEFAULTS: dict[str, Any] = {
         "side_region": {"x": [0.30, 0.40], "y": [0.209, 0.226], "yaw": [1.45, 1.69]},
         "start_region": {"x": [0.30, 0.50], "y": [-0.15, 0.15], "z": [0.25, 0.40]},
         "central_start_region": {"x": [0.38, 0.46], "y": [-0.06, 0.06], "yaw": [-0.6, 0.6]},
+        "top_grasp_height": 0.006,
         "side_pitch": 0.07,
         "side_grip_depth": 0.015,
         "noise": 0.002,
@@ -161,7 +163,9 @@ def load_scene_config(source: str | os.PathLike | Mapping | None = None) -> dict
         "objects.platform.size", "objects.b1.inner", "objects.b1.wall_height",
         "objects.b1.wall_thickness", "objects.b2.inner", "objects.b2.wall_height",
         "objects.b2.wall_thickness", "objects.b2.floor_thickness", "success.lift_height",
+        "demonstrator.top_grasp_height",
         "success.rest_speed", "success.place_position_tolerance", "success.place_yaw_tolerance",
+        "success.max_contact_force",
     ):
         _positive(cfg, path)
     steps = 1.0 / (cfg["physics"]["time_step"] * cfg["physics"]["reference_rate_hz"])

@@ -4,13 +4,16 @@
     python -m tptorch.sim.demonstrate --all --seed 0 --out assets/demos
     python -m tptorch.sim.demonstrate --skill grasp_top --num 3 --seed 1 --out /tmp/d --object-pose 0.5,0.0,0.01,0.3
 
-Writes ``<out>/<skill>.npz`` (``tptorch.data.save``). Exits with status 1 and a one-line message
+Writes ``<out>/<skill>.npz`` (``tptorch.data.save``); with ``--all`` also ``<out>/generation.json``:
+per skill the attempts made, those discarded (failed, or pressing on something above
+``success.max_contact_force``) and the kept demonstrations' peak contact forces. Exits with status 1 and a one-line message
 when it cannot produce the requested demonstrations (bad arguments, or every attempt failed).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -25,9 +28,15 @@ class DemonstrationError(RuntimeError):
     pass
 
 
-def generate(skill: str, num: int, seed: int, env: SimEnv, object_pose=None, log=None) -> list:
+def generate(skill: str, num: int, seed: int, env: SimEnv, object_pose=None, log=None, stats: dict | None = None) -> list:
     """``num`` successful demonstrations of ``skill``; raises :class:`DemonstrationError` if the
-    attempt budget (``demonstrator.max_attempts_factor`` × num) runs out."""
+    attempt budget (``demonstrator.max_attempts_factor`` × num) runs out.
+
+    A demonstration must be a *safe* success: an attempt whose robot pressed on anything but the
+    box with its fingers above ``success.max_contact_force`` is discarded like any other failed
+    attempt. ``stats`` (a dict, filled in) counts the attempts, the discarded ones and, of those,
+    the ones discarded for pressing (``discarded_pressing``), with each kept demonstration's peak
+    contact force (N)."""
     if skill not in SKILLS:
         raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
     if num < 1:
@@ -37,14 +46,20 @@ def generate(skill: str, num: int, seed: int, env: SimEnv, object_pose=None, log
     dm = Demonstrator(env)
     budget = int(env.config["demonstrator"]["max_attempts_factor"]) * num
     demos, failures = [], []
+    st = stats if stats is not None else {}
+    st.update(skill=skill, attempts=0, discarded=0, discarded_pressing=0, peak_contact_force=[])
     for k in range(budget):
         demo, outcome, _ = dm.attempt(skill, seed, k, object_pose=object_pose)
+        st["attempts"] += 1
         if log:
             log(f"{skill} attempt {k}: {'ok' if demo is not None else 'failed'} - {outcome.reason}")
         if demo is None:
             failures.append(outcome.reason)
+            st["discarded"] += 1
+            st["discarded_pressing"] += int(outcome.collision)
         else:
             demos.append(demo)
+            st["peak_contact_force"].append(round(float(outcome.peak_contact_force), 3))
             if len(demos) == num:
                 return demos
     last = failures[-1] if failures else "no attempt made"
@@ -88,14 +103,23 @@ def main(argv=None) -> int:
         jobs = list(DEFAULT_COUNTS.items()) if args.all else [(args.skill, args.num or DEFAULT_COUNTS[args.skill])]
         env = SimEnv(args.config, gui=args.gui, seed=args.seed)
         out = Path(args.out)
+        report = {"seed": args.seed, "max_contact_force": float(env.config["success"]["max_contact_force"]), "skills": {}}
         for skill, num in jobs:
             t0 = time.perf_counter()
-            demos = generate(skill, num, args.seed, env, object_pose=pose, log=log)
+            stats: dict = {}
+            demos = generate(skill, num, args.seed, env, object_pose=pose, log=log, stats=stats)
             path = save(out / f"{skill}.npz", demos)
+            report["skills"][skill] = stats
             if args.snapshot:
                 env.snapshot(out / f"{skill}.png")
             if log:
-                log(f"{skill}: wrote {len(demos)} demonstrations to {path} in {time.perf_counter() - t0:.1f} s")
+                log(f"{skill}: wrote {len(demos)} demonstrations to {path} in {time.perf_counter() - t0:.1f} s; "
+                    f"{stats['discarded']} of {stats['attempts']} attempts discarded, {stats['discarded_pressing']} "
+                    f"of them for pressing above {report['max_contact_force']:g} N; peak contact force of the kept "
+                    f"ones {max(stats['peak_contact_force']):.1f} N")
+        if args.all:
+            # What was thrown away, and how hard the kept demonstrations pressed (JSON).
+            (out / "generation.json").write_text(json.dumps(report, indent=1) + "\n")
         env.close()
     except (ValueError, FileNotFoundError, DemonstrationError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -140,8 +140,9 @@ class Demonstrator:
         return p.tolist(), float(d[3]) + float(rng.uniform(-0.05, 0.05))
 
     def _after_grasp_top(self, rng: np.random.Generator, box: list[float]) -> tuple[list[float], float]:
-        """Where grasp_top ends for a box at ``box``: lifted above it, top-down (TCP = box centre)."""
-        p = np.asarray(box[:3]) + np.array([0.0, 0.0, 0.001 + 0.10 + 0.02 * rng.uniform(-1, 1)]) + self._scatter(rng)
+        """Where grasp_top ends for a box at ``box``: lifted above it, top-down (TCP top_grasp_height above the box centre)."""
+        h = float(self.dcfg["top_grasp_height"])
+        p = np.asarray(box[:3]) + np.array([0.0, 0.0, h + 0.10 + 0.02 * rng.uniform(-1, 1)]) + self._scatter(rng)
         return p.tolist(), _hand_yaw_for_box(box[3]) + float(rng.uniform(-0.05, 0.05))
 
     def side_grasp_pose(self, box) -> tuple[np.ndarray, np.ndarray]:
@@ -256,7 +257,9 @@ class Demonstrator:
         if skill == "grasp_top":
             yaw = _hand_yaw_for_box(float(rot.yaw_of(box[3:])))
             q = top_hand_orientation(yaw)
-            grasp = box[:3] + np.array([0.0, 0.0, 0.001])
+            # TCP top_grasp_height above the box's centre: the fingertips stay clear of the
+            # surface under the box by that plus the box's half height less FINGER_REACH.
+            grasp = box[:3] + np.array([0.0, 0.0, float(self.dcfg["top_grasp_height"])])
             pre = grasp + np.array([0.01 * off[0], 0.01 * off[1], 0.09 + 0.03 * off[2]])
             lift = grasp + np.array([0.0, 0.0, 0.10 + 0.02 * off[3]])
             return [

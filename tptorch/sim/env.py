@@ -40,18 +40,27 @@ OBJECT_NAMES = ("o", "platform", "b1", "b2")
 STATIC_NAMES = ("platform", "b1", "b2")
 ENVIRONMENT_NAMES = ("table", "platform", "b1", "b2")
 SHOULDER = np.array([0.0, 0.0, 0.333])
-_CONTACT_EVERY = 5  # steps between contact queries (5 ms)
+#: Steps between contact queries: 1 = every simulation step (1 ms), so a short impact's peak
+#: (the safety rule of :mod:`tptorch.sim.success` judges peaks) is not missed.
+_CONTACT_EVERY = 1
 
 
 @dataclass
 class Contact:
-    """A contact of the robot with something, aggregated over a run."""
+    """A contact of one robot link with one other body, aggregated over a run.
+
+    ``max_force`` (N) is the peak over the run's simulation steps of the normal force summed
+    over all contact points of this (link, body) pair at that step; ``peak_time`` (s) is when
+    it occurred, ``first_time`` when the pair first touched, ``samples`` the number of steps
+    in contact.
+    """
 
     robot_link: str
     other: str
     max_force: float
     first_time: float
     samples: int
+    peak_time: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -59,6 +68,7 @@ class Contact:
             "other": self.other,
             "max_force": round(self.max_force, 3),
             "first_time": round(self.first_time, 3),
+            "peak_time": round(self.peak_time, 3),
             "samples": self.samples,
         }
 
@@ -95,17 +105,27 @@ class TrackResult:
 
 @dataclass
 class Outcome:
-    """Physical verdict on a skill execution."""
+    """Physical verdict on a skill execution.
+
+    ``success`` is safe success: the skill's physical goal was reached and the robot never pressed
+    on anything but the held object's fingers' grip with more than ``success.max_contact_force``.
+    ``peak_contact_force`` (N) is the largest counted contact force of the run, ``collision``
+    whether it exceeded the limit (see :mod:`tptorch.sim.success`).
+    """
 
     success: bool
     reason: str
     contacts: list[Contact] = field(default_factory=list)
     details: dict[str, Any] = field(default_factory=dict)
+    peak_contact_force: float = 0.0
+    collision: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "success": self.success,
             "reason": self.reason,
+            "peak_contact_force": round(float(self.peak_contact_force), 3),
+            "collision": bool(self.collision),
             "contacts": [c.as_dict() for c in self.contacts],
             "details": self.details,
         }
@@ -592,19 +612,26 @@ class SimEnv:
         return g
 
     def _collect_contacts(self, contacts: dict, env_ids: dict) -> None:
+        """Add this step's robot contacts to ``contacts`` {(link, body): Contact}: the normal
+        forces of all touching points of a (link, body) pair are summed, and the pair's peak
+        of that sum over the run is kept."""
+        step: dict[tuple[str, str], float] = {}
         for pt in self._client.getContactPoints(bodyA=self.robot_id):
             other = env_ids.get(pt[2])
             # PyBullet also lists points within its contact margin; only touching ones count.
             if other is None or pt[8] > 0.0:
                 continue
             key = (self.link_names.get(pt[3], str(pt[3])), other)
-            f = float(pt[9])
-            if key in contacts:
-                ct = contacts[key]
-                ct.max_force = max(ct.max_force, f)
-                ct.samples += 1
-            else:
-                contacts[key] = Contact(key[0], other, f, round(self.time, 6), 1)
+            step[key] = step.get(key, 0.0) + float(pt[9])
+        now = round(self.time, 6)
+        for key, f in step.items():
+            ct = contacts.get(key)
+            if ct is None:
+                contacts[key] = Contact(key[0], key[1], f, now, 1, now)
+                continue
+            if f > ct.max_force:
+                ct.max_force, ct.peak_time = f, now
+            ct.samples += 1
 
     def _finish(self, ref, achieved, objects, joints, contacts, t0) -> TrackResult:
         achieved[:, 3:7] = continuous_quaternions(achieved[:, 3:7])
@@ -642,6 +669,11 @@ class SimEnv:
         return ref
 
     # ------------------------------------------------------------------------------- contacts
+    @property
+    def finger_links(self) -> tuple[str, ...]:
+        """Names of the robot's finger links (the only links allowed to press on the held object)."""
+        return tuple(self.link_names[j] for j in FINGER_JOINTS)
+
     def fingers_touch(self, name: str = "o") -> bool:
         """Both fingers are in contact with object ``name``."""
         bid = self.body_ids[name]
@@ -658,11 +690,12 @@ class SimEnv:
         return list(contacts.values())
 
     # ------------------------------------------------------------------------------- success
-    def check_success(self, skill: str, result: TrackResult | None = None, start_objects=None, destination=None) -> Outcome:
-        """Judge the skill physically from the current state (see :mod:`tptorch.sim.success`)."""
+    def check_success(self, skill: str, result: TrackResult | None = None, start_objects=None, destination=None, held: str = "o") -> Outcome:
+        """Judge the skill physically from the current state and the run's contacts, safety
+        included (see :mod:`tptorch.sim.success`)."""
         from .success import check_success
 
-        return check_success(self, skill, result=result, start_objects=start_objects, destination=destination)
+        return check_success(self, skill, result=result, start_objects=start_objects, destination=destination, held=held)
 
     # ------------------------------------------------------------------------------- images
     def snapshot(self, path: str | Path, width: int | None = None, height: int | None = None) -> Path:
@@ -741,15 +774,16 @@ def top_hand_orientation(yaw: float) -> np.ndarray:
 def box_in_hand(tcp_position, tcp_quaternion, grasp: str, config: Mapping) -> np.ndarray:
     """World pose (7,) of the box when held with ``grasp`` at the given TCP pose.
 
-    top: box centre at the TCP, box x along hand x, box z against hand z (the fingers pinch the
-    box's narrow sides). side: the fingertips are ``side_grip_depth`` past the box's rear face,
+    top: box centre ``demonstrator.top_grasp_height`` past the TCP along the hand's z axis, box x
+    along hand x, box z against hand z (the fingers pinch the box's narrow sides). side: the fingertips are ``side_grip_depth`` past the box's rear face,
     box x along the horizontal approach, box bottom 2 mm below the lowest fingertip point.
     """
     p = np.asarray(tcp_position, dtype=np.float64)
     qh = rot.normalize(np.asarray(tcp_quaternion, dtype=np.float64))
     if grasp == "top":
         q_box = rot.multiply(qh, np.array([0.0, 1.0, 0.0, 0.0]))
-        return np.concatenate([p, rot.canonical(q_box)])
+        h = float(config["demonstrator"]["top_grasp_height"])
+        return np.concatenate([p + h * rot.rotate(qh, [0.0, 0.0, 1.0]), rot.canonical(q_box)])
     if grasp == "side":
         size = np.asarray(config["objects"]["o"]["size"], dtype=np.float64)
         pitch = float(config["demonstrator"]["side_pitch"])
@@ -764,8 +798,12 @@ def box_in_hand(tcp_position, tcp_quaternion, grasp: str, config: Mapping) -> np
     raise ValueError(f"grasp: expected one of {GRASPS}, got {grasp!r}")
 
 
-#: Distance from the TCP to the fingertips along the hand's z axis (m).
+#: Distance from the TCP to the fingertips along the hand's z axis (m). (The fingers' collision
+#: meshes reach a little further, :data:`FINGER_REACH`.)
 TIP_OFFSET = 0.007
+#: Distance from the TCP to the lowest point of the fingers' collision meshes along the hand's z
+#: axis (m), measured in PyBullet (closest points of a top-down hand to the table).
+FINGER_REACH = 0.00825
 #: Half thickness of a finger along the hand's x axis (m).
 FINGER_HALF_THICKNESS = 0.0105
 

@@ -7,20 +7,29 @@
   symmetry) and the robot no longer touches it.
 - insert / drop: the box is at rest inside b1 / b2 and the robot no longer touches it.
 
-Every outcome lists the robot's contacts with table, platform, b1 and b2 seen during the run.
+Success is safe success: every skill also fails when, at any simulation step of the run, the
+robot pressed on something with more than ``success.max_contact_force`` (default 25 N, about
+the Cartesian collision threshold a real Panda is commonly run with). The force of a contact is
+the normal force summed over the contact points of one (robot link, other body) pair at one
+step; its peak over the run is what counts (:func:`pressing_contacts`). Exempt are only the
+fingers on the object the skill manipulates (``held``, the box). The palm or the arm pushing the
+box, and any link touching the table, the platform or a container, count.
+
+Every outcome lists the robot's contacts seen during the run, and carries the peak counted force
+(``peak_contact_force``) and whether it broke the limit (``collision``).
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
 from . import rotations as rot
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .env import Outcome, SimEnv, TrackResult
+    from .env import Contact, Outcome, SimEnv, TrackResult
 
 SKILLS = ("grasp_top", "grasp_side", "translate", "insert", "drop")
 
@@ -30,8 +39,8 @@ def _local(env: "SimEnv", name: str, point: np.ndarray) -> np.ndarray:
     return rot.rotate(rot.conjugate(pose[3:]), point - pose[:3])
 
 
-def _at_rest(env: "SimEnv") -> tuple[bool, float, float]:
-    lin, ang = env.object_velocity("o")
+def _at_rest(env: "SimEnv", held: str = "o") -> tuple[bool, float, float]:
+    lin, ang = env.object_velocity(held)
     v, w = float(np.linalg.norm(lin)), float(np.linalg.norm(ang))
     limit = float(env.config["success"]["rest_speed"])
     return (v < limit and w < 10 * limit), v, w
@@ -54,43 +63,87 @@ def inside_b2(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray
     return bool(ok), local
 
 
-def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None, start_objects=None, destination=None) -> "Outcome":
+def counted_contacts(env: "SimEnv", contacts: Sequence["Contact"], held: str = "o") -> list["Contact"]:
+    """The contacts the safety rule judges: every robot contact except a finger on ``held``."""
+    fingers = set(env.finger_links)
+    return [c for c in contacts if not (c.other == held and c.robot_link in fingers)]
+
+
+def pressing_contacts(env: "SimEnv", contacts: Sequence["Contact"], held: str = "o", limit: float | None = None) -> list["Contact"]:
+    """Counted contacts whose peak force exceeded ``limit`` (default ``success.max_contact_force``), largest first."""
+    limit = float(env.config["success"]["max_contact_force"]) if limit is None else float(limit)
+    over = [c for c in counted_contacts(env, contacts, held) if c.max_force > limit]
+    return sorted(over, key=lambda c: -c.max_force)
+
+
+def _safety(env: "SimEnv", result: "TrackResult | None", held: str) -> tuple[list, str, str, dict]:
+    """(contacts to report, problem text or "", note on harmless contacts, safety fields)."""
+    limit = float(env.config["success"]["max_contact_force"])
+    contacts = list(result.contacts) if result is not None else []
+    counted = counted_contacts(env, contacts, held)
+    over = pressing_contacts(env, contacts, held, limit)
+    peak = max(counted, key=lambda c: c.max_force, default=None)
+    fields = {
+        "peak_contact_force": 0.0 if peak is None else float(peak.max_force),
+        "peak_contact": None if peak is None else f"{peak.robot_link}-{peak.other}",
+        "collision": bool(over),
+        "max_contact_force": limit,
+    }
+    problem = ""
+    if over:
+        problem = "robot pressed " + ", ".join(
+            f"{c.robot_link} on {c.other} with {c.max_force:.0f} N at t = {c.peak_time:.2f} s" for c in over
+        ) + f" (limit {limit:g} N)"
+    below = [c for c in counted if c not in over]
+    touched = ", ".join(f"{c.robot_link}-{c.other} ({c.max_force:.0f} N)" for c in below)
+    note = f"; robot touched {touched}" if touched else ""
+    return contacts, problem, note, fields
+
+
+def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None, start_objects=None, destination=None, held: str = "o") -> "Outcome":
     """Judge ``skill`` from ``env``'s current state.
 
     Parameters
     ----------
-    result : the :class:`TrackResult` of the run (its environment contacts are reported).
+    result : the :class:`TrackResult` of the run (its contacts are judged by the safety rule and
+        reported). Without it only the end state is judged.
     start_objects : {name: pose (7,)} at the skill's start (default: poses at the last reset).
     destination : translate's ``d``, pose (7,) or (4,) x, y, z, yaw of the box.
+    held : the object the skill manipulates (its fingers may press on it).
     """
     from .env import Outcome
 
     if skill not in SKILLS:
         raise ValueError(f"skill: unknown skill {skill!r}; expected one of {list(SKILLS)}")
-    contacts = result.environment_contacts() if result is not None else []
+    if held not in env.body_ids:
+        raise ValueError(f"held: unknown object {held!r}; expected one of {sorted(env.body_ids)}")
+    contacts, unsafe, note, safety = _safety(env, result, held)
     start = start_objects if start_objects is not None else env._reset_objects
-    box = env.object_pose("o")
-    touched = ", ".join(f"{c.robot_link}-{c.other} ({c.max_force:.0f} N)" for c in contacts)
-    note = f"; robot touched {touched}" if touched else ""
-    details: dict = {"box_pose": box.tolist()}
+    box = env.object_pose(held)
+    details: dict = {"box_pose": box.tolist(), **safety}
+
+    def outcome(ok: bool, text: str) -> "Outcome":
+        if unsafe:
+            text = unsafe + ("; otherwise " + text if ok else "; " + text)
+        return Outcome(ok and not unsafe, text, contacts, details, safety["peak_contact_force"], safety["collision"])
 
     if skill in ("grasp_top", "grasp_side"):
-        z0 = float(np.asarray(start["o"])[2])
+        z0 = float(np.asarray(start[held])[2])
         lift = float(box[2] - z0)
-        both = env.fingers_touch("o")
+        both = env.fingers_touch(held)
         need = float(env.config["success"]["lift_height"])
         details.update(lift=lift, fingers_in_contact=both)
         if lift >= need and both:
-            return Outcome(True, f"box lifted {lift:.3f} m with both fingers in contact{note}", contacts, details)
+            return outcome(True, f"box lifted {lift:.3f} m with both fingers in contact{note}")
         why = []
         if lift < need:
             why.append(f"box lifted only {lift:.3f} m (< {need} m)")
         if not both:
             why.append("not both fingers in contact with the box")
-        return Outcome(False, " and ".join(why) + note, contacts, details)
+        return outcome(False, " and ".join(why) + note)
 
-    rest, v, w = _at_rest(env)
-    released = not env.robot_touches("o")
+    rest, v, w = _at_rest(env, held)
+    released = not env.robot_touches(held)
     details.update(at_rest=rest, speed=v, angular_speed=w, released=released)
     problems = []
     if not rest:
@@ -124,5 +177,5 @@ def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None
             problems.append(f"box not inside {target} (at {np.round(local, 4).tolist()} in {target}'s frame)")
         ok_text = f"box at rest inside {target}, released"
     if problems:
-        return Outcome(False, "; ".join(problems) + note, contacts, details)
-    return Outcome(True, ok_text + note, contacts, details)
+        return outcome(False, "; ".join(problems) + note)
+    return outcome(True, ok_text + note)
