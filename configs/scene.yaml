@@ -23,6 +23,8 @@ controller:
   nullspace_damping: 1.0           # N·m·s/rad
   pinv_damping: 0.01               # damping of the Jacobian pseudo-inverse in the null-space projector
   torque_limits: [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
+  support_clearance: 0.002         # m; learned references are raised so the fingers' lowest point
+                                   # stays this far above the table / platform under the TCP
 
 gripper:
   force: 20.0               # per finger

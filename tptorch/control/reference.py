@@ -18,7 +18,7 @@ under π during a skill, which holds for every demonstrated skill here.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Optional
+from typing import Callable, Mapping, Optional
 
 import torch
 from torch import Tensor
@@ -61,6 +61,7 @@ def reference_trajectory(
     control_cost: float = 1e-5,
     velocity_cost: float = 1e-3,
     settle_s: float = 0.5,
+    floor: Optional[Callable[[Tensor], Tensor]] = None,
 ) -> Reference:
     """The skill's reference in the scene ``robot (8,)``, ``objects {name: (7,)}``, ``free {name: (7,)}``.
 
@@ -69,6 +70,15 @@ def reference_trajectory(
     average of the final motion segment (e.g. the middle of a lift), so the reference continues
     for ``settle_s`` towards where the demonstrations ended: the skill's robot-effect Gaussian
     in this scene (when the skill has one).
+
+    ``floor`` keeps the reference above the surfaces that support objects: called with the
+    (T, 8) reference states it returns the lowest allowed TCP height (T,) of each (the robot
+    harness knows the hand's geometry and the surfaces, e.g.
+    :meth:`tptorch.sim.SimEnv.reference_floor`); states below it are raised to it and the
+    vertical velocity is re-derived from the raised heights. A skill learned from demonstrations
+    that never touch a surface can still place a component's mean below it (a product of frames
+    far from the demonstrated scenes); tracking such a target with a stiff controller presses the
+    fingers into the table.
     """
     robot = torch.as_tensor(robot, dtype=torch.float64)
     objects = {k: torch.as_tensor(v, dtype=torch.float64)[None] for k, v in objects.items()}
@@ -116,4 +126,14 @@ def reference_trajectory(
     sign = torch.where((q[1:] * q[:-1]).sum(-1) < 0, -1.0, 1.0)
     sign = torch.cat([torch.ones(1, dtype=q.dtype), torch.cumprod(sign, 0)])
     xs = torch.cat([xs[:, :3], q * sign[:, None], xs[:, 7:]], -1)
-    return Reference(xs, z[:, D:], states, means, rate_hz)
+    vel = z[:, D:]
+    if floor is not None:
+        low = torch.as_tensor(floor(xs), dtype=xs.dtype).reshape(-1)
+        if low.shape[0] != xs.shape[0]:
+            raise ValueError(f"floor: expected {xs.shape[0]} heights (one per reference state), got {tuple(low.shape)}")
+        if bool((xs[:, 2] < low).any()):
+            xs = xs.clone()
+            xs[:, 2] = torch.maximum(xs[:, 2], low)
+            vel = vel.clone()
+            vel[:, 2] = torch.gradient(xs[:, 2], spacing=1.0 / rate_hz)[0]
+    return Reference(xs, vel, states, means, rate_hz)

@@ -39,7 +39,11 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
     for h, skill in enumerate(skills):
         robot, objects = env.observe()
         fp = {k: _t(v) for k, v in free[h].items()}
-        ref = reference_trajectory(skill, _t(robot), {k: _t(v) for k, v in objects.items()}, fp)
+        # The harness keeps the reference's fingers above the table / platform (a learned target
+        # below a surface would otherwise press into it: tptorch.sim.SimEnv.reference_floor).
+        floor = getattr(env, "reference_floor", None)
+        ref = reference_trajectory(skill, _t(robot), {k: _t(v) for k, v in objects.items()}, fp,
+                                   floor=None if floor is None else (lambda s: _t(floor(s.numpy()))))
         states = ref.states.numpy().copy()
         # LQT may overshoot the gripper's mechanical range slightly: clip to it.
         states[:, 7] = np.clip(states[:, 7], 0.0, float(env.config["gripper"]["max_opening"]))

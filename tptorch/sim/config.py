@@ -33,6 +33,7 @@ DEFAULTS: dict[str, Any] = {
         "nullspace_damping": 1.0,
         "pinv_damping": 0.01,
         "torque_limits": [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0],
+        "support_clearance": 0.002,
     },
     "gripper": {"force": 20.0, "max_velocity": 0.1, "max_opening": 0.08, "squeeze": 0.01, "lateral_friction": 1.0},
     "objects": {
@@ -163,7 +164,7 @@ def load_scene_config(source: str | os.PathLike | Mapping | None = None) -> dict
         "objects.platform.size", "objects.b1.inner", "objects.b1.wall_height",
         "objects.b1.wall_thickness", "objects.b2.inner", "objects.b2.wall_height",
         "objects.b2.wall_thickness", "objects.b2.floor_thickness", "success.lift_height",
-        "demonstrator.top_grasp_height",
+        "demonstrator.top_grasp_height", "controller.support_clearance",
         "success.rest_speed", "success.place_position_tolerance", "success.place_yaw_tolerance",
         "success.max_contact_force",
     ):

@@ -279,6 +279,34 @@ class SimEnv:
             return float(sz)
         return 0.0
 
+    def finger_low_offset(self, quaternion, opening) -> np.ndarray:
+        """Height of the fingers' lowest point relative to the TCP (m, ≤ 0) for hand
+        orientations (..., 4) w-x-y-z and gripper openings (...): the lowest corner of a box
+        around both fingers in the hand frame (x: ±FINGER_HALF_THICKNESS; y, the direction the
+        fingers move: ±(opening / 2 + FINGER_WIDTH); z: from FINGER_LENGTH behind the TCP to
+        FINGER_REACH past it)."""
+        q = np.asarray(quaternion, dtype=np.float64)
+        w = np.asarray(opening, dtype=np.float64)
+        R = rot.to_matrix(q)  # (..., 3, 3)
+        col = R[..., 2, :]  # world z of the hand's x, y, z axes
+        low = (
+            -np.abs(col[..., 0]) * FINGER_HALF_THICKNESS
+            - np.abs(col[..., 1]) * (w / 2 + FINGER_WIDTH)
+            + np.minimum(col[..., 2] * FINGER_REACH, -col[..., 2] * FINGER_LENGTH)
+        )
+        return low
+
+    def reference_floor(self, states, clearance: float | None = None) -> np.ndarray:
+        """Lowest TCP height (T,) that keeps the fingers' lowest point ``clearance`` (default
+        ``controller.support_clearance``) above the support surface under the TCP (the table or
+        the platform) for robot states (T, 8). :meth:`tptorch.control.reference_trajectory` raises
+        a learned reference to it (``floor=``), so a learned target below a surface cannot drive
+        the fingers into it."""
+        st = np.asarray(states, dtype=np.float64)
+        c = float(self.config["controller"]["support_clearance"]) if clearance is None else float(clearance)
+        support = np.array([self.support_height(x, y) for x, y in st[:, :2]])
+        return support + c - self.finger_low_offset(st[:, 3:7], np.clip(st[:, 7], 0.0, self._grip_max))
+
     def box_pose_on_support(self, x: float, y: float, yaw: float = 0.0) -> np.ndarray:
         """(7,) pose of the box lying flat at (x, y) on whatever supports it there."""
         return pose_from_xyz_yaw(x, y, self.support_height(x, y) + self.box_size[2] / 2, yaw)
@@ -804,6 +832,10 @@ TIP_OFFSET = 0.007
 #: Distance from the TCP to the lowest point of the fingers' collision meshes along the hand's z
 #: axis (m), measured in PyBullet (closest points of a top-down hand to the table).
 FINGER_REACH = 0.00825
+#: Extent of a finger's collision mesh beyond its inner pad along the direction the fingers move
+#: (m), and from the TCP back towards the hand (m): bounds for :meth:`SimEnv.finger_low_offset`.
+FINGER_WIDTH = 0.012
+FINGER_LENGTH = 0.055
 #: Half thickness of a finger along the hand's x axis (m).
 FINGER_HALF_THICKNESS = 0.0105
 

@@ -91,8 +91,9 @@ def _safety(env: "SimEnv", result: "TrackResult | None", held: str) -> tuple[lis
     }
     problem = ""
     if over:
+        t0 = float(result.times[0])
         problem = "robot pressed " + ", ".join(
-            f"{c.robot_link} on {c.other} with {c.max_force:.0f} N at t = {c.peak_time:.2f} s" for c in over
+            f"{c.robot_link} on {c.other} with {c.max_force:.0f} N at {c.peak_time - t0:.2f} s" for c in over
         ) + f" (limit {limit:g} N)"
     below = [c for c in counted if c not in over]
     touched = ", ".join(f"{c.robot_link}-{c.other} ({c.max_force:.0f} N)" for c in below)

@@ -1,0 +1,111 @@
+"""Success means safe success (issue 15): a skill whose robot presses on the table, the platform,
+a container or anything but the held box with its fingers above ``success.max_contact_force``
+has failed. Slow: each test runs simulated seconds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from tptorch.sim import SimEnv, top_hand_orientation  # noqa: E402
+from tptorch.sim.env import FINGER_REACH  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = SimEnv()
+    yield e
+    e.close()
+
+
+def _press(env, depth: float, seconds: float = 1.5, x: float = 0.45):
+    """Lower a top-down open hand from 5 cm onto the bare table until its reference is ``depth``
+    below the fingertips' touching height, then hold; the box lies well away."""
+    q = top_hand_orientation(0.0)
+    touch = FINGER_REACH  # TCP height at which the fingers' lowest points reach z = 0
+    start = np.concatenate([[x, 0.0, touch + 0.05], q, [0.08]])
+    env.reset(object_pose=[0.55, -0.12, 0.01, 0.0], robot_state=start)
+    start_objects = env.object_poses()
+    n_down, n_hold = 76, int(seconds * 50)
+    s = np.linspace(0.0, 1.0, n_down)
+    z = touch + 0.05 - (0.05 + depth) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    ref = np.repeat(start[None], n_down + n_hold, axis=0)
+    ref[:n_down, 2] = z
+    ref[n_down:, 2] = z[-1]
+    result = env.track(ref)
+    return result, env.check_success("grasp_top", result=result, start_objects=start_objects), ref
+
+
+def test_pressed_table_force_is_the_summed_normal_force_of_static_equilibrium(env):
+    # Held still with the reference 2 cm inside the table, the table carries what the impedance
+    # spring pushes with: K_p times the gap between the achieved and the reference TCP height
+    # (gravity is compensated, the hand is at rest). The rule's force at the last step, summed
+    # over both fingers' contact points, must equal that, and the run's peak is at least it.
+    result, outcome, ref = _press(env, 0.02)
+    K = env.gains.position_stiffness
+    gap = float(result.achieved[-1, 2] - ref[-1, 2])
+    assert 0.015 < gap < 0.025
+    now = [c for c in env.current_contacts() if c.other == "table"]
+    total = sum(c.max_force for c in now)
+    assert total == pytest.approx(K * gap, rel=0.1)
+    table = [c for c in result.contacts if c.other == "table"]
+    assert {c.robot_link for c in table} == {"panda_leftfinger", "panda_rightfinger"}
+    assert sum(c.max_force for c in table) >= 0.95 * total
+    # 30 N > 25 N: failed, and the reason names the link, the body and the peak force.
+    assert not outcome.success and outcome.collision
+    worst = max(table, key=lambda c: c.max_force)
+    assert outcome.peak_contact_force == pytest.approx(worst.max_force)
+    assert f"{worst.robot_link} on table with {worst.max_force:.0f} N" in outcome.reason
+    assert "limit 25 N" in outcome.reason
+
+
+def test_light_touch_is_not_a_collision_and_the_limit_comes_from_the_config(env):
+    # 5 mm into the table: about 7.5 N held, well below 25 N (no box lifted: not a success, but
+    # not a collision either).
+    result, outcome, _ = _press(env, 0.005)
+    assert not outcome.collision and 2.0 < outcome.peak_contact_force < 25.0
+    assert "pressed" not in outcome.reason
+    strict = SimEnv({"success": {"max_contact_force": 2.0}})
+    try:
+        result, outcome, _ = _press(strict, 0.005)
+        assert outcome.collision and "limit 2 N" in outcome.reason
+    finally:
+        strict.close()
+
+
+def test_fingers_on_the_held_box_do_not_count_but_on_another_body_they_do(env):
+    from tptorch.sim.demonstrator import Demonstrator
+
+    demo, outcome, result = Demonstrator(env).attempt("grasp_top", seed=5, index=0, object_pose=[0.5, 0.0, 0.01, 0.3])
+    assert outcome.success, outcome.reason
+    grip = [c for c in result.contacts if c.other == "o"]
+    assert grip and max(c.max_force for c in grip) > 5.0  # the fingers squeeze the box
+    assert outcome.peak_contact_force < 25.0
+    from tptorch.sim.success import counted_contacts
+
+    assert not [c for c in counted_contacts(env, result.contacts, held="o") if c.other == "o"]
+    # Judged as if another body were the held one, the squeeze on the box counts.
+    assert {c.robot_link for c in counted_contacts(env, result.contacts, held="b1") if c.other == "o"} >= {"panda_leftfinger"}
+
+
+def test_learned_grasp_top_grasps_without_pressing_into_its_support(library, env):
+    """The learned grasp_top, reproduced on new scenes from its demonstrated distribution, lifts
+    the box without pressing any robot link on the table or platform above 25 N. (Trained from
+    demonstrations that gripped 2.75 mm above the surface under the box, 5 of these 6 trials
+    pressed the fingertips into it with 40-170 N.)"""
+    from tptorch.experiments.execute import execute_sequence
+    from tptorch.sim.demonstrator import Demonstrator
+
+    dm = Demonstrator(env)
+    skill = library["grasp_top"]
+    for k in range(6):
+        dm.sample_start("grasp_top", 100, k)
+        o = execute_sequence(env, [skill])["outcomes"][0]
+        pressing = [c for c in o["contacts"] if c["other"] != "o" or "finger" not in c["robot_link"]]
+        peak = max((c["max_force"] for c in pressing), default=0.0)
+        assert peak <= 25.0, (k, o["reason"])
+        assert o["success"], (k, o["reason"])
