@@ -62,6 +62,7 @@ def reference_trajectory(
     velocity_cost: float = 1e-3,
     settle_s: float = 0.5,
     floor: Optional[Callable[[Tensor], Tensor]] = None,
+    floor_approach_s: float = 0.25,
 ) -> Reference:
     """The skill's reference in the scene ``robot (8,)``, ``objects {name: (7,)}``, ``free {name: (7,)}``.
 
@@ -74,11 +75,14 @@ def reference_trajectory(
     ``floor`` keeps the reference above the surfaces that support objects: called with the
     (T, 8) reference states it returns the lowest allowed TCP height (T,) of each (the robot
     harness knows the hand's geometry and the surfaces, e.g.
-    :meth:`tptorch.sim.SimEnv.reference_floor`); states below it are raised to it and the
-    vertical velocity is re-derived from the raised heights. A skill learned from demonstrations
-    that never touch a surface can still place a component's mean below it (a product of frames
-    far from the demonstrated scenes); tracking such a target with a stiff controller presses the
-    fingers into the table.
+    :meth:`tptorch.sim.SimEnv.reference_floor`); states below it are raised to it, and a descent
+    towards it is braked: per step the reference may sink at most by the fraction
+    ``1 - exp(-dt / floor_approach_s)`` of its height above the floor (at most height /
+    ``floor_approach_s`` m/s), so a compliant controller arriving at a grasp just above a surface
+    does not overshoot into it. The vertical velocity is re-derived from the new heights. Why: a
+    skill learned from demonstrations that never touch a surface can still place a component's
+    mean below it (a product of frames far from the demonstrated scenes), or switch to a grasp
+    component at speed; tracking either with a stiff controller presses the fingers into the table.
     """
     robot = torch.as_tensor(robot, dtype=torch.float64)
     objects = {k: torch.as_tensor(v, dtype=torch.float64)[None] for k, v in objects.items()}
@@ -131,9 +135,18 @@ def reference_trajectory(
         low = torch.as_tensor(floor(xs), dtype=xs.dtype).reshape(-1)
         if low.shape[0] != xs.shape[0]:
             raise ValueError(f"floor: expected {xs.shape[0]} heights (one per reference state), got {tuple(low.shape)}")
-        if bool((xs[:, 2] < low).any()):
+        keep = float(torch.exp(torch.tensor(-1.0 / (rate_hz * floor_approach_s)))) if floor_approach_s > 0 else 0.0
+        z_in = xs[:, 2].tolist()
+        lows = low.tolist()
+        z_out = [max(z_in[0], lows[0])]
+        for t in range(1, len(z_in)):
+            prev = z_out[-1]
+            braked = lows[t] + (prev - lows[t]) * keep if prev > lows[t] else lows[t]
+            z_out.append(max(z_in[t], min(prev, braked), lows[t]))
+        z_new = torch.tensor(z_out, dtype=xs.dtype)
+        if bool((z_new != xs[:, 2]).any()):
             xs = xs.clone()
-            xs[:, 2] = torch.maximum(xs[:, 2], low)
+            xs[:, 2] = z_new
             vel = vel.clone()
             vel[:, 2] = torch.gradient(xs[:, 2], spacing=1.0 / rate_hz)[0]
     return Reference(xs, vel, states, means, rate_hz)
