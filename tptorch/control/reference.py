@@ -17,6 +17,7 @@ under π during a skill, which holds for every demonstrated skill here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable, Mapping, Optional
 
@@ -48,6 +49,26 @@ def expected_horizon(skill, rate_hz: float = 50.0, scale: float = 1.0) -> int:
     """Sum of the states' mean durations (steps at ``rate_hz``), at least one step per state."""
     d = skill.dynamics.duration_mean.clamp_min(1.0)
     return int(round(float(d.sum()) * scale))
+
+
+def keep_above(z: Tensor, low: Tensor, rate_hz: float = 50.0, approach_s: float = 0.25) -> Tensor:
+    """Heights ``z (T,)`` raised to the floor ``low (T,)``, with descents braked towards it.
+
+    Output ``z'_0 = max(z_0, low_0)`` and ``z'_t = max(z_t, low_t, min(z'_{t-1}, low_t + k (z'_{t-1} - low_t)))``
+    with ``k = exp(-1 / (rate_hz approach_s))``: rising or level stretches are kept as they are
+    (where above the floor), a descent sinks per step by at most the fraction ``1 - k`` of its
+    height above the floor, i.e. it approaches the floor no faster than an exponential of time
+    constant ``approach_s`` (``approach_s = 0``: plain clamping)."""
+    if approach_s < 0:
+        raise ValueError(f"floor_approach_s: expected a time constant >= 0 s, got {approach_s}")
+    keep = math.exp(-1.0 / (rate_hz * approach_s)) if approach_s > 0 else 0.0
+    z_in, lows = z.tolist(), low.tolist()
+    out = [max(z_in[0], lows[0])]
+    for t in range(1, len(z_in)):
+        prev = out[-1]
+        braked = lows[t] + (prev - lows[t]) * keep if prev > lows[t] else lows[t]
+        out.append(max(z_in[t], min(prev, braked), lows[t]))
+    return torch.tensor(out, dtype=z.dtype)
 
 
 def reference_trajectory(
@@ -135,15 +156,7 @@ def reference_trajectory(
         low = torch.as_tensor(floor(xs), dtype=xs.dtype).reshape(-1)
         if low.shape[0] != xs.shape[0]:
             raise ValueError(f"floor: expected {xs.shape[0]} heights (one per reference state), got {tuple(low.shape)}")
-        keep = float(torch.exp(torch.tensor(-1.0 / (rate_hz * floor_approach_s)))) if floor_approach_s > 0 else 0.0
-        z_in = xs[:, 2].tolist()
-        lows = low.tolist()
-        z_out = [max(z_in[0], lows[0])]
-        for t in range(1, len(z_in)):
-            prev = z_out[-1]
-            braked = lows[t] + (prev - lows[t]) * keep if prev > lows[t] else lows[t]
-            z_out.append(max(z_in[t], min(prev, braked), lows[t]))
-        z_new = torch.tensor(z_out, dtype=xs.dtype)
+        z_new = keep_above(xs[:, 2], low, rate_hz, floor_approach_s)
         if bool((z_new != xs[:, 2]).any()):
             xs = xs.clone()
             xs[:, 2] = z_new
