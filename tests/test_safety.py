@@ -10,7 +10,6 @@ import pytest
 pytest.importorskip("pybullet")
 
 from tptorch.sim import SimEnv, top_hand_orientation  # noqa: E402
-from tptorch.sim.env import FINGER_REACH  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -25,6 +24,8 @@ def env():
 def _press(env, depth: float, seconds: float = 1.5, x: float = 0.45):
     """Lower a top-down open hand from 5 cm onto the bare table until its reference is ``depth``
     below the fingertips' touching height, then hold; the box lies well away."""
+    from tptorch.sim.env import FINGER_REACH
+
     q = top_hand_orientation(0.0)
     touch = FINGER_REACH  # TCP height at which the fingers' lowest points reach z = 0
     start = np.concatenate([[x, 0.0, touch + 0.05], q, [0.08]])

@@ -100,6 +100,11 @@ def main(argv=None) -> int:
                   f"{va.get(f'{key}_success_alt', float('nan')):.0%}, planner's choice "
                   f"{va.get(f'{key}_success_choice', float('nan')):.0%}; ROC AUC of confidence "
                   f"{va.get(f'{key}_roc_auc')}")
+        sf = va.get("safety") or {}
+        if sf:  # successes are safe successes: a skill pressing above the contact limit failed
+            print(f"  contact safety: {sf['collisions']} of {sf['skill_outcomes']} skill outcomes pressed above the "
+                  f"limit; peak contact force median {sf['peak_force_quantiles_N']['median']} N, "
+                  f"max {sf['peak_force_quantiles_N']['max']} N")
     print(f"  execution of task 2 (box on the table): chosen {ex.get('chosen')}, success {ex.get('success')}")
     print(f"  figures and tables under {out}/ (summary: {out / 'summary.json'})")
     return 0
