@@ -21,19 +21,22 @@ def env():
     e.close()
 
 
-def _press(env, depth: float, seconds: float = 1.5, x: float = 0.45):
-    """Lower a top-down open hand from 5 cm onto the bare table until its reference is ``depth``
-    below the fingertips' touching height, then hold; the box lies well away."""
+def _press(env, depth: float, seconds: float = 1.5, xy=(0.45, 0.0)):
+    """Lower a top-down open hand from 5 cm onto the bare surface at ``xy`` (table or platform)
+    until its reference is ``depth`` below the fingertips' touching height (fast to 3 mm above
+    it, then slowly at (3 mm + depth) per second), then hold; the box lies well away."""
     from tptorch.sim.env import FINGER_REACH
 
     q = top_hand_orientation(0.0)
-    touch = FINGER_REACH  # TCP height at which the fingers' lowest points reach z = 0
-    start = np.concatenate([[x, 0.0, touch + 0.05], q, [0.08]])
+    touch = env.support_height(*xy) + FINGER_REACH  # TCP height at which the fingers reach the surface
+    start = np.concatenate([[xy[0], xy[1], touch + 0.05], q, [0.08]])
     env.reset(object_pose=[0.55, -0.12, 0.01, 0.0], robot_state=start)
     start_objects = env.object_poses()
-    n_down, n_hold = 76, int(seconds * 50)
-    s = np.linspace(0.0, 1.0, n_down)
-    z = touch + 0.05 - (0.05 + depth) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+    n_hold = int(seconds * 50)
+    s = np.linspace(0.0, 1.0, 76)
+    z = np.concatenate([touch + 0.05 - 0.047 * (10 * s**3 - 15 * s**4 + 6 * s**5),
+                        touch + 0.003 - (0.003 + depth) * np.linspace(0.0, 1.0, 51)[1:]])
+    n_down = z.shape[0]
     ref = np.repeat(start[None], n_down + n_hold, axis=0)
     ref[:n_down, 2] = z
     ref[n_down:, 2] = z[-1]
@@ -42,33 +45,35 @@ def _press(env, depth: float, seconds: float = 1.5, x: float = 0.45):
 
 
 def test_pressed_table_force_is_the_summed_normal_force_of_static_equilibrium(env):
-    # Held still with the reference 2 cm inside the table, the table carries what the impedance
-    # spring pushes with: K_p times the gap between the achieved and the reference TCP height
-    # (gravity is compensated, the hand is at rest). The rule's force at the last step, summed
-    # over both fingers' contact points, must equal that, and the run's peak is at least it.
-    result, outcome, ref = _press(env, 0.02)
+    # Held still with the reference 4 cm inside the platform, the platform carries what the
+    # impedance spring pushes with: K_p times the gap between the achieved and the reference TCP
+    # height (gravity is compensated, the hand is at rest), 60 N shared by the two fingers. The
+    # rule's forces at the last step, summed over each finger's contact points, must add up to
+    # that, and each finger's peak over the run is at least its share.
+    result, outcome, ref = _press(env, 0.04, xy=(0.35, 0.30))  # on the platform (top at 5 cm)
     K = env.gains.position_stiffness
     gap = float(result.achieved[-1, 2] - ref[-1, 2])
-    assert 0.015 < gap < 0.025
-    now = [c for c in env.current_contacts() if c.other == "table"]
+    assert 0.035 < gap < 0.045
+    now = [c for c in env.current_contacts() if c.other == "platform"]
     total = sum(c.max_force for c in now)
     assert total == pytest.approx(K * gap, rel=0.1)
-    table = [c for c in result.contacts if c.other == "table"]
+    table = [c for c in result.contacts if c.other == "platform"]
     assert {c.robot_link for c in table} == {"panda_leftfinger", "panda_rightfinger"}
-    assert sum(c.max_force for c in table) >= 0.95 * total
-    # 30 N > 25 N: failed, and the reason names the link, the body and the peak force.
+    share = {c.robot_link: c.max_force for c in now}
+    assert all(c.max_force >= 0.95 * share[c.robot_link] for c in table)
+    # about 30 N per finger > 25 N: failed, and the reason names the link, the body and the peak.
     assert not outcome.success and outcome.collision
     worst = max(table, key=lambda c: c.max_force)
     assert outcome.peak_contact_force == pytest.approx(worst.max_force)
-    assert f"{worst.robot_link} on table with {worst.max_force:.0f} N" in outcome.reason
+    assert f"{worst.robot_link} on platform with {worst.max_force:.0f} N" in outcome.reason
     assert "limit 25 N" in outcome.reason
 
 
 def test_light_touch_is_not_a_collision_and_the_limit_comes_from_the_config(env):
-    # 5 mm into the table: about 7.5 N held, well below 25 N (no box lifted: not a success, but
-    # not a collision either).
+    # 5 mm into the table: about 7.5 N held (3.7 N per finger), below 25 N also at the slow
+    # touch-down (no box lifted: not a success, but not a collision either).
     result, outcome, _ = _press(env, 0.005)
-    assert not outcome.collision and 2.0 < outcome.peak_contact_force < 25.0
+    assert not outcome.collision and 3.0 < outcome.peak_contact_force < 25.0
     assert "pressed" not in outcome.reason
     strict = SimEnv({"success": {"max_contact_force": 2.0}})
     try:
