@@ -1,7 +1,8 @@
 """The simulated Panda scene: reset, observe, track a reference, contacts, success checks.
 
 Robot state (8,) = TCP position (m; the URDF frame ``panda_grasptarget``, 0.105 m from
-``panda_hand`` along its z axis, 7 mm short of the fingertips), hand orientation quaternion
+``panda_hand`` along its z axis, 7 mm short of the fingertips; the fingers' collision meshes
+reach 8.25 mm past it), hand orientation quaternion
 w-x-y-z, gripper opening (m, distance between the fingers). Object pose (7,) = position of the
 body's frame (the box's centre; b1: centre of its cavity at floor level; b2: centre of the floor's
 underside; platform: its centre) + quaternion w-x-y-z. PyBullet's x-y-z-w order never leaves
@@ -108,7 +109,8 @@ class Outcome:
     """Physical verdict on a skill execution.
 
     ``success`` is safe success: the skill's physical goal was reached and the robot never pressed
-    on anything but the held object's fingers' grip with more than ``success.max_contact_force``.
+    on anything (other than with its fingers on the held object) with more than
+    ``success.max_contact_force``.
     ``peak_contact_force`` (N) is the largest counted contact force of the run, ``collision``
     whether it exceeded the limit (see :mod:`tptorch.sim.success`).
     """
