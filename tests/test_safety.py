@@ -110,8 +110,13 @@ def test_learned_grasp_top_grasps_without_pressing_into_its_support(library, env
     skill = library["grasp_top"]
     for k in range(6):
         dm.sample_start("grasp_top", 100, k)
-        o = execute_sequence(env, [skill])["outcomes"][0]
+        out = execute_sequence(env, [skill])
+        o = out["outcomes"][0]
         pressing = [c for c in o["contacts"] if c["other"] != "o" or "finger" not in c["robot_link"]]
         peak = max((c["max_force"] for c in pressing), default=0.0)
         assert peak <= 25.0, (k, o["reason"])
         assert o["success"], (k, o["reason"])
+        # The execution JSON reports the safety next to the success.
+        assert o["collision"] is False and out["collision"] is False
+        assert out["peak_contact_force"] == [o["peak_contact_force"]]
+        assert o["peak_contact_force"] == pytest.approx(peak, abs=2e-3)
