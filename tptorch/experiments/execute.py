@@ -33,8 +33,10 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
 
     ``free``: per skill, free parameters {name: pose (7,)}. Returns a JSON-ready dict with
     ``success``, ``executed`` (names run), ``outcomes`` (per skill: success, reason, contacts,
-    tracking error) and ``failed_skill`` (or None). ``recordings``: a list that receives each
-    skill's :class:`tptorch.sim.TrackResult` (for :func:`write_gif`).
+    peak contact force, collision, tracking error), ``failed_skill`` (or None), per executed
+    skill ``peak_contact_force`` (N) with their maximum and ``collision`` (any skill pressed above
+    the limit; such a skill has failed). ``recordings``: a list that receives each skill's
+    :class:`tptorch.sim.TrackResult` (for :func:`write_gif`).
     """
     from ..sim.success import SKILLS
 
@@ -44,7 +46,11 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
     for h, skill in enumerate(skills):
         robot, objects = env.observe()
         fp = {k: _t(v) for k, v in free[h].items()}
-        ref = reference_trajectory(skill, _t(robot), {k: _t(v) for k, v in objects.items()}, fp)
+        # The harness keeps the reference's fingers above the table / platform (a learned target
+        # below a surface would otherwise press into it: tptorch.sim.SimEnv.reference_floor).
+        floor = getattr(env, "reference_floor", None)
+        ref = reference_trajectory(skill, _t(robot), {k: _t(v) for k, v in objects.items()}, fp,
+                                   floor=None if floor is None else (lambda s: _t(floor(s.numpy()))))
         states = ref.states.numpy().copy()
         # LQT may overshoot the gripper's mechanical range slightly: clip to it.
         states[:, 7] = np.clip(states[:, 7], 0.0, float(env.config["gripper"]["max_opening"]))
@@ -70,7 +76,12 @@ def execute_sequence(env, skills: Sequence, free: Optional[Sequence[Mapping]] = 
         success, failed = False, executed[-1]
     else:
         success, failed = (True if all(o["success"] for o in outcomes) else None), None
+    # Safety next to success: the peak contact force (N) of each executed skill, and whether
+    # any of them pressed above the scene's success.max_contact_force.
+    peaks = [float(o.get("peak_contact_force", 0.0)) for o in outcomes]
     return {"success": success, "executed": executed, "failed_skill": failed, "outcomes": outcomes,
+            "peak_contact_force": peaks, "max_peak_contact_force": max(peaks, default=0.0),
+            "collision": any(o.get("collision", False) for o in outcomes),
             "execution_s": time.perf_counter() - t0}
 
 
