@@ -453,3 +453,230 @@ def log(layout, x, y):
 
 
 _EMPTY_INDEX = np.zeros(0, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# HSMM recursions (tptorch.models.hsmm)
+# --------------------------------------------------------------------------------------------
+#
+# The explicit-duration forward recursion of tptorch.models.hsmm._explicit_duration_recursion,
+# one sequence at a time, with the same floors (log 0 as the finite LOG_ZERO, logsumexp terms
+# clamped at the log floor). The log-space sums are where the time goes: K·(D + K) exponentials
+# per step. Two exact shortcuts remove almost all of them:
+#
+# - Transitions: enter_t(i) = log Σ_j exp(α_{t-1}(j)) a_ji. With m = max_j α_{t-1}(j) and
+#   p_j = exp(α_{t-1}(j) − m) (K exponentials), enter_t(i) = m + log Σ_j p_j a_ji. Terms lost
+#   to underflow are below e^-700 relative to m; whenever the sum is above 1e-250 they are
+#   negligible (< 1e-50 relative) and the result is exact to rounding. Otherwise (state i
+#   reachable only from states far below the best) that row is summed in log space as in torch.
+# - Durations: per state, the window of segments that end at t, exp(window[d] − m_i), is kept in
+#   probability space relative to a per-state offset m_i. Every window entry gains the same
+#   emission each step, so m_i absorbs it and the entries stay as they are: one exponential per
+#   state and step (the new segment start) and a dot product with p_i(d). When a new entry is
+#   far above the offset the window is rescaled; when the dot product falls below 1e-250 (the
+#   dominant segments left the window, or their durations are improbable) the step is summed in
+#   log space and the offset is re-anchored at the window's maximum.
+#
+# The log-space window is kept as well (one add per entry and step, as in torch), so the
+# fallbacks and the maximisation (Viterbi, no exponentials) are exact.
+
+_SUM_FLOOR = 1e-250  # below this, a probability-space sum falls back to log space
+_FLUSH = 1e-300  # probability-space entries below this are set to 0 (no subnormals)
+_RESCALE = 30.0  # a new window entry this far (log) above the offset rescales the window
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"}) if AVAILABLE else _jit
+def _dot(p, y, n):
+    """Σ_q p[q] y[q] for q < n, summed in any order (vectorised; changes rounding only)."""
+    s = 0.0
+    for q in range(n):
+        s += p[q] * y[q]
+    return s
+
+
+@_jit
+def _lse_clamped(x, n, floor, exp_floor):
+    """torch's hsmm._logsumexp of x[:n]: max + log Σ exp(max(x − max, floor))."""
+    shift = x[0]
+    for k in range(1, n):
+        if x[k] > shift:
+            shift = x[k]
+    if shift < -1e20:  # |shift| so large that adding log(total) ∈ [0, log n] leaves it unchanged
+        return shift
+    total = 0.0
+    for k in range(n):
+        v = x[k] - shift
+        if v < floor:
+            total += exp_floor
+        else:
+            total += math.exp(v)
+    return shift + math.log(total)
+
+
+@_jit
+def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, transition,
+                 log_zero, floor, alpha_out):
+    """Forward variable α (B, T, K) of tptorch.models.hsmm (summing recursion), floors kept.
+
+    emission (B, T, K) floored log-emissions; log_duration (K, D) floored log p_i(d) and
+    duration (K, D) = p_i(d) (0 where below e^floor); log_initial (K,), log_transition (K, K)
+    floored; transition (K, K) = a_ij (0 where below e^floor). D ≤ T already.
+    """
+    B, T, K = emission.shape
+    D = log_duration.shape[1]
+    exp_floor = math.exp(floor)
+    # Per state, a ring of the D segments that end at t, slot (t - d + 1) mod D for duration d:
+    # L[i, q] = their log-probability (entering at the start, emissions since) minus offset[i],
+    # P[i, q] = exp(L[i, q]).
+    L = np.empty((K, D))
+    P = np.empty((K, D))
+    offset = np.empty(K)
+    # Y[i, j] = p_i(((D - 1 - j) mod D) + 1): the durations of slots q are Y[i, q + D - 1 - h]
+    # with h the newest slot, one contiguous dot product.
+    Y = np.empty((K, 2 * D - 1))
+    LY = np.empty((K, 2 * D - 1))
+    for i in range(K):
+        for j in range(2 * D - 1):
+            Y[i, j] = duration[i, (D - 1 - j) % D]
+            LY[i, j] = log_duration[i, (D - 1 - j) % D]
+    enter = np.empty(K)
+    prob = np.empty(K)
+    scratch = np.empty(max(K, D))
+    for b in range(B):
+        for i in range(K):
+            offset[i] = 0.0
+            for q in range(D):
+                L[i, q] = log_zero
+                P[i, q] = 0.0
+        for t in range(T):
+            if t == 0:
+                for i in range(K):
+                    enter[i] = log_initial[i]
+            else:
+                prev = alpha_out[b, t - 1]
+                m = prev[0]
+                for j in range(1, K):
+                    if prev[j] > m:
+                        m = prev[j]
+                for j in range(K):
+                    v = prev[j] - m
+                    prob[j] = math.exp(v) if v > floor else 0.0
+                for i in range(K):
+                    s = 0.0
+                    for j in range(K):
+                        s += prob[j] * transition[j, i]
+                    if s > _SUM_FLOOR:
+                        enter[i] = m + math.log(s)
+                    else:
+                        for j in range(K):
+                            scratch[j] = prev[j] + log_transition[j, i]
+                        enter[i] = _lse_clamped(scratch, K, floor, exp_floor)
+            h = t % D
+            shift = D - 1 - h
+            for i in range(K):
+                e = emission[b, t, i]
+                l = L[i]
+                p = P[i]
+                first = enter[i] + e
+                offset[i] += e  # every segment in the window gains e; the offset carries it
+                v = first - offset[i]
+                if v > _RESCALE:  # the new segment start dominates: rescale to it
+                    f = math.exp(-v) if -v > floor else 0.0
+                    for q in range(D):
+                        l[q] -= v
+                        x = p[q] * f
+                        p[q] = x if x >= _FLUSH else 0.0
+                    offset[i] = first
+                    v = 0.0
+                l[h] = v
+                p[h] = math.exp(v) if v > floor else 0.0
+                s = _dot(p, Y[i, shift:shift + D], D)
+                if s > _SUM_FLOOR:
+                    a = offset[i] + math.log(s)
+                else:
+                    ly = LY[i]
+                    o = offset[i]
+                    for q in range(D):
+                        scratch[q] = (l[q] + o) + ly[q + shift]
+                    a = _lse_clamped(scratch, D, floor, exp_floor)
+                    # Re-anchor the offset at the window's largest entry (if it holds a real one).
+                    top = l[0]
+                    for q in range(1, D):
+                        if l[q] > top:
+                            top = l[q]
+                    if top + o > 0.5 * log_zero:
+                        offset[i] = o + top
+                        for q in range(D):
+                            l[q] -= top
+                            p[q] = math.exp(l[q]) if l[q] > floor else 0.0
+                alpha_out[b, t, i] = a if a > log_zero else log_zero
+    return 0
+
+
+@_jit
+def hsmm_viterbi(emission, log_duration, log_initial, log_transition, log_zero, final_state,
+                 delta_out, states_out):
+    """Maximising recursion and backtracking of tptorch.models.hsmm.viterbi, floors kept.
+
+    Writes δ (B, T, K) and the state sequences (B, T); ties go to the lowest index (as torch's
+    max). ``final_state`` < 0: the best final state. Inputs as :func:`hsmm_forward`'s.
+    """
+    B, T, K = emission.shape
+    D = log_duration.shape[1]
+    W = np.empty((K, D))
+    enter = np.empty(K)
+    best_duration = np.empty((T, K), dtype=np.int64)
+    best_previous = np.zeros((T, K), dtype=np.int64)
+    for b in range(B):
+        for i in range(K):
+            for d in range(D):
+                W[i, d] = log_zero
+        for t in range(T):
+            if t == 0:
+                for i in range(K):
+                    enter[i] = log_initial[i]
+            else:
+                prev = delta_out[b, t - 1]
+                for i in range(K):
+                    top = prev[0] + log_transition[0, i]
+                    arg = 0
+                    for j in range(1, K):
+                        v = prev[j] + log_transition[j, i]
+                        if v > top:
+                            top = v
+                            arg = j
+                    enter[i] = top
+                    best_previous[t, i] = arg
+            for i in range(K):
+                e = emission[b, t, i]
+                w = W[i]
+                for d in range(D - 1, 0, -1):
+                    w[d] = w[d - 1] + e
+                w[0] = enter[i] + e
+                ld = log_duration[i]
+                top = w[0] + ld[0]
+                arg = 0
+                for d in range(1, D):
+                    v = w[d] + ld[d]
+                    if v > top:
+                        top = v
+                        arg = d
+                best_duration[t, i] = arg + 1
+                delta_out[b, t, i] = top if top > log_zero else log_zero
+        last = delta_out[b, T - 1]
+        if final_state < 0:
+            state = 0
+            for i in range(1, K):
+                if last[i] > last[state]:
+                    state = i
+        else:
+            state = final_state
+        # Backtrack: `start` is the first step of the current segment.
+        start = T - best_duration[T - 1, state]
+        for t in range(T - 1, -1, -1):
+            if t < start:
+                s = min(max(start, 0), T - 1)
+                state = best_previous[s, state]
+                start = t - best_duration[t, state] + 1
+            states_out[b, t] = state
+    return 0

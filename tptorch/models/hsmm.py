@@ -566,6 +566,53 @@ def _explicit_duration_recursion(dynamics: HSMMDynamics, log_emission: Tensor, m
     return torch.stack(alphas, dim=1), best_duration, best_previous
 
 
+def _compiled_inputs(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int):
+    """The floored arrays of the recursion for :mod:`tptorch._kernels`, or None when the compiled
+    kernels cannot stand in for torch here (autograd needed, not float64 CPU, disabled).
+
+    The model's arrays are cached on the dynamics (the last (max_duration, D) used), checked
+    against the buffers' identity and version counters, so replacing or changing a buffer in place
+    (``load_state_dict``) invalidates them.
+    """
+    from .. import _kernels
+
+    params = (dynamics.log_initial, dynamics.log_transition, dynamics.duration_mean, dynamics.duration_std)
+    if not _kernels.usable(log_emission, *params):
+        return None
+    D = min(max_duration, log_emission.shape[-2])
+    floor = NUMERICS.log_floor
+    key = (max_duration, D, floor) + tuple(p._version for p in params)
+    cached = dynamics.__dict__.get("_compiled_cache")  # (key, the buffers themselves, arrays)
+    if cached is not None and cached[0] == key and all(a is b for a, b in zip(cached[1], params)):
+        model = cached[2]
+    else:
+        log_duration = _floor(dynamics.log_duration_probabilities(max_duration)[:, :D]).contiguous()  # (K, D)
+        log_transition = _floor(dynamics.log_transition).contiguous()
+
+        def probabilities(x):
+            return torch.where(x > floor, torch.exp(x.clamp(min=floor)), torch.zeros_like(x)).numpy()
+
+        model = (log_duration.numpy(), probabilities(log_duration), _floor(dynamics.log_initial).contiguous().numpy(),
+                 log_transition.numpy(), probabilities(log_transition))
+        dynamics.__dict__["_compiled_cache"] = (key, params, model)
+    return (_floor(log_emission).contiguous().numpy(),) + model
+
+
+def _forward_recursion(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int) -> Tensor:
+    """α (B, T, K) with LOG_ZERO floors: compiled where possible (same values to rounding; the
+    tests compare both), else :func:`_explicit_duration_recursion` in torch."""
+    inputs = _compiled_inputs(dynamics, log_emission, max_duration)
+    if inputs is None:
+        return _explicit_duration_recursion(dynamics, log_emission, max_duration, maximise=False)[0]
+    from .. import _kernels
+
+    emission, log_duration, duration, log_initial, log_transition, transition = inputs
+    alpha = torch.empty(log_emission.shape, dtype=torch.float64)
+    _kernels.hsmm_forward(emission, log_duration, duration, log_initial, log_transition, transition,
+                          LOG_ZERO, NUMERICS.log_floor, alpha.numpy())
+    return alpha
+
+
 def forward_log(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int | None = None, *,
                 normalise: bool = False) -> Tensor:
     """The HSMM forward variable in log space.
@@ -590,7 +637,7 @@ def forward_log(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int 
     log_emission = _check_log_emission(dynamics, log_emission)
     D = _resolve_max_duration(dynamics, max_duration)
     batch_shape, (T, K) = log_emission.shape[:-2], log_emission.shape[-2:]
-    alpha, _, _ = _explicit_duration_recursion(dynamics, log_emission.reshape(-1, T, K), D, maximise=False)
+    alpha = _forward_recursion(dynamics, log_emission.reshape(-1, T, K), D)
     if normalise:
         impossible = alpha <= _ZERO_THRESHOLD
         alpha = torch.where(impossible, torch.full_like(alpha, LOG_ZERO), _log_normalise(alpha, dim=-1))
@@ -623,7 +670,7 @@ def log_likelihood(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: i
     log_emission = _check_log_emission(dynamics, log_emission)
     D = _resolve_max_duration(dynamics, max_duration)
     batch_shape, (T, K) = log_emission.shape[:-2], log_emission.shape[-2:]
-    alpha, _, _ = _explicit_duration_recursion(dynamics, log_emission.reshape(-1, T, K), D, maximise=False)
+    alpha = _forward_recursion(dynamics, log_emission.reshape(-1, T, K), D)
     return _unfloor(_logsumexp(alpha[:, -1], dim=-1)).reshape(batch_shape)
 
 
@@ -667,6 +714,18 @@ def viterbi(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int | No
         if isinstance(final_state, bool) or not isinstance(final_state, int) or not 0 <= final_state < K:
             raise ValueError(f"final_state: expected an int in 0..{K - 1} or None, got {final_state!r}")
     batch_shape, T = log_emission.shape[:-2], log_emission.shape[-2]
+    inputs = _compiled_inputs(dynamics, log_emission.reshape(-1, T, K), D)
+    if inputs is not None:
+        from .. import _kernels
+
+        emission, log_duration, _, log_initial, log_transition, _ = inputs
+        delta = torch.empty(emission.shape, dtype=torch.float64)
+        states = torch.empty(emission.shape[:2], dtype=torch.int64)
+        _kernels.hsmm_viterbi(emission, log_duration, log_initial, log_transition, LOG_ZERO,
+                              -1 if final_state is None else final_state, delta.numpy(), states.numpy())
+        log_joint = delta[:, -1].max(dim=-1).values if final_state is None else delta[:, -1, final_state]
+        states[log_joint <= _ZERO_THRESHOLD] = -1
+        return ViterbiResult(states.reshape(*batch_shape, T), _unfloor(log_joint).reshape(batch_shape))
     delta, best_duration, best_previous = _explicit_duration_recursion(
         dynamics, log_emission.reshape(-1, T, K), D, maximise=True)
     B = delta.shape[0]
