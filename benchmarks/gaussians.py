@@ -24,7 +24,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from tptorch.frames import Frame
-from tptorch.gaussian import Gaussian, product
+from tptorch.gaussian import PRODUCT_STATS, Gaussian, product
 from tptorch.manifolds import ROBOT, rotvec_to_quat
 
 
@@ -156,11 +156,15 @@ def main():
             g.precision  # local precisions are model statistics, computed once
         batched(local, frames)  # warm-up
         times = []
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+        key = "" if scenario == "disagreeing" else "random_frames_"
+        PRODUCT_STATS.reset()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
             batched(local, frames)
-        result[f"{'' if scenario == 'disagreeing' else 'random_frames_'}not_converged"] = sum(
-            int(str(w.message).split(": ")[1].split(" of ")[0]) for w in caught if "not converged" in str(w.message))
+        # Entries where Newton stalled and the damped fixed-point iteration took over, and those
+        # where that found no fixed point either.
+        result[f"{key}fallback"] = PRODUCT_STATS.fallback
+        result[f"{key}not_converged"] = PRODUCT_STATS.not_converged
         warnings.simplefilter("ignore")
         for _ in range(args.repeats):
             t = time.perf_counter()
@@ -171,7 +175,6 @@ def main():
         ref = numpy_loop(local, frames, args.baseline_n)
         loop_s = time.perf_counter() - t
         diff = ROBOT.dist(p.mean[: args.baseline_n], torch.from_numpy(ref))
-        key = "" if scenario == "disagreeing" else "random_frames_"
         result[f"{key}products_per_s"] = round(args.n / best)
         result[f"{key}baseline_products_per_s"] = round(args.baseline_n / loop_s)
         result[f"{key}speedup"] = round((args.n / best) / (args.baseline_n / loop_s), 1)

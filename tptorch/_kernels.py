@@ -276,16 +276,82 @@ def _exp_inplace(mu, step, qa, qt, flat_a, flat_t):
 
 
 @_jit
+def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step):
+    """Step of the plain fixed-point iteration at μ = ``mu``: δ = −H₀⁻¹ G(μ) with
+    H₀ = Σ_p T_p Λ_p T_pᵀ (the factors multiplied in the tangent space at μ) and
+    G(μ) = Σ_p T_p Λ_p log(m_p, μ) (no trust region: a first step beyond π/2 is what lets the
+    iteration leave two far-apart factors' midpoint region). Returns the step's
+    largest entry, or inf when H₀ is singular or the step not finite."""
+    F = means.shape[0]
+    nf = flat_t.shape[0]
+    for i in range(D):
+        G[i] = 0.0
+        for j in range(D):
+            H[i, j] = 0.0
+    rq = r[qt:qt + 3]
+    for p in range(F):
+        m = means[p, e]
+        P = precisions[p, e]
+        for k in range(nf):
+            r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
+        _relative_rotvec(m, qa, mu, qa, rq)
+        for i in range(D):
+            s = 0.0
+            for j in range(D):
+                s += P[i, j] * r[j]
+            w[i] = s
+        _half_rotation_matrix(rq, R)
+        for k in range(nf):
+            G[flat_t[k]] += w[flat_t[k]]
+        for i in range(3):
+            G[qt + i] += R[i, 0] * w[qt] + R[i, 1] * w[qt + 1] + R[i, 2] * w[qt + 2]
+        # H += T P Tᵀ, T = I with R on the S^3 block.
+        for i in range(D):
+            ri = i - qt
+            for j in range(D):
+                rj = j - qt
+                if 0 <= ri < 3:
+                    if 0 <= rj < 3:
+                        v = 0.0
+                        for a in range(3):
+                            for c in range(3):
+                                v += R[ri, a] * P[qt + a, qt + c] * R[rj, c]
+                    else:
+                        v = R[ri, 0] * P[qt, j] + R[ri, 1] * P[qt + 1, j] + R[ri, 2] * P[qt + 2, j]
+                elif 0 <= rj < 3:
+                    v = P[i, qt] * R[rj, 0] + P[i, qt + 1] * R[rj, 1] + P[i, qt + 2] * R[rj, 2]
+                else:
+                    v = P[i, j]
+                H[i, j] += v
+    for i in range(D):
+        G[i] = -G[i]
+    if not _solve(H, G, step, D):
+        return math.inf
+    size = 0.0
+    for i in range(D):
+        if not math.isfinite(step[i]):
+            return math.inf
+        size = max(size, abs(step[i]))
+    return size
+
+
+@_jit
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   mu_out, lam_out):
+                   fallback_iterations, mu_out, lam_out, status_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
     S^3 factor; flat_a / flat_t (int64): ambient / tangent index of every flat coordinate.
     ``fixed_iterations`` ≥ 0 runs exactly that many Newton steps on every entry; −1 iterates to
-    ``tol`` (at most ``max_iter`` steps). Writes the product mean ``mu_out (n, A)``, its precision
-    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean. Returns the number of entries not
-    converged (with ``fixed_iterations``: those whose Newton system became singular).
+    ``tol`` (at most ``max_iter`` steps); an entry where Newton stalls restarts from the first
+    factor's mean with the damped fixed-point iteration (at most ``fallback_iterations`` steps; a
+    step is halved while the step at the new point would be more than twice as long, and doubled
+    back after each success) until its
+    step is below ``tol``, giving up when the step has not halved within ``max_iter`` tries. Writes the product mean ``mu_out (n, A)``, its precision
+    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean and ``status_out (n,)``: 0 Newton
+    converged, 1 the fallback converged, 2 neither (the mean is the fallback's point of smallest
+    step), 3 the Newton system became singular with ``fixed_iterations``. Returns the number of
+    entries with status ≥ 2.
     """
     F, n, A = means.shape
     D = precisions.shape[-1]
@@ -299,9 +365,12 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     Jh = np.empty((3, 3))
     M3 = np.empty((3, 3))
     mu = np.empty(A)
+    trial = np.empty(A)
+    trial_step = np.empty(D)
     threshold = 0.1 * math.sqrt(tol)
     failed = 0
     for e in range(n):
+        status = 0
         for i in range(A):
             mu[i] = means[0, e, i]
         ok = True
@@ -336,7 +405,49 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
                     if stalled >= 4:  # the step stopped shrinking: near a cut locus
                         break
                 _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-        if not ok:
+            if not ok:
+                # Damped fixed-point iteration from the first factor's mean: linear, but it
+                # converges where Newton's steps stop shrinking (factors far apart).
+                status = 2
+                for i in range(A):
+                    mu[i] = means[0, e, i]
+                size = _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step)
+                damping = 1.0
+                best = size
+                since = 0
+                for _ in range(fallback_iterations):
+                    if not math.isfinite(size) or since >= max_iter:
+                        break  # singular, or the step has not halved in max_iter steps: no fixed point near
+                    if size < tol:
+                        _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+                        status = 1
+                        break
+                    for i in range(A):
+                        trial[i] = mu[i]
+                    for i in range(D):
+                        trial_step[i] = damping * step[i]
+                    _exp_inplace(trial, trial_step, qa, qt, flat_a, flat_t)
+                    new_size = _fixed_point_step(means, precisions, e, trial, D, qa, qt, flat_a, flat_t, r, w, R,
+                                                 H, G, trial_step)
+                    since += 1
+                    if new_size < 0.5 * best:
+                        best = new_size
+                        since = 0
+                    if new_size < 2.0 * size:  # non-monotone: the plain iteration's steps may grow a little
+                        for i in range(A):
+                            mu[i] = trial[i]
+                        for i in range(D):
+                            step[i] = trial_step[i]
+                        size = new_size
+                        damping = min(1.0, 2.0 * damping)
+                    else:
+                        damping *= 0.5
+                        if damping < 1e-6:
+                            break
+        if fixed_iterations >= 0 and not ok:
+            status = 3
+        status_out[e] = status
+        if status >= 2:
             failed += 1
         for i in range(A):
             mu_out[e, i] = mu[i]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from typing import Optional, Sequence, Union
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -360,10 +361,21 @@ def product(
     else:
         mu.index_copy_(0, active, mu_a)
         failed[active] = True
+    ms = means.reshape(-1, n, A)
+    Ps = precisions.reshape(-1, n, D, D)
     if bool(failed.any()):
-        warn(f"Gaussian product on {M}: {int(failed.sum())} of {n} not converged (tol {tol:.0e}, "
-             f"at most {max_iter} iterations; their factors may be near each other's cut locus)")
-    out = _at_point(M, mu, means.reshape(-1, n, A), precisions.reshape(-1, n, D, D))
+        stalled = failed.nonzero().flatten()
+        fallback_mu, fallback_ok, residual = _fixed_point_fallback(M, ms[:, stalled], Ps[:, stalled], tol,
+                                                                   FALLBACK_ITERATIONS_PER_ITERATION * max_iter, max_iter)
+        mu = mu.index_copy(0, stalled, fallback_mu)
+        _record(n, int(stalled.numel()), int((~fallback_ok).sum()))
+        failed = torch.zeros_like(failed).index_copy(0, stalled, ~fallback_ok)
+        if bool(failed.any()):
+            _warn_not_converged(M, int(failed.sum()), n, int(stalled.numel()), tol, max_iter,
+                                float(residual[~fallback_ok].max()), stacklevel=4)
+    else:
+        _record(n, 0, 0)
+    out = _at_point(M, mu, ms, Ps)
     g = Gaussian(M, out.mean.reshape(*batch, A), None, precision=out._precision.reshape(*batch, D, D), validate=False)
     g._precision_tril = out._precision_tril.reshape(*batch, D, D)
     return g
@@ -394,14 +406,122 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     max_iter = NUMERICS.max_iterations if max_iter is None else int(max_iter)
     tol = NUMERICS.iteration_tolerance if tol is None else float(tol)
     fixed = -1 if iterations is None else int(iterations)
+    status = np.empty(n, dtype=np.int64)
     failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
-                                     mu.numpy(), lam.numpy())
-    if iterations is None and failed:
-        warn(f"Gaussian product on {M}: {failed} of {n} not converged (tol {tol:.0e}, "
-             f"at most {max_iter} iterations; their factors may be near each other's cut locus)", stacklevel=4)
+                                     FALLBACK_ITERATIONS_PER_ITERATION * max_iter, mu.numpy(), lam.numpy(), status)
+    if iterations is None:
+        _record(n, int((status >= 1).sum()), int(failed))
+        if failed:
+            bad = torch.from_numpy(status >= 2)
+            residual = _fixed_point_residual(M, ms[:, bad], Ps[:, bad], mu[bad])
+            _warn_not_converged(M, int(failed), n, int((status >= 1).sum()), tol, max_iter,
+                                float(residual.max()), stacklevel=5)
     g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
     g._precision_tril = torch.linalg.cholesky(g._precision)
     return g
+
+
+#: The damped fixed-point fallback of :func:`product` may take this many times ``max_iter`` steps
+#: (it converges linearly).
+FALLBACK_ITERATIONS_PER_ITERATION = 20
+
+
+class ProductStats:
+    """Counts of iterative Gaussian products (to tolerance) since the last :meth:`reset`:
+    ``entries`` computed, ``fallback`` entries where Newton stalled and the damped fixed-point
+    iteration took over, ``not_converged`` entries where that also failed (each reported in a
+    :class:`~tptorch.settings.NumericalWarning` as well). Read by callers that summarise a run
+    (``plan.py``'s JSON) without relying on warning filters. Global and not thread-safe."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.entries = 0
+        self.fallback = 0
+        self.not_converged = 0
+
+    def as_dict(self) -> dict:
+        return {"entries": self.entries, "fallback": self.fallback, "not_converged": self.not_converged}
+
+
+#: Process-wide :class:`ProductStats`.
+PRODUCT_STATS = ProductStats()
+
+
+def _record(entries: int, fallback: int, not_converged: int) -> None:
+    PRODUCT_STATS.entries += entries
+    PRODUCT_STATS.fallback += fallback
+    PRODUCT_STATS.not_converged += not_converged
+
+
+def _warn_not_converged(M, failed, n, fallback, tol, max_iter, residual, stacklevel):
+    warn(f"Gaussian product on {M}: {failed} of {n} not converged (tol {tol:.0e}): Newton's steps stopped "
+         f"shrinking within {max_iter} iterations on {fallback} entries and the damped fixed-point iteration "
+         f"found no fixed point on {failed} of them either (largest remaining step {residual:.2g}); their "
+         "factors disagree too much for a product (e.g. near each other's cut locus, or orientation and "
+         "position correlated in opposite ways); tptorch.gaussian.PRODUCT_STATS counts them",
+         stacklevel=stacklevel)
+
+
+def _fixed_point_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
+    """Step of the plain fixed-point iteration at μ: δ = −H₀⁻¹ Σ_p T_p Λ_p log(m_p, μ) with
+    H₀ = Σ_p T_p Λ_p T_pᵀ (no trust region, as the compiled kernel's)."""
+    r = M.log(means, mu)
+    w = (precisions @ r.unsqueeze(-1)).squeeze(-1)
+    G = M.transport(means, mu, w).sum(0)
+    H0 = M.transport_bilinear(means, mu, precisions).sum(0)
+    return -torch.linalg.solve(H0, G)
+
+
+def _step_size(step: Tensor) -> Tensor:
+    size = step.detach().abs().amax(-1)
+    return torch.where(torch.isfinite(size), size, torch.full_like(size, float("inf")))
+
+
+def _fixed_point_residual(M: Manifold, means, precisions, mu) -> Tensor:
+    """Largest entry of the fixed-point step at ``mu`` (0 at a product mean)."""
+    return _step_size(_fixed_point_step(M, mu, means, precisions))
+
+
+def _fixed_point_fallback(M: Manifold, means, precisions, tol: float, max_steps: int, patience: int):
+    """The damped fixed-point iteration from the first factor's mean, per entry: a step is halved
+    while the step at the new point would be more than twice as long (the plain iteration's steps
+    may grow a little on the way), and doubled back (up to 1) after each success;
+    converged once the step is below ``tol`` (that step is taken); an entry whose step has not
+    halved within ``patience`` tries gives up (no fixed point near). The same algorithm as the
+    compiled kernel's fallback. Returns (mean (m, A), converged (m,), last step size (m,))."""
+    mu = means[0]
+    step = _fixed_point_step(M, mu, means, precisions)
+    size = _step_size(step)
+    damping = torch.ones_like(size)
+    done = torch.zeros_like(size, dtype=torch.bool)
+    stuck = ~torch.isfinite(size)
+    best = size.clone()
+    since = torch.zeros_like(size, dtype=torch.long)
+    for _ in range(max_steps):
+        stuck = stuck | (since >= patience)
+        finish = (size < tol) & ~done & ~stuck
+        if bool(finish.any()):
+            mu = torch.where(finish[:, None], M.exp(mu, step), mu)
+            done = done | finish
+        active = ~done & ~stuck
+        if not bool(active.any()):
+            break
+        trial = M.exp(mu, damping[:, None] * step)
+        trial_step = _fixed_point_step(M, trial, means, precisions)
+        trial_size = _step_size(trial_step)
+        halved = trial_size < 0.5 * best
+        best = torch.where(active & halved, trial_size, best)
+        since = torch.where(active & halved, 0, since + active.long())
+        accept = active & (trial_size < 2 * size)
+        reject = active & ~accept
+        mu = torch.where(accept[:, None], trial, mu)
+        step = torch.where(accept[:, None], trial_step, step)
+        size = torch.where(accept, trial_size, size)
+        damping = torch.where(accept, (2 * damping).clamp(max=1.0), torch.where(reject, 0.5 * damping, damping))
+        stuck = stuck | (reject & (damping < 1e-6))
+    return mu, done, size
 
 
 def _at_point(M: Manifold, mu: Tensor, means, precisions) -> Gaussian:

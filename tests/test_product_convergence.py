@@ -1,0 +1,117 @@
+"""Gaussian products that converge or say why: the damped fixed-point fallback of
+tptorch.gaussian.product where Newton's steps stop shrinking (factors far apart), checked against
+a plain fixed-point iteration written here and run to 1e-13, on both paths (compiled, torch)."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+from tptorch import gaussian
+from tptorch.gaussian import PRODUCT_STATS, Gaussian, _fixed_point_residual, product
+from tptorch.manifolds import ROBOT, rotvec_to_quat
+from tptorch.manifolds.quaternion import quat_multiply
+from tptorch.settings import NUMERICS, NumericalWarning
+from conftest import random_quaternions, random_spd
+
+M = ROBOT
+
+
+def _plain_fixed_point(means, precisions, tol=1e-13, max_iter=5000):
+    """μ ← exp(μ, H₀⁻¹ Σ_p T_p Λ_p log(μ, m_p)), H₀ = Σ_p T_p Λ_p T_pᵀ, from the first mean
+    (the textbook product on a manifold; no damping, no trust region)."""
+    mu = means[0].clone()
+    for _ in range(max_iter):
+        u = M.log(mu.expand_as(means), means)  # (F, n, D): the factors' means seen from μ
+        lam = M.transport_bilinear(means, mu, precisions)  # (F, n, D, D)
+        step = torch.linalg.solve(lam.sum(0), (lam @ u.unsqueeze(-1)).squeeze(-1).sum(0))
+        mu = M.exp(mu, step)
+        if float(step.abs().max()) < tol:
+            return mu, True
+    return mu, False
+
+
+def _far_apart(n, generator, low=2.3, high=3.0):
+    """Pairs of robot-state Gaussians whose orientations are low..high rad apart."""
+    q0 = random_quaternions(n, generator)
+    axis = torch.randn(n, 3, generator=generator)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    angle = low + (high - low) * torch.rand(n, 1, generator=generator)
+    q1 = quat_multiply(rotvec_to_quat(axis * angle), q0)
+    means = [torch.cat([torch.randn(n, 3, generator=generator) * 0.2, q,
+                        torch.rand(n, 1, generator=generator) * 0.08], -1) for q in (q0, q1)]
+    return [Gaussian(M, m, random_spd(n, 7, generator, 0.05)) for m in means]
+
+
+@pytest.mark.parametrize("path", ["compiled", "torch"])
+def test_far_apart_factors_converge_to_the_plain_fixed_point(path, monkeypatch):
+    monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
+    a, b = _far_apart(400, torch.Generator().manual_seed(0))
+    PRODUCT_STATS.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NumericalWarning)  # no entry may be left unconverged
+        p = product(a, b)
+    assert PRODUCT_STATS.entries == 400 and PRODUCT_STATS.not_converged == 0
+    fallback = PRODUCT_STATS.fallback
+    assert fallback >= 1  # the workload does exercise the fallback (Newton stalls)
+    ms, Ps = torch.stack([a.mean, b.mean]), torch.stack([a.precision, b.precision])
+    reference, ok = _plain_fixed_point(ms, Ps)
+    assert ok
+    # Every entry is a fixed point; two far-apart factors may have several, and Newton's (from the
+    # first mean) need not be the plain iteration's.
+    assert float(_fixed_point_residual(M, ms, Ps, p.mean).max()) < 1e-9
+    # The entries where Newton stalls (those left unconverged without the fallback) take the
+    # fallback, which finds the plain iteration's fixed point.
+    monkeypatch.setattr(gaussian, "FALLBACK_ITERATIONS_PER_ITERATION", 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        newton_only = product(a, b)
+    stalled = _fixed_point_residual(M, ms, Ps, newton_only.mean) > 1e-8
+    assert int(stalled.sum()) == fallback
+    assert float(M.dist(p.mean[stalled], reference[stalled]).max()) < 1e-9
+
+
+def test_fallback_entries_equal_on_both_paths(monkeypatch):
+    a, b = _far_apart(400, torch.Generator().manual_seed(0))
+    out = {}
+    for path in ("compiled", "torch"):
+        monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
+        PRODUCT_STATS.reset()
+        out[path] = (product(a, b), PRODUCT_STATS.as_dict())
+    assert out["compiled"][1] == out["torch"][1]
+    assert float(M.dist(out["compiled"][0].mean, out["torch"][0].mean).max()) < 1e-10
+    torch.testing.assert_close(out["compiled"][0].precision, out["torch"][0].precision, rtol=1e-9, atol=1e-9)
+
+
+def _coupled(n, generator):
+    """Factors whose positions and orientations are strongly correlated, world means ~1-3 rad
+    apart (as benchmarks/gaussians.py's random frames): some have no fixed point."""
+    A = torch.randn(2, n, 7, 7, generator=generator)
+    scales = torch.tensor([1e-4, 1e-4, 1e-4, 0.02, 0.02, 0.02, 1e-4]).sqrt()
+    cov = scales[:, None] * (A @ A.transpose(-1, -2) / 7 + 0.2 * torch.eye(7)) * scales[None, :]
+    means = [torch.cat([torch.rand(n, 3, generator=generator) * 0.5, random_quaternions(n, generator),
+                        torch.full((n, 1), 0.04)], -1) for _ in range(2)]
+    return [Gaussian(M, means[i], cov[i]) for i in range(2)]
+
+
+@pytest.mark.parametrize("path", ["compiled", "torch"])
+def test_products_without_a_fixed_point_say_so_and_are_counted(path, monkeypatch):
+    monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
+    a, b = _coupled(600, torch.Generator().manual_seed(4))
+    PRODUCT_STATS.reset()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        p = product(a, b)
+    messages = [str(w.message) for w in caught if issubclass(w.category, NumericalWarning)]
+    stats = PRODUCT_STATS.as_dict()
+    # Every entry either is a fixed point (step below tolerance there) or is counted and reported.
+    ms, Ps = torch.stack([a.mean, b.mean]), torch.stack([a.precision, b.precision])
+    residual = _fixed_point_residual(M, ms, Ps, p.mean)
+    assert int((residual > 1e-8).sum()) == stats["not_converged"]
+    if stats["not_converged"]:
+        assert len(messages) == 1 and f"{stats['not_converged']} of 600 not converged" in messages[0]
+        assert "no fixed point" in messages[0]
+    else:
+        assert not messages
