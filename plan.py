@@ -35,6 +35,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="free-parameter optimiser: ours (batched direct search, default; or batched "
                          "multi-start gradient) or the paper's Nelder-Mead baseline")
     ap.add_argument("--no-search", action="store_true", help="only compare the task's fixed alternatives")
+    ap.add_argument("--jsonl", action="store_true",
+                    help="with --scenes: stream one JSON line per scene as soon as it is decided (scene index "
+                         "first), in chunks of --chunk scenes, progress on stderr")
+    ap.add_argument("--chunk", type=int, default=256, help="with --jsonl: scenes per batched call (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table1", action="store_true", help="reproduce Table 1 for both tasks (both methods)")
     ap.add_argument("--heatmap", action="store_true", help="Fig. 3 relative-improvement maps for both tasks")
@@ -106,9 +110,19 @@ def main(argv=None) -> int:
         poses = _scene_poses(args, config)
         skills = load_skills(args.skills)
         task.check_skills(list(skills))
+        from tptorch.experiments.scenes import resting_projection
+
+        if args.jsonl and args.scenes:
+            from tptorch.planning.batch import plan_scenes
+
+            for js in plan_scenes(task, skills, poses, lambda p: planning_scene(config, p), chunk=args.chunk,
+                                  seed=args.seed, method=args.method, search=not args.no_search,
+                                  project=resting_projection(config)):
+                js["method"] = args.method
+                print(json.dumps(js), flush=True)
+            return 0
         robot, objects = planning_scene(config, poses)
         t0 = time.perf_counter()
-        from tptorch.experiments.scenes import resting_projection
 
         decision = plan_task(task, skills, robot, objects, method=args.method, search=not args.no_search,
                              generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config))

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from dataclasses import dataclass
 from typing import Mapping, Optional, Sequence
 
@@ -27,7 +26,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..settings import NumericalWarning
 from .free_parameters import FreeSlot, pose_from_vector
 from .sequence import evaluate_sequence, soft_minimum
 
@@ -191,15 +189,12 @@ def optimize_free_parameters(
     with torch.no_grad():
         c0 = objective(init)
     if method == "search":
-        # Wild candidates (destinations far from anything demonstrated) make some Gaussian
-        # products fail to converge; that is expected while searching and only the final
-        # evaluation below reports it.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumericalWarning)
-            if candidates is not None:
-                init = _best_candidate(objective, init, candidates, low, high, chunk_size)
-            best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
-                                            None, chunk_size, generator, spread)
+        # Products that find no fixed point are reported (and counted in
+        # tptorch.gaussian.PRODUCT_STATS) during the search too, never hidden.
+        if candidates is not None:
+            init = _best_candidate(objective, init, candidates, low, high, chunk_size)
+        best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
+                                        None, chunk_size, generator, spread)
     elif method == "gradient":
         best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
                                   learning_rate, product_iterations, chunk_size, generator)

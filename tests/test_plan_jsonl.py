@@ -1,0 +1,53 @@
+"""plan.py --scenes FILE --jsonl: one JSON line per scene, in order, the same decisions as the
+batched (non-streaming) call, product convergence counted, progress on stderr."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tptorch import data
+from tptorch.skill import Skill, SkillSpec
+
+ROOT = Path(__file__).resolve().parent.parent
+NAMES = ("grasp_top", "translate", "drop")  # the skills of task 1
+
+
+@pytest.fixture(scope="module")
+def skills_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("skills")
+    for name in NAMES:
+        spec = SkillSpec.from_config(ROOT / "configs" / "skills" / f"{name}.yaml")
+        skill, _ = Skill.fit(spec, data.load(ROOT / "assets" / "demos" / f"{name}.npz"))
+        skill.save(out / f"{name}.skill")
+    return out
+
+
+def _plan(*args):
+    return subprocess.run([sys.executable, "plan.py", *args], cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+def test_jsonl_streams_one_line_per_scene_with_the_batched_decisions(skills_dir, tmp_path):
+    poses = [[0.36, 0.3, 0.06], [0.5, 0.0, 0.01, 0.3], [0.45, -0.2, 0.01], [0.4, 0.1, 0.01, -0.5], [0.55, 0.2, 0.01]]
+    scenes = tmp_path / "scenes.json"
+    scenes.write_text(json.dumps(poses))
+    common = ("--task", "configs/tasks/task1.yaml", "--scenes", str(scenes), "--skills", str(skills_dir))
+    streamed = _plan(*common, "--jsonl", "--chunk", "5")
+    assert streamed.returncode == 0, streamed.stderr
+    lines = [json.loads(line) for line in streamed.stdout.splitlines() if line.strip()]
+    assert [js["scene"] for js in lines] == list(range(5))
+    assert all(next(iter(js)) == "scene" for js in lines)  # the index comes first
+    assert all(isinstance(js["products_not_converged"], int) for js in lines)
+    assert "scene" in streamed.stderr  # the tqdm bar
+    batched = _plan(*common)
+    assert batched.returncode == 0, batched.stderr
+    reference = [json.loads(line) for line in batched.stdout.splitlines() if line.strip()]
+    for js, ref in zip(lines, reference):  # one chunk, same seed: the same decisions
+        assert js["chosen"] == ref["chosen"]
+        assert js["object_pose"] == ref["object_pose"]
+        assert [c["confidence"] for c in js["candidates"]] == pytest.approx([c["confidence"] for c in ref["candidates"]])
+    # Smaller chunks still give every scene, in order.
+    chunked = _plan(*common, "--jsonl", "--chunk", "2")
+    assert [json.loads(line)["scene"] for line in chunked.stdout.splitlines() if line.strip()] == list(range(5))
