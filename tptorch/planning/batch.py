@@ -20,11 +20,22 @@ from typing import Callable, Iterator, Mapping, Optional
 import torch
 from torch import Tensor
 
-__all__ = ["DEFAULT_CHUNK", "plan_scenes"]
+__all__ = ["DEFAULT_CHUNK", "REFINE", "SHARE_COARSE_SCENES", "SHARE_MAX_CANDIDATES", "SHARE_MIN_SCENES",
+           "SHARE_TOLERANCE", "plan_scenes"]
 
 #: Scenes per batched call: large enough to amortise the per-call overhead, small enough that a
 #: chunk's tensors stay far below a gigabyte.
 DEFAULT_CHUNK = 256
+#: With this many scenes or more, the search is shared across scenes (see :func:`plan_scenes`).
+SHARE_MIN_SCENES = 200
+#: Scenes (spread over the input) that get the full search whose optima every scene starts from.
+SHARE_COARSE_SCENES = 36
+#: At most this many shared starts (distinct at :data:`SHARE_TOLERANCE`), in the coarse scenes' order.
+SHARE_MAX_CANDIDATES = 16
+#: Shared starts closer than (metres, radians) on every slot count as one.
+SHARE_TOLERANCE = (0.05, 0.3)
+#: The short per-scene search after the shared start (the heatmaps' refinement).
+REFINE = {"generations": 2, "population": 12, "elites": 3, "spread": 0.5}
 
 
 def plan_scenes(
@@ -34,6 +45,7 @@ def plan_scenes(
     scene: Callable[[Tensor], tuple],
     *,
     chunk: int = DEFAULT_CHUNK,
+    share: Optional[bool] = None,
     progress: bool = True,
     seed: int = 0,
     **plan_options,
@@ -47,6 +59,12 @@ def plan_scenes(
         scene: maps ``(n, 7)`` poses to ``(robot (n, 8), objects {name: (n, 7)})`` (e.g.
             ``lambda p: planning_scene(config, p)``).
         chunk: scenes per batched call (memory grows linearly with it).
+        share: share the search across scenes (default: with at least :data:`SHARE_MIN_SCENES`
+            scenes), as the Fig. 3 heatmaps do: a full search on :data:`SHARE_COARSE_SCENES`
+            scenes spread over the input gives a set of distinct optima; every scene then starts
+            from the best of its own estimate and those, refined by a short search
+            (:data:`REFINE`). Only with ``method="search"`` and when every candidate sequence has
+            the same number of free slots.
         progress: show a tqdm bar on stderr.
         seed: the search's generator seed; chunk k uses ``seed + k`` (so results do not depend
             on anything but the chunking).
@@ -62,6 +80,12 @@ def plan_scenes(
         shape = tuple(poses.shape) if isinstance(poses, Tensor) else type(poses).__name__
         raise ValueError(f"poses: expected a tensor of shape (N, 7) with N >= 1, got {shape}")
     N = poses.shape[0]
+    if share is None:
+        share = N >= SHARE_MIN_SCENES
+    if share and plan_options.get("search", True) and plan_options.get("method", "search") == "search":
+        candidates = _shared_candidates(task, skills, poses, scene, seed, plan_options)
+        if candidates is not None:
+            plan_options = dict(plan_options, candidates=candidates, **REFINE)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -89,3 +113,35 @@ def plan_scenes(
     finally:
         if bar is not None:
             bar.close()
+
+
+def _distinct(vectors: Tensor, position_tol: float = 0.01, yaw_tol: float = 0.1) -> Tensor:
+    """Greedy de-duplication of free-parameter vectors ``(n, S, 4)``: drop those within
+    ``position_tol`` m and ``yaw_tol`` rad (every slot) of one kept before."""
+    kept: list = []
+    for v in vectors:
+        if not kept:
+            kept.append(v)
+            continue
+        k = torch.stack(kept)
+        close = (((v[:, :3] - k[:, :, :3]).norm(dim=-1) < position_tol)
+                 & ((v[:, 3] - k[:, :, 3]).abs() < yaw_tol)).all(-1)
+        if not bool(close.any()):
+            kept.append(v)
+    return torch.stack(kept)
+
+
+def _shared_candidates(task, skills, poses, scene, seed, plan_options) -> Optional[Tensor]:
+    """Distinct optima ``(C, S, 4)`` of every candidate sequence's free parameters on a spread
+    subset of the scenes (full search), or None when the sequences' slot counts differ."""
+    from . import plan_task
+
+    N = poses.shape[0]
+    n = min(N, SHARE_COARSE_SCENES)
+    index = torch.linspace(0, N - 1, n).round().long().unique()
+    robot, objects = scene(poses[index])
+    decision = plan_task(task, skills, robot, objects, generator=torch.Generator().manual_seed(seed), **plan_options)
+    found = [c.free_vectors for c in decision.candidates if c.free_vectors is not None]
+    if not found or len({v.shape[1] for v in found}) != 1:
+        return None
+    return _distinct(torch.cat(found), *SHARE_TOLERANCE)[:SHARE_MAX_CANDIDATES]
