@@ -9,15 +9,34 @@ and the platform, and optimises translate's destination d of both tasks' alterna
   variance, converged products), on the first ``--baseline-scenes`` scenes of each task;
 
 and reports the mean optimum of both on the *same* scenes. Then times the Fig. 3 heatmaps for
-both tasks on a ``--grid``² mesh. Prints one JSON line.
+both tasks on a ``--grid``² mesh.
+
+Batch queries (task 2, random box poses on the table and the platform):
+
+- ``scenes_10k_s``, ``peak_rss_mb``: ``plan.py --scenes FILE --jsonl`` on ``--stream-scenes``
+  scenes (default 10,000) in a subprocess: wall time, the subprocess's peak resident memory, and
+  ``stream_first_line_s`` (time to the first JSON line: results stream). With fewer scenes,
+  ``scenes_10k_s`` is extrapolated from the per-scene time and says so
+  (``scenes_10k_s_extrapolated``).
+- ``confidence_only_scenes_per_s``: confidences of the requested sequence and the fixed
+  alternatives at the rough estimate (:func:`tptorch.planning.batch.fixed_confidences`) on
+  ``--confidence-scenes`` scenes.
+
+Prints one JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import torch
 
@@ -33,12 +52,65 @@ def _skills(path):
             for n in names}
 
 
+def _random_poses(config, n, seed):
+    from tptorch.experiments.scenes import box_pose
+
+    g = torch.Generator().manual_seed(seed)
+    on_platform = torch.rand(n, generator=g) < 0.3
+    x = torch.where(on_platform, 0.28 + 0.14 * torch.rand(n, generator=g), 0.35 + 0.25 * torch.rand(n, generator=g))
+    y = torch.where(on_platform, 0.21 + 0.2 * torch.rand(n, generator=g), -0.15 + 0.3 * torch.rand(n, generator=g))
+    return box_pose(config, x, y, (torch.rand(n, generator=g) - 0.5))
+
+
+def _stream(args, config, skills) -> dict:
+    """plan.py --scenes FILE --jsonl in a subprocess: wall time, first line, peak RSS."""
+    n = args.stream_scenes
+    poses = _random_poses(config, n, args.seed + 2)
+    with tempfile.TemporaryDirectory() as tmp:
+        skills_dir = args.skills
+        if not skills_dir:
+            skills_dir = os.path.join(tmp, "skills")
+            os.makedirs(skills_dir)
+            for name, skill in skills.items():
+                skill.save(Path(skills_dir) / f"{name}.skill")
+        scenes = Path(tmp) / "scenes.json"
+        scenes.write_text(json.dumps([[round(float(v), 5) for v in (p[0], p[1], p[2])] for p in poses]))
+        cmd = [sys.executable, "plan.py", "--task", "configs/tasks/task2.yaml", "--scenes", str(scenes), "--jsonl",
+               "--skills", skills_dir, "--seed", str(args.seed)]
+        root = Path(__file__).resolve().parents[1]
+        t = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                env=dict(os.environ, PYTHONPATH=str(root)))
+        first, lines, not_converged = None, 0, 0
+        chunks = set()
+        for line in proc.stdout:
+            if first is None:
+                first = time.perf_counter() - t
+            js = json.loads(line)
+            lines += 1
+            if js["chunk"] not in chunks:  # the count is per chunk
+                chunks.add(js["chunk"])
+                not_converged += js["products_not_converged"]
+        if proc.wait() != 0:
+            raise SystemExit(f"benchmark: {' '.join(cmd)} failed with status {proc.returncode}")
+        total = time.perf_counter() - t
+    out = {"stream_scenes": n, "stream_lines": lines, "stream_s": round(total, 2),
+           "stream_s_per_scene": round(total / n, 4), "stream_first_line_s": round(first, 2),
+           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1),
+           "stream_products_not_converged": not_converged}
+    out["scenes_10k_s"] = round(total * 10_000 / n, 1)
+    out["scenes_10k_s_extrapolated"] = n != 10_000
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skills", help="directory of trained skills (default: train from assets/demos)")
     ap.add_argument("--scenes", type=int, default=40, help="scenes per task for ours")
     ap.add_argument("--baseline-scenes", type=int, default=4, help="scenes per task for Nelder-Mead")
     ap.add_argument("--grid", type=int, default=50, help="heatmap cells per axis (0: skip)")
+    ap.add_argument("--stream-scenes", type=int, default=10_000, help="scenes for plan.py --jsonl (0: skip)")
+    ap.add_argument("--confidence-scenes", type=int, default=10_000, help="scenes for confidence only (0: skip)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_default_dtype(torch.float64)
@@ -91,6 +163,18 @@ def main() -> None:
     result["ours_minus_baseline_confidence_mean"] = result["ours_confidence_mean"] - result["baseline_confidence_mean"]
     result["ours_confidence_mean_all_scenes"] = float(torch.cat(ours_c).mean())
     result["ours_not_worse_fraction"] = float((torch.cat(ours_c_same) >= torch.cat(base_c) - 1e-6).double().mean())
+    if args.confidence_scenes:
+        from tptorch.planning.batch import fixed_confidences
+
+        task = load_task(paper.TASK_FILES["task2"])
+        cposes = _random_poses(config, args.confidence_scenes, args.seed + 1)
+        fixed_confidences(task, skills, cposes[:64], lambda p: planning_scene(config, p))  # warm-up
+        t = time.perf_counter()
+        fixed_confidences(task, skills, cposes, lambda p: planning_scene(config, p))
+        result["confidence_only_scenes"] = args.confidence_scenes
+        result["confidence_only_scenes_per_s"] = round(args.confidence_scenes / (time.perf_counter() - t))
+    if args.stream_scenes:
+        result.update(_stream(args, config, skills))
     if args.grid:
         hm = paper.heatmaps(skills, config, grid=args.grid, out_dir="outputs/benchmark", seed=args.seed)
         result["heatmap_grid"] = args.grid

@@ -6,9 +6,9 @@ search, one set of Gaussian products and HSMM recursions for the whole chunk), s
 scene is a fraction of a single-scene call while memory stays bounded by the chunk. Results come
 out in scene order, each with its index first; a tqdm bar on stderr counts scenes.
 
-Each result also carries ``products_not_converged`` (Gaussian products of the chunk that found no
-fixed point, from :data:`tptorch.gaussian.PRODUCT_STATS`, shared by the chunk's scenes) so that a
-run never hides them.
+Each result also carries ``chunk`` (its batched call) and ``products_not_converged`` (Gaussian
+products of that chunk that found no fixed point, from :data:`tptorch.gaussian.PRODUCT_STATS`,
+the same for all scenes of a chunk) so that a run never hides them.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["DEFAULT_CHUNK", "REFINE", "SHARE_COARSE_SCENES", "SHARE_MAX_CANDIDATES", "SHARE_MIN_SCENES",
-           "SHARE_TOLERANCE", "plan_scenes"]
+           "SHARE_TOLERANCE", "fixed_confidences", "plan_scenes"]
 
 #: Scenes per batched call: large enough to amortise the per-call overhead, small enough that a
 #: chunk's tensors stay far below a gigabyte.
@@ -106,6 +106,7 @@ def plan_scenes(
                 js.update(decision.to_json(b))
                 js["object_pose"] = [round(float(x), 5) for x in part[b]]
                 js["time_s"] = per_scene
+                js["chunk"] = k
                 js["products_not_converged"] = not_converged
                 yield js
             if bar is not None:
@@ -145,3 +146,37 @@ def _shared_candidates(task, skills, poses, scene, seed, plan_options) -> Option
     if not found or len({v.shape[1] for v in found}) != 1:
         return None
     return _distinct(torch.cat(found), *SHARE_TOLERANCE)[:SHARE_MAX_CANDIDATES]
+
+
+def fixed_confidences(task, skills: Mapping, poses: Tensor, scene: Callable[[Tensor], tuple], *,
+                      chunk: int = 4096) -> tuple[list, Tensor]:
+    """Confidence of the task's requested sequence and of each fixed alternative, free
+    parameters at the paper's rough estimate (no optimisation, no insertion search), for every
+    scene, in batched chunks.
+
+    Returns:
+        (sequences, confidence ``(N, 1 + number of alternatives)``) — column 0 is the requested
+        sequence.
+    """
+    from .decision import _slots, rough_estimate
+    from .optimize import sequence_objective
+    from .sequence import evaluate_sequence
+
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk: expected a positive int (scenes per batched call), got {chunk!r}")
+    sequences = [tuple(task.sequence)] + [tuple(a) for a in task.alternatives]
+    N = poses.shape[0]
+    out = torch.empty(N, len(sequences), dtype=torch.float64)
+    with torch.no_grad():
+        for i0 in range(0, N, chunk):
+            robot, objects = scene(poses[i0 : i0 + chunk])
+            for k, seq in enumerate(sequences):
+                sks = [skills[n] for n in seq]
+                slots = _slots(sks)
+                if slots:
+                    init, _ = rough_estimate(sks, slots, robot, objects)
+                    c = sequence_objective(sks, robot, objects, slots, init)
+                else:
+                    c = evaluate_sequence(sks, robot, objects, validate=False).confidence
+                out[i0 : i0 + chunk, k] = c
+    return sequences, out
