@@ -47,7 +47,7 @@ from tptorch.manifolds.quaternion import quat_multiply, rotvec_to_quat  # noqa: 
 from tptorch.models.tp_gmm import TPGMM, e_step, m_step  # noqa: E402
 from tptorch.skill import Skill, SkillSpec  # noqa: E402
 
-#: DESIGN.md §6: skill → (O_a, F_a, TP_a, number of demonstrations in the paper).
+#: skill → (O_a, F_a, TP_a, number of demonstrations in the paper).
 LIBRARY = {
     "grasp_top": (("o",), (), ("o", "r"), 9),
     "grasp_side": (("o",), (), ("o", "r"), 7),

@@ -273,9 +273,13 @@ def product(
     solve the same equation by Newton's method with its exact derivative (SO(3) Jacobians of the
     log map and of the half-angle transport), which converges quadratically from the first
     factor's mean. Iteration stops per batch entry when the step is below ``tol`` (default
-    ``NUMERICS.iteration_tolerance``); entries whose step stops shrinking (factors near each
-    other's cut locus, where the product is ill-defined) or that reach ``max_iter`` are counted
-    and reported in one warning. ``iterations=k`` runs exactly k steps on the whole batch (a fixed
+    ``NUMERICS.iteration_tolerance``). Entries whose Newton step stops shrinking or that reach
+    ``max_iter`` (factors far apart, e.g. orientations 2.3–3 rad apart) restart from the first
+    mean with the damped fixed-point iteration (the textbook iteration above, its step halved
+    while the next step would be more than twice as long), which converges linearly where Newton
+    does not; entries where that finds no fixed point either (its step stops halving; strongly
+    disagreeing factors may have none) are reported in one warning that says so, and all of
+    them are counted in :data:`PRODUCT_STATS`. ``iterations=k`` runs exactly k steps on the whole batch (a fixed
     cost and autograd graph, as planning uses). On flat manifolds one step is exact.
 
     Where no autograd is needed (float64 CPU tensors, no input requiring a gradient) and the

@@ -27,6 +27,13 @@ Numerics: inside the recursions, log 0 is represented by the finite stand-in :da
 results at or below ``LOG_ZERO / 2`` are returned as ``-inf``. Exponentials are taken of values
 clamped to ``tptorch.settings.NUMERICS.log_floor`` (float64 ``exp`` below about -708 produces slow
 denormals). Floors that change a result warn with :class:`tptorch.settings.NumericalWarning`.
+
+Speed: where no autograd is needed (float64 CPU, no input requiring a gradient) the recursions
+run compiled, one sequence at a time, with no Python loop over time steps
+(:func:`tptorch._kernels.hsmm_forward`, :func:`tptorch._kernels.hsmm_viterbi`); they keep the
+same floors and give the same values to rounding (``tests/test_hsmm_kernels.py`` compares them
+with the torch recursion :func:`_explicit_duration_recursion`, which stays the reference and
+the path for gradients and ``NUMERICS.compiled_kernels = False``).
 """
 
 from __future__ import annotations
