@@ -151,6 +151,93 @@ def _jacobians(r, Jinv, Jh):
 
 
 @_jit
+def _log_transport(m, a0, mu, b0, out, R):
+    """``out[0:3]`` = Log(mu ⊗ m⁻¹) as :func:`_relative_rotvec`, and ``R`` = the rotation matrix of
+    Exp(out / 2) as :func:`_half_rotation_matrix`, both from the relative quaternion (one atan2
+    and two square roots instead of a further cos/sin pair). Returns (cos(θ/2), sin(θ/2)) of the
+    normalised relative quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`."""
+    aw, ax, ay, az = mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3]
+    bw, bx, by, bz = m[a0], -m[a0 + 1], -m[a0 + 2], -m[a0 + 3]
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    sq = x * x + y * y + z * z
+    if sq < _SMALL_SINE_SQ:
+        t = sq / (w * w)
+        f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
+    else:
+        n = math.sqrt(sq)
+        f = 2.0 * math.atan2(n, w) / n
+    out[0] = f * x
+    out[1] = f * y
+    out[2] = f * z
+    norm = math.sqrt(w * w + sq)
+    c = w / norm  # cos(θ/2) ≥ 0
+    # Exp(r/2) = (cos(θ/4), sin(θ/4) axis) with cos(θ/4) = sqrt((1 + cos(θ/2)) / 2) and
+    # sin(θ/4) axis = v / (2 cos(θ/4) |q|) (sin(θ/2) = 2 sin(θ/4) cos(θ/4)).
+    hw = math.sqrt(0.5 * (1.0 + c))
+    k = 1.0 / (2.0 * hw * norm)
+    hx, hy, hz = k * x, k * y, k * z
+    R[0, 0] = 1.0 - 2.0 * (hy * hy + hz * hz)
+    R[0, 1] = 2.0 * (hx * hy - hz * hw)
+    R[0, 2] = 2.0 * (hx * hz + hy * hw)
+    R[1, 0] = 2.0 * (hx * hy + hz * hw)
+    R[1, 1] = 1.0 - 2.0 * (hx * hx + hz * hz)
+    R[1, 2] = 2.0 * (hy * hz - hx * hw)
+    R[2, 0] = 2.0 * (hx * hz - hy * hw)
+    R[2, 1] = 2.0 * (hy * hz + hx * hw)
+    R[2, 2] = 1.0 - 2.0 * (hx * hx + hy * hy)
+    return c, math.sqrt(sq) / norm
+
+
+@_jit
+def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
+    """As :func:`_jacobians`, with cos θ and sin θ taken from the half angle's
+    (1 + cos θ = 2 cos²(θ/2), sin θ = 2 sin(θ/2) cos(θ/2)): no trigonometric calls."""
+    sq = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    if sq < _SMALL_ANGLE_SQ:
+        c = 1.0 / 12.0 + sq / 720.0 + sq * sq / 30240.0
+    else:
+        th = math.sqrt(sq)
+        # 1/θ² − (1 + cos θ) / (2 θ sin θ) = 1/θ² − cos(θ/2) / (2 θ sin(θ/2))
+        c = 1.0 / sq - cos_half / (2.0 * th * sin_half)
+    hq = 0.25 * sq  # |r / 2|²
+    if hq < _SMALL_ANGLE_SQ:
+        a = 0.5 - hq / 24.0 + hq * hq / 720.0
+        b = 1.0 / 6.0 - hq / 120.0 + hq * hq / 5040.0
+    else:
+        th = math.sqrt(hq)
+        a = (1.0 - cos_half) / hq
+        b = (th - sin_half) / (hq * th)
+    r0, r1, r2 = r[0], r[1], r[2]
+    # hat(r) entries; [r]×² = r rᵀ − |r|² I.
+    Jinv[0, 0] = 1.0 + c * (r0 * r0 - sq)
+    Jinv[1, 1] = 1.0 + c * (r1 * r1 - sq)
+    Jinv[2, 2] = 1.0 + c * (r2 * r2 - sq)
+    Jinv[0, 1] = 0.5 * r2 + c * r0 * r1
+    Jinv[1, 0] = -0.5 * r2 + c * r0 * r1
+    Jinv[0, 2] = -0.5 * r1 + c * r0 * r2
+    Jinv[2, 0] = 0.5 * r1 + c * r0 * r2
+    Jinv[1, 2] = 0.5 * r0 + c * r1 * r2
+    Jinv[2, 1] = -0.5 * r0 + c * r1 * r2
+    # J_l(r/2) = I + a [r/2]× + b [r/2]×², with [r/2]×² = (r rᵀ − |r|² I) / 4.
+    a2 = 0.5 * a
+    b4 = 0.25 * b
+    Jh[0, 0] = 1.0 + b4 * (r0 * r0 - sq)
+    Jh[1, 1] = 1.0 + b4 * (r1 * r1 - sq)
+    Jh[2, 2] = 1.0 + b4 * (r2 * r2 - sq)
+    Jh[0, 1] = -a2 * r2 + b4 * r0 * r1
+    Jh[1, 0] = a2 * r2 + b4 * r0 * r1
+    Jh[0, 2] = a2 * r1 + b4 * r0 * r2
+    Jh[2, 0] = -a2 * r1 + b4 * r0 * r2
+    Jh[1, 2] = -a2 * r0 + b4 * r1 * r2
+    Jh[2, 1] = a2 * r0 + b4 * r1 * r2
+
+
+@_jit
 def _solve(H, g, out, D):
     """out = H⁻¹ g by Gaussian elimination with partial pivoting (H and g are overwritten).
     Returns False if H is singular."""
@@ -199,14 +286,13 @@ def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, J
         # Residual r = log(m_p, μ): differences on flat factors, relative rotation on S^3.
         for k in range(nf):
             r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
-        _relative_rotvec(m, qa, mu, qa, rq)
+        cos_half, sin_half = _log_transport(m, qa, mu, qa, rq, R)
         for i in range(D):
             s = 0.0
             for j in range(D):
                 s += P[i, j] * r[j]
             w[i] = s
-        _half_rotation_matrix(rq, R)
-        _jacobians(rq, Jinv, Jh)
+        _jacobians_from_half_angle(rq, cos_half, sin_half, Jinv, Jh)
         for i in range(3):  # Jh ← J_l(r/2) J_l(r)⁻¹, row by row in place (only the product is needed)
             a0, a1, a2 = Jh[i, 0], Jh[i, 1], Jh[i, 2]
             for j in range(3):
@@ -294,13 +380,12 @@ def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w,
         P = precisions[p, e]
         for k in range(nf):
             r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
-        _relative_rotvec(m, qa, mu, qa, rq)
+        _log_transport(m, qa, mu, qa, rq, R)
         for i in range(D):
             s = 0.0
             for j in range(D):
                 s += P[i, j] * r[j]
             w[i] = s
-        _half_rotation_matrix(rq, R)
         for k in range(nf):
             G[flat_t[k]] += w[flat_t[k]]
         for i in range(3):
@@ -459,8 +544,7 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
         for p in range(F):
             m = means[p, e]
             P = precisions[p, e]
-            _relative_rotvec(m, qa, mu, qa, r)
-            _half_rotation_matrix(r, R)
+            _log_transport(m, qa, mu, qa, r, R)
             for i in range(D):
                 for j in range(D):
                     H[i, j] = P[i, j]
