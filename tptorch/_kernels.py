@@ -737,6 +737,7 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
     enter = np.empty(K)
     prob = np.empty(K)
     scratch = np.empty(max(K, D))
+    into = np.ascontiguousarray(transition.T)  # into[i, j] = a_ji: contiguous rows for the dot products
     for b in range(B):
         for i in range(K):
             offset[i] = 0.0
@@ -757,9 +758,7 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
                     v = prev[j] - m
                     prob[j] = math.exp(v) if v > floor else 0.0
                 for i in range(K):
-                    s = 0.0
-                    for j in range(K):
-                        s += prob[j] * transition[j, i]
+                    s = _dot(prob, into[i], K)
                     if s > _SUM_FLOOR:
                         enter[i] = m + math.log(s)
                     else:
