@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -94,9 +93,8 @@ def grid_poses(config, nx: int, ny: int) -> tuple[torch.Tensor, list]:
 
 
 def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 4, workers: int = 2,
-              out_dir="outputs", seed: int = 0, progress: bool = True) -> dict:
-    from tqdm import tqdm
-
+              out_dir="outputs", seed: int = 0, progress: bool = True, backend: str = "pool",
+              address: Optional[str] = None) -> dict:
     from ..planning import load_task, plan_task
     from .scenes import load_config, planning_scene, resting_projection
 
@@ -130,15 +128,13 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
                              "confidence": float(cand.confidence[b])})
     plan_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    results = []
-    ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
-    with ctx.Pool(max(1, workers), initializer=_init_worker, initargs=(str(skills_dir), scene)) as pool:
-        it = pool.imap_unordered(_episode, jobs)
-        for r in tqdm(it, total=len(jobs), desc="validation episodes", disable=not progress):
-            results.append(r)
+    from .backends import run_episodes
+
+    results = run_episodes(jobs, str(skills_dir), scene, backend=backend, workers=workers, address=address,
+                           progress=progress)
     exec_s = time.perf_counter() - t1
     results.sort(key=lambda r: (r["task"], r["pose_index"], r["candidate"]))
-    summary = {"poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
+    summary = {"backend": backend, "poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
                "episodes_per_minute": 60 * len(results) / max(exec_s, 1e-9)}
     by = {(r["task"], r["pose_index"], r["candidate"]): r for r in results}
     table = []
@@ -221,7 +217,13 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--out", default="outputs")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", default="pool", choices=["pool", "ray"],
+                    help="where episodes run: local process pool (default) or Ray (pip install 'tptorch[ray]')")
+    ap.add_argument("--address", help="with --backend ray: a Ray cluster's address (default: a local Ray)")
     args = ap.parse_args(argv)
+    if args.address and args.backend != "ray":
+        print("validate: error: --address: only used with --backend ray", file=sys.stderr)
+        return 2
     try:
         nx, ny = (int(v) for v in args.grid.lower().split("x"))
         if nx < 1 or ny < 1:
@@ -231,7 +233,7 @@ def main(argv=None) -> int:
         return 2
     try:
         summary = run_sweep(args.skills, scene=args.scene, nx=nx, ny=ny, workers=args.workers, out_dir=args.out,
-                            seed=args.seed)
+                            seed=args.seed, backend=args.backend, address=args.address)
     except (ValueError, FileNotFoundError) as exc:
         print(f"validate: error: {exc}", file=sys.stderr)
         return 2
