@@ -1,8 +1,10 @@
-"""Compiled (numba) kernels for Gaussian products and frame transforms, used where autograd is not.
+"""Compiled (numba) kernels for Gaussian products, frame transforms and HSMM recursions, used
+where autograd is not.
 
 Gaussian products on R^n × S^3 × R^m (:func:`newton_product`), frame rotations of covariances
-or precisions (:func:`rotate_matrices`) and log maps of S^3 and of products with it (:func:`manifold_log`,
-the bulk of EM on poses and robot states).
+or precisions (:func:`rotate_matrices`), log maps of S^3 and of products with it (:func:`manifold_log`,
+the bulk of EM on poses and robot states) and the HSMM forward and Viterbi recursions
+(:func:`hsmm_forward`, :func:`hsmm_viterbi`; see the section below).
 
 :func:`tptorch.gaussian.product` solves the product's fixed-point equation by Newton's method.
 In torch every step is a few dozen passes over batches of D × D matrices; for the tiny matrices
