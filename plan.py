@@ -121,18 +121,23 @@ def main(argv=None) -> int:
                 js["method"] = args.method
                 print(json.dumps(js), flush=True)
             return 0
+        from tptorch.gaussian import PRODUCT_STATS
+
         robot, objects = planning_scene(config, poses)
+        not_converged = PRODUCT_STATS.not_converged
         t0 = time.perf_counter()
 
         decision = plan_task(task, skills, robot, objects, method=args.method, search=not args.no_search,
                              generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config))
         elapsed = time.perf_counter() - t0
+        not_converged = PRODUCT_STATS.not_converged - not_converged  # all scenes of the call together
         results = []
         for b in range(poses.shape[0]):
             js = decision.to_json(b)
             js["object_pose"] = [round(float(x), 5) for x in poses[b]]
             js["method"] = args.method
             js["time_s"] = elapsed / poses.shape[0] if args.scenes else elapsed
+            js["products_not_converged"] = not_converged
             results.append(js)
         if args.execute:
             from tptorch.experiments.execute import execute_plan

@@ -44,6 +44,8 @@ def test_jsonl_streams_one_line_per_scene_with_the_batched_decisions(skills_dir,
     batched = _plan(*common)
     assert batched.returncode == 0, batched.stderr
     reference = [json.loads(line) for line in batched.stdout.splitlines() if line.strip()]
+    # One chunk: both count the same non-converged products (for the call as a whole).
+    assert [js["products_not_converged"] for js in reference] == [js["products_not_converged"] for js in lines]
     for js, ref in zip(lines, reference):  # one chunk, same seed: the same decisions
         assert js["chosen"] == ref["chosen"]
         assert js["object_pose"] == ref["object_pose"]
