@@ -6,6 +6,9 @@ Prints ONE JSON line:
   candidate K included), ``per_skill_s`` and ``chosen_k`` per skill; when ``assets/demos`` holds no
   ``*.npz`` the run uses synthetic demonstrations (counts as in the paper's Fig. 2) and says so in
   ``demos_source``;
+- ``tphsmm_fit_s``: one TP-HSMM fit on the robot manifold, 15 demonstrations × 200 steps, 2
+  frames, K = 18 (synthetic smooth trajectories), with scikit-learn's GaussianMixture on the same
+  samples flattened to R^16 as an anchor in the same run (``sklearn_gmm_fit_same_samples_s``);
 - ``em_iter_ms``: one EM iteration (E-step + M-step) of the Euclidean special case, N = 3000,
   D = 7, K = 18, full covariances (median over repeats), and ``sklearn_em_iter_ms``: one iteration
   of ``sklearn.mixture.GaussianMixture`` on the same data and size, measured in the same run
@@ -183,6 +186,50 @@ def time_em(repeats: int):
             "em_loglik_abs_diff_after_iterations": agreement}
 
 
+def time_tphsmm(repeats: int = 3):
+    """TP-HSMM fit on the robot manifold: 15 demonstrations × 200 steps seen from 2 frames, K = 18
+    (EM on the padded batch, then the left-to-right dynamics), best of ``repeats``. Anchor in the
+    same run: scikit-learn's GaussianMixture (K = 18, full covariances, k-means start) on the same
+    samples flattened to R^16 (tangent coordinates ignored: a flat stand-in, not the same model)."""
+    from sklearn.mixture import GaussianMixture
+
+    from tptorch.manifolds import ROBOT
+    from tptorch.models.tp_hsmm import DEFAULT_SUBSAMPLE, TPHSMM
+
+    gen = torch.Generator().manual_seed(0)
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    sequences = []
+    for _ in range(15):
+        frames = []
+        for p in range(2):
+            a = torch.randn(3, generator=gen) * 0.1
+            b = torch.tensor([0.0, 0.0, 0.02 * p]) + torch.randn(3, generator=gen) * 0.01
+            pos = _smooth(a, b, 200) + 1e-3 * torch.randn(200, 3, generator=gen)
+            q = quat_multiply(_yaw(0.3 * float(torch.randn(1, generator=gen))), down).expand(200, 4)
+            q = ROBOT.factors[1].exp(q, 0.02 * torch.randn(200, 3, generator=gen))
+            grip = _smooth(torch.tensor([0.08]), torch.tensor([0.03]), 200)
+            frames.append(torch.cat([pos, q, grip], -1))
+        sequences.append(torch.stack(frames, 1))  # (200, 2, 8)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            TPHSMM(ROBOT, 18, 2).fit(sequences, generator=torch.Generator().manual_seed(0))
+        times.append(time.perf_counter() - t)
+    X = torch.cat([s[::DEFAULT_SUBSAMPLE].reshape(-1, 16) for s in sequences]).numpy()
+    sk = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            GaussianMixture(18, covariance_type="full", max_iter=100, tol=1e-6, random_state=0,
+                            reg_covar=1e-6).fit(X)
+        sk.append(time.perf_counter() - t)
+    return {"tphsmm_fit_s": round(min(times), 4), "tphsmm_fit_samples": int(X.shape[0]),
+            "sklearn_gmm_fit_same_samples_s": round(min(sk), 4)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--demos", type=Path, default=ROOT / "assets" / "demos")
@@ -193,6 +240,7 @@ def main(argv=None):
     out = {"benchmark": "train", "torch_threads": torch.get_num_threads()}
     out.update(time_library(args.demos))
     out.update(time_em(args.repeats))
+    out.update(time_tphsmm())
     print(json.dumps(out))
 
 
