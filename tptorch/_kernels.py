@@ -1,8 +1,10 @@
-"""Compiled (numba) kernels for Gaussian products and frame transforms, used where autograd is not.
+"""Compiled (numba) kernels for Gaussian products, frame transforms and HSMM recursions, used
+where autograd is not.
 
 Gaussian products on R^n × S^3 × R^m (:func:`newton_product`), frame rotations of covariances
-or precisions (:func:`rotate_matrices`) and log maps of S^3 and of products with it (:func:`manifold_log`,
-the bulk of EM on poses and robot states).
+or precisions (:func:`rotate_matrices`), log maps of S^3 and of products with it (:func:`manifold_log`,
+the bulk of EM on poses and robot states) and the HSMM forward and Viterbi recursions
+(:func:`hsmm_forward`, :func:`hsmm_viterbi`; see the section below).
 
 :func:`tptorch.gaussian.product` solves the product's fixed-point equation by Newton's method.
 In torch every step is a few dozen passes over batches of D × D matrices; for the tiny matrices
@@ -151,6 +153,93 @@ def _jacobians(r, Jinv, Jh):
 
 
 @_jit
+def _log_transport(m, a0, mu, b0, out, R):
+    """``out[0:3]`` = Log(mu ⊗ m⁻¹) as :func:`_relative_rotvec`, and ``R`` = the rotation matrix of
+    Exp(out / 2) as :func:`_half_rotation_matrix`, both from the relative quaternion (one atan2
+    and two square roots instead of a further cos/sin pair). Returns (cos(θ/2), sin(θ/2)) of the
+    normalised relative quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`."""
+    aw, ax, ay, az = mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3]
+    bw, bx, by, bz = m[a0], -m[a0 + 1], -m[a0 + 2], -m[a0 + 3]
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    sq = x * x + y * y + z * z
+    if sq < _SMALL_SINE_SQ:
+        t = sq / (w * w)
+        f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
+    else:
+        n = math.sqrt(sq)
+        f = 2.0 * math.atan2(n, w) / n
+    out[0] = f * x
+    out[1] = f * y
+    out[2] = f * z
+    norm = math.sqrt(w * w + sq)
+    c = w / norm  # cos(θ/2) ≥ 0
+    # Exp(r/2) = (cos(θ/4), sin(θ/4) axis) with cos(θ/4) = sqrt((1 + cos(θ/2)) / 2) and
+    # sin(θ/4) axis = v / (2 cos(θ/4) |q|) (sin(θ/2) = 2 sin(θ/4) cos(θ/4)).
+    hw = math.sqrt(0.5 * (1.0 + c))
+    k = 1.0 / (2.0 * hw * norm)
+    hx, hy, hz = k * x, k * y, k * z
+    R[0, 0] = 1.0 - 2.0 * (hy * hy + hz * hz)
+    R[0, 1] = 2.0 * (hx * hy - hz * hw)
+    R[0, 2] = 2.0 * (hx * hz + hy * hw)
+    R[1, 0] = 2.0 * (hx * hy + hz * hw)
+    R[1, 1] = 1.0 - 2.0 * (hx * hx + hz * hz)
+    R[1, 2] = 2.0 * (hy * hz - hx * hw)
+    R[2, 0] = 2.0 * (hx * hz - hy * hw)
+    R[2, 1] = 2.0 * (hy * hz + hx * hw)
+    R[2, 2] = 1.0 - 2.0 * (hx * hx + hy * hy)
+    return c, math.sqrt(sq) / norm
+
+
+@_jit
+def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
+    """As :func:`_jacobians`, with cos θ and sin θ taken from the half angle's
+    (1 + cos θ = 2 cos²(θ/2), sin θ = 2 sin(θ/2) cos(θ/2)): no trigonometric calls."""
+    sq = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    if sq < _SMALL_ANGLE_SQ:
+        c = 1.0 / 12.0 + sq / 720.0 + sq * sq / 30240.0
+    else:
+        th = math.sqrt(sq)
+        # 1/θ² − (1 + cos θ) / (2 θ sin θ) = 1/θ² − cos(θ/2) / (2 θ sin(θ/2))
+        c = 1.0 / sq - cos_half / (2.0 * th * sin_half)
+    hq = 0.25 * sq  # |r / 2|²
+    if hq < _SMALL_ANGLE_SQ:
+        a = 0.5 - hq / 24.0 + hq * hq / 720.0
+        b = 1.0 / 6.0 - hq / 120.0 + hq * hq / 5040.0
+    else:
+        th = math.sqrt(hq)
+        a = (1.0 - cos_half) / hq
+        b = (th - sin_half) / (hq * th)
+    r0, r1, r2 = r[0], r[1], r[2]
+    # hat(r) entries; [r]×² = r rᵀ − |r|² I.
+    Jinv[0, 0] = 1.0 + c * (r0 * r0 - sq)
+    Jinv[1, 1] = 1.0 + c * (r1 * r1 - sq)
+    Jinv[2, 2] = 1.0 + c * (r2 * r2 - sq)
+    Jinv[0, 1] = 0.5 * r2 + c * r0 * r1
+    Jinv[1, 0] = -0.5 * r2 + c * r0 * r1
+    Jinv[0, 2] = -0.5 * r1 + c * r0 * r2
+    Jinv[2, 0] = 0.5 * r1 + c * r0 * r2
+    Jinv[1, 2] = 0.5 * r0 + c * r1 * r2
+    Jinv[2, 1] = -0.5 * r0 + c * r1 * r2
+    # J_l(r/2) = I + a [r/2]× + b [r/2]×², with [r/2]×² = (r rᵀ − |r|² I) / 4.
+    a2 = 0.5 * a
+    b4 = 0.25 * b
+    Jh[0, 0] = 1.0 + b4 * (r0 * r0 - sq)
+    Jh[1, 1] = 1.0 + b4 * (r1 * r1 - sq)
+    Jh[2, 2] = 1.0 + b4 * (r2 * r2 - sq)
+    Jh[0, 1] = -a2 * r2 + b4 * r0 * r1
+    Jh[1, 0] = a2 * r2 + b4 * r0 * r1
+    Jh[0, 2] = a2 * r1 + b4 * r0 * r2
+    Jh[2, 0] = -a2 * r1 + b4 * r0 * r2
+    Jh[1, 2] = -a2 * r0 + b4 * r1 * r2
+    Jh[2, 1] = a2 * r0 + b4 * r1 * r2
+
+
+@_jit
 def _solve(H, g, out, D):
     """out = H⁻¹ g by Gaussian elimination with partial pivoting (H and g are overwritten).
     Returns False if H is singular."""
@@ -199,14 +288,13 @@ def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, J
         # Residual r = log(m_p, μ): differences on flat factors, relative rotation on S^3.
         for k in range(nf):
             r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
-        _relative_rotvec(m, qa, mu, qa, rq)
+        cos_half, sin_half = _log_transport(m, qa, mu, qa, rq, R)
         for i in range(D):
             s = 0.0
             for j in range(D):
                 s += P[i, j] * r[j]
             w[i] = s
-        _half_rotation_matrix(rq, R)
-        _jacobians(rq, Jinv, Jh)
+        _jacobians_from_half_angle(rq, cos_half, sin_half, Jinv, Jh)
         for i in range(3):  # Jh ← J_l(r/2) J_l(r)⁻¹, row by row in place (only the product is needed)
             a0, a1, a2 = Jh[i, 0], Jh[i, 1], Jh[i, 2]
             for j in range(3):
@@ -276,16 +364,81 @@ def _exp_inplace(mu, step, qa, qt, flat_a, flat_t):
 
 
 @_jit
+def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step):
+    """Step of the plain fixed-point iteration at μ = ``mu``: δ = −H₀⁻¹ G(μ) with
+    H₀ = Σ_p T_p Λ_p T_pᵀ (the factors multiplied in the tangent space at μ) and
+    G(μ) = Σ_p T_p Λ_p log(m_p, μ) (no trust region: a first step beyond π/2 is what lets the
+    iteration leave two far-apart factors' midpoint region). Returns the step's
+    largest entry, or inf when H₀ is singular or the step not finite."""
+    F = means.shape[0]
+    nf = flat_t.shape[0]
+    for i in range(D):
+        G[i] = 0.0
+        for j in range(D):
+            H[i, j] = 0.0
+    rq = r[qt:qt + 3]
+    for p in range(F):
+        m = means[p, e]
+        P = precisions[p, e]
+        for k in range(nf):
+            r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
+        _log_transport(m, qa, mu, qa, rq, R)
+        for i in range(D):
+            s = 0.0
+            for j in range(D):
+                s += P[i, j] * r[j]
+            w[i] = s
+        for k in range(nf):
+            G[flat_t[k]] += w[flat_t[k]]
+        for i in range(3):
+            G[qt + i] += R[i, 0] * w[qt] + R[i, 1] * w[qt + 1] + R[i, 2] * w[qt + 2]
+        # H += T P Tᵀ, T = I with R on the S^3 block.
+        for i in range(D):
+            ri = i - qt
+            for j in range(D):
+                rj = j - qt
+                if 0 <= ri < 3:
+                    if 0 <= rj < 3:
+                        v = 0.0
+                        for a in range(3):
+                            for c in range(3):
+                                v += R[ri, a] * P[qt + a, qt + c] * R[rj, c]
+                    else:
+                        v = R[ri, 0] * P[qt, j] + R[ri, 1] * P[qt + 1, j] + R[ri, 2] * P[qt + 2, j]
+                elif 0 <= rj < 3:
+                    v = P[i, qt] * R[rj, 0] + P[i, qt + 1] * R[rj, 1] + P[i, qt + 2] * R[rj, 2]
+                else:
+                    v = P[i, j]
+                H[i, j] += v
+    for i in range(D):
+        G[i] = -G[i]
+    if not _solve(H, G, step, D):
+        return math.inf
+    size = 0.0
+    for i in range(D):
+        if not math.isfinite(step[i]):
+            return math.inf
+        size = max(size, abs(step[i]))
+    return size
+
+
+@_jit
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   mu_out, lam_out):
+                   fallback_iterations, mu_out, lam_out, status_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
     S^3 factor; flat_a / flat_t (int64): ambient / tangent index of every flat coordinate.
     ``fixed_iterations`` ≥ 0 runs exactly that many Newton steps on every entry; −1 iterates to
-    ``tol`` (at most ``max_iter`` steps). Writes the product mean ``mu_out (n, A)``, its precision
-    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean. Returns the number of entries not
-    converged (with ``fixed_iterations``: those whose Newton system became singular).
+    ``tol`` (at most ``max_iter`` steps); an entry where Newton stalls restarts from the first
+    factor's mean with the damped fixed-point iteration (at most ``fallback_iterations`` steps; a
+    step is halved while the step at the new point would be more than twice as long, and doubled
+    back after each success) until its
+    step is below ``tol``, giving up when the step has not halved within ``max_iter`` tries. Writes the product mean ``mu_out (n, A)``, its precision
+    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean and ``status_out (n,)``: 0 Newton
+    converged, 1 the fallback converged, 2 neither (the mean is the fallback's point of smallest
+    step), 3 the Newton system became singular with ``fixed_iterations``. Returns the number of
+    entries with status ≥ 2.
     """
     F, n, A = means.shape
     D = precisions.shape[-1]
@@ -299,9 +452,12 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     Jh = np.empty((3, 3))
     M3 = np.empty((3, 3))
     mu = np.empty(A)
+    trial = np.empty(A)
+    trial_step = np.empty(D)
     threshold = 0.1 * math.sqrt(tol)
     failed = 0
     for e in range(n):
+        status = 0
         for i in range(A):
             mu[i] = means[0, e, i]
         ok = True
@@ -336,7 +492,49 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
                     if stalled >= 4:  # the step stopped shrinking: near a cut locus
                         break
                 _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-        if not ok:
+            if not ok:
+                # Damped fixed-point iteration from the first factor's mean: linear, but it
+                # converges where Newton's steps stop shrinking (factors far apart).
+                status = 2
+                for i in range(A):
+                    mu[i] = means[0, e, i]
+                size = _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step)
+                damping = 1.0
+                best = size
+                since = 0
+                for _ in range(fallback_iterations):
+                    if not math.isfinite(size) or since >= max_iter:
+                        break  # singular, or the step has not halved in max_iter steps: no fixed point near
+                    if size < tol:
+                        _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+                        status = 1
+                        break
+                    for i in range(A):
+                        trial[i] = mu[i]
+                    for i in range(D):
+                        trial_step[i] = damping * step[i]
+                    _exp_inplace(trial, trial_step, qa, qt, flat_a, flat_t)
+                    new_size = _fixed_point_step(means, precisions, e, trial, D, qa, qt, flat_a, flat_t, r, w, R,
+                                                 H, G, trial_step)
+                    since += 1
+                    if new_size < 0.5 * best:
+                        best = new_size
+                        since = 0
+                    if new_size < 2.0 * size:  # non-monotone: the plain iteration's steps may grow a little
+                        for i in range(A):
+                            mu[i] = trial[i]
+                        for i in range(D):
+                            step[i] = trial_step[i]
+                        size = new_size
+                        damping = min(1.0, 2.0 * damping)
+                    else:
+                        damping *= 0.5
+                        if damping < 1e-6:
+                            break
+        if fixed_iterations >= 0 and not ok:
+            status = 3
+        status_out[e] = status
+        if status >= 2:
             failed += 1
         for i in range(A):
             mu_out[e, i] = mu[i]
@@ -348,8 +546,7 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
         for p in range(F):
             m = means[p, e]
             P = precisions[p, e]
-            _relative_rotvec(m, qa, mu, qa, r)
-            _half_rotation_matrix(r, R)
+            _log_transport(m, qa, mu, qa, r, R)
             for i in range(D):
                 for j in range(D):
                     H[i, j] = P[i, j]
@@ -453,3 +650,229 @@ def log(layout, x, y):
 
 
 _EMPTY_INDEX = np.zeros(0, dtype=np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# HSMM recursions (tptorch.models.hsmm)
+# --------------------------------------------------------------------------------------------
+#
+# The explicit-duration forward recursion of tptorch.models.hsmm._explicit_duration_recursion,
+# one sequence at a time, with the same floors (log 0 as the finite LOG_ZERO, logsumexp terms
+# clamped at the log floor). The log-space sums are where the time goes: K·(D + K) exponentials
+# per step. Two exact shortcuts remove almost all of them:
+#
+# - Transitions: enter_t(i) = log Σ_j exp(α_{t-1}(j)) a_ji. With m = max_j α_{t-1}(j) and
+#   p_j = exp(α_{t-1}(j) − m) (K exponentials), enter_t(i) = m + log Σ_j p_j a_ji. Terms lost
+#   to underflow are below e^-700 relative to m; whenever the sum is above 1e-250 they are
+#   negligible (< 1e-50 relative) and the result is exact to rounding. Otherwise (state i
+#   reachable only from states far below the best) that row is summed in log space as in torch.
+# - Durations: per state, the window of segments that end at t, exp(window[d] − m_i), is kept in
+#   probability space relative to a per-state offset m_i. Every window entry gains the same
+#   emission each step, so m_i absorbs it and the entries stay as they are: one exponential per
+#   state and step (the new segment start) and a dot product with p_i(d). When a new entry is
+#   far above the offset the window is rescaled; when the dot product falls below 1e-250 (the
+#   dominant segments left the window, or their durations are improbable) the step is summed in
+#   log space and the offset is re-anchored at the window's maximum.
+#
+# The log-space window is kept as well (one add per entry and step, as in torch), so the
+# fallbacks and the maximisation (Viterbi, no exponentials) are exact.
+
+_SUM_FLOOR = 1e-250  # below this, a probability-space sum falls back to log space
+_FLUSH = 1e-300  # probability-space entries below this are set to 0 (no subnormals)
+_RESCALE = 30.0  # a new window entry this far (log) above the offset rescales the window
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"}) if AVAILABLE else _jit
+def _dot(p, y, n):
+    """Σ_q p[q] y[q] for q < n, summed in any order (vectorised; changes rounding only)."""
+    s = 0.0
+    for q in range(n):
+        s += p[q] * y[q]
+    return s
+
+
+@_jit
+def _lse_clamped(x, n, floor, exp_floor):
+    """torch's hsmm._logsumexp of x[:n]: max + log Σ exp(max(x − max, floor))."""
+    shift = x[0]
+    for k in range(1, n):
+        if x[k] > shift:
+            shift = x[k]
+    if shift < -1e20:  # |shift| so large that adding log(total) ∈ [0, log n] leaves it unchanged
+        return shift
+    total = 0.0
+    for k in range(n):
+        v = x[k] - shift
+        if v < floor:
+            total += exp_floor
+        else:
+            total += math.exp(v)
+    return shift + math.log(total)
+
+
+@_jit
+def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, transition,
+                 log_zero, floor, alpha_out):
+    """Forward variable α (B, T, K) of tptorch.models.hsmm (summing recursion), floors kept.
+
+    emission (B, T, K) floored log-emissions; log_duration (K, D) floored log p_i(d) and
+    duration (K, D) = p_i(d) (0 where below e^floor); log_initial (K,), log_transition (K, K)
+    floored; transition (K, K) = a_ij (0 where below e^floor). D ≤ T already.
+    """
+    B, T, K = emission.shape
+    D = log_duration.shape[1]
+    exp_floor = math.exp(floor)
+    # Per state, a ring of the D segments that end at t, slot (t - d + 1) mod D for duration d:
+    # L[i, q] = their log-probability (entering at the start, emissions since) minus offset[i],
+    # P[i, q] = exp(L[i, q]).
+    L = np.empty((K, D))
+    P = np.empty((K, D))
+    offset = np.empty(K)
+    # Y[i, j] = p_i(((D - 1 - j) mod D) + 1): the durations of slots q are Y[i, q + D - 1 - h]
+    # with h the newest slot, one contiguous dot product.
+    Y = np.empty((K, 2 * D - 1))
+    LY = np.empty((K, 2 * D - 1))
+    for i in range(K):
+        for j in range(2 * D - 1):
+            Y[i, j] = duration[i, (D - 1 - j) % D]
+            LY[i, j] = log_duration[i, (D - 1 - j) % D]
+    enter = np.empty(K)
+    prob = np.empty(K)
+    scratch = np.empty(max(K, D))
+    into = np.ascontiguousarray(transition.T)  # into[i, j] = a_ji: contiguous rows for the dot products
+    for b in range(B):
+        for i in range(K):
+            offset[i] = 0.0
+            for q in range(D):
+                L[i, q] = log_zero
+                P[i, q] = 0.0
+        for t in range(T):
+            if t == 0:
+                for i in range(K):
+                    enter[i] = log_initial[i]
+            else:
+                prev = alpha_out[b, t - 1]
+                m = prev[0]
+                for j in range(1, K):
+                    if prev[j] > m:
+                        m = prev[j]
+                for j in range(K):
+                    v = prev[j] - m
+                    prob[j] = math.exp(v) if v > floor else 0.0
+                for i in range(K):
+                    s = _dot(prob, into[i], K)
+                    if s > _SUM_FLOOR:
+                        enter[i] = m + math.log(s)
+                    else:
+                        for j in range(K):
+                            scratch[j] = prev[j] + log_transition[j, i]
+                        enter[i] = _lse_clamped(scratch, K, floor, exp_floor)
+            h = t % D
+            shift = D - 1 - h
+            for i in range(K):
+                e = emission[b, t, i]
+                l = L[i]
+                p = P[i]
+                first = enter[i] + e
+                offset[i] += e  # every segment in the window gains e; the offset carries it
+                v = first - offset[i]
+                if v > _RESCALE:  # the new segment start dominates: rescale to it
+                    f = math.exp(-v) if -v > floor else 0.0
+                    for q in range(D):
+                        l[q] -= v
+                        x = p[q] * f
+                        p[q] = x if x >= _FLUSH else 0.0
+                    offset[i] = first
+                    v = 0.0
+                l[h] = v
+                p[h] = math.exp(v) if v > floor else 0.0
+                s = _dot(p, Y[i, shift:shift + D], D)
+                if s > _SUM_FLOOR:
+                    a = offset[i] + math.log(s)
+                else:
+                    ly = LY[i]
+                    o = offset[i]
+                    for q in range(D):
+                        scratch[q] = (l[q] + o) + ly[q + shift]
+                    a = _lse_clamped(scratch, D, floor, exp_floor)
+                    # Re-anchor the offset at the window's largest entry (if it holds a real one).
+                    top = l[0]
+                    for q in range(1, D):
+                        if l[q] > top:
+                            top = l[q]
+                    if top + o > 0.5 * log_zero:
+                        offset[i] = o + top
+                        for q in range(D):
+                            l[q] -= top
+                            p[q] = math.exp(l[q]) if l[q] > floor else 0.0
+                alpha_out[b, t, i] = a if a > log_zero else log_zero
+    return 0
+
+
+@_jit
+def hsmm_viterbi(emission, log_duration, log_initial, log_transition, log_zero, final_state,
+                 delta_out, states_out):
+    """Maximising recursion and backtracking of tptorch.models.hsmm.viterbi, floors kept.
+
+    Writes δ (B, T, K) and the state sequences (B, T); ties go to the lowest index (as torch's
+    max). ``final_state`` < 0: the best final state. Inputs as :func:`hsmm_forward`'s.
+    """
+    B, T, K = emission.shape
+    D = log_duration.shape[1]
+    W = np.empty((K, D))
+    enter = np.empty(K)
+    best_duration = np.empty((T, K), dtype=np.int64)
+    best_previous = np.zeros((T, K), dtype=np.int64)
+    for b in range(B):
+        for i in range(K):
+            for d in range(D):
+                W[i, d] = log_zero
+        for t in range(T):
+            if t == 0:
+                for i in range(K):
+                    enter[i] = log_initial[i]
+            else:
+                prev = delta_out[b, t - 1]
+                for i in range(K):
+                    top = prev[0] + log_transition[0, i]
+                    arg = 0
+                    for j in range(1, K):
+                        v = prev[j] + log_transition[j, i]
+                        if v > top:
+                            top = v
+                            arg = j
+                    enter[i] = top
+                    best_previous[t, i] = arg
+            for i in range(K):
+                e = emission[b, t, i]
+                w = W[i]
+                for d in range(D - 1, 0, -1):
+                    w[d] = w[d - 1] + e
+                w[0] = enter[i] + e
+                ld = log_duration[i]
+                top = w[0] + ld[0]
+                arg = 0
+                for d in range(1, D):
+                    v = w[d] + ld[d]
+                    if v > top:
+                        top = v
+                        arg = d
+                best_duration[t, i] = arg + 1
+                delta_out[b, t, i] = top if top > log_zero else log_zero
+        last = delta_out[b, T - 1]
+        if final_state < 0:
+            state = 0
+            for i in range(1, K):
+                if last[i] > last[state]:
+                    state = i
+        else:
+            state = final_state
+        # Backtrack: `start` is the first step of the current segment.
+        start = T - best_duration[T - 1, state]
+        for t in range(T - 1, -1, -1):
+            if t < start:
+                s = min(max(start, 0), T - 1)
+                state = best_previous[s, state]
+                start = t - best_duration[t, state] + 1
+            states_out[b, t] = state
+    return 0

@@ -21,7 +21,6 @@ reliability diagram. ``--compare-robust`` also executes a' at the largest-margin
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -158,9 +157,8 @@ def _jobs(key, d, poses, candidates, first_index=0):
 
 def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 4, workers: int = 2,
               out_dir="outputs", seed: int = 0, progress: bool = True, poses: str = "grid", n: int = 100,
-              calibrate: bool = False, compare_robust: bool = False) -> dict:
-    from tqdm import tqdm
-
+              calibrate: bool = False, compare_robust: bool = False, backend: str = "pool",
+              address: Optional[str] = None) -> dict:
     from ..planning import load_task, plan_task
     from ..planning.decision import MARGIN_TOLERANCE
     from .scenes import load_config, planning_scene, resting_projection
@@ -197,15 +195,13 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
                      if _moved(j["free"], _job(jobs, key, j["pose_index"], 1)["free"])]
     plan_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    results = []
-    ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
-    with ctx.Pool(max(1, workers), initializer=_init_worker, initargs=(str(skills_dir), scene)) as pool:
-        it = pool.imap_unordered(_episode, jobs)
-        for r in tqdm(it, total=len(jobs), desc="validation episodes", disable=not progress):
-            results.append(r)
+    from .backends import run_episodes
+
+    results = run_episodes(jobs, str(skills_dir), scene, backend=backend, workers=workers, address=address,
+                           progress=progress)
     exec_s = time.perf_counter() - t1
     results.sort(key=lambda r: (r["task"], r["pose_index"], r["candidate"]))
-    summary = {"poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
+    summary = {"backend": backend, "poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
                "episodes_per_minute": 60 * len(results) / max(exec_s, 1e-9)}
     by = {(r["task"], r["pose_index"], r["candidate"]): r for r in results}
     from ..planning import DecisionRule
@@ -375,7 +371,12 @@ def main(argv=None) -> int:
                     help="fit the confidence -> success-probability map on this sweep and store it in --skills")
     ap.add_argument("--compare-robust", action="store_true",
                     help="also execute a' at the largest-margin destination where it differs from the optimum")
+    ap.add_argument("--backend", default="pool", choices=["pool", "ray"],
+                    help="where episodes run: local process pool (default) or Ray (pip install 'tptorch[ray]')")
+    ap.add_argument("--address", help="with --backend ray: a Ray cluster's address (default: a local Ray)")
     args = ap.parse_args(argv)
+    if args.address and args.backend != "ray":
+        raise ValueError("--address: only used with --backend ray")
     try:
         nx, ny = (int(v) for v in args.grid.lower().split("x"))
         if nx < 1 or ny < 1:
@@ -387,7 +388,8 @@ def main(argv=None) -> int:
     # User errors (exit 2) and Ctrl-C (130) end in one line: tptorch.cli.command.
     summary = run_sweep(args.skills, scene=args.scene, nx=nx, ny=ny, workers=args.workers, out_dir=args.out,
                         seed=args.seed, poses=args.poses, n=args.n, calibrate=args.calibrate,
-                        compare_robust=args.compare_robust)
+                        compare_robust=args.compare_robust, backend=args.backend,
+                        address=args.address)
     print(json_text(summary))
     return 0
 
