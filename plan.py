@@ -44,6 +44,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="free-parameter optimiser: ours (batched direct search, default; or batched "
                          "multi-start gradient) or the paper's Nelder-Mead baseline")
     ap.add_argument("--no-search", action="store_true", help="only compare the task's fixed alternatives")
+    ap.add_argument("--jsonl", action="store_true",
+                    help="with --scenes: stream one JSON line per scene as soon as it is decided (scene index "
+                         "first), in chunks of --chunk scenes, progress on stderr")
+    ap.add_argument("--chunk", type=int, default=256, help="with --jsonl: scenes per batched call (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--table1", action="store_true", help="reproduce Table 1 for both tasks (both methods)")
     ap.add_argument("--heatmap", action="store_true", help="Fig. 3 relative-improvement maps for both tasks")
@@ -100,31 +104,47 @@ def main(argv=None) -> int:
         if not args.task:
             raise ValueError("--task: give a task file, e.g. --task configs/tasks/task2.yaml")
         task = load_task(args.task)
+        if args.jsonl and not args.scenes:
+            raise ValueError("--jsonl: streams a batch of scenes; give --scenes FILE")
         robot, objects = _scenes(args, config)
         check_scene(config, objects)
         skills = load_skills(args.skills)
         task.check_skills(list(skills))
-        t0 = time.perf_counter()
-        from tptorch.experiments.scenes import resting_projection
-
         from tptorch.calibration import load_calibration
+        from tptorch.experiments.scenes import resting_projection
+        from tptorch.gaussian import PRODUCT_STATS
 
-        decision = plan_task(task, skills, robot, objects, method=args.method, search=not args.no_search,
-                             generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config),
-                             calibration=load_calibration(args.skills))
-        elapsed = time.perf_counter() - t0
-        results = []
-        B = robot.shape[0]
+        calibration = load_calibration(args.skills)
         try:
             main = main_object(config)
         except ValueError:
             main = None
+        if args.jsonl and args.scenes:
+            from tptorch.planning.batch import plan_scenes
+
+            for js in plan_scenes(task, skills, robot, objects, chunk=args.chunk, label=main, seed=args.seed,
+                                  method=args.method, search=not args.no_search,
+                                  project=resting_projection(config), calibration=calibration):
+                js["method"] = args.method
+                print(json_text(js), flush=True)
+            return 0
+        not_converged = PRODUCT_STATS.not_converged
+        t0 = time.perf_counter()
+
+        decision = plan_task(task, skills, robot, objects, method=args.method, search=not args.no_search,
+                             generator=torch.Generator().manual_seed(args.seed), project=resting_projection(config),
+                             calibration=calibration)
+        elapsed = time.perf_counter() - t0
+        not_converged = PRODUCT_STATS.not_converged - not_converged  # all scenes of the call together
+        results = []
+        B = robot.shape[0]
         for b in range(B):
             js = decision.to_json(b)
             if main is not None:
                 js["object_pose"] = [round(float(x), 5) for x in objects[main][b]]
             js["method"] = args.method
             js["time_s"] = elapsed / B if args.scenes else elapsed
+            js["products_not_converged"] = not_converged
             results.append(js)
         if args.execute:
             from tptorch.experiments.execute import execute_plan

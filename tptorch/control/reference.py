@@ -17,8 +17,9 @@ under π during a skill, which holds for every demonstrated skill here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Mapping, Optional
+from typing import Callable, Mapping, Optional
 
 import torch
 from torch import Tensor
@@ -50,6 +51,26 @@ def expected_horizon(skill, rate_hz: float = 50.0, scale: float = 1.0) -> int:
     return int(round(float(d.sum()) * scale))
 
 
+def keep_above(z: Tensor, low: Tensor, rate_hz: float = 50.0, approach_s: float = 0.25) -> Tensor:
+    """Heights ``z (T,)`` raised to the floor ``low (T,)``, with descents braked towards it.
+
+    Output ``z'_0 = max(z_0, low_0)`` and ``z'_t = max(z_t, low_t, min(z'_{t-1}, low_t + k (z'_{t-1} - low_t)))``
+    with ``k = exp(-1 / (rate_hz approach_s))``: rising or level stretches are kept as they are
+    (where above the floor), a descent sinks per step by at most the fraction ``1 - k`` of its
+    height above the floor, i.e. it approaches the floor no faster than an exponential of time
+    constant ``approach_s`` (``approach_s = 0``: plain clamping)."""
+    if approach_s < 0:
+        raise ValueError(f"floor_approach_s: expected a time constant >= 0 s, got {approach_s}")
+    keep = math.exp(-1.0 / (rate_hz * approach_s)) if approach_s > 0 else 0.0
+    z_in, lows = z.tolist(), low.tolist()
+    out = [max(z_in[0], lows[0])]
+    for t in range(1, len(z_in)):
+        prev = out[-1]
+        braked = lows[t] + (prev - lows[t]) * keep if prev > lows[t] else lows[t]
+        out.append(max(z_in[t], min(prev, braked), lows[t]))
+    return torch.tensor(out, dtype=z.dtype)
+
+
 def reference_trajectory(
     skill,
     robot: Tensor,
@@ -61,6 +82,8 @@ def reference_trajectory(
     control_cost: float = 1e-5,
     velocity_cost: float = 1e-3,
     settle_s: float = 0.5,
+    floor: Optional[Callable[[Tensor], Tensor]] = None,
+    floor_approach_s: float = 0.25,
 ) -> Reference:
     """The skill's reference in the scene ``robot (8,)``, ``objects {name: (7,)}``, ``free {name: (7,)}``.
 
@@ -69,6 +92,18 @@ def reference_trajectory(
     average of the final motion segment (e.g. the middle of a lift), so the reference continues
     for ``settle_s`` towards where the demonstrations ended: the skill's robot-effect Gaussian
     in this scene (when the skill has one).
+
+    ``floor`` keeps the reference above the surfaces that support objects: called with the
+    (T, 8) reference states it returns the lowest allowed TCP height (T,) of each (the robot
+    harness knows the hand's geometry and the surfaces, e.g.
+    :meth:`tptorch.sim.SimEnv.reference_floor`); states below it are raised to it, and a descent
+    towards it is braked: per step the reference may sink at most by the fraction
+    ``1 - exp(-dt / floor_approach_s)`` of its height above the floor (at most height /
+    ``floor_approach_s`` m/s), so a compliant controller arriving at a grasp just above a surface
+    does not overshoot into it. The vertical velocity is re-derived from the new heights. Why: a
+    skill learned from demonstrations that never touch a surface can still place a component's
+    mean below it (a product of frames far from the demonstrated scenes), or switch to a grasp
+    component at speed; tracking either with a stiff controller presses the fingers into the table.
     """
     robot = torch.as_tensor(robot, dtype=torch.float64)
     objects = {k: torch.as_tensor(v, dtype=torch.float64)[None] for k, v in objects.items()}
@@ -116,4 +151,15 @@ def reference_trajectory(
     sign = torch.where((q[1:] * q[:-1]).sum(-1) < 0, -1.0, 1.0)
     sign = torch.cat([torch.ones(1, dtype=q.dtype), torch.cumprod(sign, 0)])
     xs = torch.cat([xs[:, :3], q * sign[:, None], xs[:, 7:]], -1)
-    return Reference(xs, z[:, D:], states, means, rate_hz)
+    vel = z[:, D:]
+    if floor is not None:
+        low = torch.as_tensor(floor(xs), dtype=xs.dtype).reshape(-1)
+        if low.shape[0] != xs.shape[0]:
+            raise ValueError(f"floor: expected {xs.shape[0]} heights (one per reference state), got {tuple(low.shape)}")
+        z_new = keep_above(xs[:, 2], low, rate_hz, floor_approach_s)
+        if bool((z_new != xs[:, 2]).any()):
+            xs = xs.clone()
+            xs[:, 2] = z_new
+            vel = vel.clone()
+            vel[:, 2] = torch.gradient(xs[:, 2], spacing=1.0 / rate_hz)[0]
+    return Reference(xs, vel, states, means, rate_hz)

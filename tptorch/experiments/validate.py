@@ -21,7 +21,6 @@ reliability diagram. ``--compare-robust`` also executes a' at the largest-margin
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -72,14 +71,17 @@ def _episode(job: dict) -> dict:
     try:
         env.reset(object_pose=np.asarray(job["object_pose"]), robot_state=home_state(cfg).numpy())
     except (ValueError, RuntimeError) as exc:
-        return {**job, "success": False, "executed": [], "failed_skill": None, "error": f"reset: {exc}"}
+        return {**job, "success": False, "executed": [], "failed_skill": None, "error": f"reset: {exc}",
+                "collision": False, "max_peak_contact_force": 0.0, "peak_contact_force": []}
     skills = [_worker["skills"][n] for n in job["sequence"]]
     free = [{k: np.asarray(v) for k, v in f.items()} for f in job["free"]]
     try:
         out = execute_sequence(env, skills, free)
     except (ValueError, RuntimeError) as exc:
-        out = {"success": False, "executed": [], "failed_skill": job["sequence"][0], "error": str(exc), "outcomes": []}
-    out["outcomes"] = [{k: o[k] for k in ("skill", "success", "reason")} for o in out.get("outcomes", [])]
+        out = {"success": False, "executed": [], "failed_skill": job["sequence"][0], "error": str(exc), "outcomes": [],
+               "collision": False, "max_peak_contact_force": 0.0, "peak_contact_force": []}
+    out["outcomes"] = [{k: o[k] for k in ("skill", "success", "reason", "peak_contact_force", "collision")}
+                       for o in out.get("outcomes", [])]
     return {**job, **out}
 
 
@@ -156,9 +158,8 @@ def _jobs(key, d, poses, candidates, first_index=0):
 
 def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 4, workers: int = 2,
               out_dir="outputs", seed: int = 0, progress: bool = True, poses: str = "grid", n: int = 100,
-              calibrate: bool = False, compare_robust: bool = False) -> dict:
-    from tqdm import tqdm
-
+              calibrate: bool = False, compare_robust: bool = False, backend: str = "pool",
+              address: Optional[str] = None) -> dict:
     from ..planning import load_task, plan_task
     from ..planning.decision import MARGIN_TOLERANCE
     from .scenes import load_config, planning_scene, resting_projection
@@ -195,15 +196,13 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
                      if _moved(j["free"], _job(jobs, key, j["pose_index"], 1)["free"])]
     plan_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    results = []
-    ctx = mp.get_context("fork" if sys.platform != "win32" else "spawn")
-    with ctx.Pool(max(1, workers), initializer=_init_worker, initargs=(str(skills_dir), scene)) as pool:
-        it = pool.imap_unordered(_episode, jobs)
-        for r in tqdm(it, total=len(jobs), desc="validation episodes", disable=not progress):
-            results.append(r)
+    from .backends import run_episodes
+
+    results = run_episodes(jobs, str(skills_dir), scene, backend=backend, workers=workers, address=address,
+                           progress=progress)
     exec_s = time.perf_counter() - t1
     results.sort(key=lambda r: (r["task"], r["pose_index"], r["candidate"]))
-    summary = {"poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
+    summary = {"backend": backend, "poses": int(poses.shape[0]), "skipped_poses": skipped, "episodes": len(results), "planning_s": plan_s, "execution_s": exec_s,
                "episodes_per_minute": 60 * len(results) / max(exec_s, 1e-9)}
     by = {(r["task"], r["pose_index"], r["candidate"]): r for r in results}
     from ..planning import DecisionRule
@@ -224,6 +223,9 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
                          "success_choice": (ralt if chosen else ra)["success"],
                          "success_choice_paper": (ralt if paper_alt else ra)["success"],
                          "failed_a": ra.get("failed_skill"), "failed_alt": ralt.get("failed_skill"),
+                         "collision_a": ra["collision"], "collision_alt": ralt["collision"],
+                         "collision_choice": (ralt if chosen else ra)["collision"],
+                         "peak_force_a": ra["max_peak_contact_force"], "peak_force_alt": ralt["max_peak_contact_force"],
                          "d": ralt["free"][1].get("d") if len(ralt["free"]) > 1 else None})
             if key in margin:
                 rows[-1]["success_alt_margin"] = by.get((key, b, 2), ralt)["success"]
@@ -242,6 +244,7 @@ def run_sweep(skills_dir, *, scene="configs/scene.yaml", nx: int = 5, ny: int = 
     fixed = [r for r in results if r["candidate"] < 2]  # a and a' (not the largest-margin comparison)
     summary["roc_auc_all"] = roc_auc([r["confidence"] for r in fixed], [r["success"] for r in fixed])
     summary["poses_mode"], summary["seed"] = mode, seed
+    summary["safety"] = safety_summary(results)
     out_dir = Path(out_dir)
     (out_dir / "figures").mkdir(parents=True, exist_ok=True)
     summary["calibration"] = _calibration(fixed, skills_dir, calibrate, out_dir, mode, seed)
@@ -292,6 +295,26 @@ def _calibration(episodes, skills_dir, calibrate, out_dir, mode, seed) -> Option
     return {**out, **ev, "figure": str(png)}
 
 
+def safety_summary(results) -> dict:
+    """Peak contact forces of every executed skill of the episodes (N), the episodes that failed
+    by pressing above the limit, and the skill outcomes that would have counted as successes
+    without the limit."""
+    outcomes = [o for r in results for o in r.get("outcomes", [])]
+    peaks = np.array([float(o["peak_contact_force"]) for o in outcomes] or [0.0])
+    per_skill = {}
+    for o in outcomes:
+        per_skill.setdefault(o["skill"], []).append(float(o["peak_contact_force"]))
+    q = [0.5, 0.9, 0.95, 1.0]
+    return {
+        "skill_outcomes": len(outcomes),
+        "collisions": int(sum(o["collision"] for o in outcomes)),
+        "episodes_failed_by_collision": int(sum(bool(r.get("collision")) for r in results)),
+        "peak_force_quantiles_N": dict(zip(("median", "p90", "p95", "max"), np.quantile(peaks, q).round(2).tolist())),
+        "peak_force_above_5N": int((peaks > 5.0).sum()),
+        "peak_force_max_per_skill_N": {k: round(max(v), 2) for k, v in sorted(per_skill.items())},
+    }
+
+
 def _plot(table, config, path) -> None:
     import matplotlib
 
@@ -310,10 +333,12 @@ def _plot(table, config, path) -> None:
         for j, (kind, title) in enumerate((("a", "requested a"), ("alt", "with transition a'"), ("choice", "planner's choice"))):
             ax = axes[i, j]
             ok = np.array([r[f"success_{kind}"] for r in rows])
+            hit = np.array([bool(r.get(f"collision_{kind}")) for r in rows]) & ~ok
             for corners in supports:
                 ax.add_patch(Polygon(corners, closed=True, fill=True, alpha=0.15, color="grey"))
             ax.scatter(xy[ok, 0], xy[ok, 1], c="tab:green", marker="o", s=70, label="success")
-            ax.scatter(xy[~ok, 0], xy[~ok, 1], c="tab:red", marker="x", s=70, label="failure")
+            ax.scatter(xy[~ok & ~hit, 0], xy[~ok & ~hit, 1], c="tab:red", marker="x", s=70, label="failure")
+            ax.scatter(xy[hit, 0], xy[hit, 1], c="tab:orange", marker="^", s=70, label="collision (> force limit)")
             if kind == "choice":
                 for r in rows:
                     if r["chosen"] == "alternative":
@@ -347,7 +372,12 @@ def main(argv=None) -> int:
                     help="fit the confidence -> success-probability map on this sweep and store it in --skills")
     ap.add_argument("--compare-robust", action="store_true",
                     help="also execute a' at the largest-margin destination where it differs from the optimum")
+    ap.add_argument("--backend", default="pool", choices=["pool", "ray"],
+                    help="where episodes run: local process pool (default) or Ray (pip install 'tptorch[ray]')")
+    ap.add_argument("--address", help="with --backend ray: a Ray cluster's address (default: a local Ray)")
     args = ap.parse_args(argv)
+    if args.address and args.backend != "ray":
+        raise ValueError("--address: only used with --backend ray")
     try:
         nx, ny = (int(v) for v in args.grid.lower().split("x"))
         if nx < 1 or ny < 1:
@@ -359,7 +389,8 @@ def main(argv=None) -> int:
     # User errors (exit 2) and Ctrl-C (130) end in one line: tptorch.cli.command.
     summary = run_sweep(args.skills, scene=args.scene, nx=nx, ny=ny, workers=args.workers, out_dir=args.out,
                         seed=args.seed, poses=args.poses, n=args.n, calibrate=args.calibrate,
-                        compare_robust=args.compare_robust)
+                        compare_robust=args.compare_robust, backend=args.backend,
+                        address=args.address)
     print(json_text(summary))
     return 0
 

@@ -51,6 +51,7 @@ DEFAULTS: dict[str, Any] = {
         "nullspace_damping": 1.0,
         "pinv_damping": 0.01,
         "torque_limits": [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0],
+        "support_clearance": 0.002,
     },
     "gripper": {"force": 20.0, "max_velocity": 0.1, "max_opening": 0.08, "squeeze": 0.01, "lateral_friction": 1.0},
     "objects": {
@@ -84,6 +85,7 @@ DEFAULTS: dict[str, Any] = {
         "rest_speed": 0.02,
         "place_position_tolerance": 0.02,
         "place_yaw_tolerance": 0.26,
+        "max_contact_force": 25.0,
     },
     "camera": {"width": 640, "height": 480, "target": [0.4, 0.0, 0.1], "distance": 1.1, "yaw": 50.0, "pitch": -35.0},
     "demonstrator": {
@@ -92,6 +94,7 @@ DEFAULTS: dict[str, Any] = {
         "side_region": {"x": [0.30, 0.40], "y": [0.209, 0.226], "yaw": [1.45, 1.69]},
         "start_region": {"x": [0.30, 0.50], "y": [-0.15, 0.15], "z": [0.25, 0.40]},
         "central_start_region": {"x": [0.38, 0.46], "y": [-0.06, 0.06], "yaw": [-0.6, 0.6]},
+        "top_grasp_height": 0.006,
         "side_pitch": 0.07,
         "side_grip_depth": 0.015,
         "noise": 0.002,
@@ -339,7 +342,9 @@ def _load_scene_config(source: str | os.PathLike | Mapping | None = None) -> dic
         "controller.position_stiffness", "controller.orientation_stiffness",
         "controller.orientation_damping", "controller.torque_limits", "gripper.force",
         "gripper.max_velocity", "gripper.max_opening", "success.lift_height",
+        "demonstrator.top_grasp_height", "controller.support_clearance",
         "success.rest_speed", "success.place_position_tolerance", "success.place_yaw_tolerance",
+        "success.max_contact_force",
     ):
         _positive(cfg, path)
     steps = 1.0 / (cfg["physics"]["time_step"] * cfg["physics"]["reference_rate_hz"])
