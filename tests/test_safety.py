@@ -120,3 +120,25 @@ def test_learned_grasp_top_grasps_without_pressing_into_its_support(library, env
         assert o["collision"] is False and out["collision"] is False
         assert out["peak_contact_force"] == [o["peak_contact_force"]]
         assert o["peak_contact_force"] == pytest.approx(peak, abs=2e-3)
+
+
+def test_a_demonstration_that_presses_above_the_limit_is_discarded():
+    # With the earlier top-grasp height (TCP 1 mm above the box centre, fingertips 2.75 mm above
+    # the table) attempt 6 of seed 0 touched the table with 24 N: kept under a 25 N limit,
+    # discarded (and counted as pressing) under a 10 N one.
+    from tptorch.sim.demonstrate import generate
+    from tptorch.sim.demonstrator import Demonstrator
+
+    low = {"demonstrator": {"top_grasp_height": 0.001}}
+    for limit, kept in ((25.0, True), (10.0, False)):
+        with SimEnv({**low, "success": {"max_contact_force": limit}}) as e:
+            demo, outcome, _ = Demonstrator(e).attempt("grasp_top", 0, 6)
+            assert 10.0 < outcome.peak_contact_force < 25.0, outcome.reason
+            assert (demo is not None) == kept and outcome.collision == (not kept), outcome.reason
+            if not kept:
+                assert "on table" in outcome.reason and "limit 10 N" in outcome.reason
+    stats: dict = {}
+    with SimEnv({**low, "success": {"max_contact_force": 10.0}}) as e:
+        demos = generate("grasp_top", 1, 0, e, object_pose=None, stats=stats)
+    assert len(demos) == 1 and stats["attempts"] == 1 and stats["discarded_pressing"] == 0
+    assert stats["peak_contact_force"][0] <= 10.0
