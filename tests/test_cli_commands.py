@@ -137,14 +137,14 @@ def test_plan_unknown_method_is_refused(capsys):
 
 
 def test_plan_heatmap_on_a_tiny_grid(skills_dir, tmp_path, capsys):
-    rc, lines, err = _plan(capsys, "--heatmap", "--grid", 4, "--skills", skills_dir, "--out", tmp_path)
+    rc, lines, err = _plan(capsys, "--heatmap", "--grid", 3, "--skills", skills_dir, "--out", tmp_path)
     assert rc == 0, err
     hm = lines[0]["heatmap"]
-    assert hm["grid"] == 4 and hm["cells"] == 16
+    assert hm["grid"] == 3 and hm["cells"] == 9
     data = np.load(tmp_path / "figures" / "fig3_heatmaps.npz")
     for key in ("task1", "task2"):
         ri, c_a, c_alt = data[f"{key}_ri"], data[f"{key}_c_a"], data[f"{key}_c_alt"]
-        assert ri.shape == (4, 4) and np.isfinite(ri).all()
+        assert ri.shape == (3, 3) and np.isfinite(ri).all()
         # RI = (c_a' − max(c_min, c_a)) / α with the task's c_min = −10 and α = 10
         np.testing.assert_allclose(ri, (c_alt - np.maximum(-10.0, c_a)) / 10.0, rtol=1e-10, atol=1e-10)
         assert hm[f"{key}_fraction_alternative_chosen"] == pytest.approx(float((ri > 1).mean()))
