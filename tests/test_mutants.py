@@ -229,7 +229,7 @@ def test_unit_quaternion_checks_name_the_argument_and_the_fix():
     from tptorch.manifolds import Euclidean, UnitQuaternion
 
     S3 = UnitQuaternion()
-    with pytest.raises(ValueError, match=r"^q: .*unit quaternions \(w, x, y, z\)"):
+    with pytest.raises(ValueError, match=r"^q: expected shape \(\.\.\., 4\) for unit quaternions \(w, x, y, z\), got"):
         S3.check_point(torch.zeros(2, 3), "q")
     with pytest.raises(ValueError, match=r"^q: contains NaN or inf \(unit quaternions w, x, y, z\)$"):
         S3.check_point(torch.tensor([[1.0, float("nan"), 0.0, 0.0]]), "q")
@@ -241,9 +241,11 @@ def test_unit_quaternion_checks_name_the_argument_and_the_fix():
     torch.testing.assert_close(S3.canonicalize(q), -q)
     # R^n: transport is the identity, broadcast over the batch
     v = torch.tensor([1.0, 2.0])
-    out = Euclidean(2).transport(torch.zeros(3, 2), torch.ones(1, 2), v)
-    assert out.shape == (3, 2)
-    torch.testing.assert_close(out, v.expand(3, 2))
+    out = Euclidean(2).transport(torch.zeros(3, 2), torch.ones(5, 1, 2), v)
+    assert out.shape == (5, 3, 2)  # the batch of x, y and v together
+    torch.testing.assert_close(out, v.expand(5, 3, 2))
+    out = Euclidean(2).transport(torch.zeros(3, 2), torch.ones(3, 2), torch.ones(4, 1, 2))
+    assert out.shape == (4, 3, 2)
     P = torch.eye(2) * 3.0
     assert Euclidean(2).transport_bilinear(torch.zeros(2), torch.ones(2), P) is P
     with pytest.raises(ValueError, match=r"^n: expected a positive int"):
