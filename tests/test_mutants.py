@@ -251,3 +251,90 @@ def test_unit_quaternion_checks_name_the_argument_and_the_fix():
     with pytest.raises(ValueError, match=r"^n: expected a positive int"):
         Euclidean(0)
     assert repr(Euclidean(3)) == "Euclidean(3)"
+
+
+# ---------------------------------------------------------------------------------------------
+# gaussian.py: indexing, stacking, sampling, the closed-form start of the Fréchet mean
+# ---------------------------------------------------------------------------------------------
+
+
+def _pose_gaussians(n, seed):
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import POSE
+
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    mean = torch.cat([torch.randn(n, 3, generator=g, dtype=torch.float64), q / q.norm(dim=-1, keepdim=True)], -1)
+    A = torch.randn(n, 6, 6, generator=g, dtype=torch.float64)
+    return Gaussian(POSE, mean, A @ A.transpose(-1, -2) / 6 + 0.1 * torch.eye(6, dtype=torch.float64))
+
+
+def test_indexing_a_gaussian_built_from_a_precision_or_a_covariance():
+    from tptorch.gaussian import product
+    from tptorch.manifolds import POSE
+
+    a, b = _pose_gaussians(3, 0), _pose_gaussians(3, 1)
+    p = product(a, b)  # built from its precision
+    for i in range(3):
+        gi = p[i]
+        assert gi.manifold is POSE and gi.batch_shape == ()
+        torch.testing.assert_close(gi.mean, p.mean[i], rtol=0, atol=0)
+        torch.testing.assert_close(gi.precision, p.precision[i], rtol=1e-13, atol=0)
+        torch.testing.assert_close(gi.cov, p.cov[i])
+        torch.testing.assert_close(gi.log_prob(a.mean[i]), p.log_prob(a.mean)[i])
+    sub = a[1:]
+    assert sub.batch_shape == (2,) and sub.manifold is POSE
+    torch.testing.assert_close(sub.cov, a.cov[1:], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("dim", [0, 1, -1, -2])
+def test_stack_puts_the_new_axis_where_asked(dim):
+    from tptorch.gaussian import stack
+    from tptorch.manifolds import POSE
+
+    gs = [_pose_gaussians(3, s) for s in range(4)]
+    st = stack(gs, dim)
+    assert st.manifold is POSE
+    expected_mean = torch.stack([g.mean for g in gs], dim if dim >= 0 else dim - 1)
+    expected_cov = torch.stack([g.cov for g in gs], dim if dim >= 0 else dim - 2)
+    torch.testing.assert_close(st.mean, expected_mean, rtol=0, atol=0)
+    torch.testing.assert_close(st.cov, expected_cov, rtol=0, atol=0)
+    assert st.batch_shape == expected_mean.shape[:-1]
+    assert stack(gs).mean.shape == (4, 3, 7)  # default: a new leading axis
+
+
+def test_sampling_is_reproducible_and_keeps_the_dtype():
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import POSE
+
+    g = _pose_gaussians(2, 3)
+    s1 = g.sample(5, torch.Generator().manual_seed(9))
+    s2 = g.sample(5, torch.Generator().manual_seed(9))
+    assert s1.shape == (5, 2, 7)
+    torch.testing.assert_close(s1, s2, rtol=0, atol=0)
+    assert not torch.equal(s1, g.sample(5, torch.Generator().manual_seed(10)))
+    g32 = Gaussian(POSE, g.mean.float(), g.cov.float())
+    assert g32.sample(3, torch.Generator().manual_seed(1)).dtype == torch.float32
+
+
+def test_initial_mean_aligns_each_batch_entry_on_its_own_heaviest_sample():
+    """Quaternion samples given with mixed signs: the closed-form start flips every sample onto
+    the hemisphere of that batch entry's heaviest sample before averaging."""
+    import numpy as np
+
+    from tptorch.gaussian import initial_mean
+    from tptorch.manifolds import UnitQuaternion
+
+    g = torch.Generator().manual_seed(4)
+    base = torch.randn(2, 1, 4, generator=g, dtype=torch.float64)
+    x = base + 0.1 * torch.randn(2, 5, 4, generator=g, dtype=torch.float64)
+    x = x / x.norm(dim=-1, keepdim=True)
+    x = x * torch.tensor([1, -1, 1, -1, -1], dtype=torch.float64)[None, :, None]  # mixed signs
+    w = torch.tensor([[0.1, 0.5, 0.1, 0.2, 0.1], [0.1, 0.1, 0.1, 0.1, 0.6]], dtype=torch.float64)
+    got = initial_mean(UnitQuaternion(), x, w)
+    for b in range(2):
+        xb, wb = x[b].numpy(), w[b].numpy()
+        ref = xb[wb.argmax()]
+        aligned = np.where((xb @ ref)[:, None] < 0, -xb, xb)
+        m = (wb[:, None] * aligned).sum(0)
+        torch.testing.assert_close(got[b], torch.tensor(m / np.linalg.norm(m)), rtol=1e-14, atol=1e-14)
