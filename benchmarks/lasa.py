@@ -11,15 +11,18 @@ between the held-out demonstration and
   held-out demonstration's frames (:class:`tptorch.models.gmr.GMR`);
 - ``tp_hsmm_lqt``: a TP-HSMM on (x, y) in the same frames, reproduced by its most likely state
   sequence and LQT from the held-out start (:func:`tptorch.control.reproduce`, default control cost
-  rule), at the model's rate (every ``subsample``-th sample);
+  rule, ``timing="marginal"``: the moment-matched state mixture under the state marginals given
+  the held-out demonstration's length), at the model's rate (every ``subsample``-th sample);
 - ``gmr_end_frame``: the `gmr` library's GMM (same K, k-means++ start) on (time, x, y) in the end
   frame only, its GMR mapped back with the held-out end frame.
 
 Fit quality and time: on 80 % of each shape's original (unmoved, full-rate) (time, x, y)
 samples, drawn at random, tptorch's :class:`~tptorch.models.gmm.GMM` and scikit-learn's
-``GaussianMixture`` (same K, tol 1e-3, k-means starts, ``--n-init`` restarts: batched in tptorch, one after the
-other in scikit-learn; 1 thread each); held-out log-likelihood per sample on the other
-20 % and fit seconds.
+``GaussianMixture`` (same K, tol 1e-3, k-means starts, the same ``--n-init`` restarts on both
+sides: batched in tptorch, one after the other in scikit-learn; each keeps the restart of
+highest training log-likelihood; 1 thread each); held-out log-likelihood per sample on the
+other 20 % (per shape and its mean gap, tptorch − scikit-learn), training log-likelihood and fit
+seconds.
 
 Prints one JSON line.
 """
@@ -138,6 +141,10 @@ def main(argv=None):
         "tp_gmr_beats_gmr_end_frame": mean["tp_gmr_rmse_mm"] < mean["gmr_end_frame_rmse_mm"],
         "tp_hsmm_lqt_over_tp_gmr": mean["tp_hsmm_lqt_rmse_mm"] / mean["tp_gmr_rmse_mm"],
         "heldout_loglik_gap_nats_min": float(np.min(ll_gap)), "heldout_loglik_gap_nats_max": float(np.max(ll_gap)),
+        "heldout_loglik_gap_nats_mean": float(np.mean(ll_gap)),
+        "heldout_loglik_gap_nats_per_shape": {n: float(g) for n, g in zip(names, ll_gap)},
+        "heldout_loglik_within_0.05_nats": int(sum(abs(g) <= 0.05 for g in ll_gap)),
+        "train_loglik_gap_nats_mean": float(np.mean([f["train_loglik_tptorch"] - f["train_loglik_sklearn"] for f in fq])),
         "fit_speedup_vs_sklearn_median": float(np.median(speed)),
         "wall_s": time.perf_counter() - t0,
         "shapes": shapes,

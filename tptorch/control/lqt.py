@@ -11,6 +11,7 @@ V_t(z) = zᵀ P_t z − 2 zᵀ p_t + const:
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple, Optional
 
 import torch
@@ -98,9 +99,67 @@ def default_control_cost(precisions: Tensor, state_sequence: Tensor, dt: float,
     return q * tau ** 4
 
 
+def state_marginals(dynamics, horizon: int, final_state: Optional[int] = None,
+                    max_duration: Optional[int] = None) -> Tensor:
+    """Observation-free state marginals of an HSMM given the length of the whole sequence:
+    ``γ (horizon, K)``, γ_t(i) = p(s_t = i | the sequence starts in the model's initial
+    distribution, its last segment ends exactly at ``horizon`` [in ``final_state``]).
+
+    The forward probability of entering state i at step s (E_s(i)), the backward probability of
+    finishing the sequence after a segment of i ending at e (β_e(i)) and the duration probability
+    p_i(e − s + 1) give every segment's posterior; γ_t(i) sums those covering t. Unlike the
+    Viterbi sequence (the single most likely segmentation, each state held for about its mean
+    duration) γ spreads each state over the steps where, given the durations' spread, it may be
+    active; it is the HSMM's counterpart of GMR's time-conditioned responsibilities.
+    """
+    T = int(horizon)
+    K = dynamics.n_states
+    D_full = int(max_duration) if max_duration is not None else dynamics.max_duration
+    D = min(D_full, T)
+    logp = dynamics.log_duration_probabilities(D_full)[:, :D]  # (K, D), renormalised as in Viterbi
+    log_a = dynamics.log_transition
+    log_pi = dynamics.log_initial
+    neg = torch.tensor(-math.inf, dtype=torch.float64)
+    # forward: enter[s, i] (segment of i starts at s), end[e, i] (segment of i ends at e)
+    enter = torch.full((T + 1, K), -math.inf, dtype=torch.float64)
+    end = torch.full((T, K), -math.inf, dtype=torch.float64)
+    enter[0] = log_pi
+    for e in range(T):
+        d = torch.arange(1, min(D, e + 1) + 1)
+        end[e] = torch.logsumexp(enter[e + 1 - d] + logp[:, d - 1].T, 0)
+        enter[e + 1] = torch.logsumexp(end[e][:, None] + log_a, 0)
+    # backward: beta[e, i] = p(rest fills e+1..T-1 | a segment of i ended at e)
+    beta = torch.full((T, K), -math.inf, dtype=torch.float64)
+    if final_state is None:
+        beta[T - 1] = 0.0
+    else:
+        beta[T - 1, final_state] = 0.0
+    start_b = torch.full((T + 1, K), -math.inf, dtype=torch.float64)  # p(rest | a segment of j starts at s)
+    for s in range(T - 1, -1, -1):
+        d = torch.arange(1, min(D, T - s) + 1)
+        start_b[s] = torch.logsumexp(logp[:, d - 1].T + beta[s + d - 1], 0)
+        if s > 0:
+            beta[s - 1] = torch.logsumexp(log_a + start_b[s][None, :], 1)
+    log_z = torch.logsumexp(log_pi + start_b[0], 0)
+    if not bool(torch.isfinite(log_z)):
+        raise ValueError(f"horizon: no state sequence of {T} steps ends in state {final_state} under the model")
+    # segment posteriors w[s, e, i] and their coverage of each step
+    s_idx = torch.arange(T)[:, None]
+    e_idx = torch.arange(T)[None, :]
+    dur = e_idx - s_idx + 1  # (T, T)
+    ok = (dur >= 1) & (dur <= D)
+    lp = torch.where(ok[..., None], logp.T[(dur.clamp(1, D) - 1)], neg)  # (T, T, K)
+    w = torch.exp(enter[:T, None, :] + lp + beta[None, :, :] - log_z)  # (s, e, K)
+    # γ_t = Σ_{s ≤ t} Σ_{e ≥ t} w[s, e]
+    cum = w.cumsum(0).flip(1).cumsum(1).flip(1)  # cum[a, b] = Σ_{s ≤ a} Σ_{e ≥ b} w[s, e]
+    t = torch.arange(T)
+    gamma = cum[t, t]
+    return gamma / gamma.sum(-1, keepdim=True).clamp_min(1e-300)
+
+
 def track_gaussians(manifold, means: Tensor, precisions: Tensor, state_sequence: Tensor, x0: Tensor, *,
                     dt: float = 1.0, control_cost: Optional[float] = None, velocity_cost: float = 1.0,
-                    v0: Optional[Tensor] = None) -> Tracking:
+                    v0: Optional[Tensor] = None, weights: Optional[Tensor] = None) -> Tracking:
     """Linear-quadratic tracking of a sequence of Gaussians on ``manifold`` from ``x0``.
 
     ``means (K, A)`` and ``precisions (K, D, D)`` (tangent space at each mean) of K Gaussians,
@@ -110,6 +169,10 @@ def track_gaussians(manifold, means: Tensor, precisions: Tensor, state_sequence:
     control cost ``R = r I`` with ``r = control_cost`` or, by default,
     :func:`default_control_cost`; ``velocity_cost`` (× the mean precision) brings the last step to
     rest. The start state ``x0`` (velocity ``v0``, default 0) is pinned. Returns :class:`Tracking`.
+
+    ``weights (T, K)`` (rows summing to 1, e.g. :func:`state_marginals`): track at each step the
+    moment-matched Gaussian of the mixture Σ_k w_tk N(log(x0, μ_k), Σ_k) in the chart instead of
+    one Gaussian per step; ``state_sequence`` then only sets the default control cost.
     """
     means = torch.as_tensor(means, dtype=torch.float64)
     precisions = torch.as_tensor(precisions, dtype=torch.float64)
@@ -134,11 +197,22 @@ def track_gaussians(manifold, means: Tensor, precisions: Tensor, state_sequence:
     T = seq.shape[0]
     A, B = double_integrator(D, dt)
     Q = torch.zeros(T, 2 * D, 2 * D, dtype=torch.float64)
-    Q[:, :D, :D] = prec[seq]
+    z_target = torch.zeros(T, 2 * D, dtype=torch.float64)
+    if weights is None:
+        Q[:, :D, :D] = prec[seq]
+        z_target[:, :D] = targets[seq]
+    else:
+        w = torch.as_tensor(weights, dtype=torch.float64)
+        if w.shape != (T, K) or bool((w < 0).any()) or not torch.allclose(w.sum(-1), torch.ones(T, dtype=w.dtype)):
+            raise ValueError(f"weights: expected ({T}, {K}) non-negative rows summing to 1, got {tuple(w.shape)}")
+        cov = torch.linalg.inv(prec)
+        m = w @ targets  # (T, D)
+        second = torch.einsum("tk,kij->tij", w, cov + targets[:, :, None] * targets[:, None, :])
+        c = second - m[:, :, None] * m[:, None, :]
+        Q[:, :D, :D] = torch.linalg.inv(0.5 * (c + c.transpose(-1, -2)))
+        z_target[:, :D] = m
     q_mean = float(prec.diagonal(dim1=-2, dim2=-1).mean())
     Q[-1, D:, D:] = velocity_cost * q_mean * torch.eye(D, dtype=torch.float64)
-    z_target = torch.zeros(T, 2 * D, dtype=torch.float64)
-    z_target[:, :D] = targets[seq]
     z0 = torch.zeros(2 * D, dtype=torch.float64)
     if v0 is not None:
         z0[D:] = torch.as_tensor(v0, dtype=torch.float64)
@@ -148,7 +222,7 @@ def track_gaussians(manifold, means: Tensor, precisions: Tensor, state_sequence:
 
 
 def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: float = 1.0,
-              control_cost: Optional[float] = None, velocity_cost: float = 1.0) -> Tracking:
+              control_cost: Optional[float] = None, velocity_cost: float = 1.0, timing: str = "viterbi") -> Tracking:
     """A TP-HSMM's reproduction in new frames: world Gaussians → state sequence → LQT.
 
     ``model``: a fitted :class:`~tptorch.models.tp_hsmm.TPHSMM` on any manifold (R^n with
@@ -158,7 +232,16 @@ def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: f
     most likely state sequence of ``horizon`` steps (default: the sum of the states' mean
     durations, in the model's time steps of ``dt`` seconds) ends in the last state; then
     :func:`track_gaussians`.
+
+    ``timing``: ``"viterbi"`` (default) tracks that single sequence, each state held for about
+    its mean duration; ``"marginal"`` tracks, at each step, the moment-matched mixture of the
+    states under their observation-free marginals given the horizon and the last state
+    (:func:`state_marginals`): where the demonstrations' timing varied, the target blends the
+    states that may be active and its covariance widens, so the LQT follows it loosely instead of
+    committing to the mean timing (the LASA pipeline's choice).
     """
+    if timing not in ("viterbi", "marginal"):
+        raise ValueError(f"timing: expected 'viterbi' or 'marginal', got {timing!r}")
     _, world = model.gmm.world(frames)
     if len(world.batch_shape) != 1:
         raise ValueError(f"frames: expected unbatched frames (one scene), got a world batch {tuple(world.batch_shape)}")
@@ -169,5 +252,6 @@ def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: f
     seq = model.most_likely_states(horizon, final_state=K - 1)
     if bool((seq < 0).any()):
         raise ValueError(f"horizon: no state sequence of {horizon} steps reaches the last state")
+    weights = state_marginals(model.dynamics, horizon, final_state=K - 1) if timing == "marginal" else None
     return track_gaussians(model.manifold, world.mean, world.precision, seq, x0, dt=dt, control_cost=control_cost,
-                           velocity_cost=velocity_cost)
+                           velocity_cost=velocity_cost, weights=weights)
