@@ -596,6 +596,8 @@ def test_demonstrate_num(monkeypatch, tmp_path):
     jobs = []
 
     class FakeEnv:
+        config = {"success": {"max_contact_force": 25.0}}
+
         def __init__(self, *a, **k):
             pass
 

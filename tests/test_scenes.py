@@ -209,10 +209,10 @@ def test_simulator_builds_a_renamed_scene_and_checks_by_shape():
         assert objects["parcel"][2] == pytest.approx(0.06, abs=2e-3)  # on the shelf (top at 0.05)
         with pytest.raises(ValueError, match="box parcel .* penetrates shelf"):
             env.reset(object_pose=[0.36, 0.3, 0.03, 0.0])
-        from tptorch.sim.success import inside_b1, inside_b2
+        from tptorch.sim.success import inside_slot, inside_bin
 
         dock = env.object_pose("dock")
-        assert inside_b1(env, dock[:3] + [0, 0, 0.01])[0] and not inside_b2(env, dock[:3])[0]
+        assert inside_slot(env, dock[:3] + [0, 0, 0.01])[0] and not inside_bin(env, dock[:3])[0]
     finally:
         env.close()
 

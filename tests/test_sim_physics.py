@@ -142,8 +142,10 @@ def test_cli_fails_cleanly_when_every_attempt_fails(tmp_path):
            "--out", str(tmp_path), "--object-pose", "0.45,0.0,0.01", "--quiet"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 1
-    last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("error: grasp_side: only 0 of 1 demonstrations succeeded in 4 attempts")
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr  # one line: no traceback, no PyBullet banner
+    assert lines[0].startswith("python -m tptorch.sim.demonstrate: error: grasp_side: only 0 of 1 demonstrations "
+                               "succeeded in 4 attempts")
     assert not list(tmp_path.glob("*.npz"))
 
 

@@ -349,8 +349,12 @@ def _plot(table, config, path) -> None:
             ax.set_aspect("equal")
             ax.set_xlim(SWEEP_X[0] - 0.05, SWEEP_X[1] + 0.05)
             ax.set_ylim(SWEEP_Y[0] - 0.05, SWEEP_Y[1] + 0.05)
-            if j == 0:
-                ax.legend(loc="lower left", fontsize=8)
+    # One legend for all panels, below them (inside a panel it hides the poses near its rim).
+    from matplotlib.lines import Line2D
+
+    marks = [("o", "tab:green", "success"), ("x", "tab:red", "failure"), ("^", "tab:orange", "collision (> force limit)")]
+    handles = [Line2D([], [], linestyle="", marker=m, color=c, markersize=8, label=t) for m, c, t in marks]
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=9)
     fig.savefig(path, dpi=100)
     plt.close(fig)
 

@@ -276,11 +276,10 @@ def optimize_free_parameters(
     if robust_tolerance is not None:
         if not robust_tolerance >= 0:
             raise ValueError(f"robust_tolerance: expected a confidence difference >= 0 (or None), got {robust_tolerance}")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumericalWarning)  # as in the search; re-evaluated below
-            best_v, more = robust_refinement(objective, best_v, c, float(robust_tolerance), scale_t, low, high,
-                                             population=population, generations=generations, elites=elites,
-                                             chunk_size=chunk_size, generator=generator)
+        # Products without a fixed point are reported here too (never hidden), as in the search.
+        best_v, more = robust_refinement(objective, best_v, c, float(robust_tolerance), scale_t, low, high,
+                                         population=population, generations=generations, elites=elites,
+                                         chunk_size=chunk_size, generator=generator)
         evals += more
         if project is not None:
             best_v = project(best_v)

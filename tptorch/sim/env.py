@@ -25,9 +25,30 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-import pybullet as pb
-import pybullet_data
-from pybullet_utils import bullet_client
+
+
+def _import_pybullet():
+    """Import PyBullet with its build-time banner (printed by C code on file descriptor 2 at
+    import) discarded, so that command lines keep their one-line errors on stderr."""
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        import pybullet
+        import pybullet_data
+        from pybullet_utils import bullet_client
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+    return pybullet, pybullet_data, bullet_client
+
+
+pb, pybullet_data, bullet_client = _import_pybullet()
 
 from . import rotations as rot
 from .assets import write_scene_urdfs

@@ -59,7 +59,7 @@ def _at_rest(env: "SimEnv", held: str | None = None) -> tuple[bool, float, float
     return (v < limit and w < 10 * limit), v, w
 
 
-def inside_b1(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
+def inside_slot(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
     slot = _target(env, "slot")
     L, W = env.config["objects"][slot]["inner"]
     local = _local(env, slot, box_position)
@@ -68,7 +68,7 @@ def inside_b1(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray
     return bool(ok), local
 
 
-def inside_b2(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
+def inside_bin(env: "SimEnv", box_position: np.ndarray) -> tuple[bool, np.ndarray]:
     bin_ = _target(env, "bin")
     b2 = env.config["objects"][bin_]
     X, Y = b2["inner"]
@@ -188,7 +188,7 @@ def check_success(env: "SimEnv", skill: str, result: "TrackResult | None" = None
             problems.append(f"box not lying flat (tilted {math.degrees(tilt):.0f} deg)")
         ok_text = f"box at rest {err_p * 1000:.1f} mm from d, released"
     else:
-        inside, local = (inside_b1 if skill == "insert" else inside_b2)(env, box[:3])
+        inside, local = (inside_slot if skill == "insert" else inside_bin)(env, box[:3])
         target = _target(env, "slot" if skill == "insert" else "bin")
         details.update(inside=inside, local_position=local.tolist())
         if not inside:
