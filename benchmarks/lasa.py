@@ -11,8 +11,10 @@ between the held-out demonstration and
   held-out demonstration's frames (:class:`tptorch.models.gmr.GMR`);
 - ``tp_hsmm_lqt``: a TP-HSMM on (x, y) in the same frames, reproduced by its most likely state
   sequence and LQT from the held-out start (:func:`tptorch.control.reproduce`, default control cost
-  rule, ``timing="marginal"``: the moment-matched state mixture under the state marginals given
-  the held-out demonstration's length), at the model's rate (every ``subsample``-th sample);
+  rule, ``timing="auto"``: the moment-matched state mixture under the state marginals given the
+  held-out demonstration's length where the training durations vary by more than 14 %, else the
+  Viterbi sequence of that length), at the model's rate (every ``subsample``-th sample);
+  ``tp_hsmm_lqt_marginal``: the same with ``timing="marginal"`` always;
   ``tp_hsmm_lqt_viterbi``: the same model and LQT tracking the single most likely (Viterbi) state
   sequence of that length instead (``timing="viterbi"``, the library default);
 - ``gmr_end_frame``: the `gmr` library's GMM (same K, k-means++ start) on (time, x, y) in the end
@@ -94,7 +96,8 @@ def run_shape(name, K, subsample, seed, folds, n_init):
     shape = lasa.load(name)
     demos = lasa.moved_demonstrations(shape, torch.Generator().manual_seed(seed))
     dt = shape.dt
-    out = {"tp_gmr": [], "tp_hsmm_lqt": [], "tp_hsmm_lqt_viterbi": [], "gmr_end_frame": []}
+    out = {"tp_gmr": [], "tp_hsmm_lqt": [], "tp_hsmm_lqt_viterbi": [], "tp_hsmm_lqt_marginal": [],
+           "gmr_end_frame": []}
     t_fit = []
     for j in range(min(folds, len(demos))):
         held = demos[j]
@@ -108,9 +111,10 @@ def run_shape(name, K, subsample, seed, folds, n_init):
         hsmm = lasa.fit_tp_hsmm(train, K, subsample)
         rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], T // subsample, dt * subsample)
         out["tp_hsmm_lqt"].append(lasa.rmse(rep.states, held.position[::subsample][: rep.states.shape[0]]))
-        rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], T // subsample, dt * subsample,
-                                     timing="viterbi")
-        out["tp_hsmm_lqt_viterbi"].append(lasa.rmse(rep.states, held.position[::subsample][: rep.states.shape[0]]))
+        for timing in ("viterbi", "marginal"):
+            rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], T // subsample, dt * subsample,
+                                         timing=timing)
+            out[f"tp_hsmm_lqt_{timing}"].append(lasa.rmse(rep.states, held.position[::subsample][: rep.states.shape[0]]))
         out["gmr_end_frame"].append(gmr_end_frame(train, held, dt, K, subsample, seed))
     res = {f"{k}_rmse_mm": float(np.mean(v)) for k, v in out.items()}
     res["tp_gmm_fit_s"] = float(np.mean(t_fit))
@@ -134,7 +138,8 @@ def main(argv=None):
         warnings.simplefilter("ignore")  # EM convergence notes of individual folds
         for n in names:
             shapes[n] = run_shape(n, args.components, args.subsample, args.seed, args.folds, args.n_init)
-    keys = ("tp_gmr_rmse_mm", "tp_hsmm_lqt_rmse_mm", "tp_hsmm_lqt_viterbi_rmse_mm", "gmr_end_frame_rmse_mm")
+    keys = ("tp_gmr_rmse_mm", "tp_hsmm_lqt_rmse_mm", "tp_hsmm_lqt_viterbi_rmse_mm", "tp_hsmm_lqt_marginal_rmse_mm",
+            "gmr_end_frame_rmse_mm")
     mean = {k: float(np.mean([s[k] for s in shapes.values()])) for k in keys}
     fq = [s["fit_vs_sklearn"] for s in shapes.values()]
     ll_gap = [f["heldout_loglik_tptorch"] - f["heldout_loglik_sklearn"] for f in fq]
@@ -146,6 +151,7 @@ def main(argv=None):
         "tp_gmr_beats_gmr_end_frame": mean["tp_gmr_rmse_mm"] < mean["gmr_end_frame_rmse_mm"],
         "tp_hsmm_lqt_over_tp_gmr": mean["tp_hsmm_lqt_rmse_mm"] / mean["tp_gmr_rmse_mm"],
         "tp_hsmm_lqt_viterbi_over_tp_gmr": mean["tp_hsmm_lqt_viterbi_rmse_mm"] / mean["tp_gmr_rmse_mm"],
+        "tp_hsmm_lqt_marginal_over_tp_gmr": mean["tp_hsmm_lqt_marginal_rmse_mm"] / mean["tp_gmr_rmse_mm"],
         "tp_hsmm_lqt_within_10pct_of_tp_gmr": int(sum(s["tp_hsmm_lqt_rmse_mm"] <= 1.1 * s["tp_gmr_rmse_mm"]
                                                       for s in shapes.values())),
         "heldout_loglik_gap_nats_min": float(np.min(ll_gap)), "heldout_loglik_gap_nats_max": float(np.max(ll_gap)),

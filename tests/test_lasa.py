@@ -125,11 +125,17 @@ def test_state_marginals_match_enumerating_every_segmentation():
 @pytest.mark.filterwarnings("ignore")
 def test_marginal_timing_beats_the_mean_duration_sequence_where_timing_varies():
     """Multi_Models_2's demonstrations vary in timing; tracking the state mixture under the
-    marginals given the horizon (the LASA default) is closer to the held-out demonstration than
-    tracking the single Viterbi (mean-duration) sequence. Measured over 7 folds: 3.2 vs 5.5 mm."""
+    marginals given the horizon is closer to the held-out demonstration than tracking the single
+    Viterbi (mean-duration) sequence (measured over 7 folds: 3.2 vs 5.5 mm), and "auto" (the
+    LASA default) picks the marginals there, Viterbi on Sshape, whose timing varies little."""
+    import sys
+
+    import tptorch.control  # noqa: F401
+
+    L = sys.modules["tptorch.control.lqt"]
     shape = lasa.load("Multi_Models_2")
     demos = lasa.moved_demonstrations(shape, torch.Generator().manual_seed(0))
-    errs = {"marginal": [], "viterbi": []}
+    errs = {"marginal": [], "viterbi": [], "auto": []}
     for j in (0, 1):
         held, train = demos[j], [d for m, d in enumerate(demos) if m != j]
         start, end = lasa.start_end_frames(held.position)
@@ -138,5 +144,15 @@ def test_marginal_timing_beats_the_mean_duration_sequence_where_timing_varies():
             rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], 100, shape.dt * 10, timing=timing)
             errs[timing].append(lasa.rmse(rep.states, held.position[::10]))
     assert sum(errs["marginal"]) < 0.8 * sum(errs["viterbi"])
-    with pytest.raises(ValueError, match="timing: expected 'viterbi' or 'marginal'"):
+    assert errs["auto"] == errs["marginal"]
+    cv = float((hsmm.dynamics.duration_std / hsmm.dynamics.duration_mean).median())
+    assert cv > L.TIMING_CV_THRESHOLD
+    s = lasa.load("Sshape")
+    d = lasa.moved_demonstrations(s, torch.Generator().manual_seed(0))
+    h = lasa.fit_tp_hsmm(d[1:])
+    st, en = lasa.start_end_frames(d[0].position)
+    a = lasa.reproduce_tp_hsmm(h, st, en, d[0].position[0], 100, s.dt * 10)
+    v = lasa.reproduce_tp_hsmm(h, st, en, d[0].position[0], 100, s.dt * 10, timing="viterbi")
+    torch.testing.assert_close(a.states, v.states)
+    with pytest.raises(ValueError, match="timing: expected 'viterbi', 'marginal' or 'auto'"):
         lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], 100, shape.dt * 10, timing="mean")

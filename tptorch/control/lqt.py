@@ -61,6 +61,10 @@ def lqt(A: Tensor, B: Tensor, Q: Tensor, targets: Tensor, R: Tensor, z0: Tensor)
 # tracking a sequence of Gaussians on a manifold, and reproduction for any TP-HSMM
 # ---------------------------------------------------------------------------------------------
 
+#: ``timing="auto"`` of :func:`reproduce` tracks the state marginals when the median coefficient of
+#: variation (std / mean) of the states' durations exceeds this, else the Viterbi sequence.
+TIMING_CV_THRESHOLD = 0.14
+
 #: Default smoothing time of :func:`track_gaussians`, as a fraction of the mean time spent in a
 #: state along the tracked sequence (see :func:`default_control_cost`).
 CONTROL_TIME_FRACTION = 0.2
@@ -238,10 +242,18 @@ def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: f
     states under their observation-free marginals given the horizon and the last state
     (:func:`state_marginals`): where the demonstrations' timing varied, the target blends the
     states that may be active and its covariance widens, so the LQT follows it loosely instead of
-    committing to the mean timing (the LASA pipeline's choice).
+    committing to the mean timing. ``"auto"`` (the LASA pipeline's choice): ``"marginal"`` when
+    the demonstrations disagreed on timing, i.e. the median over states of duration std / mean
+    exceeds :data:`TIMING_CV_THRESHOLD` (0.14), else ``"viterbi"``. Chosen on LASA: where every
+    state's duration varies by ~10 % (25 of 30 shapes) the mean timing is the better plan; the
+    ``Multi_Models_*`` shapes (0.15-1.3) vary a lot and the marginals win there.
     """
-    if timing not in ("viterbi", "marginal"):
-        raise ValueError(f"timing: expected 'viterbi' or 'marginal', got {timing!r}")
+    if timing not in ("viterbi", "marginal", "auto"):
+        raise ValueError(f"timing: expected 'viterbi', 'marginal' or 'auto', got {timing!r}")
+    if timing == "auto":
+        dyn = model.dynamics
+        cv = float((dyn.duration_std / dyn.duration_mean).median())
+        timing = "marginal" if cv > TIMING_CV_THRESHOLD else "viterbi"
     _, world = model.gmm.world(frames)
     if len(world.batch_shape) != 1:
         raise ValueError(f"frames: expected unbatched frames (one scene), got a world batch {tuple(world.batch_shape)}")

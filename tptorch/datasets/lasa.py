@@ -195,13 +195,14 @@ def fit_tp_hsmm(demos: list, n_components: int = N_COMPONENTS, subsample: int = 
 def reproduce_tp_hsmm(model, start: LinearFrame, end: LinearFrame, x0: Tensor, n_steps: int, dt: float, **kw):
     """The TP-HSMM's LQT reproduction (:func:`tptorch.control.reproduce`) from ``x0`` for
     ``n_steps`` steps of ``dt`` s (the model's time step; ``n_steps`` is the desired duration,
-    e.g. a demonstration's length). Timing ``"marginal"`` by default: the target at each step is
-    the moment-matched mixture of the states under their marginals given the horizon
-    (:func:`tptorch.control.lqt.state_marginals`), not the single mean-duration sequence; hand-drawn
-    strokes vary in timing, and committing to the mean timing overshoots corners where it varied."""
+    e.g. a demonstration's length). Timing ``"auto"`` by default (see :func:`tptorch.control.reproduce`):
+    where the training demonstrations disagreed on timing, the target at each step is the
+    moment-matched mixture of the states under their marginals given the horizon
+    (:func:`tptorch.control.lqt.state_marginals`), otherwise the single Viterbi (mean-duration)
+    sequence."""
     from ..control.lqt import reproduce
 
-    kw.setdefault("timing", "marginal")
+    kw.setdefault("timing", "auto")
     return reproduce(model, [start, end], x0, horizon=n_steps, dt=dt, **kw)
 
 
