@@ -120,6 +120,10 @@ def test_state_marginals_match_enumerating_every_segmentation():
     # without the final state, sequences may stop in any state; state 0 still starts
     g = state_marginals(dyn, T)
     assert float(g[0, 0]) == 1.0 and torch.allclose(g.sum(-1), torch.ones(T, dtype=torch.float64))
+    with pytest.raises(ValueError, match="final_state: expected an int in 0..2"):
+        state_marginals(dyn, T, final_state=3)
+    with pytest.raises(ValueError, match="horizon: expected a positive int"):
+        state_marginals(dyn, 0)
 
 
 @pytest.mark.filterwarnings("ignore")

@@ -116,8 +116,13 @@ def state_marginals(dynamics, horizon: int, final_state: Optional[int] = None,
     duration) γ spreads each state over the steps where, given the durations' spread, it may be
     active; it is the HSMM's counterpart of GMR's time-conditioned responsibilities.
     """
-    T = int(horizon)
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon: expected a positive int (time steps), got {horizon!r}")
+    T = horizon
     K = dynamics.n_states
+    if final_state is not None and (isinstance(final_state, bool) or not isinstance(final_state, int)
+                                    or not 0 <= final_state < K):
+        raise ValueError(f"final_state: expected an int in 0..{K - 1} or None, got {final_state!r}")
     D_full = int(max_duration) if max_duration is not None else dynamics.max_duration
     D = min(D_full, T)
     logp = dynamics.log_duration_probabilities(D_full)[:, :D]  # (K, D), renormalised as in Viterbi
