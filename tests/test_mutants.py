@@ -338,3 +338,55 @@ def test_initial_mean_aligns_each_batch_entry_on_its_own_heaviest_sample():
         aligned = np.where((xb @ ref)[:, None] < 0, -xb, xb)
         m = (wb[:, None] * aligned).sum(0)
         torch.testing.assert_close(got[b], torch.tensor(m / np.linalg.norm(m)), rtol=1e-14, atol=1e-14)
+
+
+def test_weighted_mean_honours_max_iter_and_tol_and_warns_with_the_numbers():
+    import warnings
+
+    from tptorch.gaussian import weighted_mean
+    from tptorch.manifolds import UnitQuaternion
+
+    g = torch.Generator().manual_seed(6)
+    v = 1.2 * torch.randn(7, 3, generator=g, dtype=torch.float64)
+    x = Q.rotvec_to_quat(v)
+    w = torch.full((7,), 1 / 7, dtype=torch.float64)
+    converged = weighted_mean(UnitQuaternion(), x, w)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        one = weighted_mean(UnitQuaternion(), x, w, max_iter=1)
+    messages = [str(c.message) for c in caught]
+    assert any("not converged after 1 iterations" in m and "last step" in m for m in messages), messages
+    assert float(UnitQuaternion().dist(one, converged)) > 1e-6  # one step is not the answer
+    loose = weighted_mean(UnitQuaternion(), x, w, tol=1e-2)
+    assert 1e-12 < float(UnitQuaternion().dist(loose, converged)) < 1e-2
+
+
+def test_gaussian_repr_and_fit_messages():
+    from tptorch.gaussian import Gaussian, stack
+    from tptorch.manifolds import POSE
+
+    g = _pose_gaussians(3, 7)
+    assert repr(g) == f"Gaussian({POSE}, batch_shape=(3,))"
+    with pytest.raises(ValueError, match=r"^x: expected shape \(\.\.\., N, 7\)"):
+        Gaussian.fit(POSE, g.mean[0])
+    # stacking batches of two dimensions along a negative axis
+    gs = [Gaussian(POSE, h.mean.reshape(3, 1, 7).expand(3, 2, 7), h.cov.reshape(3, 1, 6, 6).expand(3, 2, 6, 6))
+          for h in (_pose_gaussians(3, s) for s in range(4))]
+    st = stack(gs, -2)
+    torch.testing.assert_close(st.cov, torch.stack([h.cov for h in gs], -4), rtol=0, atol=0)
+    assert st.batch_shape == (3, 4, 2)
+
+
+def test_initial_mean_hemisphere_test_is_the_inner_product():
+    """A sample on the heaviest one's hemisphere (positive inner product) whose componentwise
+    ratios to it sum to a negative number: it must not be flipped."""
+    from tptorch.gaussian import initial_mean
+    from tptorch.manifolds import UnitQuaternion
+
+    ref = torch.tensor([0.99, 0.01, 0.1, 0.1], dtype=torch.float64)
+    x1 = torch.tensor([0.9, -0.3, 0.2, 0.2], dtype=torch.float64)
+    x = torch.stack([ref / ref.norm(), x1 / x1.norm()])
+    assert float(x[0] @ x[1]) > 0 and float((x[1] / x[0]).sum()) < 0
+    w = torch.tensor([0.6, 0.4], dtype=torch.float64)
+    m = 0.6 * x[0] + 0.4 * x[1]
+    torch.testing.assert_close(initial_mean(UnitQuaternion(), x, w), m / m.norm(), rtol=1e-15, atol=1e-15)
