@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
 # Creates .venv (if missing) and installs tptorch with all extras and the test extra into it (a
-# quick no-op when everything is already there). torch comes first, pinned to 2.13.0 (the version
-# the project is measured with; from the CPU index, e.g. PIP_EXTRA_INDEX_URL=
-# https://download.pytorch.org/whl/cpu, it is a small CPU build): left to pip, the `torch` range in
-# pyproject.toml could pull the newest multi-GB CUDA build.
+# quick no-op when everything is already there). torch comes first, pinned to 2.13.0 (the CPU
+# build the project is measured with): left to pip, the `torch` range in pyproject.toml could pull
+# the newest multi-GB CUDA build.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [[ ! -x .venv/bin/python ]]; then
