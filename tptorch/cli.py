@@ -52,17 +52,10 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def num_threads(variable: str = "TPTORCH_NUM_THREADS", default: int = 1) -> int:
     """The thread count from environment variable ``variable`` (a positive integer) → int;
-    :class:`ValueError` naming the variable otherwise."""
-    text = os.environ.get(variable)
-    if text is None or text.strip() == "":
-        return default
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise ValueError(f"{variable}: expected a positive integer (number of threads), got {text!r}")
-    return n
+    :class:`ValueError` naming the variable otherwise (:func:`tptorch.settings.thread_count`)."""
+    from .settings import thread_count  # imported here: inside a command's error path
+
+    return thread_count(variable, default)
 
 
 def command(prog: str) -> Callable:

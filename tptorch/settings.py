@@ -46,23 +46,31 @@ def warn(message: str, stacklevel: int = 3) -> None:
     warnings.warn(message, NumericalWarning, stacklevel=stacklevel)
 
 
-def apply_thread_setting() -> None:
-    """``TPTORCH_NUM_THREADS`` (environment), when set: torch's intra-op threads for the library
-    (read once, when tptorch is imported; small batched ops often run faster on one thread)."""
+def thread_count(variable: str = "TPTORCH_NUM_THREADS", default: int = 1) -> int:
+    """The thread count from environment variable ``variable`` (a positive integer; unset or
+    empty: ``default``); :class:`ValueError` naming the variable otherwise."""
     import os
 
-    value = os.environ.get("TPTORCH_NUM_THREADS")
-    if value is None or value.strip() == "":
-        return
+    text = os.environ.get(variable)
+    if text is None or text.strip() == "":
+        return default
     try:
-        n = int(value)
+        n = int(text)
     except ValueError:
         n = 0
     if n < 1:
-        raise ValueError(f"TPTORCH_NUM_THREADS: expected a positive int (torch intra-op threads), got {value!r}")
-    import torch
+        raise ValueError(f"{variable}: expected a positive integer (number of threads), got {text!r}")
+    return n
 
-    torch.set_num_threads(n)
+
+def apply_thread_setting() -> None:
+    """``TPTORCH_NUM_THREADS`` (environment), when set: torch's intra-op threads for the library
+    (read once, when tptorch is imported; small batched ops often run faster on one thread)."""
+    n = thread_count(default=0)
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
 
 
 apply_thread_setting()
