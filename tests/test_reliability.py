@@ -664,6 +664,9 @@ def test_sigint_during_library_training_keeps_the_previous_library(tmp_path, del
         assert stderr.strip().splitlines()[-1] == "train.py: interrupted", stderr
         assert stdout == ""
         assert {p.name: p.read_bytes() for p in out.iterdir()} == before
-    else:  # finished before the signal
-        assert proc.returncode == 0, stderr[-2000:]
+    else:
+        # Finished before the signal (0), or the signal came after main() had returned, while the
+        # interpreter shut down: then Python dies by SIGINT (-2), but the library was complete.
+        assert proc.returncode in (0, -signal.SIGINT), stderr[-2000:]
+        assert "Traceback" not in stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["skills"]
