@@ -16,7 +16,6 @@ and exit status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import NoReturn
@@ -116,13 +115,13 @@ def main(argv=None) -> int:
 
         calibration = load_calibration(args.skills)
         try:
-            main = main_object(config)
+            label = main_object(config)  # the object each result repeats as object_pose
         except ValueError:
-            main = None
+            label = None
         if args.jsonl and args.scenes:
             from tptorch.planning.batch import plan_scenes
 
-            for js in plan_scenes(task, skills, robot, objects, chunk=args.chunk, label=main, seed=args.seed,
+            for js in plan_scenes(task, skills, robot, objects, chunk=args.chunk, label=label, seed=args.seed,
                                   method=args.method, search=not args.no_search,
                                   project=resting_projection(config), calibration=calibration):
                 js["method"] = args.method
@@ -140,8 +139,8 @@ def main(argv=None) -> int:
         B = robot.shape[0]
         for b in range(B):
             js = decision.to_json(b)
-            if main is not None:
-                js["object_pose"] = [round(float(x), 5) for x in objects[main][b]]
+            if label is not None:
+                js["object_pose"] = [round(float(x), 5) for x in objects[label][b]]
             js["method"] = args.method
             js["time_s"] = elapsed / B if args.scenes else elapsed
             js["products_not_converged"] = not_converged

@@ -68,6 +68,34 @@ def library():
 
 
 @pytest.fixture(scope="session")
+def task1_skills_dir(tmp_path_factory):
+    """Task 1's skills (grasp_top, translate, drop) fitted once per session with Skill.fit's
+    defaults from the shipped demonstrations and saved as skill files (for plan.py runs)."""
+    from pathlib import Path
+
+    from tptorch import data
+    from tptorch.skill import Skill, SkillSpec
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path_factory.mktemp("task1_skills")
+    for name in ("grasp_top", "translate", "drop"):
+        spec = SkillSpec.from_config(root / "configs" / "skills" / f"{name}.yaml")
+        skill, _ = Skill.fit(spec, data.load(root / "assets" / "demos" / f"{name}.npz"))
+        skill.save(out / f"{name}.skill")
+    return out
+
+
+@pytest.fixture(scope="module")
+def env():
+    """A PyBullet scene of the shipped configuration, one per test module (tests reset it)."""
+    from tptorch.sim import SimEnv
+
+    e = SimEnv()
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="session")
 def config():
     """The shipped scene configuration (configs/scene.yaml)."""
     from tptorch.experiments.scenes import load_config

@@ -82,3 +82,6 @@ def test_bad_shapes_name_the_field(skills):
         skills["grasp_top"].confidence(robot[0], {**{k: v[0] for k, v in objects.items()}, "o": [0.5, 0.0, 0.01]})
     with pytest.raises(ValueError, match="do not broadcast"):
         skills["grasp_top"].confidence(robot.expand(3, 8), {k: v.expand(2, 7) for k, v in objects.items()})
+    # Already-batched float64 tensors of the wrong width are checked too (not only other inputs).
+    with pytest.raises(ValueError, match=r"robot: expected shape \(\.\.\., 8\)"):
+        skills["grasp_top"].confidence(robot[:, :7].contiguous(), objects)

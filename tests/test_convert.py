@@ -2,7 +2,6 @@
 and robomimic-HDF5 converters and export-csv (python -m tptorch.data.convert)."""
 
 import csv
-import math
 import subprocess
 import sys
 from pathlib import Path

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import zlib
 
 import pytest
 import torch
@@ -74,7 +75,7 @@ def _emission(case, generator, batch=(3,)):
 
 @pytest.mark.parametrize("case", CASES, ids=[f"{c[2]}-K{c[0]}-T{c[1]}-s{c[5]}" for c in CASES])
 def test_forward_and_likelihood_equal_torch(case, monkeypatch):
-    generator = torch.Generator().manual_seed(hash(case) % 2**31)
+    generator = torch.Generator().manual_seed(zlib.crc32(repr(case).encode()))
     K, T, kind, mean, std = case[:5]
     model = _model(K, kind, generator, mean, std)
     e = _emission(case, generator)
@@ -91,7 +92,7 @@ def test_forward_and_likelihood_equal_torch(case, monkeypatch):
 
 @pytest.mark.parametrize("case", CASES, ids=[f"{c[2]}-K{c[0]}-T{c[1]}-s{c[5]}" for c in CASES])
 def test_viterbi_equals_torch(case, monkeypatch):
-    generator = torch.Generator().manual_seed(hash(case) % 2**31 + 1)
+    generator = torch.Generator().manual_seed(zlib.crc32(repr(case).encode()) + 1)
     K, T, kind, mean, std = case[:5]
     model = _model(K, kind, generator, mean, std)
     e = _emission(case, generator, batch=(2, 2))
@@ -137,7 +138,7 @@ def test_compiled_path_follows_changed_buffers(monkeypatch):
     a = _model(4, "ergodic", generator, 5.0, 2.0)
     b = _model(4, "ergodic", generator, 8.0, 1.5)
     e = torch.randn(30, 4, generator=generator, dtype=DTYPE)
-    hsmm.forward_log(a, e)  # fills a's cache
+    hsmm.forward_log(a, e, 20)  # fills a's cache for this maximum duration (the key)
     a.load_state_dict(b.state_dict())  # in-place copies: version counters change
     fast, ref = _both(lambda: hsmm.forward_log(a, e, 20), monkeypatch)
     torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-10)

@@ -10,11 +10,10 @@ import pytest
 import torch
 
 from tptorch.models.hsmm import HSMMDynamics
-from tptorch.planning import FreeSlot, optimize_free_parameters, pose_from_vector, vector_from_pose
+from tptorch.planning import FreeSlot, optimize_free_parameters
 from tptorch.planning.optimize import (
     DEFAULT_BOUNDS, constrain, nelder_mead_stages, searched_coordinates, wrap_angle,
 )
-from tptorch.skill import ConfidenceTerms
 from test_planning import Pick, Place, _scene  # noqa: E402  (toy skills with closed-form optima)
 
 LOW = torch.tensor(DEFAULT_BOUNDS[0], dtype=torch.float64)

@@ -7,21 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from tptorch import data
-from tptorch.skill import Skill, SkillSpec
 
 ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("grasp_top", "translate", "drop")  # the skills of task 1
 
 
 @pytest.fixture(scope="module")
-def skills_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("skills")
-    for name in NAMES:
-        spec = SkillSpec.from_config(ROOT / "configs" / "skills" / f"{name}.yaml")
-        skill, _ = Skill.fit(spec, data.load(ROOT / "assets" / "demos" / f"{name}.npz"))
-        skill.save(out / f"{name}.skill")
-    return out
+def skills_dir(task1_skills_dir):
+    return task1_skills_dir
 
 
 def _plan(*args):

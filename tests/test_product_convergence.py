@@ -110,8 +110,6 @@ def test_products_without_a_fixed_point_say_so_and_are_counted(path, monkeypatch
     ms, Ps = torch.stack([a.mean, b.mean]), torch.stack([a.precision, b.precision])
     residual = _fixed_point_residual(M, ms, Ps, p.mean)
     assert int((residual > 1e-8).sum()) == stats["not_converged"]
-    if stats["not_converged"]:
-        assert len(messages) == 1 and f"{stats['not_converged']} of 600 not converged" in messages[0]
-        assert "no fixed point" in messages[0]
-    else:
-        assert not messages
+    assert stats["not_converged"] >= 1  # this seed has products without a fixed point: the warning path runs
+    assert len(messages) == 1 and f"{stats['not_converged']} of 600 not converged" in messages[0]
+    assert "no fixed point" in messages[0]

@@ -11,7 +11,6 @@ real command at random moments).
 from __future__ import annotations
 
 import contextlib
-import copy
 import importlib.util
 import io
 import json

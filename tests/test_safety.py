@@ -7,18 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
-
-from tptorch.sim import SimEnv, top_hand_orientation  # noqa: E402
+from tptorch.sim import SimEnv, top_hand_orientation
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def env():
-    e = SimEnv()
-    yield e
-    e.close()
 
 
 def _press(env, depth: float, seconds: float = 1.5, xy=(0.45, 0.0)):

@@ -13,7 +13,7 @@ import yaml
 import pybullet  # noqa: F401,E402  (a required dependency: a broken install fails here, not skips)
 
 from tptorch import data  # noqa: E402
-from tptorch.sim import SimEnv, load_scene_config  # noqa: E402
+from tptorch.sim import load_scene_config  # noqa: E402
 from tptorch.sim import rotations as rot  # noqa: E402
 from tptorch.sim.assets import scene_urdfs  # noqa: E402
 from tptorch.sim.config import DEFAULTS  # noqa: E402
@@ -26,13 +26,6 @@ DEMOS = ROOT / "assets" / "demos"
 
 def random_quats(n, seed=0):
     return rot.normalize(np.random.default_rng(seed).normal(size=(n, 4)))
-
-
-@pytest.fixture(scope="module")
-def env():
-    e = SimEnv()
-    yield e
-    e.close()
 
 
 # ----------------------------------------------------------------------------- rotations

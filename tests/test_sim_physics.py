@@ -20,13 +20,6 @@ DEMOS = ROOT / "assets" / "demos"
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def env():
-    e = SimEnv()
-    yield e
-    e.close()
-
-
 def test_top_grasp_lifts_the_box(env):
     demo, outcome, result = Demonstrator(env).attempt("grasp_top", seed=5, index=0, object_pose=[0.5, 0.0, 0.01, 0.3])
     assert outcome.success, outcome.reason

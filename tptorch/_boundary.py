@@ -37,11 +37,12 @@ def _tensor(x: Any, what: str, dim: int) -> Tensor:
 def scene_inputs(robot, objects: Mapping[str, Any], free: Optional[Mapping[str, Any]] = None):
     """→ ``(robot (B, 8), objects {name: (B, 7)}, free {name: (B, 7)} or None, batch_shape)``."""
     # fast path: already what the models take (planning calls this thousands of times)
-    if (isinstance(robot, Tensor) and robot.dtype == torch.float64 and robot.dim() == 2
-            and all(isinstance(v, Tensor) and v.dtype == torch.float64 and v.dim() == 2 and v.shape[0] == robot.shape[0]
-                    for v in objects.values())
-            and (free is None or all(isinstance(v, Tensor) and v.dtype == torch.float64 and v.dim() == 2
-                                     and v.shape[0] == robot.shape[0] for v in free.values()))):
+    def ready(v, width: int) -> bool:
+        return (isinstance(v, Tensor) and v.dtype == torch.float64 and v.dim() == 2 and v.shape[1] == width
+                and v.shape[0] == robot.shape[0])
+
+    if (ready(robot, 8) and all(ready(v, 7) for v in objects.values())
+            and (free is None or all(ready(v, 7) for v in free.values()))):
         return robot, objects, free, None
     r = _tensor(robot, "robot", 8)
     objs = {k: _tensor(v, f"objects[{k!r}]", 7) for k, v in objects.items()}

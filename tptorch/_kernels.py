@@ -98,65 +98,10 @@ def _rotvec_quat(v0, v1, v2):
 
 
 @_jit
-def _half_rotation_matrix(r, R):
-    """R = rotation matrix of Exp(r / 2) (the transport of a tangent vector along log = r)."""
-    w, x, y, z = _rotvec_quat(0.5 * r[0], 0.5 * r[1], 0.5 * r[2])
-    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    R[0, 1] = 2.0 * (x * y - z * w)
-    R[0, 2] = 2.0 * (x * z + y * w)
-    R[1, 0] = 2.0 * (x * y + z * w)
-    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    R[1, 2] = 2.0 * (y * z - x * w)
-    R[2, 0] = 2.0 * (x * z - y * w)
-    R[2, 1] = 2.0 * (y * z + x * w)
-    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
-
-
-@_jit
-def _jacobians(r, Jinv, Jh):
-    """Jinv = J_l(r)⁻¹ and Jh = J_l(r / 2), the SO(3) left Jacobians (Taylor-safe near 0)."""
-    sq = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-    if sq < _SMALL_ANGLE_SQ:
-        c = 1.0 / 12.0 + sq / 720.0 + sq * sq / 30240.0
-    else:
-        th = math.sqrt(sq)
-        c = 1.0 / sq - (1.0 + math.cos(th)) / (2.0 * th * math.sin(th))
-    hq = 0.25 * sq  # |r / 2|²
-    if hq < _SMALL_ANGLE_SQ:
-        a = 0.5 - hq / 24.0 + hq * hq / 720.0
-        b = 1.0 / 6.0 - hq / 120.0 + hq * hq / 5040.0
-    else:
-        th = math.sqrt(hq)
-        a = (1.0 - math.cos(th)) / hq
-        b = (th - math.sin(th)) / (hq * th)
-    for i in range(3):
-        for j in range(3):
-            outer = r[i] * r[j]
-            eye = 1.0 if i == j else 0.0
-            # hat(v)[i, j] for v = r; [v]×² = v vᵀ − |v|² I.
-            hat = 0.0
-            if i == 0 and j == 1:
-                hat = -r[2]
-            elif i == 0 and j == 2:
-                hat = r[1]
-            elif i == 1 and j == 0:
-                hat = r[2]
-            elif i == 1 and j == 2:
-                hat = -r[0]
-            elif i == 2 and j == 0:
-                hat = -r[1]
-            elif i == 2 and j == 1:
-                hat = r[0]
-            Jinv[i, j] = eye - 0.5 * hat + c * (outer - sq * eye)
-            # J_l(r/2) = I + a [r/2]× + b [r/2]×², with [r/2]×² = (r rᵀ − |r|² I) / 4.
-            Jh[i, j] = eye + a * 0.5 * hat + b * 0.25 * (outer - sq * eye)
-
-
-@_jit
 def _log_transport(m, a0, mu, b0, out, R):
     """``out[0:3]`` = Log(mu ⊗ m⁻¹) as :func:`_relative_rotvec`, and ``R`` = the rotation matrix of
-    Exp(out / 2) as :func:`_half_rotation_matrix`, both from the relative quaternion (one atan2
-    and two square roots instead of a further cos/sin pair). Returns (cos(θ/2), sin(θ/2)) of the
+    Exp(out / 2) (the transport of a tangent vector along that log), both from the relative
+    quaternion (one atan2 and two square roots instead of a further cos/sin pair). Returns (cos(θ/2), sin(θ/2)) of the
     normalised relative quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`."""
     aw, ax, ay, az = mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3]
     bw, bx, by, bz = m[a0], -m[a0 + 1], -m[a0 + 2], -m[a0 + 3]
@@ -197,8 +142,9 @@ def _log_transport(m, a0, mu, b0, out, R):
 
 @_jit
 def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
-    """As :func:`_jacobians`, with cos θ and sin θ taken from the half angle's
-    (1 + cos θ = 2 cos²(θ/2), sin θ = 2 sin(θ/2) cos(θ/2)): no trigonometric calls."""
+    """Jinv = J_l(r)⁻¹ and Jh = J_l(r / 2), the SO(3) left Jacobians (Taylor-safe near 0), with
+    cos θ and sin θ taken from the half angle's (1 + cos θ = 2 cos²(θ/2),
+    sin θ = 2 sin(θ/2) cos(θ/2)): no trigonometric calls."""
     sq = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
     if sq < _SMALL_ANGLE_SQ:
         c = 1.0 / 12.0 + sq / 720.0 + sq * sq / 30240.0

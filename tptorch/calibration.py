@@ -248,7 +248,9 @@ def plot_reliability(calibration: SuccessCalibration, confidence, success, path,
     ax2.set_xlabel("sequence confidence c_a")
     ax2.set_ylabel("P(success)")
     ax2.legend(loc="center right", fontsize=8)
-    fig.savefig(path, dpi=100)
+    from .validation import atomic_write
+
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100))
     plt.close(fig)
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
@@ -27,25 +26,12 @@ from matplotlib.patches import Ellipse  # noqa: E402
 
 from .data import Demonstration  # noqa: E402
 from .skill import Skill, demo_sequences  # noqa: E402
+from .validation import atomic_write  # noqa: E402
 
 __all__ = ["PAPER_FIG2", "fig2_table", "plot_skill", "write_fig2_table"]
 
 _CM = 100.0
 _PROJECTIONS = (("x", "y", 0, 1), ("x", "z", 0, 2))
-
-
-def _atomic_write(path: Path, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)  # mkstemp files are private; figures and tables are ordinary files
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _ellipse(ax, mean: np.ndarray, cov: np.ndarray, color, n_std: float = 2.0, label: Optional[str] = None):
@@ -125,7 +111,7 @@ def plot_skill(skill: Skill, demos: Sequence[Demonstration], path: Union[str, os
     fig.suptitle(f"{spec.name}: M = {len(seqs)} demonstrations, K = {K} components, TP = {{{', '.join(spec.frames)}}}",
                  fontsize=13, y=1 - 0.2 / fig.get_figheight())
     path = Path(path)
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png"))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png"))
     plt.close(fig)
     return path
 
@@ -177,4 +163,4 @@ def write_fig2_table(rows: Sequence[dict], directory: Union[str, os.PathLike], *
     def write_js(tmp):
         Path(tmp).write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
 
-    return (_atomic_write(directory / "table_fig2.md", write_md), _atomic_write(directory / "table_fig2.json", write_js))
+    return (atomic_write(directory / "table_fig2.md", write_md), atomic_write(directory / "table_fig2.json", write_js))

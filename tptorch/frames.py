@@ -410,9 +410,6 @@ class LinearFrame(Frame):
         Ai = self.inverse_matrix
         return Gaussian(g.manifold, mean, None, precision=Ai.transpose(-1, -2) @ g._precision @ Ai, validate=False)
 
-    def apply_inverse_gaussian(self, g: Gaussian) -> Gaussian:
-        return self.inverse().apply_gaussian(g)
-
 
 def local_coordinates(frames, x: Tensor, manifold: Optional[Manifold] = None) -> Tensor:
     """World data ``x (N, A)`` seen from each of P frames → ``(N, P, A)``, the layout TP-GMMs fit.

@@ -414,11 +414,12 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
                                      FALLBACK_ITERATIONS_PER_ITERATION * max_iter, mu.numpy(), lam.numpy(), status)
     if iterations is None:
-        _record(n, int((status >= 1).sum()), int(failed))
+        fallback = int((status >= 1).sum())
+        _record(n, fallback, int(failed))
         if failed:
             bad = torch.from_numpy(status >= 2)
             residual = _fixed_point_residual(M, ms[:, bad], Ps[:, bad], mu[bad])
-            _warn_not_converged(M, int(failed), n, int((status >= 1).sum()), tol, max_iter,
+            _warn_not_converged(M, int(failed), n, fallback, tol, max_iter,
                                 float(residual.max()), stacklevel=5)
     g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
     g._precision_tril = torch.linalg.cholesky(g._precision)

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,7 +42,7 @@ from torch import Tensor
 
 from ._boundary import restore, scene_inputs
 from .data import Demonstration, DemonstrationFormatError, validate_set
-from .validation import FILE_MODE, check_skill_state
+from .validation import atomic_write, check_skill_state
 from .frames import Frame
 from .gaussian import Gaussian, product
 from .manifolds import POSE, ROBOT
@@ -493,17 +491,7 @@ class Skill(torch.nn.Module):
             "n_components": self.n_components,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(payload, f)
-            os.chmod(tmp, FILE_MODE)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, lambda tmp: torch.save(payload, tmp))
 
     @classmethod
     def load(cls, path, *, expected_name: Optional[str] = None) -> "Skill":

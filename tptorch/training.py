@@ -29,10 +29,8 @@ log-likelihood; stopping after step i keeps θ_i, exactly the θ at which ``fit`
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -48,10 +46,11 @@ from torch.utils.data import DataLoader, Dataset
 from .data import Demonstration, load, load_library
 from .manifolds import ROBOT
 from .models.conditions import CONDITION_REGULARIZATION, ConditionRegularization
-from .models.tp_gmm import TPGMM, Regularization, bic, e_step, keep_converged, m_step
+from .models.tp_gmm import TPGMM, Regularization, bic, demonstration_phase, e_step, keep_converged, m_step
 from .models.tp_hsmm import DEFAULT_SUBSAMPLE, TPHSMM
 from .settings import warn
 from .skill import DEFAULT_CANDIDATES, Skill, SkillSpec, _check_demos, choose_frames, demo_sequences
+from .validation import write_json
 
 __all__ = [
     "EMConvergence",
@@ -87,13 +86,6 @@ def load_demonstrations(skill: str, demos: Union[str, os.PathLike], field_name: 
         raise ValueError(f"{field_name}: {str(path)!r} holds demonstrations of {out[0].skill!r}, "
                          f"not of {skill!r}; fix data.skill or data.demos")
     return out
-
-
-def write_json(path: Union[str, os.PathLike], obj) -> Path:
-    """Write ``obj`` as strict JSON (no NaN/Infinity) to ``path`` atomically, mode 0644."""
-    from .validation import write_json as _write
-
-    return _write(path, obj)
 
 
 def _ridge(ridge: Optional[dict]) -> Optional[Tensor]:
@@ -148,7 +140,7 @@ class SkillData:
         # As TPHSMM.fit_select: every subsample-th step, phase = index / length of the kept samples.
         sub = [s[::subsample] for s in seqs]
         x = torch.cat(sub)
-        phase = torch.cat([torch.arange(s.shape[0], dtype=x.dtype) / s.shape[0] for s in sub])
+        phase = demonstration_phase([s.shape[0] for s in sub], dtype=x.dtype)
         return cls(spec, demos, seqs, x, phase, subsample, frame_choice)
 
 
@@ -740,6 +732,6 @@ def _demo_hashes(cfgs, demos_dir) -> dict:
     for _, cfg in cfgs:
         p = Path(demos_dir if demos_dir is not None else cfg["data"]["demos"])
         for f in (sorted(p.glob("*.npz")) if p.is_dir() else [p]):
-            if f.is_file():
+            if f.is_file() and str(f) not in out:  # a shared demos directory: hash each file once
                 out[str(f)] = file_sha256(f)
     return out

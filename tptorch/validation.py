@@ -38,7 +38,6 @@ __all__ = [
     "POSITION_BOUND_M",
     "atomic_write",
     "check_finite_tree",
-    "check_pose_values",
     "check_positions",
     "check_skill_state",
     "file_sha256",
@@ -64,6 +63,23 @@ PathLike = Union[str, os.PathLike]
 # ---------------------------------------------------------------------------------------------
 
 
+def read_text(path: PathLike, what: str = "file", kind: str = "text") -> str:
+    """The UTF-8 text of ``path``. Raises :class:`FileNotFoundError` for a missing file and
+    :class:`ValueError` (one line, naming the file) for a directory or a file that is not UTF-8
+    text; ``kind`` names the expected format in those messages (e.g. ``"YAML"``, ``"JSON"``)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{what} {path} does not exist")
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory; expected a {kind} {what}")
+    try:
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a {kind} {what}") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror})") from None
+
+
 def read_yaml(path: PathLike, what: str = "file") -> Any:
     """The parsed content of the YAML file ``path``. Raises :class:`FileNotFoundError` for a
     missing file and :class:`ValueError` (one line, naming the file) for a directory, a file that
@@ -71,16 +87,7 @@ def read_yaml(path: PathLike, what: str = "file") -> Any:
     import yaml
 
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{what} {path} does not exist")
-    if path.is_dir():
-        raise ValueError(f"{path}: is a directory; expected a YAML {what}")
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a YAML {what}") from None
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot be read ({exc.strerror})") from None
+    text = read_text(path, what, "YAML")
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -120,17 +127,6 @@ def finite_number(value: Any, field: str, *, positive: bool = False) -> float:
     if positive and not x > 0:
         raise ValueError(f"{field}: must be positive, got {x}")
     return x
-
-
-def check_pose_values(values: Any, field: str) -> list[float]:
-    """A pose given as a JSON/YAML list ``[x, y, z(, yaw)]``: 3 or 4 finite numbers (not strings,
-    not booleans) → the list of floats; :class:`ValueError` naming ``field`` otherwise."""
-    if not isinstance(values, (list, tuple)) or len(values) not in (3, 4):
-        raise ValueError(f"{field}: expected a pose [x, y, z(, yaw)] (3 or 4 numbers, m and rad), got {values!r}")
-    for j, v in enumerate(values):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"{field}: element {j} of {values!r} is not a finite number; expected [x, y, z(, yaw)]")
-    return [float(v) for v in values]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -30,15 +30,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
 import re
-import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
-from . import DemonstrationFormatError, load, save
+from . import load, save
 from .arrays import _Columns, from_arrays
 
 ROBOT_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz", "gripper")

@@ -102,7 +102,7 @@ def execute_plan(decision, b: int, skills: Mapping, config: Mapping, *, scene_pa
         try:
             env.reset(object_poses={n: objs0[n][b].numpy() for n in env.movable_names},
                       robot_state=r0[b].numpy())
-            runs: list = []
+            runs: Optional[list] = [] if gif else None  # recordings kept only for the animation
             out = execute_sequence(env, [skills[n] for n in cand.sequence], free, recordings=runs)
             if gif:
                 png = Path(gif).with_suffix(".png")

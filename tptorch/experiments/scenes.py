@@ -212,11 +212,6 @@ def support_footprints(config: Mapping) -> dict[str, "object"]:
     return {name: fp[name] for name, *_ in supports(config)}
 
 
-def static_poses(config: Mapping) -> dict[str, Tensor]:
-    """Poses (7,) of the static objects from the scene configuration."""
-    return {name: _yaw_pose(*config["objects"][name]["pose"]) for name in static_names(config)}
-
-
 def configured_pose(config: Mapping, name: str) -> Tensor:
     return _yaw_pose(*config["objects"][name]["pose"])
 
@@ -386,14 +381,13 @@ def scenes_from_items(config: Mapping, items, source: str = "--scenes") -> tuple
 
 def load_scenes(path, config: Mapping) -> tuple[Tensor, dict[str, Tensor]]:
     """:func:`scenes_from_items` on a JSON file."""
+    from ..validation import read_text
+
     p = Path(path)
-    if not p.exists():
-        raise ValueError(f"--scenes: file {p} does not exist")
-    if p.is_dir():
-        raise ValueError(f"--scenes: {p} is a directory; expected a JSON file")
+    text = read_text(p, "--scenes: file", "JSON")
     try:
-        items = json.loads(p.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        items = json.loads(text)
+    except json.JSONDecodeError as exc:
         raise ValueError(f"--scenes: {p} is not valid JSON ({exc})") from None
     try:
         return scenes_from_items(config, items)

@@ -35,7 +35,7 @@ from ..manifolds import Manifold
 from ..settings import NumericalWarning
 from . import hsmm
 from .hsmm import HSMMDynamics
-from .tp_gmm import TPGMM, RidgeLike, component_log_prob, e_step
+from .tp_gmm import TPGMM, RidgeLike, component_log_prob, demonstration_phase, e_step
 
 __all__ = ["TPHSMM", "DEFAULT_SUBSAMPLE"]
 
@@ -180,7 +180,7 @@ class TPHSMM(torch.nn.Module):
                 f"{subsample}; use a smaller subsample factor or fewer components"
             )
         x = torch.cat(sub)
-        phase = torch.cat([torch.arange(s.shape[0], dtype=x.dtype) / s.shape[0] for s in sub])
+        phase = demonstration_phase([s.shape[0] for s in sub], dtype=x.dtype)
         gmm, report = TPGMM.fit_select(manifold, x, P, candidates, restarts=restarts, init=init, phase=phase,
                                        max_iter=max_iter, tol=tol, ridge=ridge, generator=generator)
         model = cls.from_mixture(gmm, x, phase, seqs, topology=topology)

@@ -119,7 +119,10 @@ def plan_scenes(
 
 def _distinct(vectors: Tensor, position_tol: float = 0.01, yaw_tol: float = 0.1) -> Tensor:
     """Greedy de-duplication of free-parameter vectors ``(n, S, 4)``: drop those within
-    ``position_tol`` m and ``yaw_tol`` rad (every slot) of one kept before."""
+    ``position_tol`` m and ``yaw_tol`` rad (every slot, headings compared modulo a turn) of one
+    kept before."""
+    from .optimize import wrap_angle
+
     kept: list = []
     for v in vectors:
         if not kept:
@@ -127,7 +130,7 @@ def _distinct(vectors: Tensor, position_tol: float = 0.01, yaw_tol: float = 0.1)
             continue
         k = torch.stack(kept)
         close = (((v[:, :3] - k[:, :, :3]).norm(dim=-1) < position_tol)
-                 & ((v[:, 3] - k[:, :, 3]).abs() < yaw_tol)).all(-1)
+                 & (wrap_angle(v[:, 3] - k[:, :, 3]).abs() < yaw_tol)).all(-1)
         if not bool(close.any()):
             kept.append(v)
     return torch.stack(kept)

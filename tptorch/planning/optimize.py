@@ -378,6 +378,10 @@ def _batched_search(objective, init, scale, low, high, population, generations, 
             improved = top.values[:, 0] > best_c
             best_c = torch.where(improved, top.values[:, 0], best_c)
             best_v = torch.where(improved[:, None, None], elite[:, 0], best_v)
+            # Candidates are wrapped into a turn (constrain): bring the elites' headings next to
+            # the current mean before averaging, so that +3.1 and -3.1 rad average to ±π, not 0.
+            yaw = wrap_angle(elite[..., YAW], mean[:, None, :, YAW])
+            elite = torch.cat([elite[..., :YAW], yaw[..., None], elite[..., YAW + 1 :]], -1)
             mean = elite.mean(1)
             # Smoothed update: the spread shrinks at most by half per generation (premature
             # collapse is the usual failure of the cross-entropy method).

@@ -14,7 +14,6 @@ A task file (YAML)::
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Mapping, Sequence
 
 from ..validation import finite_number, read_yaml

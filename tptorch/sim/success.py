@@ -97,7 +97,7 @@ def _safety(env: "SimEnv", result: "TrackResult | None", held: str) -> tuple[lis
     limit = float(env.config["success"]["max_contact_force"])
     contacts = list(result.contacts) if result is not None else []
     counted = counted_contacts(env, contacts, held)
-    over = pressing_contacts(env, contacts, held, limit)
+    over = sorted((c for c in counted if c.max_force > limit), key=lambda c: -c.max_force)  # as pressing_contacts
     peak = max(counted, key=lambda c: c.max_force, default=None)
     fields = {
         "peak_contact_force": 0.0 if peak is None else float(peak.max_force),
