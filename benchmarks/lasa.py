@@ -26,7 +26,10 @@ samples, drawn at random, tptorch's :class:`~tptorch.models.gmm.GMM` and scikit-
 sides: batched in tptorch, one after the other in scikit-learn; each keeps the restart of
 highest training log-likelihood; 1 thread each); held-out log-likelihood per sample on the
 other 20 % (per shape and its mean gap, tptorch − scikit-learn), training log-likelihood and fit
-seconds.
+seconds. Each side draws its own k-means starts, so a gap there is partly which local optima the
+restarts found; ``*_same_starts``: tptorch's EM from scikit-learn's own ``n_init`` k-means starts
+(:func:`sklearn_starts`, the exact starts ``GaussianMixture(random_state=seed)`` draws), the
+like-for-like comparison of the EM itself.
 
 Prints one JSON line.
 """
@@ -68,6 +71,27 @@ def gmr_end_frame(train, held_out, dt, K, subsample, seed):
     return lasa.rmse(end.apply(local), held_out.position)
 
 
+def sklearn_starts(X, K, n_init, seed, reg_covar=1e-6):
+    """The ``n_init`` starts scikit-learn's ``GaussianMixture(init_params="kmeans", random_state=seed)``
+    draws (its KMeans labels from one RandomState, in order), as (weights (n_init, K), means
+    (n_init, K, D), precisions (n_init, K, D, D)): the hard-assignment M-step with ``reg_covar``."""
+    from sklearn.cluster import KMeans
+
+    rs = np.random.RandomState(seed)
+    ws, mus, precs = [], [], []
+    for _ in range(n_init):
+        labels = KMeans(n_clusters=K, n_init=1, random_state=rs).fit(X).labels_
+        resp = np.eye(K)[labels]
+        nk = resp.sum(0) + 10 * np.finfo(float).eps
+        mu = resp.T @ X / nk[:, None]
+        cov = np.stack([(resp[:, k, None] * (X - mu[k])).T @ (X - mu[k]) / nk[k] + reg_covar * np.eye(X.shape[1])
+                        for k in range(K)])
+        ws.append(nk / len(X))
+        mus.append(mu)
+        precs.append(np.linalg.inv(cov))
+    return np.stack(ws), np.stack(mus), np.stack(precs)
+
+
 def fit_quality(shape, K, seed, n_init):
     from sklearn.mixture import GaussianMixture
 
@@ -77,15 +101,22 @@ def fit_quality(shape, K, seed, n_init):
     perm = np.random.default_rng(seed).permutation(len(data))
     cut = int(0.8 * len(data))
     train, test = data[perm[:cut]], data[perm[cut:]]
+    kw = dict(tol=1e-3, max_iter=200, n_init=n_init)
     t0 = time.perf_counter()
-    ours = GMM(K, tol=1e-3, max_iter=200, n_init=n_init, random_state=seed).fit(train)
+    ours = GMM(K, random_state=seed, **kw).fit(train)
     t_ours = time.perf_counter() - t0
     t0 = time.perf_counter()
-    sk = GaussianMixture(K, covariance_type="full", tol=1e-3, max_iter=200, n_init=n_init, random_state=seed).fit(train)
+    sk = GaussianMixture(K, covariance_type="full", random_state=seed, **kw).fit(train)
     t_sk = time.perf_counter() - t0
+    # the same starts on both sides: scikit-learn's own k-means starts (it draws exactly these)
+    w, mu, prec = sklearn_starts(train, K, n_init, seed)
+    same = GMM(K, weights_init=w if n_init > 1 else w[0], means_init=mu if n_init > 1 else mu[0],
+               precisions_init=prec if n_init > 1 else prec[0], **kw).fit(train)
     return {
         "heldout_loglik_tptorch": ours.score(test), "heldout_loglik_sklearn": float(sk.score(test)),
+        "heldout_loglik_tptorch_same_starts": same.score(test),
         "train_loglik_tptorch": ours.score(train), "train_loglik_sklearn": float(sk.score(train)),
+        "train_loglik_tptorch_same_starts": same.score(train),
         "fit_s_tptorch": t_ours, "fit_s_sklearn": t_sk,
         "n_init": n_init,
         "iterations_tptorch": ours.n_iter_, "iterations_sklearn": int(sk.n_iter_),
@@ -143,6 +174,7 @@ def main(argv=None):
     mean = {k: float(np.mean([s[k] for s in shapes.values()])) for k in keys}
     fq = [s["fit_vs_sklearn"] for s in shapes.values()]
     ll_gap = [f["heldout_loglik_tptorch"] - f["heldout_loglik_sklearn"] for f in fq]
+    same_gap = [f["heldout_loglik_tptorch_same_starts"] - f["heldout_loglik_sklearn"] for f in fq]
     speed = [f["fit_s_sklearn"] / f["fit_s_tptorch"] for f in fq]
     summary = {
         "benchmark": "lasa", "n_shapes": len(names), "components": args.components, "subsample": args.subsample,
@@ -158,6 +190,11 @@ def main(argv=None):
         "heldout_loglik_gap_nats_mean": float(np.mean(ll_gap)),
         "heldout_loglik_gap_nats_per_shape": {n: float(g) for n, g in zip(names, ll_gap)},
         "heldout_loglik_within_0.05_nats": int(sum(abs(g) <= 0.05 for g in ll_gap)),
+        "heldout_loglik_at_least_sklearn_minus_0.05": int(sum(g >= -0.05 for g in ll_gap)),
+        "same_starts_heldout_loglik_gap_nats_min": float(np.min(same_gap)),
+        "same_starts_heldout_loglik_gap_nats_max": float(np.max(same_gap)),
+        "same_starts_heldout_loglik_gap_nats_mean": float(np.mean(same_gap)),
+        "same_starts_heldout_loglik_at_least_sklearn_minus_0.05": int(sum(g >= -0.05 for g in same_gap)),
         "train_loglik_gap_nats_mean": float(np.mean([f["train_loglik_tptorch"] - f["train_loglik_sklearn"] for f in fq])),
         "fit_speedup_vs_sklearn_median": float(np.median(speed)),
         "wall_s": time.perf_counter() - t0,

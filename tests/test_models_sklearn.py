@@ -34,6 +34,65 @@ def test_fit_quality_matches_sklearn_held_out():
     assert ours.converged_ and 0 < ours.n_iter_ < 100
 
 
+def _sklearn_kmeans_start(X, K, seed):
+    """scikit-learn's own k-means start of GaussianMixture(random_state=seed) as parameters."""
+    from sklearn.cluster import KMeans
+
+    labels = KMeans(K, n_init=1, random_state=np.random.RandomState(seed)).fit(X).labels_
+    resp = np.eye(K)[labels]
+    nk = resp.sum(0) + 10 * np.finfo(float).eps
+    mu = resp.T @ X / nk[:, None]
+    cov = np.stack([(resp[:, k, None] * (X - mu[k])).T @ (X - mu[k]) / nk[k] + 1e-6 * np.eye(X.shape[1])
+                    for k in range(K)])
+    return nk / len(X), mu, np.linalg.inv(cov)
+
+
+@pytest.mark.parametrize("max_iter", [1, 7])
+def test_from_sklearns_start_the_em_iterates_are_sklearns(max_iter):
+    X = _blobs(150, 5)
+    w, mu, prec = _sklearn_kmeans_start(X, 4, 3)
+    kw = dict(max_iter=max_iter, tol=0.0, weights_init=w, means_init=mu, precisions_init=prec)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sk = GaussianMixture(4, **kw).fit(X)
+        ours = GMM(4, **kw).fit(X)
+    np.testing.assert_allclose(ours.means_.numpy(), sk.means_, atol=1e-10)
+    np.testing.assert_allclose(ours.covariances_.numpy(), sk.covariances_, atol=1e-10)
+    np.testing.assert_allclose(ours.weights_.numpy(), sk.weights_, atol=1e-12)
+
+
+def test_tol_semantics_and_n_init_starts_are_sklearns():
+    """Stopping at tol: the same number of M-steps and the same parameters as scikit-learn; with
+    scikit-learn's n_init k-means starts given as a batch, the same chosen fit as its n_init."""
+    X = _blobs(150, 6)
+    w, mu, prec = _sklearn_kmeans_start(X, 4, 2)
+    sk = GaussianMixture(4, tol=1e-3, weights_init=w, means_init=mu, precisions_init=prec).fit(X)
+    ours = GMM(4, tol=1e-3, weights_init=w, means_init=mu, precisions_init=prec).fit(X)
+    assert ours.converged_ and ours.n_iter_ == sk.n_iter_
+    np.testing.assert_allclose(ours.means_.numpy(), sk.means_, atol=1e-10)
+    rs = np.random.RandomState(7)
+    from sklearn.cluster import KMeans
+
+    starts = []
+    for _ in range(3):
+        labels = KMeans(4, n_init=1, random_state=rs).fit(X).labels_
+        resp = np.eye(4)[labels]
+        nk = resp.sum(0) + 10 * np.finfo(float).eps
+        m = resp.T @ X / nk[:, None]
+        c = np.stack([(resp[:, k, None] * (X - m[k])).T @ (X - m[k]) / nk[k] + 1e-6 * np.eye(3) for k in range(4)])
+        starts.append((nk / len(X), m, np.linalg.inv(c)))
+    W, M, Pr = (np.stack(v) for v in zip(*starts))
+    sk = GaussianMixture(4, n_init=3, tol=1e-3, random_state=7).fit(X)
+    ours = GMM(4, n_init=3, tol=1e-3, weights_init=W, means_init=M, precisions_init=Pr).fit(X)
+    assert ours.score(X) == pytest.approx(sk.score(X), abs=1e-9)
+    with pytest.raises(ValueError, match="n_init"):
+        GMM(4, n_init=2, weights_init=w, means_init=mu, precisions_init=prec).fit(X)
+    with pytest.raises(ValueError, match="give all three"):
+        GMM(4, means_init=mu)
+    with pytest.raises(ValueError, match=r"means_init: expected shape \(4, 3\)"):
+        GMM(4, weights_init=w, means_init=mu[:, :2], precisions_init=prec).fit(X)
+
+
 def test_predict_proba_score_bic_equal_sklearn_for_the_same_parameters():
     X = _blobs(100, 1)
     sk = GaussianMixture(4, random_state=0).fit(X)

@@ -10,10 +10,15 @@ tensors (``.numpy()`` for arrays).
 Differences from scikit-learn worth knowing: the k-means start is k-means++ seeding and 10 Lloyd
 iterations on standardised coordinates (batched over restarts); ``init="time"`` (components
 cut along the time order of the samples, per demonstration with ``lengths=``) is offered too.
+``weights_init``, ``means_init`` and ``precisions_init`` start EM from given parameters, as in
+scikit-learn, and may carry one start per restart (a leading ``n_init`` dimension): from the same
+start the EM iterates are scikit-learn's (the tests check this). Stopping follows scikit-learn
+too: after the E-step whose log-likelihood changed by less than ``tol``, one more M-step.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
 import torch
@@ -40,6 +45,9 @@ class GMM:
     reg_covar : float — ridge on every covariance's diagonal (tangent units squared; scikit-learn's
         default 1e-6).
     random_state : int or torch.Generator, optional — seeds the k-means starts.
+    weights_init, means_init, precisions_init : array-like, optional — start EM from these
+        (all three together), shaped ``(K,)``, ``(K, A)``, ``(K, D, D)`` (scikit-learn's), or with a
+        leading ``n_init`` dimension for one start per restart.
 
     Attributes after :meth:`fit`: ``weights_ (K,)``, ``means_ (K, A)``, ``covariances_ (K, D, D)``,
     ``converged_``, ``n_iter_``, ``lower_bound_`` (final mean log-likelihood per sample),
@@ -48,7 +56,7 @@ class GMM:
 
     def __init__(self, n_components: int = 1, *, manifold: Optional[Manifold] = None, n_init: int = 1,
                  init: str = "kmeans", max_iter: int = 100, tol: float = 1e-3, reg_covar: float = 1e-6,
-                 random_state=None):
+                 random_state=None, weights_init=None, means_init=None, precisions_init=None):
         if isinstance(n_components, bool) or not isinstance(n_components, int) or n_components < 1:
             raise ValueError(f"n_components: expected a positive int, got {n_components!r}")
         if isinstance(n_init, bool) or not isinstance(n_init, int) or n_init < 1:
@@ -70,6 +78,10 @@ class GMM:
         self.tol = tol
         self.reg_covar = reg_covar
         self.random_state = random_state
+        given = [v is not None for v in (weights_init, means_init, precisions_init)]
+        if any(given) and not all(given):
+            raise ValueError("weights_init, means_init, precisions_init: give all three (a complete start) or none")
+        self.weights_init, self.means_init, self.precisions_init = weights_init, means_init, precisions_init
         self.model_: Optional[TPGMM] = None
 
     def __repr__(self) -> str:
@@ -91,16 +103,74 @@ class GMM:
         x = _as_samples(X)
         if self.manifold is None:
             self.manifold = Euclidean(int(x.shape[-1]))
+        if self.means_init is not None:
+            return self._fit_from_start(x)
         model = TPGMM(self.manifold, self.n_components, 1)
         if self.init == "time" and lengths is None:
             lengths = [x.shape[0]]  # one demonstration: say so, TPGMM warns otherwise
         model.fit(x, init=self.init, lengths=lengths if self.init == "time" else None, max_iter=self.max_iter,
                   tol=self.tol, ridge=float(self.reg_covar), generator=self._generator(), n_init=self.n_init)
+        return self._finish(model, x)
+
+    def _start(self):
+        """The given start as (log_weights (R, K), means (R, K, 1, A), covs (R, K, 1, D, D)), R restarts."""
+        K, M = self.n_components, self.manifold
+        A, D = M.ambient_dim, M.dim
+        w = torch.as_tensor(self.weights_init, dtype=torch.float64)
+        mu = torch.as_tensor(self.means_init, dtype=torch.float64)
+        prec = torch.as_tensor(self.precisions_init, dtype=torch.float64)
+        batched = w.dim() == 2
+        R = int(w.shape[0]) if batched else 1
+        shapes = (((R, K), (R, K, A), (R, K, D, D)) if batched else ((K,), (K, A), (K, D, D)))
+        for name, t, shape in (("weights_init", w, shapes[0]), ("means_init", mu, shapes[1]),
+                               ("precisions_init", prec, shapes[2])):
+            if tuple(t.shape) != shape:
+                raise ValueError(f"{name}: expected shape {shape} (K = {K}, {M}"
+                                 f"{', one start per restart' if batched else ''}), got {tuple(t.shape)}")
+        if batched and R != self.n_init:
+            raise ValueError(f"weights_init: {R} starts given for n_init={self.n_init}; give n_init starts "
+                             f"(a leading dimension) or one start with n_init=1")
+        if not batched and self.n_init != 1:
+            raise ValueError(f"n_init: one given start would make {self.n_init} identical restarts; give "
+                             f"weights_init (n_init, K), means_init (n_init, K, A), precisions_init "
+                             f"(n_init, K, D, D) or n_init=1")
+        if bool((w < 0).any()) or not torch.allclose(w.sum(-1), torch.ones((), dtype=w.dtype), atol=1e-6):
+            raise ValueError("weights_init: expected non-negative weights summing to 1 (per start)")
+        L, info = torch.linalg.cholesky_ex(prec)
+        if bool((info != 0).any()):
+            raise ValueError("precisions_init: expected symmetric positive definite matrices")
+        cov = torch.cholesky_inverse(L)
+        cov = 0.5 * (cov + cov.transpose(-1, -2))
+        M.check_point(mu, "means_init")
+        return w.log().reshape(R, K), mu.reshape(R, K, 1, A), cov.reshape(R, K, 1, D, D), R
+
+    def _fit_from_start(self, x: Tensor) -> "GMM":
+        from .tp_gmm import TPGMMParameters
+
+        lw, mu, cov, R = self._start()
+        batch = TPGMM(self.manifold, self.n_components, 1, batch_shape=(R,))
+        batch.set_parameters(TPGMMParameters(lw, mu, cov))
+        batch.fit(x.unsqueeze(1), init=None, max_iter=self.max_iter, tol=self.tol, ridge=float(self.reg_covar))
+        final = batch.history[-1]
+        best = int(torch.where(torch.isfinite(final), final, torch.full_like(final, -math.inf)).argmax())
+        model = batch.select(best)
+        model.history = batch.history[:, best]
+        model.restart_scores = final
+        return self._finish(model, x)
+
+    def _finish(self, model: TPGMM, x: Tensor) -> "GMM":
+        from .tp_gmm import e_step, m_step
+
         self.model_ = model
         h = model.history
         self.n_iter_ = int(h.shape[0]) - 1
         self.lower_bound_ = float(h[-1])
         self.converged_ = bool(h.shape[0] >= 2 and abs(float(h[-1] - h[-2])) < self.tol)
+        if self.converged_:
+            # scikit-learn's loop M-steps once more after the E-step that met tol (same iterates)
+            resp, _ = e_step(model, x.unsqueeze(1))
+            model.set_parameters(m_step(model, x.unsqueeze(1), resp, ridge=float(self.reg_covar)), validate=False)
+            self.n_iter_ += 1  # M-steps, as scikit-learn counts
         return self
 
     @classmethod
