@@ -9,14 +9,18 @@ between the held-out demonstration and
 - ``tp_gmr``: a TP-GMM on (time, x, y) in the start and end frames
   (:func:`tptorch.datasets.lasa.start_end_frames`, time-extended), conditioned on time for the
   held-out demonstration's frames (:class:`tptorch.models.gmr.GMR`);
-- ``tp_hsmm_lqt``: a TP-HSMM on (x, y) in the same frames, reproduced by its most likely state
-  sequence and LQT from the held-out start (:func:`tptorch.control.reproduce`, default control cost
-  rule, ``timing="auto"``: the moment-matched state mixture under the state marginals given the
-  held-out demonstration's length where the training durations vary by more than 14 %, else the
-  Viterbi sequence of that length), at the model's rate (every ``subsample``-th sample);
-  ``tp_hsmm_lqt_marginal``: the same with ``timing="marginal"`` always;
-  ``tp_hsmm_lqt_viterbi``: the same model and LQT tracking the single most likely (Viterbi) state
-  sequence of that length instead (``timing="viterbi"``, the library default);
+- ``tp_hsmm_lqt``: a TP-HSMM on (x, y, ẋ, ẏ) in the same frames (:func:`tptorch.datasets.lasa.with_velocity`,
+  the recorded velocities), reproduced by its most likely state sequence of the held-out
+  demonstration's length and LQT from the held-out start tracking position and velocity with the
+  states' full precisions (:func:`tptorch.control.reproduce` with ``velocity=True``, default
+  control cost rule :func:`tptorch.control.default_velocity_control_cost`, ``timing="viterbi"``),
+  at the model's rate (every ``subsample``-th sample); ``tp_hsmm_lqt_marginal`` /
+  ``tp_hsmm_lqt_auto``: the same model with ``timing="marginal"`` (the moment-matched state
+  mixture under the state marginals given the horizon, its covariance as time-varying Q) /
+  ``timing="auto"``;
+- ``tp_hsmm_lqt_position``: the previous pipeline, a TP-HSMM on (x, y) only, LQT on positions
+  (:func:`tptorch.control.default_control_cost`), ``timing="auto"`` (marginals where the training
+  durations vary by more than 14 %, else Viterbi);
 - ``gmr_end_frame``: the `gmr` library's GMM (same K, k-means++ start) on (time, x, y) in the end
   frame only, its GMR mapped back with the held-out end frame.
 
@@ -127,8 +131,8 @@ def run_shape(name, K, subsample, seed, folds, n_init):
     shape = lasa.load(name)
     demos = lasa.moved_demonstrations(shape, torch.Generator().manual_seed(seed))
     dt = shape.dt
-    out = {"tp_gmr": [], "tp_hsmm_lqt": [], "tp_hsmm_lqt_viterbi": [], "tp_hsmm_lqt_marginal": [],
-           "gmr_end_frame": []}
+    out = {"tp_gmr": [], "tp_hsmm_lqt": [], "tp_hsmm_lqt_marginal": [], "tp_hsmm_lqt_auto": [],
+           "tp_hsmm_lqt_position": [], "gmr_end_frame": []}
     t_fit = []
     for j in range(min(folds, len(demos))):
         held = demos[j]
@@ -139,13 +143,16 @@ def run_shape(name, K, subsample, seed, folds, n_init):
         tpgmm = lasa.fit_tp_gmr(train, dt, K, subsample)
         t_fit.append(time.perf_counter() - t0)
         out["tp_gmr"].append(lasa.rmse(lasa.predict_tp_gmr(tpgmm, start, end, T, dt).mean, held.position))
+        ref = held.position[::subsample]
         hsmm = lasa.fit_tp_hsmm(train, K, subsample)
-        rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], T // subsample, dt * subsample)
-        out["tp_hsmm_lqt"].append(lasa.rmse(rep.states, held.position[::subsample][: rep.states.shape[0]]))
-        for timing in ("viterbi", "marginal"):
+        for key, timing in (("tp_hsmm_lqt", "viterbi"), ("tp_hsmm_lqt_marginal", "marginal"),
+                            ("tp_hsmm_lqt_auto", "auto")):
             rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], T // subsample, dt * subsample,
                                          timing=timing)
-            out[f"tp_hsmm_lqt_{timing}"].append(lasa.rmse(rep.states, held.position[::subsample][: rep.states.shape[0]]))
+            out[key].append(lasa.rmse(rep.states, ref[: rep.states.shape[0]]))
+        hsmm = lasa.fit_tp_hsmm(train, K, subsample, velocity=False)
+        rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], T // subsample, dt * subsample)
+        out["tp_hsmm_lqt_position"].append(lasa.rmse(rep.states, ref[: rep.states.shape[0]]))
         out["gmr_end_frame"].append(gmr_end_frame(train, held, dt, K, subsample, seed))
     res = {f"{k}_rmse_mm": float(np.mean(v)) for k, v in out.items()}
     res["tp_gmm_fit_s"] = float(np.mean(t_fit))
@@ -169,8 +176,8 @@ def main(argv=None):
         warnings.simplefilter("ignore")  # EM convergence notes of individual folds
         for n in names:
             shapes[n] = run_shape(n, args.components, args.subsample, args.seed, args.folds, args.n_init)
-    keys = ("tp_gmr_rmse_mm", "tp_hsmm_lqt_rmse_mm", "tp_hsmm_lqt_viterbi_rmse_mm", "tp_hsmm_lqt_marginal_rmse_mm",
-            "gmr_end_frame_rmse_mm")
+    keys = ("tp_gmr_rmse_mm", "tp_hsmm_lqt_rmse_mm", "tp_hsmm_lqt_marginal_rmse_mm", "tp_hsmm_lqt_auto_rmse_mm",
+            "tp_hsmm_lqt_position_rmse_mm", "gmr_end_frame_rmse_mm")
     mean = {k: float(np.mean([s[k] for s in shapes.values()])) for k in keys}
     fq = [s["fit_vs_sklearn"] for s in shapes.values()]
     ll_gap = [f["heldout_loglik_tptorch"] - f["heldout_loglik_sklearn"] for f in fq]
@@ -182,8 +189,10 @@ def main(argv=None):
         "mean": mean,
         "tp_gmr_beats_gmr_end_frame": mean["tp_gmr_rmse_mm"] < mean["gmr_end_frame_rmse_mm"],
         "tp_hsmm_lqt_over_tp_gmr": mean["tp_hsmm_lqt_rmse_mm"] / mean["tp_gmr_rmse_mm"],
-        "tp_hsmm_lqt_viterbi_over_tp_gmr": mean["tp_hsmm_lqt_viterbi_rmse_mm"] / mean["tp_gmr_rmse_mm"],
         "tp_hsmm_lqt_marginal_over_tp_gmr": mean["tp_hsmm_lqt_marginal_rmse_mm"] / mean["tp_gmr_rmse_mm"],
+        "tp_hsmm_lqt_auto_over_tp_gmr": mean["tp_hsmm_lqt_auto_rmse_mm"] / mean["tp_gmr_rmse_mm"],
+        "tp_hsmm_lqt_position_over_tp_gmr": mean["tp_hsmm_lqt_position_rmse_mm"] / mean["tp_gmr_rmse_mm"],
+        "tp_hsmm_lqt_within_10pct_of_tp_gmr_on_average": mean["tp_hsmm_lqt_rmse_mm"] <= 1.1 * mean["tp_gmr_rmse_mm"],
         "tp_hsmm_lqt_within_10pct_of_tp_gmr": int(sum(s["tp_hsmm_lqt_rmse_mm"] <= 1.1 * s["tp_gmr_rmse_mm"]
                                                       for s in shapes.values())),
         "heldout_loglik_gap_nats_min": float(np.min(ll_gap)), "heldout_loglik_gap_nats_max": float(np.max(ll_gap)),

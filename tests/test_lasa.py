@@ -130,8 +130,8 @@ def test_state_marginals_match_enumerating_every_segmentation():
 def test_marginal_timing_beats_the_mean_duration_sequence_where_timing_varies():
     """Multi_Models_2's demonstrations vary in timing; tracking the state mixture under the
     marginals given the horizon is closer to the held-out demonstration than tracking the single
-    Viterbi (mean-duration) sequence (measured over 7 folds: 3.2 vs 5.5 mm), and "auto" (the
-    LASA default) picks the marginals there, Viterbi on Sshape, whose timing varies little."""
+    Viterbi (mean-duration) sequence (measured over 7 folds: 3.2 vs 5.5 mm) for the positions-only
+    model, and "auto" (that model's LASA default) picks the marginals there, Viterbi on Sshape, whose timing varies little."""
     import sys
 
     import tptorch.control  # noqa: F401
@@ -143,7 +143,7 @@ def test_marginal_timing_beats_the_mean_duration_sequence_where_timing_varies():
     for j in (0, 1):
         held, train = demos[j], [d for m, d in enumerate(demos) if m != j]
         start, end = lasa.start_end_frames(held.position)
-        hsmm = lasa.fit_tp_hsmm(train)
+        hsmm = lasa.fit_tp_hsmm(train, velocity=False)
         for timing in errs:
             rep = lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], 100, shape.dt * 10, timing=timing)
             errs[timing].append(lasa.rmse(rep.states, held.position[::10]))
@@ -153,10 +153,41 @@ def test_marginal_timing_beats_the_mean_duration_sequence_where_timing_varies():
     assert cv > L.TIMING_CV_THRESHOLD
     s = lasa.load("Sshape")
     d = lasa.moved_demonstrations(s, torch.Generator().manual_seed(0))
-    h = lasa.fit_tp_hsmm(d[1:])
+    h = lasa.fit_tp_hsmm(d[1:], velocity=False)
     st, en = lasa.start_end_frames(d[0].position)
     a = lasa.reproduce_tp_hsmm(h, st, en, d[0].position[0], 100, s.dt * 10)
     v = lasa.reproduce_tp_hsmm(h, st, en, d[0].position[0], 100, s.dt * 10, timing="viterbi")
     torch.testing.assert_close(a.states, v.states)
     with pytest.raises(ValueError, match="timing: expected 'viterbi', 'marginal' or 'auto'"):
         lasa.reproduce_tp_hsmm(hsmm, start, end, held.position[0], 100, shape.dt * 10, timing="mean")
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_the_position_velocity_model_reproduces_better_than_positions_only():
+    """Tracking (position, velocity) Gaussians with their full precision against the
+    positions-only model with timing "auto", two held-out demonstrations each of heee (a stroke
+    that loops over itself) and Multi_Models_2 (timing varies). Measured: heee 23.2 vs 31.6 mm
+    summed over the two folds, Multi_Models_2 3.4 vs 6.4 mm."""
+    for name, ratio in (("heee", 0.85), ("Multi_Models_2", 0.7)):
+        shape = lasa.load(name)
+        demos = lasa.moved_demonstrations(shape, torch.Generator().manual_seed(0))
+        err = {True: 0.0, False: 0.0}
+        for j in (0, 1):
+            held, train = demos[j], [d for m, d in enumerate(demos) if m != j]
+            start, end = lasa.start_end_frames(held.position)
+            for velocity in err:
+                h = lasa.fit_tp_hsmm(train, velocity=velocity)
+                assert h.manifold.dim == (4 if velocity else 2)
+                rep = lasa.reproduce_tp_hsmm(h, start, end, held.position[0], 100, shape.dt * 10)
+                assert torch.allclose(rep.states[0], held.position[0])
+                err[velocity] += lasa.rmse(rep.states, held.position[::10])
+        assert err[True] < ratio * err[False], (name, err)
+
+
+def test_with_velocity_moves_positions_and_turns_velocities():
+    f = lasa.LinearFrame.rigid_2d(torch.tensor(0.7), torch.tensor([3.0, -1.0]))
+    g = lasa.with_velocity(f)
+    x = torch.tensor([[1.0, 2.0, -0.5, 4.0]], dtype=torch.float64)
+    y = g.apply(x)
+    torch.testing.assert_close(y[:, :2], f.apply(x[:, :2]))
+    torch.testing.assert_close(y[:, 2:], x[:, 2:] @ f.A.T)

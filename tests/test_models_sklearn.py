@@ -10,7 +10,8 @@ import pytest
 import torch
 from sklearn.mixture import GaussianMixture
 
-from tptorch.control.lqt import default_control_cost, reproduce, track_gaussians
+from tptorch.control.lqt import (default_control_cost, default_velocity_control_cost, double_integrator, lqt, reproduce,
+                                 track_gaussians, track_state_gaussians)
 from tptorch.frames import Frame, local_coordinates
 from tptorch.manifolds import POSE, Euclidean
 from tptorch.models.gmm import GMM
@@ -181,6 +182,48 @@ def test_lqt_reaches_a_held_target_and_the_cost_rule_is_scale_free():
     # a slower sampling of the same sequence (every 2nd step, dt doubled) gives nearly the same path
     half = track_gaussians(Euclidean(2), means, prec, seq[::2], x0, dt=0.2)
     assert float((half.states - tr.states[::2]).norm(dim=-1).max()) < 0.15
+
+
+def test_lqt_with_a_full_state_precision_matches_the_one_step_closed_form():
+    """Two steps: z_1 = A z_0 + B u_0 and the cost (z_1 − z̄)ᵀ Q (z_1 − z̄) + u_0ᵀ R u_0 (+ the
+    pinned z_0's constant) is minimised by u_0 = (Bᵀ Q B + R)⁻¹ Bᵀ Q (z̄ − A z_0), with Q coupling
+    position and velocity."""
+    A, B = double_integrator(2, 0.3)
+    L = torch.tensor([[2.0, 0, 0, 0], [0.5, 1.0, 0, 0], [-0.3, 0.2, 1.5, 0], [0.1, -0.4, 0.3, 0.8]], dtype=torch.float64)
+    Q1 = L @ L.T
+    Q = torch.stack([torch.eye(4, dtype=torch.float64), Q1])
+    zbar = torch.tensor([[0.0, 0, 0, 0], [1.0, -2.0, 0.5, 3.0]], dtype=torch.float64)
+    R = torch.diag(torch.tensor([0.2, 0.05], dtype=torch.float64))
+    z0 = torch.tensor([0.3, 0.1, -1.0, 0.4], dtype=torch.float64)
+    z, u = lqt(A, B, Q, zbar, R, z0)
+    u0 = torch.linalg.solve(B.T @ Q1 @ B + R, B.T @ Q1 @ (zbar[1] - A @ z0))
+    torch.testing.assert_close(u[0], u0)
+    torch.testing.assert_close(z[1], A @ z0 + B @ u0)
+
+
+def test_velocity_tracking_follows_position_and_velocity_and_its_cost_rule_is_scale_free():
+    # two states moving right at 1 unit/s then up at 2 units/s, tracked from the origin
+    means = torch.tensor([[0.5, 0.0, 1.0, 0.0], [1.0, 1.0, 0.0, 2.0]], dtype=torch.float64)
+    cov = torch.stack([torch.diag(torch.tensor([0.04, 0.04, 0.01, 0.01])), torch.diag(torch.tensor([0.04, 0.09, 0.01, 0.04]))])
+    prec = torch.linalg.inv(cov).double()
+    seq = torch.cat([torch.zeros(20, dtype=torch.long), torch.ones(20, dtype=torch.long)])
+    x0 = torch.zeros(2, dtype=torch.float64)
+    tr = track_state_gaussians(means, prec, seq, x0, dt=0.05)
+    assert tr.control_cost == pytest.approx(default_velocity_control_cost(prec, seq, 0.05))
+    assert torch.allclose(tr.states[0], x0)
+    assert torch.allclose(tr.velocities[10], means[0, 2:], atol=0.1)  # follows the demonstrated velocity
+    assert torch.allclose(tr.velocities[-1], means[1, 2:], atol=0.1)
+    # other units (× 1000): the same motion, scaled
+    big = track_state_gaussians(1000 * means, prec / 1e6, seq, 1000 * x0, dt=0.05)
+    torch.testing.assert_close(big.states, 1000 * tr.states, rtol=1e-8, atol=1e-6)
+    # the same motion at half the speed (time × 2, velocities / 2, velocity precisions × 4)
+    S = torch.diag(torch.tensor([1.0, 1.0, 0.5, 0.5], dtype=torch.float64))
+    slow = track_state_gaussians(means @ S, torch.linalg.inv(S) @ prec @ torch.linalg.inv(S), seq, x0, dt=0.1)
+    torch.testing.assert_close(slow.states, tr.states, rtol=1e-8, atol=1e-8)
+    with pytest.raises(ValueError, match=r"x0: expected the start position \(2,\)"):
+        track_state_gaussians(means, prec, seq, torch.zeros(4), dt=0.05)
+    with pytest.raises(ValueError, match="means: expected \\(K, 2d\\)"):
+        track_state_gaussians(means[:, :3], prec[:, :3, :3], seq, x0, dt=0.05)
 
 
 def test_reproduce_any_tp_hsmm_on_poses():

@@ -70,6 +70,11 @@ TIMING_CV_THRESHOLD = 0.14
 CONTROL_TIME_FRACTION = 0.2
 
 
+#: Default smoothing time of :func:`track_state_gaussians` (models of position AND velocity), as a
+#: fraction of the mean time spent in a state (see :func:`default_velocity_control_cost`).
+VELOCITY_CONTROL_TIME_FRACTION = 0.02
+
+
 class Tracking(NamedTuple):
     """``states (T, A)`` on the manifold, ``velocities (T, D)`` (tangent at the chart's base,
     units per second), the HSMM ``state_sequence (T,)`` tracked, and the control cost used."""
@@ -101,6 +106,30 @@ def default_control_cost(precisions: Tensor, state_sequence: Tensor, dt: float,
     q = float(precisions[seq].diagonal(dim1=-2, dim2=-1).mean())
     tau = time_fraction * mean_stay
     return q * tau ** 4
+
+
+def default_velocity_control_cost(precisions: Tensor, state_sequence: Tensor, dt: float,
+                                  time_fraction: Optional[float] = None) -> float:
+    """The control cost r of :func:`track_state_gaussians` (R = r I) by a scale-free rule.
+
+    There the targets are Gaussians on (position, velocity), tracked with their full precision.
+    A double integrator tracking a velocity with precision q_v at acceleration cost r follows it
+    with the time constant τ = (r / q_v)^½. The rule sets τ to ``time_fraction`` of the mean time
+    spent in a state along ``state_sequence`` (steps × ``dt``) and q_v to the mean of the
+    velocity diagonal of the tracked precisions: r = q̄_v τ². Like :func:`default_control_cost`
+    it depends neither on the data's units nor on the sampling rate. The velocity targets already
+    carry the demonstrated smoothness, so the loop can be tight: 0.02 (chosen on LASA, where
+    0.003-0.02 give the same RMSE within 0.2 % and 0.1 is clearly worse).
+    """
+    if time_fraction is None:
+        time_fraction = VELOCITY_CONTROL_TIME_FRACTION
+    seq = state_sequence
+    changes = int((seq[1:] != seq[:-1]).sum()) + 1
+    mean_stay = seq.shape[0] / changes * dt
+    d = precisions.shape[-1] // 2
+    q = float(precisions[seq][:, d:, d:].diagonal(dim1=-2, dim2=-1).mean())
+    tau = time_fraction * mean_stay
+    return q * tau ** 2
 
 
 def state_marginals(dynamics, horizon: int, final_state: Optional[int] = None,
@@ -214,11 +243,8 @@ def track_gaussians(manifold, means: Tensor, precisions: Tensor, state_sequence:
         w = torch.as_tensor(weights, dtype=torch.float64)
         if w.shape != (T, K) or bool((w < 0).any()) or not torch.allclose(w.sum(-1), torch.ones(T, dtype=w.dtype)):
             raise ValueError(f"weights: expected ({T}, {K}) non-negative rows summing to 1, got {tuple(w.shape)}")
-        cov = torch.linalg.inv(prec)
-        m = w @ targets  # (T, D)
-        second = torch.einsum("tk,kij->tij", w, cov + targets[:, :, None] * targets[:, None, :])
-        c = second - m[:, :, None] * m[:, None, :]
-        Q[:, :D, :D] = torch.linalg.inv(0.5 * (c + c.transpose(-1, -2)))
+        m, c = _moment_match(w, targets, torch.linalg.inv(prec))
+        Q[:, :D, :D] = torch.linalg.inv(c)
         z_target[:, :D] = m
     q_mean = float(prec.diagonal(dim1=-2, dim2=-1).mean())
     Q[-1, D:, D:] = velocity_cost * q_mean * torch.eye(D, dtype=torch.float64)
@@ -230,8 +256,67 @@ def track_gaussians(manifold, means: Tensor, precisions: Tensor, state_sequence:
     return Tracking(states, z[:, D:], seq, float(control_cost))
 
 
+def _moment_match(weights: Tensor, means: Tensor, covs: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean ``(T, D)`` and covariance ``(T, D, D)`` of the mixtures Σ_k w_tk N(μ_k, Σ_k)."""
+    m = weights @ means
+    second = torch.einsum("tk,kij->tij", weights, covs + means[:, :, None] * means[:, None, :])
+    c = second - m[:, :, None] * m[:, None, :]
+    return m, 0.5 * (c + c.transpose(-1, -2))
+
+
+def track_state_gaussians(means: Tensor, precisions: Tensor, state_sequence: Tensor, x0: Tensor, *,
+                          dt: float = 1.0, control_cost: Optional[float] = None, v0: Optional[Tensor] = None,
+                          weights: Optional[Tensor] = None) -> Tracking:
+    """LQT of a sequence of Gaussians on (position, velocity) of R^d from position ``x0 (d,)``.
+
+    ``means (K, 2d)`` = (position, velocity) (velocity in units per second), ``precisions (K, 2d,
+    2d)`` their full precisions, ``state_sequence (T,)`` which one to track at each step. A double
+    integrator with state z = (x, ẋ) tracks z̄_t = μ_{s_t} with Q_t = Λ_{s_t} (position, velocity
+    and their correlations), acceleration cost R = r I with ``r = control_cost`` or
+    :func:`default_velocity_control_cost`. The start (``x0``, velocity ``v0``, default 0) is
+    pinned. ``weights (T, K)`` (e.g. :func:`state_marginals`): track at each step the
+    moment-matched Gaussian of the mixture, with its covariance's inverse as Q_t. Returns
+    :class:`Tracking` (``states (T, d)`` positions, ``velocities (T, d)``).
+    """
+    means = torch.as_tensor(means, dtype=torch.float64)
+    precisions = torch.as_tensor(precisions, dtype=torch.float64)
+    x0 = torch.as_tensor(x0, dtype=torch.float64)
+    seq = torch.as_tensor(state_sequence, dtype=torch.int64)
+    if means.dim() != 2 or means.shape[1] % 2:
+        raise ValueError(f"means: expected (K, 2d) (position, velocity), got {tuple(means.shape)}")
+    K, n = means.shape
+    d = n // 2
+    if precisions.shape != (K, n, n):
+        raise ValueError(f"precisions: expected ({K}, {n}, {n}), got {tuple(precisions.shape)}")
+    if x0.shape != (d,):
+        raise ValueError(f"x0: expected the start position ({d},), got {tuple(x0.shape)}")
+    if seq.dim() != 1 or seq.numel() < 2 or bool((seq < 0).any()) or bool((seq >= K).any()):
+        raise ValueError(f"state_sequence: expected (T,) with T >= 2 and values in 0..{K - 1}")
+    if not (dt > 0):
+        raise ValueError(f"dt: expected a positive time step (s), got {dt!r}")
+    prec = 0.5 * (precisions + precisions.transpose(-1, -2))
+    if control_cost is None:
+        control_cost = default_velocity_control_cost(prec, seq, dt)
+    if not (control_cost > 0):
+        raise ValueError(f"control_cost: expected a positive float, got {control_cost!r}")
+    T = seq.shape[0]
+    if weights is None:
+        Q, targets = prec[seq], means[seq]
+    else:
+        w = torch.as_tensor(weights, dtype=torch.float64)
+        if w.shape != (T, K) or bool((w < 0).any()) or not torch.allclose(w.sum(-1), torch.ones(T, dtype=w.dtype)):
+            raise ValueError(f"weights: expected ({T}, {K}) non-negative rows summing to 1, got {tuple(w.shape)}")
+        targets, c = _moment_match(w, means, torch.linalg.inv(prec))
+        Q = torch.linalg.inv(c)
+    A, B = double_integrator(d, dt)
+    z0 = torch.cat([x0, torch.zeros(d, dtype=torch.float64) if v0 is None else torch.as_tensor(v0, dtype=torch.float64)])
+    z, _ = lqt(A, B, Q, targets, control_cost * torch.eye(d, dtype=torch.float64), z0)
+    return Tracking(z[:, :d], z[:, d:], seq, float(control_cost))
+
+
 def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: float = 1.0,
-              control_cost: Optional[float] = None, velocity_cost: float = 1.0, timing: str = "viterbi") -> Tracking:
+              control_cost: Optional[float] = None, velocity_cost: float = 1.0, timing: str = "viterbi",
+              velocity: bool = False, v0: Optional[Tensor] = None) -> Tracking:
     """A TP-HSMM's reproduction in new frames: world Gaussians → state sequence → LQT.
 
     ``model``: a fitted :class:`~tptorch.models.tp_hsmm.TPHSMM` on any manifold (R^n with
@@ -252,6 +337,11 @@ def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: f
     exceeds :data:`TIMING_CV_THRESHOLD` (0.14), else ``"viterbi"``. Chosen on LASA: where every
     state's duration varies by ~10 % (25 of 30 shapes) the mean timing is the better plan; the
     ``Multi_Models_*`` shapes (0.15-1.3) vary a lot and the marginals win there.
+
+    ``velocity=True``: the model is on ``Euclidean(2d)`` observing (position, velocity) (its
+    frames, e.g. :func:`tptorch.datasets.lasa.with_velocity`, act on both); ``x0 (d,)`` is the
+    start position (``v0`` its velocity, default 0), and :func:`track_state_gaussians` tracks
+    position and velocity with the states' full precisions (``velocity_cost`` is not used).
     """
     if timing not in ("viterbi", "marginal", "auto"):
         raise ValueError(f"timing: expected 'viterbi', 'marginal' or 'auto', got {timing!r}")
@@ -270,5 +360,12 @@ def reproduce(model, frames, x0: Tensor, *, horizon: Optional[int] = None, dt: f
     if bool((seq < 0).any()):
         raise ValueError(f"horizon: no state sequence of {horizon} steps reaches the last state")
     weights = state_marginals(model.dynamics, horizon, final_state=K - 1) if timing == "marginal" else None
+    if velocity:
+        from ..manifolds import Euclidean
+
+        if not isinstance(model.manifold, Euclidean) or model.manifold.dim % 2:
+            raise ValueError(f"velocity: a (position, velocity) model lives on Euclidean(2d), got {model.manifold}")
+        return track_state_gaussians(world.mean, world.precision, seq, x0, dt=dt, control_cost=control_cost,
+                                     v0=v0, weights=weights)
     return track_gaussians(model.manifold, world.mean, world.precision, seq, x0, dt=dt, control_cost=control_cost,
                            velocity_cost=velocity_cost, weights=weights)

@@ -27,7 +27,7 @@ from ..frames import LinearFrame
 
 __all__ = ["DIRECTION_WINDOW", "N_COMPONENTS", "SUBSAMPLE", "Demonstration", "Shape", "fit_tp_gmr", "fit_tp_hsmm",
            "load", "moved_demonstrations", "names", "predict_tp_gmr", "random_rigid", "reproduce_tp_hsmm", "rmse",
-           "start_end_frames", "with_time"]
+           "start_end_frames", "with_time", "with_velocity"]
 
 #: Fraction of a demonstration's samples over which the start / end direction is measured.
 DIRECTION_WINDOW = 0.5
@@ -122,6 +122,17 @@ def with_time(frame: LinearFrame) -> LinearFrame:
     return LinearFrame(A, b, validate=False)
 
 
+def with_velocity(frame: LinearFrame) -> LinearFrame:
+    """A frame of R^n extended to (x, ẋ) of R^2n: ``A = blockdiag(A, A)``, ``b = (b, 0)`` (a
+    velocity turns with the frame but is not offset)."""
+    n = frame.dim
+    A = torch.zeros(*frame.batch_shape, 2 * n, 2 * n, dtype=frame.A.dtype)
+    A[..., :n, :n] = frame.A
+    A[..., n:, n:] = frame.A
+    b = torch.cat([frame.b.expand(*frame.batch_shape, n), torch.zeros(*frame.batch_shape, n, dtype=frame.b.dtype)], -1)
+    return LinearFrame(A, b, validate=False)
+
+
 def random_rigid(n: int, generator: Optional[torch.Generator] = None, translation: float = 100.0) -> LinearFrame:
     """``n`` random planar rigid transforms: angle uniform in [−π, π), offset uniform in
     [−translation, translation]² (mm)."""
@@ -176,32 +187,51 @@ def predict_tp_gmr(model, start: LinearFrame, end: LinearFrame, n_steps: int, dt
     return GMR(model, [0]).predict(_time(n_steps, dt)[:, None], [with_time(start), with_time(end)])
 
 
-def fit_tp_hsmm(demos: list, n_components: int = N_COMPONENTS, subsample: int = SUBSAMPLE, **fit_kw):
-    """A TP-HSMM on positions in the start and end frames, on the demonstrations resampled every
-    ``subsample``-th step (its time step is then ``subsample × dt``), with chain dynamics (every
-    state visited in order, see :meth:`~tptorch.models.tp_hsmm.TPHSMM.fit_dynamics`): strokes
-    that cross themselves otherwise get demonstrations that skip states and distorted durations."""
+def fit_tp_hsmm(demos: list, n_components: int = N_COMPONENTS, subsample: int = SUBSAMPLE, *,
+                velocity: bool = True, **fit_kw):
+    """A TP-HSMM on (position, velocity) (``velocity=True``, the default: ``Euclidean(4)``, frames
+    :func:`with_velocity`, velocities in mm/s as recorded) or on positions only
+    (``velocity=False``: ``Euclidean(2)``) in the start and end frames, on the demonstrations
+    resampled every ``subsample``-th step (its time step is then ``subsample × dt``), with chain
+    dynamics (every state visited in order, see :meth:`~tptorch.models.tp_hsmm.TPHSMM.fit_dynamics`):
+    strokes that cross themselves otherwise get demonstrations that skip states and distorted
+    durations."""
     from ..frames import local_coordinates
     from ..manifolds import Euclidean
     from ..models.tp_hsmm import TPHSMM
 
-    seqs = [local_coordinates(list(start_end_frames(d.position)), d.position)[::subsample] for d in demos]
+    seqs = []
+    for d in demos:
+        frames = list(start_end_frames(d.position))
+        if velocity:
+            seqs.append(local_coordinates([with_velocity(f) for f in frames],
+                                          torch.cat([d.position, d.velocity], -1))[::subsample])
+        else:
+            seqs.append(local_coordinates(frames, d.position)[::subsample])
     fit_kw.setdefault("tol", 1e-5)
     fit_kw.setdefault("max_iter", 200)
     fit_kw.setdefault("topology", "chain")
-    return TPHSMM(Euclidean(2), n_components, 2).fit(seqs, **fit_kw)
+    return TPHSMM(Euclidean(4 if velocity else 2), n_components, 2).fit(seqs, **fit_kw)
 
 
 def reproduce_tp_hsmm(model, start: LinearFrame, end: LinearFrame, x0: Tensor, n_steps: int, dt: float, **kw):
     """The TP-HSMM's LQT reproduction (:func:`tptorch.control.reproduce`) from ``x0`` for
     ``n_steps`` steps of ``dt`` s (the model's time step; ``n_steps`` is the desired duration,
-    e.g. a demonstration's length). Timing ``"auto"`` by default (see :func:`tptorch.control.reproduce`):
-    where the training demonstrations disagreed on timing, the target at each step is the
-    moment-matched mixture of the states under their marginals given the horizon
-    (:func:`tptorch.control.lqt.state_marginals`), otherwise the single Viterbi (mean-duration)
-    sequence."""
+    e.g. a demonstration's length); ``start``, ``end``: the planar frames.
+
+    A (position, velocity) model (``Euclidean(4)``, :func:`fit_tp_hsmm`'s default) is tracked in
+    position and velocity with the states' full precisions (``velocity=True`` of
+    :func:`~tptorch.control.reproduce`), timing ``"viterbi"`` by default: the most likely state
+    sequence of ``n_steps``. A positions-only model keeps timing ``"auto"`` by default (see
+    :func:`tptorch.control.reproduce`): where the training demonstrations disagreed on timing, the
+    target at each step is the moment-matched mixture of the states under their marginals given
+    the horizon (:func:`tptorch.control.lqt.state_marginals`), otherwise the Viterbi sequence."""
     from ..control.lqt import reproduce
 
+    if model.manifold.dim == 4:
+        kw.setdefault("timing", "viterbi")
+        return reproduce(model, [with_velocity(start), with_velocity(end)], x0, horizon=n_steps, dt=dt,
+                         velocity=True, **kw)
     kw.setdefault("timing", "auto")
     return reproduce(model, [start, end], x0, horizon=n_steps, dt=dt, **kw)
 
