@@ -66,7 +66,9 @@ def test_tp_gmr_beats_the_end_frame_gmr_and_lqt_is_close():
     # the demonstrations span ~100 mm; measured: TP-GMR 3-5 mm
     assert bool((errs[:, 0] < 8.0).all())
     assert float(mean[0]) < float(mean[2])  # both frames beat the end frame alone
-    assert float(mean[1]) < 1.25 * float(mean[0])  # state sequence + LQT close to TP-GMR
+    # state sequence + LQT of the (position, velocity) model within 10 % of TP-GMR (measured: 3.9
+    # vs 4.2 mm; the positions-only model was 1.1-1.25 x)
+    assert float(mean[1]) < 1.1 * float(mean[0])
 
 
 @pytest.mark.filterwarnings("ignore")
