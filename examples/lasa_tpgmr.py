@@ -3,7 +3,8 @@
 Every demonstration is moved by a random rigid transform of the plane; a TP-GMM on (time, x, y)
 in each demonstration's start and end frames is learned from all but one; the held-out
 demonstration is then moved once more (new frames, never seen) and reproduced there by GMR on
-time and by the TP-HSMM's state sequence tracked with LQT. Left: the training demonstrations
+time and by the TP-HSMM's state sequence tracked with LQT (a TP-HSMM on position and velocity,
+both tracked). Left: the training demonstrations
 with their frames. Right: the held-out demonstration under its new frames, both reproductions
 and the GMR's 2-σ ellipses.
 

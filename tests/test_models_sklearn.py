@@ -86,6 +86,7 @@ def test_tol_semantics_and_n_init_starts_are_sklearns():
     sk = GaussianMixture(4, n_init=3, tol=1e-3, random_state=7).fit(X)
     ours = GMM(4, n_init=3, tol=1e-3, weights_init=W, means_init=M, precisions_init=Pr).fit(X)
     assert ours.score(X) == pytest.approx(sk.score(X), abs=1e-9)
+    assert ours.n_iter_ == sk.n_iter_ and ours.lower_bound_ == pytest.approx(sk.lower_bound_, abs=1e-9)
     with pytest.raises(ValueError, match="n_init"):
         GMM(4, n_init=2, weights_init=w, means_init=mu, precisions_init=prec).fit(X)
     with pytest.raises(ValueError, match="give all three"):

@@ -163,9 +163,12 @@ class GMM:
 
         self.model_ = model
         h = model.history
-        self.n_iter_ = int(h.shape[0]) - 1
-        self.lower_bound_ = float(h[-1])
-        self.converged_ = bool(h.shape[0] >= 2 and abs(float(h[-1] - h[-2])) < self.tol)
+        # the first E-step whose change met tol (a restart that converged early keeps recording
+        # its final value while the others of the batch go on)
+        met = ((h[1:] - h[:-1]).abs() < self.tol).nonzero()
+        self.converged_ = bool(met.numel())
+        self.n_iter_ = int(met[0, 0]) + 1 if self.converged_ else int(h.shape[0]) - 1
+        self.lower_bound_ = float(h[self.n_iter_])
         if self.converged_:
             # scikit-learn's loop M-steps once more after the E-step that met tol (same iterates)
             resp, _ = e_step(model, x.unsqueeze(1))
