@@ -112,6 +112,8 @@ def fit_quality(shape, K, seed, n_init):
     t0 = time.perf_counter()
     sk = GaussianMixture(K, covariance_type="full", random_state=seed, **kw).fit(train)
     t_sk = time.perf_counter() - t0
+    # the reference spread: scikit-learn against itself from its next seed's starts
+    sk_next = GaussianMixture(K, covariance_type="full", random_state=seed + 1, **kw).fit(train)
     # the same starts on both sides: scikit-learn's own k-means starts (it draws exactly these)
     w, mu, prec = sklearn_starts(train, K, n_init, seed)
     same = GMM(K, weights_init=w if n_init > 1 else w[0], means_init=mu if n_init > 1 else mu[0],
@@ -119,6 +121,7 @@ def fit_quality(shape, K, seed, n_init):
     return {
         "heldout_loglik_tptorch": ours.score(test), "heldout_loglik_sklearn": float(sk.score(test)),
         "heldout_loglik_tptorch_same_starts": same.score(test),
+        "heldout_loglik_sklearn_next_seed": float(sk_next.score(test)),
         "train_loglik_tptorch": ours.score(train), "train_loglik_sklearn": float(sk.score(train)),
         "train_loglik_tptorch_same_starts": same.score(train),
         "fit_s_tptorch": t_ours, "fit_s_sklearn": t_sk,
@@ -182,6 +185,7 @@ def main(argv=None):
     fq = [s["fit_vs_sklearn"] for s in shapes.values()]
     ll_gap = [f["heldout_loglik_tptorch"] - f["heldout_loglik_sklearn"] for f in fq]
     same_gap = [f["heldout_loglik_tptorch_same_starts"] - f["heldout_loglik_sklearn"] for f in fq]
+    sk_gap = [f["heldout_loglik_sklearn_next_seed"] - f["heldout_loglik_sklearn"] for f in fq]
     speed = [f["fit_s_sklearn"] / f["fit_s_tptorch"] for f in fq]
     summary = {
         "benchmark": "lasa", "n_shapes": len(names), "components": args.components, "subsample": args.subsample,
@@ -204,6 +208,10 @@ def main(argv=None):
         "same_starts_heldout_loglik_gap_nats_max": float(np.max(same_gap)),
         "same_starts_heldout_loglik_gap_nats_mean": float(np.mean(same_gap)),
         "same_starts_heldout_loglik_at_least_sklearn_minus_0.05": int(sum(g >= -0.05 for g in same_gap)),
+        "sklearn_next_seed_heldout_loglik_gap_nats_min": float(np.min(sk_gap)),
+        "sklearn_next_seed_heldout_loglik_gap_nats_max": float(np.max(sk_gap)),
+        "sklearn_next_seed_heldout_loglik_within_0.05_nats": int(sum(abs(g) <= 0.05 for g in sk_gap)),
+        "sklearn_next_seed_heldout_loglik_at_least_sklearn_minus_0.05": int(sum(g >= -0.05 for g in sk_gap)),
         "train_loglik_gap_nats_mean": float(np.mean([f["train_loglik_tptorch"] - f["train_loglik_sklearn"] for f in fq])),
         "fit_speedup_vs_sklearn_median": float(np.median(speed)),
         "wall_s": time.perf_counter() - t0,
