@@ -65,3 +65,41 @@ def test_plan_scenes_rejects_bad_chunks_and_poses(library, config):
         next(plan_scenes(task, library, torch.zeros(8), objects))
     with pytest.raises(ValueError, match=r"objects\['o'\]"):
         next(plan_scenes(task, library, robot, {**objects, "o": objects["o"][:1]}))
+
+
+def test_decision_json_is_to_json_for_every_scene(library, config):
+    """The per-chunk serialiser builds exactly Decision.to_json(b) (same keys, order, floats)."""
+    from tptorch.calibration import SuccessCalibration
+    from tptorch.planning.batch import decision_json
+
+    task = load_task("configs/tasks/task2.yaml")
+    robot, objects = planning_scene(config, _poses(config, 6, seed=3))
+    decision = plan_task(task, library, robot, objects, generator=torch.Generator().manual_seed(1),
+                         project=resting_projection(config), population=8, generations=2)
+    for calibration in (None, SuccessCalibration.fit([-50.0, -5.0, 0.0, 5.0, 20.0], [0, 0, 1, 1, 1])):
+        decision.calibration = calibration
+        fast = decision_json(decision, first_scene=10)
+        assert len(fast) == 6
+        for b, js in enumerate(fast):
+            assert list(js)[0] == "scene" and js.pop("scene") == 10 + b
+            ref = decision.to_json(b)
+            assert js == ref and list(js) == list(ref)
+            assert [list(c) for c in js["candidates"]] == [list(c) for c in ref["candidates"]]
+
+
+def test_search_objective_without_the_last_prediction_keeps_every_confidence(library, config):
+    """predict_last=False drops only the state after the last skill."""
+    task = load_task("configs/tasks/task2.yaml")
+    robot, objects = planning_scene(config, _poses(config, 5, seed=2))
+    sks = [library[n] for n in task.alternatives[0]]
+    slots = _slots(sks)
+    init, _ = rough_estimate(sks, slots, robot, objects)
+    free = [{} for _ in sks]
+    free[slots[0].step][slots[0].name] = pose_from_vector(init + 0.01)[:, 0]
+    full = evaluate_sequence(sks, robot, objects, free, validate=False)
+    short = evaluate_sequence(sks, robot, objects, free, validate=False, predict_last=False)
+    assert len(full.states) == len(sks) + 1 and len(short.states) == len(sks)
+    torch.testing.assert_close(short.per_skill, full.per_skill, rtol=0, atol=0)
+    torch.testing.assert_close(short.confidence, full.confidence, rtol=0, atol=0)
+    for (r1, o1), (r2, o2) in zip(short.states, full.states):
+        assert torch.equal(r1, r2) and all(torch.equal(o1[k], o2[k]) for k in o1)

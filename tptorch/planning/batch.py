@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 __all__ = ["DEFAULT_CHUNK", "REFINE", "SHARE_COARSE_SCENES", "SHARE_MAX_CANDIDATES", "SHARE_MIN_SCENES",
-           "SHARE_TOLERANCE", "fixed_confidences", "plan_scenes"]
+           "SHARE_TOLERANCE", "decision_json", "fixed_confidences", "plan_scenes"]
 
 #: Scenes per batched call: large enough to amortise the per-call overhead, small enough that a
 #: chunk's tensors stay far below a gigabyte.
@@ -101,11 +101,12 @@ def plan_scenes(
                                  generator=torch.Generator().manual_seed(seed + k), **plan_options)
             per_scene = (time.perf_counter() - t0) / n
             not_converged = PRODUCT_STATS.not_converged - before
-            for b in range(n):
-                js = {"scene": i0 + b}
-                js.update(decision.to_json(b))
-                if label is not None:
-                    js["object_pose"] = [round(float(x), 5) for x in part_objects[label][b]]
+            labels = None
+            if label is not None:
+                labels = [[round(x, 5) for x in row] for row in part_objects[label].tolist()]
+            for b, js in enumerate(decision_json(decision, first_scene=i0)):
+                if labels is not None:
+                    js["object_pose"] = labels[b]
                 js["time_s"] = per_scene
                 js["chunk"] = k
                 js["products_not_converged"] = not_converged
@@ -115,6 +116,84 @@ def plan_scenes(
     finally:
         if bar is not None:
             bar.close()
+
+
+def _rounded(rows: list, digits: int) -> list:
+    return [[round(x, digits) for x in row] for row in rows]
+
+
+def decision_json(decision, first_scene: Optional[int] = None) -> list:
+    """``[decision.to_json(b) for b in range(B)]`` (with ``{"scene": first_scene + b}`` first when
+    ``first_scene`` is given), built from one ``tolist()`` per tensor instead of B × (entries)
+    tensor indexing: the same dicts, key order and floats (tests compare both)."""
+    B = decision.chosen_index.shape[0]
+    cal = decision.calibration
+    cands = []
+    for c in decision.candidates:
+        conf = c.confidence.tolist()
+        prob = None if cal is None else [round(float(p), 4) for p in cal.predict(c.confidence.numpy())]
+        skills = [(name, t.total.tolist(), t.trajectory_term.tolist(),
+                   [(k, v.tolist()) for k, v in t.precondition_terms.items()])
+                  for name, t in zip(c.sequence, c.evaluation.terms)]
+        states = [(_rounded(r.tolist(), 4), [(k, _rounded(v.tolist(), 4)) for k, v in objs.items()])
+                  for r, objs in c.evaluation.states]
+        free = None
+        if c.slots:
+            from .free_parameters import pose_from_vector
+
+            vec = c.free_vectors.tolist()
+            pose = pose_from_vector(c.free_vectors).tolist()
+            free = (vec, pose)
+        cands.append((c, conf, prob, skills, states, free))
+    chosen = decision.chosen_index.tolist()
+    best = decision.best_alternative_index.tolist()
+    ri = decision.relative_improvement.tolist()
+    base_conf = cands[0][1]
+    rule = decision.rule
+    out = []
+    for b in range(B):
+        candidates = []
+        for c, conf, prob, skills, states, free in cands:
+            fp = {}
+            if free is not None:
+                vec, pose = free
+                for s, slot in enumerate(c.slots):
+                    v = vec[b][s]
+                    fp[slot.key] = {"position": [round(x, 4) for x in v[:3]], "yaw": round(v[3], 4),
+                                    "pose": [round(x, 5) for x in pose[b][s]]}
+            candidates.append({
+                "sequence": list(c.sequence),
+                "kind": c.kind,
+                "insert_at": c.insert_at,
+                "confidence": conf[b],
+                "free_parameters": fp,
+                "per_skill": [{"skill": name, "confidence": total[b], "trajectory_term": traj[b],
+                               "precondition_terms": {k: v[b] for k, v in pre}}
+                              for name, total, traj, pre in skills],
+                "predicted_states": [{"robot": r[b], "objects": {k: v[b] for k, v in objs}} for r, objs in states],
+                "optimization_s": c.time_s,
+                "success_probability": None if prob is None else prob[b],
+            })
+        alt = cands[best[b]] if len(cands) > 1 else None
+        js = {} if first_scene is None else {"scene": first_scene + b}
+        js.update({
+            "task": decision.task.name,
+            "chosen": list(cands[chosen[b]][0].sequence),
+            "candidates": candidates,
+            "decision": {
+                "requested_confidence": base_conf[b],
+                "best_alternative": list(alt[0].sequence) if alt else None,
+                "best_alternative_confidence": alt[1][b] if alt else None,
+                "relative_improvement": ri[b] if alt else None,
+                "rule": rule.description,
+                "rule_mode": rule.mode,
+                "c_min": rule.c_min,
+                "alpha": rule.alpha,
+            },
+            "time_s": decision.time_s,
+        })
+        out.append(js)
+    return out
 
 
 def _distinct(vectors: Tensor, position_tol: float = 0.01, yaw_tol: float = 0.1) -> Tensor:
@@ -175,7 +254,7 @@ def fixed_confidences(task, skills: Mapping, robot: Tensor, objects: Mapping[str
         sequence.
     """
     from .decision import _slots, rough_estimate
-    from .optimize import sequence_objective
+    from .free_parameters import pose_from_vector
     from .sequence import evaluate_sequence
 
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
@@ -191,10 +270,14 @@ def fixed_confidences(task, skills: Mapping, robot: Tensor, objects: Mapping[str
             for k, seq in enumerate(sequences):
                 sks = [skills[n] for n in seq]
                 slots = _slots(sks)
+                free = None
                 if slots:
                     init, _ = rough_estimate(sks, slots, robot, objects)
-                    c = sequence_objective(sks, robot, objects, slots, init)
-                else:
-                    c = evaluate_sequence(sks, robot, objects, validate=False).confidence
+                    poses = pose_from_vector(init)
+                    free = [{} for _ in sks]
+                    for s, slot in enumerate(slots):
+                        free[slot.step][slot.name] = poses[:, s]
+                # no prediction after the last skill: no confidence depends on it
+                c = evaluate_sequence(sks, robot, objects, free, validate=False, predict_last=False).confidence
                 out[i0 : i0 + chunk, k] = c
     return sequences, out

@@ -154,7 +154,7 @@ class _Objective:
         for s, slot in enumerate(self.slots):
             free[slot.step][slot.name] = poses[:, s]
         ev = evaluate_sequence(self.skills[self.first :], self.robot, self.objects, free[self.first :],
-                               product_iterations=product_iterations, validate=False)
+                               product_iterations=product_iterations, validate=False, predict_last=False)
         return soft_minimum(torch.cat([self.prefix, ev.per_skill], -1)), ev.per_skill
 
     def __call__(self, vectors: Tensor, product_iterations=None) -> Tensor:

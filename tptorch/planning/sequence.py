@@ -45,6 +45,7 @@ def evaluate_sequence(
     *,
     product_iterations: Optional[int] = None,
     validate: bool = True,
+    predict_last: bool = True,
 ) -> SequenceEvaluation:
     """Eq. (7)–(8) for B scenes at once.
 
@@ -57,6 +58,9 @@ def evaluate_sequence(
     free : per skill, its free parameters name → Tensor (B, 7) (``{}`` for skills without).
     product_iterations : None iterates Gaussian products to convergence; an int fixes the count
         (differentiable with a fixed graph, as the gradient optimiser uses).
+    predict_last : False skips the last skill's prediction (eq. 6), which no confidence needs:
+        ``states`` then ends with the state before the last skill (H pairs). Searches that only
+        rank confidences use it.
     """
     if len(skills) == 0:
         raise ValueError("skills: a sequence needs at least one skill")
@@ -68,6 +72,16 @@ def evaluate_sequence(
     for h, skill in enumerate(skills):
         r, objs = states[-1]
         evaluate = getattr(skill, "evaluate", None)
+        if not predict_last and h == len(skills) - 1:
+            if evaluate is not None:
+                t, _ = evaluate(r, objs, free[h], product_iterations=product_iterations, validate=validate,
+                                predict=False)
+            else:
+                t = skill.confidence(r, objs, free[h], product_iterations=product_iterations, return_terms=True,
+                                     validate=validate)
+            terms.append(t)
+            per_skill.append(t.total)
+            break
         if evaluate is not None:
             t, (r_next, o_next) = evaluate(r, objs, free[h], product_iterations=product_iterations, validate=validate)
         else:
