@@ -103,3 +103,69 @@ def test_search_objective_without_the_last_prediction_keeps_every_confidence(lib
     torch.testing.assert_close(short.confidence, full.confidence, rtol=0, atol=0)
     for (r1, o1), (r2, o2) in zip(short.states, full.states):
         assert torch.equal(r1, r2) and all(torch.equal(o1[k], o2[k]) for k in o1)
+
+
+def test_bounded_search_stops_only_at_the_bound(library, config):
+    """bound_tolerance: c_a never exceeds the soft minimum of the skills before the first free one;
+    scenes that start within the tolerance keep their start, the others are searched; with an
+    unreachable bound the bounded search is the plain search, draw for draw."""
+    import math
+
+    from tptorch.planning.optimize import _Objective, _batched_search, _bounded_search, optimize_free_parameters
+    from tptorch.planning.sequence import soft_minimum
+
+    task = load_task("configs/tasks/task2.yaml")
+    robot, objects = planning_scene(config, _poses(config, 12, seed=5))
+    project = resting_projection(config)
+    sks = [library[n] for n in task.alternatives[0]]
+    slots = _slots(sks)
+    init, scale = rough_estimate(sks, slots, robot, objects)
+    opts = dict(scale=scale, project=project, population=8, generations=2)
+    plain = optimize_free_parameters(sks, robot, objects, slots, init, generator=torch.Generator().manual_seed(3), **opts)
+    tol = 1e-6
+    bounded = optimize_free_parameters(sks, robot, objects, slots, init, generator=torch.Generator().manual_seed(3),
+                                       bound_tolerance=tol, **opts)
+    prefix = evaluate_sequence(sks[: slots[0].step], robot, objects, validate=False).per_skill
+    ceiling = soft_minimum(prefix)
+    assert bool((plain.confidence <= ceiling + 1e-9).all()) and bool((bounded.confidence <= ceiling + 1e-9).all())
+    settled = bounded.initial_confidence >= ceiling - tol
+    assert bool(settled.any())  # the shipped skills reach the bound at many poses
+    torch.testing.assert_close(bounded.vectors[settled], project(init)[settled], rtol=0, atol=1e-12)
+    assert bool((bounded.confidence[settled] >= plain.confidence[settled] - tol).all())
+    # unreachable bound: the same draws and the same result as the plain search
+    objective = _Objective(sks, robot, objects, slots, project=project)
+    low, high = torch.tensor([0.15, -0.6, 0.0, -math.pi]), torch.tensor([0.8, 0.6, 0.2, math.pi])
+    args = (objective, init, scale, low, high, 8, 2, 3, None, 4096)
+    v1, n1 = _batched_search(*args, torch.Generator().manual_seed(7), 1.0)
+    v2, n2 = _bounded_search(*args, torch.Generator().manual_seed(7), 1.0,
+                             torch.full((12,), math.inf), torch.zeros(12, dtype=torch.bool))
+    assert torch.equal(v1, v2) and n1 == n2
+    with pytest.raises(ValueError, match="bound_tolerance"):
+        optimize_free_parameters(sks, robot, objects, slots, init, bound_tolerance=-1.0, **opts)
+
+
+def test_shared_plan_scenes_equal_plan_task_per_chunk(library, config):
+    """The shared (many-scene) path: every streamed line is plan_task's decision on its chunk with
+    the shared starts, the refinement and the bound, scene index first."""
+    from tptorch.planning import batch
+
+    task = load_task("configs/tasks/task2.yaml")
+    poses = _poses(config, 30, seed=6)
+    project = resting_projection(config)
+    robot, objects = planning_scene(config, poses)
+    out = list(plan_scenes(task, library, robot, objects, chunk=16, share=True, label="o", progress=False,
+                           seed=2, project=project))
+    assert [js["scene"] for js in out] == list(range(30)) and all(next(iter(js)) == "scene" for js in out)
+    options = dict(project=project, bound_tolerance=batch.BOUND_TOLERANCE)
+    candidates = batch._shared_candidates(task, library, robot, objects, 2, options)
+    for k, i0 in enumerate((0, 16)):
+        i1 = min(30, i0 + 16)
+        r, o = planning_scene(config, poses[i0:i1])
+        ref = plan_task(task, library, r, o, generator=torch.Generator().manual_seed(2 + k), candidates=candidates,
+                        **options, **batch.REFINE)
+        for b in range(i1 - i0):
+            js, expected = dict(out[i0 + b]), ref.to_json(b)
+            assert js["chosen"] == expected["chosen"]
+            for c, e in zip(js["candidates"], expected["candidates"]):
+                assert c["confidence"] == pytest.approx(e["confidence"], rel=1e-9, abs=1e-9)
+                assert c["free_parameters"] == e["free_parameters"]

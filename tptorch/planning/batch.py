@@ -20,7 +20,7 @@ from typing import Iterator, Mapping, Optional
 import torch
 from torch import Tensor
 
-__all__ = ["DEFAULT_CHUNK", "REFINE", "SHARE_COARSE_SCENES", "SHARE_MAX_CANDIDATES", "SHARE_MIN_SCENES",
+__all__ = ["BOUND_TOLERANCE", "DEFAULT_CHUNK", "REFINE", "SHARE_COARSE_SCENES", "SHARE_MAX_CANDIDATES", "SHARE_MIN_SCENES",
            "SHARE_TOLERANCE", "decision_json", "fixed_confidences", "plan_scenes"]
 
 #: Scenes per batched call: large enough to amortise the per-call overhead, small enough that a
@@ -36,6 +36,10 @@ SHARE_MAX_CANDIDATES = 16
 SHARE_TOLERANCE = (0.05, 0.3)
 #: The short per-scene search after the shared start (the heatmaps' refinement).
 REFINE = {"generations": 2, "population": 12, "elites": 3, "spread": 0.5}
+#: In the shared search (coarse and per scene), a scene stops searching once its confidence is
+#: this close to the bound no free parameter can exceed (the soft minimum of the skills before
+#: the first free one; ``bound_tolerance`` of :func:`tptorch.planning.optimize_free_parameters`).
+BOUND_TOLERANCE = 1e-6
 
 
 def plan_scenes(
@@ -67,7 +71,8 @@ def plan_scenes(
             scenes spread over the input gives a set of distinct optima; every scene then starts
             from the best of its own estimate and those, refined by a short search
             (:data:`REFINE`). Only with ``method="search"`` and when every candidate sequence has
-            the same number of free slots.
+            the same number of free slots. Both searches stop, scene by scene, within
+            :data:`BOUND_TOLERANCE` of the bound that no free parameter can exceed.
         progress: show a tqdm bar on stderr.
         seed: the search's generator seed; chunk k uses ``seed + k`` (so results do not depend
             on anything but the chunking).
@@ -83,6 +88,7 @@ def plan_scenes(
     if share is None:
         share = N >= SHARE_MIN_SCENES
     if share and plan_options.get("search", True) and plan_options.get("method", "search") == "search":
+        plan_options = {"bound_tolerance": BOUND_TOLERANCE, **plan_options}
         candidates = _shared_candidates(task, skills, robot, objects, seed, plan_options)
         if candidates is not None:
             plan_options = dict(plan_options, candidates=candidates, **REFINE)

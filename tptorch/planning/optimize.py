@@ -137,6 +137,14 @@ class _Objective:
                 self.prefix = robot.new_zeros(robot.shape[0], 0)
                 self.robot, self.objects = robot, dict(objects)
 
+    def ceiling(self) -> Tensor:
+        """``(B,)``: the soft minimum of the skills before the first free one, an upper bound of c_a
+        whatever the free parameters (a soft minimum never rises when terms are added); +inf
+        without such skills."""
+        if self.prefix.shape[-1] == 0:
+            return self.prefix.new_full(self.prefix.shape[:1], math.inf)
+        return soft_minimum(self.prefix)
+
     def select(self, index: Tensor) -> "_Objective":
         out = object.__new__(_Objective)
         out.first, out.skills, out.slots, out.project = self.first, self.skills, self.slots, self.project
@@ -201,6 +209,7 @@ def optimize_free_parameters(
     spread: float = 2.0,
     project=None,
     robust_tolerance: Optional[float] = None,
+    bound_tolerance: Optional[float] = None,
 ) -> OptimizationResult:
     """Maximise the sequence confidence over the free parameters, for B scenes.
 
@@ -230,6 +239,12 @@ def optimize_free_parameters(
         of the optimum's. Once the later skills are confident c_a is flat in the free parameters
         (it equals the fixed first skill's confidence), so the optimum alone does not say which
         destination to use; the margin picks the one furthest from every later skill's edge.
+    bound_tolerance : optional, ``method="search"`` only; c_a never exceeds the soft minimum of
+        the skills before the first free one (their confidences do not depend on the free
+        parameters, and adding terms never raises a soft minimum). A scene whose start (``init``,
+        then the best shared candidate) or best-so-far comes within this tolerance of that bound
+        stops searching and keeps it: no free parameters can gain more than the tolerance there.
+        None (default): every scene runs the whole search.
     """
     slots = list(slots)
     robot = robot.detach()
@@ -253,10 +268,26 @@ def optimize_free_parameters(
     if method == "search":
         # Products that find no fixed point are reported (and counted in
         # tptorch.gaussian.PRODUCT_STATS) during the search too, never hidden.
+        ceiling = settled = None
+        if bound_tolerance is not None:
+            if not bound_tolerance >= 0:
+                raise ValueError(f"bound_tolerance: expected a confidence difference >= 0 (or None), got {bound_tolerance}")
+            ceiling = objective.ceiling() - float(bound_tolerance)
+            settled = c0 >= ceiling
         if candidates is not None:
-            init = _best_candidate(objective, init, candidates, low, high, chunk_size)
+            if settled is None:
+                init = _best_candidate(objective, init, candidates, low, high, chunk_size)
+            else:
+                todo = (~settled).nonzero().flatten()
+                if todo.numel():
+                    best, best_c = _best_candidate(objective.select(todo), init[todo], candidates, low, high,
+                                                   chunk_size, return_confidence=True)
+                    init = init.clone()
+                    init[todo] = best
+                    settled = settled.clone()
+                    settled[todo] = best_c >= ceiling[todo]
         best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
-                                        None, chunk_size, generator, spread)
+                                        None, chunk_size, generator, spread, ceiling=ceiling, settled=settled)
     elif method == "gradient":
         best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
                                   learning_rate, product_iterations, chunk_size, generator)
@@ -323,8 +354,9 @@ def robust_refinement(objective, vectors: Tensor, confidence: Tensor, tolerance:
                            chunk_size, generator, spread)
 
 
-def _best_candidate(objective, init, candidates, low, high, chunk_size):
-    """The best of the start and shared ``candidates (C, S, 4)`` per scene, evaluated in batches."""
+def _best_candidate(objective, init, candidates, low, high, chunk_size, return_confidence=False):
+    """The best of the start and shared ``candidates (C, S, 4)`` per scene, evaluated in batches
+    (and its confidence with ``return_confidence``)."""
     B, S, _ = init.shape
     cand = torch.cat([init.unsqueeze(1), candidates.to(init).expand(B, -1, S, 4)], 1)
     cand = constrain(cand, low, high)
@@ -337,11 +369,14 @@ def _best_candidate(objective, init, candidates, low, high, chunk_size):
             sub = objective.select(torch.arange(b0, b1).repeat_interleave(C))
             c[b0:b1] = sub(cand[b0:b1].reshape(-1, S, 4)).view(b1 - b0, C)
     c = torch.where(torch.isfinite(c), c, torch.full_like(c, -math.inf))
-    return cand[torch.arange(B), c.argmax(1)]
+    best = c.argmax(1)
+    if return_confidence:
+        return cand[torch.arange(B), best], c[torch.arange(B), best]
+    return cand[torch.arange(B), best]
 
 
 def _batched_search(objective, init, scale, low, high, population, generations, elites, product_iterations,
-                    chunk_size, generator, spread=2.0):
+                    chunk_size, generator, spread=2.0, ceiling=None, settled=None):
     """Cross-entropy method, all scenes and all candidates of a generation in one batched call.
 
     Each scene keeps a Gaussian search distribution over its free-parameter vectors, started at
@@ -350,7 +385,14 @@ def _batched_search(objective, init, scale, low, high, population, generations, 
     distribution to the ``elites`` best. The best vector ever seen is returned. Products are
     iterated to convergence (converged entries drop out, so this costs little more than a fixed
     count, and a fixed small count can be far off when frames disagree).
+
+    With ``ceiling (B,)`` (an upper bound of the objective less a tolerance), a scene stops once
+    its best reaches it; ``settled (B,)`` marks scenes that start there (they keep ``init``).
+    Generations then sample only the scenes still searching.
     """
+    if ceiling is not None:
+        return _bounded_search(objective, init, scale, low, high, population, generations, elites,
+                               product_iterations, chunk_size, generator, spread, ceiling, settled)
     B, S, _ = init.shape
     if generator is None:
         generator = torch.Generator().manual_seed(0)
@@ -386,6 +428,49 @@ def _batched_search(objective, init, scale, low, high, population, generations, 
             # Smoothed update: the spread shrinks at most by half per generation (premature
             # collapse is the usual failure of the cross-entropy method).
             std = torch.maximum(0.5 * std + 0.5 * elite.std(1), 0.02 * scale)
+    return best_v, evals
+
+
+def _bounded_search(objective, init, scale, low, high, population, generations, elites, product_iterations,
+                    chunk_size, generator, spread, ceiling, settled):
+    """:func:`_batched_search` on the scenes whose best is still below ``ceiling``."""
+    B, S, _ = init.shape
+    if generator is None:
+        generator = torch.Generator().manual_seed(0)
+    mean = init.clone()
+    std = (spread * scale).expand(B, S, 4).clone()
+    best_v = init.clone()
+    best_c = torch.full((B,), -math.inf, dtype=init.dtype)
+    searching = torch.ones(B, dtype=torch.bool) if settled is None else ~settled
+    per_chunk = max(1, chunk_size // population)
+    evals = 0
+    with torch.no_grad():
+        for _ in range(generations):
+            idx = searching.nonzero().flatten()
+            n = idx.numel()
+            if n == 0:
+                break
+            m, sd = mean[idx], std[idx]
+            z = torch.randn(n, population, S, 4, generator=generator, dtype=init.dtype)
+            z[:, 0] = 0.0  # the current mean is always a candidate
+            cand = constrain(m.unsqueeze(1) + z * sd.unsqueeze(1), low, high)
+            c = torch.empty(n, population, dtype=init.dtype)
+            for b0 in range(0, n, per_chunk):
+                b1 = min(n, b0 + per_chunk)
+                sub = objective.select(idx[b0:b1].repeat_interleave(population))
+                c[b0:b1] = sub(cand[b0:b1].reshape(-1, S, 4), product_iterations=product_iterations).view(b1 - b0, population)
+            evals += n * population
+            c = torch.where(torch.isfinite(c), c, torch.full_like(c, -math.inf))
+            top = c.topk(elites, dim=1)
+            elite = cand.gather(1, top.indices[..., None, None].expand(n, elites, S, 4))
+            improved = top.values[:, 0] > best_c[idx]
+            best_c[idx] = torch.where(improved, top.values[:, 0], best_c[idx])
+            best_v[idx] = torch.where(improved[:, None, None], elite[:, 0], best_v[idx])
+            yaw = wrap_angle(elite[..., YAW], m[:, None, :, YAW])
+            elite = torch.cat([elite[..., :YAW], yaw[..., None], elite[..., YAW + 1 :]], -1)
+            mean[idx] = elite.mean(1)
+            std[idx] = torch.maximum(0.5 * sd + 0.5 * elite.std(1), 0.02 * scale)
+            searching[idx] = best_c[idx] < ceiling[idx]
     return best_v, evals
 
 
