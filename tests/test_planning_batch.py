@@ -169,3 +169,40 @@ def test_shared_plan_scenes_equal_plan_task_per_chunk(library, config):
             for c, e in zip(js["candidates"], expected["candidates"]):
                 assert c["confidence"] == pytest.approx(e["confidence"], rel=1e-9, abs=1e-9)
                 assert c["free_parameters"] == e["free_parameters"]
+
+
+def test_shared_skill_evaluations_reuse_only_identical_inputs(library, config):
+    """The memo returns a skill's stored result for the very same (unmodified) state tensors, and
+    recomputes for equal values in other tensors and after an in-place change."""
+    from unittest import mock
+
+    from tptorch.planning.sequence import shared_skill_evaluations
+
+    robot, objects = planning_scene(config, _poses(config, 4, seed=8))
+    sks = [library["grasp_side"], library["insert"]]
+    ref = evaluate_sequence(sks, robot, objects, validate=False)
+    calls = []
+    original = type(sks[0]).evaluate
+
+    def counted(self, *a, **k):
+        calls.append(self.name)
+        return original(self, *a, **k)
+
+    with mock.patch.object(type(sks[0]), "evaluate", counted), shared_skill_evaluations():
+        first = evaluate_sequence(sks, robot, objects, validate=False)
+        again = evaluate_sequence(sks, robot.detach(), dict(objects), validate=False)  # same memory: reused
+        assert calls == ["grasp_side", "insert"]
+        assert again.terms[0] is first.terms[0] and torch.equal(again.confidence, ref.confidence)
+        evaluate_sequence(sks, robot.clone(), objects, validate=False)  # equal values, new memory
+        assert calls == ["grasp_side", "insert"] * 2
+        moved = robot.clone()
+        before = evaluate_sequence(sks[:1], moved, objects, validate=False)
+        moved[:, 0] += 0.05  # in place: the stored result no longer applies
+        after = evaluate_sequence(sks[:1], moved, objects, validate=False)
+        assert calls[-2:] == ["grasp_side", "grasp_side"]
+        assert not torch.equal(before.confidence, after.confidence)
+    calls.clear()
+    with mock.patch.object(type(sks[0]), "evaluate", counted):  # outside the block: no memo
+        evaluate_sequence(sks, robot, objects, validate=False)
+        evaluate_sequence(sks, robot, objects, validate=False)
+    assert calls == ["grasp_side", "insert"] * 2

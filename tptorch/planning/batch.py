@@ -81,6 +81,7 @@ def plan_scenes(
     """
     from ..gaussian import PRODUCT_STATS
     from . import plan_task
+    from .sequence import shared_skill_evaluations
 
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk: expected a positive int (scenes per batched call), got {chunk!r}")
@@ -103,8 +104,9 @@ def plan_scenes(
             part_objects = {name: pose[i0 : i0 + n] for name, pose in objects.items()}
             before = PRODUCT_STATS.not_converged
             t0 = time.perf_counter()
-            decision = plan_task(task, skills, robot[i0 : i0 + n], part_objects,
-                                 generator=torch.Generator().manual_seed(seed + k), **plan_options)
+            with shared_skill_evaluations():  # candidates share prefixes: each skill once per state
+                decision = plan_task(task, skills, robot[i0 : i0 + n], part_objects,
+                                     generator=torch.Generator().manual_seed(seed + k), **plan_options)
             per_scene = (time.perf_counter() - t0) / n
             not_converged = PRODUCT_STATS.not_converged - before
             labels = None
@@ -135,14 +137,21 @@ def decision_json(decision, first_scene: Optional[int] = None) -> list:
     B = decision.chosen_index.shape[0]
     cal = decision.calibration
     cands = []
+    seen: dict = {}  # id → rows: a state passes unchanged objects on as the same tensors
+
+    def rounded(t: Tensor) -> list:
+        key = id(t)
+        if key not in seen:
+            seen[key] = (t, _rounded(t.tolist(), 4))  # keep t alive so that its id stays its own
+        return seen[key][1]
+
     for c in decision.candidates:
         conf = c.confidence.tolist()
         prob = None if cal is None else [round(float(p), 4) for p in cal.predict(c.confidence.numpy())]
         skills = [(name, t.total.tolist(), t.trajectory_term.tolist(),
                    [(k, v.tolist()) for k, v in t.precondition_terms.items()])
                   for name, t in zip(c.sequence, c.evaluation.terms)]
-        states = [(_rounded(r.tolist(), 4), [(k, _rounded(v.tolist(), 4)) for k, v in objs.items()])
-                  for r, objs in c.evaluation.states]
+        states = [(rounded(r), [(k, rounded(v)) for k, v in objs.items()]) for r, objs in c.evaluation.states]
         free = None
         if c.slots:
             from .free_parameters import pose_from_vector
@@ -176,7 +185,8 @@ def decision_json(decision, first_scene: Optional[int] = None) -> list:
                 "per_skill": [{"skill": name, "confidence": total[b], "trajectory_term": traj[b],
                                "precondition_terms": {k: v[b] for k, v in pre}}
                               for name, total, traj, pre in skills],
-                "predicted_states": [{"robot": r[b], "objects": {k: v[b] for k, v in objs}} for r, objs in states],
+                "predicted_states": [{"robot": list(r[b]), "objects": {k: list(v[b]) for k, v in objs}}
+                                     for r, objs in states],  # copies: rows may be shared
                 "optimization_s": c.time_s,
                 "success_probability": None if prob is None else prob[b],
             })
@@ -238,11 +248,14 @@ def _shared_candidates(task, skills, robot, objects, seed, plan_options) -> Opti
     """Distinct optima ``(C, S, 4)`` of every candidate sequence's free parameters on a spread
     subset of the scenes (full search), or None when the sequences' slot counts differ."""
     from . import plan_task
+    from .sequence import shared_skill_evaluations
 
     N = robot.shape[0]
     n = min(N, SHARE_COARSE_SCENES)
     index = torch.linspace(0, N - 1, n).round().long().unique()
-    decision = plan_task(task, skills, robot[index], {k: v[index] for k, v in objects.items()}, generator=torch.Generator().manual_seed(seed), **plan_options)
+    with shared_skill_evaluations():
+        decision = plan_task(task, skills, robot[index], {k: v[index] for k, v in objects.items()},
+                             generator=torch.Generator().manual_seed(seed), **plan_options)
     found = [c.free_vectors for c in decision.candidates if c.free_vectors is not None]
     if not found or len({v.shape[1] for v in found}) != 1:
         return None

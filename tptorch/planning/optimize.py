@@ -274,6 +274,7 @@ def optimize_free_parameters(
                 raise ValueError(f"bound_tolerance: expected a confidence difference >= 0 (or None), got {bound_tolerance}")
             ceiling = objective.ceiling() - float(bound_tolerance)
             settled = c0 >= ceiling
+            known_c = c0.clone()  # the confidence of every settled scene's start
         if candidates is not None:
             if settled is None:
                 init = _best_candidate(objective, init, candidates, low, high, chunk_size)
@@ -286,12 +287,15 @@ def optimize_free_parameters(
                     init[todo] = best
                     settled = settled.clone()
                     settled[todo] = best_c >= ceiling[todo]
+                    known_c[todo] = best_c
         best_v, evals = _batched_search(objective, init, scale_t, low, high, population, generations, elites,
                                         None, chunk_size, generator, spread, ceiling=ceiling, settled=settled)
     elif method == "gradient":
+        settled = None
         best_v, evals = _gradient(objective, init, scale_t, low, high, n_starts, steps,
                                   learning_rate, product_iterations, chunk_size, generator)
     else:
+        settled = None
         searched = searched_coordinates(low, high, S, project)
         best_v, evals = _nelder_mead(objective, init, scale_t, low, high, nm_max_evaluations, nm_tolerance, searched)
         method = "nelder-mead"
@@ -299,7 +303,14 @@ def optimize_free_parameters(
         best_v = project(best_v)
         init = project(init)
     with torch.no_grad():
-        c = objective(best_v)
+        if settled is None or not bool(settled.any()):
+            c = objective(best_v)
+        else:
+            # settled scenes kept their start, whose confidence is known (objective projects)
+            c = known_c.clone()
+            rest = (~settled).nonzero().flatten()
+            if rest.numel():
+                c[rest] = objective.select(rest)(best_v[rest])
         # Never return worse than the start (the gradient phase used approximate products).
         worse = c < c0
         best_v = torch.where(worse[:, None, None], init, best_v)

@@ -10,11 +10,36 @@ which is never raised by appending a skill and equals c_{a_1} for a single skill
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
-from typing import Mapping, Optional, Sequence
+from typing import Iterator, Mapping, Optional, Sequence
 
 import torch
 from torch import Tensor
+
+
+#: The active memo of :func:`shared_skill_evaluations` (None: off).
+_MEMO: ContextVar[Optional[dict]] = ContextVar("tptorch_skill_evaluations", default=None)
+
+
+@contextmanager
+def shared_skill_evaluations() -> Iterator[None]:
+    """Within the block, :func:`evaluate_sequence` (with ``predict_last=True``; inputs that need
+    no gradient) evaluates a skill once per distinct input: a skill met again with the very same state tensors
+    (same memory, shape and strides, not modified in place since) returns the stored terms and
+    prediction. Candidate sequences that share a prefix (the requested sequence and its
+    insertions, the optimiser's fixed prefix) then compute it once. The memo holds its inputs
+    alive (so that their memory is not reused) and is dropped when the block ends."""
+    token = _MEMO.set({})
+    try:
+        yield
+    finally:
+        _MEMO.reset(token)
+
+
+def _tensor_key(t: Tensor) -> tuple:
+    return (t.data_ptr(), tuple(t.shape), t.stride(), t.dtype, t._version)
 
 
 def soft_minimum(confidences: Tensor, dim: int = -1) -> Tensor:
@@ -69,8 +94,22 @@ def evaluate_sequence(
         raise ValueError(f"free: expected one dict per skill ({len(skills)}), got {len(free)}")
     states = [(robot, dict(objects))]
     terms, per_skill = [], []
+    memo = _MEMO.get() if predict_last else None
     for h, skill in enumerate(skills):
         r, objs = states[-1]
+        key = None
+        inputs = (r, *objs.values(), *free[h].values())
+        if (memo is not None and all(isinstance(v, Tensor) for v in inputs)
+                and not (torch.is_grad_enabled() and any(v.requires_grad for v in inputs))):
+            key = (id(skill), product_iterations, _tensor_key(r),
+                   tuple(sorted((k, _tensor_key(v)) for k, v in objs.items())),
+                   tuple(sorted((k, _tensor_key(v)) for k, v in free[h].items())))
+            if key in memo:
+                _, t, r_next, o_next = memo[key]
+                terms.append(t)
+                per_skill.append(t.total)
+                states.append((r_next, dict(o_next)))
+                continue
         evaluate = getattr(skill, "evaluate", None)
         if not predict_last and h == len(skills) - 1:
             if evaluate is not None:
@@ -90,5 +129,7 @@ def evaluate_sequence(
         terms.append(t)
         per_skill.append(t.total)
         states.append((r_next, dict(o_next)))
+        if key is not None:
+            memo[key] = ((r, dict(objs), dict(free[h]), skill), t, r_next, dict(o_next))  # inputs held alive
     per_skill = torch.stack(per_skill, -1)
     return SequenceEvaluation(soft_minimum(per_skill), per_skill, terms, states)
