@@ -20,7 +20,12 @@ Batch queries (task 2, random box poses on the table and the platform):
   (``scenes_10k_s_extrapolated``).
 - ``confidence_only_scenes_per_s``: confidences of the requested sequence and the fixed
   alternatives at the rough estimate (:func:`tptorch.planning.batch.fixed_confidences`) on
-  ``--confidence-scenes`` scenes.
+  ``--confidence-scenes`` scenes; baseline ``confidence_only_baseline_scenes_per_s``: the same
+  confidences scene by scene (:func:`tptorch.planning.evaluate_sequence` on one scene per call) on
+  the first ``--confidence-baseline-scenes`` of them, with ``confidence_only_speedup`` and the
+  largest difference between both (``confidence_only_max_abs_diff``).
+
+``--scenes 0`` skips the optimiser comparison, ``--grid 0`` the heatmaps.
 
 Prints one JSON line.
 """
@@ -111,19 +116,80 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=50, help="heatmap cells per axis (0: skip)")
     ap.add_argument("--stream-scenes", type=int, default=10_000, help="scenes for plan.py --jsonl (0: skip)")
     ap.add_argument("--confidence-scenes", type=int, default=10_000, help="scenes for confidence only (0: skip)")
+    ap.add_argument("--confidence-baseline-scenes", type=int, default=200,
+                    help="scenes for the scene-by-scene confidence baseline")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
     from tptorch.experiments import paper
-    from tptorch.experiments.scenes import box_pose, load_config, planning_scene, resting_projection
+    from tptorch.experiments.scenes import load_config
+
+    config = load_config("configs/scene.yaml")
+    skills = _skills(args.skills)
+    result = {"scenes_per_task": args.scenes, "baseline_scenes_per_task": args.baseline_scenes, "torch_threads": 1}
+    if args.scenes:
+        result.update(_optimisers(args, config, skills))
+    if args.confidence_scenes:
+        result.update(_confidence_only(args, config, skills))
+    if args.stream_scenes:
+        result.update(_stream(args, config, skills))
+    if args.grid:
+        hm = paper.heatmaps(skills, config, grid=args.grid, out_dir="outputs/benchmark", seed=args.seed)
+        result["heatmap_grid"] = args.grid
+        result["heatmap_s"] = hm["total_s"]
+    print(json.dumps(result))
+
+
+def _confidence_only(args, config, skills) -> dict:
+    """fixed_confidences on --confidence-scenes scenes against the scene-by-scene evaluation."""
+    from tptorch.experiments import paper
+    from tptorch.experiments.scenes import planning_scene
+    from tptorch.planning import evaluate_sequence, load_task
+    from tptorch.planning.batch import fixed_confidences
+    from tptorch.planning.decision import _slots, rough_estimate
+    from tptorch.planning.free_parameters import pose_from_vector
+
+    task = load_task(paper.TASK_FILES["task2"])
+    cposes = _random_poses(config, args.confidence_scenes, args.seed + 1)
+    robot, objects = planning_scene(config, cposes)
+    fixed_confidences(task, skills, robot[:64], {k: v[:64] for k, v in objects.items()})  # warm-up
+    t = time.perf_counter()
+    sequences, ours = fixed_confidences(task, skills, robot, objects)
+    ours_s = time.perf_counter() - t
+    m = min(args.confidence_baseline_scenes, args.confidence_scenes)
+    base = torch.empty(m, len(sequences))
+    t = time.perf_counter()
+    with torch.no_grad():
+        for b in range(m):  # one scene per call, every sequence in full (as a single query does)
+            r, o = robot[b : b + 1], {k: v[b : b + 1] for k, v in objects.items()}
+            for k, seq in enumerate(sequences):
+                sks = [skills[n] for n in seq]
+                slots = _slots(sks)
+                free = None
+                if slots:
+                    poses = pose_from_vector(rough_estimate(sks, slots, r, o)[0])
+                    free = [{} for _ in sks]
+                    for s, slot in enumerate(slots):
+                        free[slot.step][slot.name] = poses[:, s]
+                base[b, k] = evaluate_sequence(sks, r, o, free).confidence[0]
+    base_s = time.perf_counter() - t
+    rate, base_rate = args.confidence_scenes / ours_s, m / base_s
+    return {"confidence_only_scenes": args.confidence_scenes, "confidence_only_scenes_per_s": round(rate),
+            "confidence_only_baseline_scenes": m, "confidence_only_baseline_scenes_per_s": round(base_rate, 1),
+            "confidence_only_speedup": round(rate / base_rate, 1),
+            "confidence_only_max_abs_diff": float((ours[:m] - base).abs().max())}
+
+
+def _optimisers(args, config, skills) -> dict:
+    """Ours (batched search) against scipy Nelder-Mead on the same scenes, both tasks."""
+    from tptorch.experiments import paper
+    from tptorch.experiments.scenes import box_pose, planning_scene, resting_projection
     from tptorch.planning import load_task
     from tptorch.planning.decision import _slots, rough_estimate
     from tptorch.planning.optimize import optimize_free_parameters
 
-    config = load_config("configs/scene.yaml")
-    skills = _skills(args.skills)
     g = torch.Generator().manual_seed(args.seed)
     n = args.scenes
     on_platform = torch.rand(n, generator=g) < 0.3
@@ -131,7 +197,7 @@ def main() -> None:
     y = torch.where(on_platform, 0.21 + 0.2 * torch.rand(n, generator=g), -0.15 + 0.3 * torch.rand(n, generator=g))
     poses = box_pose(config, x, y, (torch.rand(n, generator=g) - 0.5))
     project = resting_projection(config)
-    result = {"scenes_per_task": n, "baseline_scenes_per_task": args.baseline_scenes, "torch_threads": 1}
+    result = {}
     ours_t = base_t = 0.0
     ours_c, base_c, ours_c_same = [], [], []
     for key, path in paper.TASK_FILES.items():
@@ -163,24 +229,7 @@ def main() -> None:
     result["ours_minus_baseline_confidence_mean"] = result["ours_confidence_mean"] - result["baseline_confidence_mean"]
     result["ours_confidence_mean_all_scenes"] = float(torch.cat(ours_c).mean())
     result["ours_not_worse_fraction"] = float((torch.cat(ours_c_same) >= torch.cat(base_c) - 1e-6).double().mean())
-    if args.confidence_scenes:
-        from tptorch.planning.batch import fixed_confidences
-
-        task = load_task(paper.TASK_FILES["task2"])
-        cposes = _random_poses(config, args.confidence_scenes, args.seed + 1)
-        robot, objects = planning_scene(config, cposes)
-        fixed_confidences(task, skills, robot[:64], {k: v[:64] for k, v in objects.items()})  # warm-up
-        t = time.perf_counter()
-        fixed_confidences(task, skills, robot, objects)
-        result["confidence_only_scenes"] = args.confidence_scenes
-        result["confidence_only_scenes_per_s"] = round(args.confidence_scenes / (time.perf_counter() - t))
-    if args.stream_scenes:
-        result.update(_stream(args, config, skills))
-    if args.grid:
-        hm = paper.heatmaps(skills, config, grid=args.grid, out_dir="outputs/benchmark", seed=args.seed)
-        result["heatmap_grid"] = args.grid
-        result["heatmap_s"] = hm["total_s"]
-    print(json.dumps(result))
+    return result
 
 
 if __name__ == "__main__":
