@@ -144,9 +144,11 @@ def test_bounded_search_stops_only_at_the_bound(library, config):
         optimize_free_parameters(sks, robot, objects, slots, init, bound_tolerance=-1.0, **opts)
 
 
-def test_shared_plan_scenes_equal_plan_task_per_chunk(library, config):
-    """The shared (many-scene) path: every streamed line is plan_task's decision on its chunk with
-    the shared starts, the refinement and the bound, scene index first."""
+@pytest.mark.parametrize("search", [True, False])
+def test_shared_plan_scenes_equal_plan_task_per_chunk(library, config, search):
+    """The shared (many-scene) path, with and without the insertion search: every streamed line is
+    plan_task's decision on its chunk with the shared starts, the refinement and the bound, scene
+    index first."""
     from tptorch.planning import batch
 
     task = load_task("configs/tasks/task2.yaml")
@@ -154,9 +156,10 @@ def test_shared_plan_scenes_equal_plan_task_per_chunk(library, config):
     project = resting_projection(config)
     robot, objects = planning_scene(config, poses)
     out = list(plan_scenes(task, library, robot, objects, chunk=16, share=True, label="o", progress=False,
-                           seed=2, project=project))
+                           seed=2, project=project, search=search))
     assert [js["scene"] for js in out] == list(range(30)) and all(next(iter(js)) == "scene" for js in out)
-    options = dict(project=project, bound_tolerance=batch.BOUND_TOLERANCE)
+    assert len(out[0]["candidates"]) == (4 if search else 2)
+    options = dict(project=project, bound_tolerance=batch.BOUND_TOLERANCE, search=search)
     candidates = batch._shared_candidates(task, library, robot, objects, 2, options)
     for k, i0 in enumerate((0, 16)):
         i1 = min(30, i0 + 16)

@@ -70,8 +70,9 @@ def plan_scenes(
             scenes), as the Fig. 3 heatmaps do: a full search on :data:`SHARE_COARSE_SCENES`
             scenes spread over the input gives a set of distinct optima; every scene then starts
             from the best of its own estimate and those, refined by a short search
-            (:data:`REFINE`). Only with ``method="search"`` and when every candidate sequence has
-            the same number of free slots. Both searches stop, scene by scene, within
+            (:data:`REFINE`). Only with ``method="search"`` (with or without the insertion
+            search, ``search=False``) and when every candidate sequence has the same number of
+            free slots. Both searches stop, scene by scene, within
             :data:`BOUND_TOLERANCE` of the bound that no free parameter can exceed.
         progress: show a tqdm bar on stderr.
         seed: the search's generator seed; chunk k uses ``seed + k`` (so results do not depend
@@ -88,7 +89,7 @@ def plan_scenes(
     N = _batch_size(robot, objects)
     if share is None:
         share = N >= SHARE_MIN_SCENES
-    if share and plan_options.get("search", True) and plan_options.get("method", "search") == "search":
+    if share and plan_options.get("method", "search") == "search":  # with or without the insertion search
         plan_options = {"bound_tolerance": BOUND_TOLERANCE, **plan_options}
         candidates = _shared_candidates(task, skills, robot, objects, seed, plan_options)
         if candidates is not None:
