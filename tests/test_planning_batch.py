@@ -175,8 +175,8 @@ def test_shared_plan_scenes_equal_plan_task_per_chunk(library, config, search):
 
 
 def test_shared_skill_evaluations_reuse_only_identical_inputs(library, config):
-    """The memo returns a skill's stored result for the very same (unmodified) state tensors, and
-    recomputes for equal values in other tensors and after an in-place change."""
+    """The memo returns a skill's stored result for state tensors of the same values (also other
+    tensors, also after a copy), and recomputes after an in-place change and outside the block."""
     from unittest import mock
 
     from tptorch.planning.sequence import shared_skill_evaluations
@@ -193,16 +193,17 @@ def test_shared_skill_evaluations_reuse_only_identical_inputs(library, config):
 
     with mock.patch.object(type(sks[0]), "evaluate", counted), shared_skill_evaluations():
         first = evaluate_sequence(sks, robot, objects, validate=False)
-        again = evaluate_sequence(sks, robot.detach(), dict(objects), validate=False)  # same memory: reused
-        assert calls == ["grasp_side", "insert"]
+        again = evaluate_sequence(sks, robot.clone(), {k: v.clone() for k, v in objects.items()}, validate=False)
+        assert calls == ["grasp_side", "insert"]  # equal values: reused
         assert again.terms[0] is first.terms[0] and torch.equal(again.confidence, ref.confidence)
-        evaluate_sequence(sks, robot.clone(), objects, validate=False)  # equal values, new memory
+        evaluate_sequence(sks, robot + 1e-9, objects, validate=False)  # other values
         assert calls == ["grasp_side", "insert"] * 2
         moved = robot.clone()
         before = evaluate_sequence(sks[:1], moved, objects, validate=False)
+        assert len(calls) == 4  # the values of robot: reused
         moved[:, 0] += 0.05  # in place: the stored result no longer applies
         after = evaluate_sequence(sks[:1], moved, objects, validate=False)
-        assert calls[-2:] == ["grasp_side", "grasp_side"]
+        assert calls[4:] == ["grasp_side"]
         assert not torch.equal(before.confidence, after.confidence)
     calls.clear()
     with mock.patch.object(type(sks[0]), "evaluate", counted):  # outside the block: no memo

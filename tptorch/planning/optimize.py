@@ -153,8 +153,11 @@ class _Objective:
         out.objects = {k: v[index] for k, v in self.objects.items()}
         return out
 
-    def terms(self, vectors: Tensor, product_iterations=None) -> tuple[Tensor, Tensor]:
-        """``(c_a (B,), per-skill confidences from the first free step on (B, H − first))``."""
+    def terms(self, vectors: Tensor, product_iterations=None, predict_last: bool = False) -> tuple[Tensor, Tensor]:
+        """``(c_a (B,), per-skill confidences from the first free step on (B, H − first))``;
+        ``predict_last`` also predicts after the last skill (for a memo of
+        :func:`~tptorch.planning.sequence.shared_skill_evaluations` that a full evaluation at the
+        same free parameters then finds)."""
         if self.project is not None:
             vectors = self.project(vectors)
         free = [{} for _ in self.skills]
@@ -162,7 +165,7 @@ class _Objective:
         for s, slot in enumerate(self.slots):
             free[slot.step][slot.name] = poses[:, s]
         ev = evaluate_sequence(self.skills[self.first :], self.robot, self.objects, free[self.first :],
-                               product_iterations=product_iterations, validate=False, predict_last=False)
+                               product_iterations=product_iterations, validate=False, predict_last=predict_last)
         return soft_minimum(torch.cat([self.prefix, ev.per_skill], -1)), ev.per_skill
 
     def __call__(self, vectors: Tensor, product_iterations=None) -> Tensor:
@@ -264,7 +267,9 @@ def optimize_free_parameters(
     t0 = time.perf_counter()
     objective = _Objective(skills, robot, objects, slots, project=project)
     with torch.no_grad():
-        c0 = objective(init)
+        # with bound_tolerance most scenes keep their start: evaluate it in full, so that the
+        # caller's final evaluation there finds it in a shared_skill_evaluations memo
+        c0 = objective.terms(init, predict_last=bound_tolerance is not None and method == "search")[0]
     if method == "search":
         # Products that find no fixed point are reported (and counted in
         # tptorch.gaussian.PRODUCT_STATS) during the search too, never hidden.

@@ -10,6 +10,7 @@ which is never raised by appending a skill and equals c_{a_1} for a single skill
 
 from __future__ import annotations
 
+import hashlib
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass, field
@@ -26,11 +27,11 @@ _MEMO: ContextVar[Optional[dict]] = ContextVar("tptorch_skill_evaluations", defa
 @contextmanager
 def shared_skill_evaluations() -> Iterator[None]:
     """Within the block, :func:`evaluate_sequence` (with ``predict_last=True``; inputs that need
-    no gradient) evaluates a skill once per distinct input: a skill met again with the very same state tensors
-    (same memory, shape and strides, not modified in place since) returns the stored terms and
+    no gradient) evaluates a skill once per distinct input: a skill met again with state tensors
+    of the same shapes and values (a 128-bit digest of their bytes) returns the stored terms and
     prediction. Candidate sequences that share a prefix (the requested sequence and its
-    insertions, the optimiser's fixed prefix) then compute it once. The memo holds its inputs
-    alive (so that their memory is not reused) and is dropped when the block ends."""
+    insertions, the optimiser's fixed prefix, the optimiser's start and the final evaluation at
+    it) then compute it once. The memo is dropped when the block ends."""
     token = _MEMO.set({})
     try:
         yield
@@ -39,7 +40,8 @@ def shared_skill_evaluations() -> Iterator[None]:
 
 
 def _tensor_key(t: Tensor) -> tuple:
-    return (t.data_ptr(), tuple(t.shape), t.stride(), t.dtype, t._version)
+    data = t.detach().contiguous().cpu().numpy().tobytes()
+    return (tuple(t.shape), t.dtype, hashlib.blake2b(data, digest_size=16).digest())
 
 
 def soft_minimum(confidences: Tensor, dim: int = -1) -> Tensor:
@@ -130,6 +132,6 @@ def evaluate_sequence(
         per_skill.append(t.total)
         states.append((r_next, dict(o_next)))
         if key is not None:
-            memo[key] = ((r, dict(objs), dict(free[h]), skill), t, r_next, dict(o_next))  # inputs held alive
+            memo[key] = (skill, t, r_next, dict(o_next))
     per_skill = torch.stack(per_skill, -1)
     return SequenceEvaluation(soft_minimum(per_skill), per_skill, terms, states)
