@@ -159,8 +159,9 @@ def test_shared_plan_scenes_equal_plan_task_per_chunk(library, config, search):
                            seed=2, project=project, search=search))
     assert [js["scene"] for js in out] == list(range(30)) and all(next(iter(js)) == "scene" for js in out)
     assert len(out[0]["candidates"]) == (4 if search else 2)
-    options = dict(project=project, bound_tolerance=batch.BOUND_TOLERANCE, search=search)
-    candidates = batch._shared_candidates(task, library, robot, objects, 2, options)
+    options = dict(project=project, search=search)
+    candidates = batch._shared_candidates(task, library, robot, objects, 2, options)  # a full search
+    options["bound_tolerance"] = batch.BOUND_TOLERANCE
     for k, i0 in enumerate((0, 16)):
         i1 = min(30, i0 + 16)
         r, o = planning_scene(config, poses[i0:i1])

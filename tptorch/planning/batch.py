@@ -36,7 +36,7 @@ SHARE_MAX_CANDIDATES = 16
 SHARE_TOLERANCE = (0.05, 0.3)
 #: The short per-scene search after the shared start (the heatmaps' refinement).
 REFINE = {"generations": 2, "population": 12, "elites": 3, "spread": 0.5}
-#: In the shared search (coarse and per scene), a scene stops searching once its confidence is
+#: In the shared search's per-scene refinement, a scene stops searching once its confidence is
 #: this close to the bound no free parameter can exceed (the soft minimum of the skills before
 #: the first free one; ``bound_tolerance`` of :func:`tptorch.planning.optimize_free_parameters`).
 BOUND_TOLERANCE = 1e-6
@@ -72,7 +72,7 @@ def plan_scenes(
             from the best of its own estimate and those, refined by a short search
             (:data:`REFINE`). Only with ``method="search"`` (with or without the insertion
             search, ``search=False``) and when every candidate sequence has the same number of
-            free slots. Both searches stop, scene by scene, within
+            free slots. The per-scene refinement stops, scene by scene, within
             :data:`BOUND_TOLERANCE` of the bound that no free parameter can exceed.
         progress: show a tqdm bar on stderr.
         seed: the search's generator seed; chunk k uses ``seed + k`` (so results do not depend
@@ -90,10 +90,11 @@ def plan_scenes(
     if share is None:
         share = N >= SHARE_MIN_SCENES
     if share and plan_options.get("method", "search") == "search":  # with or without the insertion search
-        plan_options = {"bound_tolerance": BOUND_TOLERANCE, **plan_options}
+        # the coarse search runs in full (its optima are every scene's starts); the per-scene
+        # refinement stops at the bound
         candidates = _shared_candidates(task, skills, robot, objects, seed, plan_options)
         if candidates is not None:
-            plan_options = dict(plan_options, candidates=candidates, **REFINE)
+            plan_options = dict({"bound_tolerance": BOUND_TOLERANCE}, **plan_options, candidates=candidates, **REFINE)
     bar = None
     if progress:
         from tqdm import tqdm
