@@ -591,6 +591,10 @@ def component_log_prob(model: TPGMM, x: Tensor) -> Tensor:
     data spread over the component width: harmless in float64).
     """
     R, K, P, A, D, _, mu, cov, active = _flat(model)
+    if model.manifold.is_flat:
+        fast = _flat_logits(model, x, with_weights=False)
+        if fast is not None:
+            return fast.transpose(0, 1).reshape(*model.batch_shape, x.shape[0], K)
     L = torch.linalg.cholesky(cov)  # (R, K, P, D, D)
     half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (R, K, P)
     N = x.shape[0]
@@ -678,6 +682,48 @@ def _flat_features(x: Tensor):
     return out
 
 
+def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
+    """The flat manifolds' log-densities (plus log-weights when ``with_weights``) as
+    ``(N, R, K)`` from the compiled weights of the quadratic form (:func:`tptorch._em_kernels.flat_e_weights`)
+    and ONE matrix product; None where the compiled kernels cannot stand in (autograd, dtype,
+    disabled) or a covariance is not positive definite (the torch path then raises)."""
+    from .. import _em_kernels
+
+    if not _em_kernels.usable(x, model.means, model.covs, model.log_weights):
+        return None
+    R, K, P, A, D, log_w, mu, cov, active = _flat(model)
+    F = D * (D + 1) // 2 + D
+    centre, _, _, feats = _flat_features(x)
+    W = torch.empty(P * F, R * K, dtype=x.dtype)
+    const = torch.empty(R * K, dtype=x.dtype)
+    bad = _em_kernels.flat_e_weights(mu.reshape(R * K, P, D).contiguous().numpy(),
+                                     cov.reshape(R * K, P, D, D).contiguous().numpy(),
+                                     centre.contiguous().numpy(), log_w.reshape(-1).contiguous().numpy(),
+                                     active.reshape(-1).contiguous().numpy(), with_weights, W.numpy(), const.numpy())
+    if bad >= 0:
+        return None
+    return torch.addmm(const, feats, W).view(x.shape[0], R, K)
+
+
+def _flat_e_step(model: TPGMM, x: Tensor):
+    """:func:`e_step` on flat manifolds with the compiled kernels: the same responsibilities in
+    probability space (one exponential per entry; the floors give the same zeros), or None."""
+    logits = _flat_logits(model, x, with_weights=True)
+    if logits is None:
+        return None
+    top = logits.amax(-1, keepdim=True)  # (N, R, 1)
+    if not math.isfinite(float(top.sum())):  # a sample impossible under every component: torch path
+        return None
+    p = logits.sub_(top).exp_()
+    total = p.sum(-1, keepdim=True)
+    loglik = (top + total.log()).squeeze(-1)
+    resp = torch.threshold_(p.div_(total), math.exp(NUMERICS.log_zero), 0.0)
+    b, N, K = model.batch_shape, x.shape[0], model.n_components
+    if len(b):
+        return resp.transpose(0, 1).reshape(*b, N, K), loglik.transpose(0, 1).reshape(*b, N)
+    return resp.view(N, K), loglik.view(N)
+
+
 def e_step(model: TPGMM, x: Tensor):
     """Responsibilities and per-sample log-likelihoods.
 
@@ -685,6 +731,10 @@ def e_step(model: TPGMM, x: Tensor):
     (padded ones exactly 0); log-responsibilities are clamped at ``NUMERICS.log_floor`` before
     ``exp``, and those below ``NUMERICS.log_zero`` give exactly 0.
     """
+    if model.manifold.is_flat:
+        fast = _flat_e_step(model, x)
+        if fast is not None:
+            return fast
     logp = component_log_prob(model, x) + model.log_weights.unsqueeze(-2)
     loglik = torch.logsumexp(logp, -1)
     log_resp = (logp - loglik.unsqueeze(-1)).clamp(min=NUMERICS.log_floor)
@@ -724,6 +774,10 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     ridge included. Returns :class:`TPGMMParameters`; ``model`` is not modified.
     """
     M = model.manifold
+    if M.is_flat:
+        fast = _flat_m_step(model, x, resp, ridge)
+        if fast is not None:
+            return fast
     R, K, P, A, D, _, mu_old, cov_old, active = _flat(model)
     N = x.shape[0]
     resp = resp.reshape(R, N, K)
@@ -786,6 +840,34 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     b = model.batch_shape
     return TPGMMParameters(log_w.reshape(*b, K), M.canonicalize(mu).reshape(*b, K, P, A),
                            cov.reshape(*b, K, P, D, D))
+
+
+def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Optional[TPGMMParameters]:
+    """:func:`m_step` on flat manifolds with the compiled kernels: the weighted sums of the
+    features in ONE matrix product, the moments, ridge and weights in
+    :func:`tptorch._em_kernels.flat_m_step`; None where the kernels cannot stand in."""
+    from .. import _em_kernels
+
+    if not _em_kernels.usable(x, resp, model.means, model.covs):
+        return None
+    R, K, P, A, D, _, mu_old, cov_old, active = _flat(model)
+    N = x.shape[0]
+    F = D * (D + 1) // 2 + D
+    centre, _, _, feats = _flat_features(x)
+    r3 = resp.reshape(R, N, K)
+    S = r3[0].T @ feats if R == 1 else torch.matmul(r3.transpose(1, 2), feats)  # (R, K, P F)
+    s0 = r3.sum(1)  # (R, K)
+    ridge_t = _resolve_ridge(ridge, model.manifold, x).contiguous()
+    log_w = torch.empty(R * K, dtype=x.dtype)
+    mu = torch.empty(R * K, P, D, dtype=x.dtype)
+    cov = torch.empty(R * K, P, D, D, dtype=x.dtype)
+    _em_kernels.flat_m_step(S.reshape(R * K, P, F).numpy(), s0.reshape(-1).contiguous().numpy(),
+                            centre.contiguous().numpy(), ridge_t.numpy(), float(N),
+                            mu_old.reshape(R * K, P, D).contiguous().numpy(),
+                            cov_old.reshape(R * K, P, D, D).contiguous().numpy(),
+                            active.reshape(-1).contiguous().numpy(), log_w.numpy(), mu.numpy(), cov.numpy())
+    b = model.batch_shape
+    return TPGMMParameters(log_w.view(*b, K), mu.view(*b, K, P, A), cov.view(*b, K, P, D, D))
 
 
 def _gaussian_term(cov: Tensor, scatter: Tensor) -> Tensor:

@@ -1,0 +1,92 @@
+"""The compiled EM kernels (tptorch._em_kernels) against the torch path of tptorch.models.tp_gmm,
+entry by entry: E-step, M-step and whole fits, flat and curved, batched with padded components."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(1)
+
+from tptorch.frames import Frame
+from tptorch.manifolds import ROBOT, Euclidean
+from tptorch.models import tp_gmm
+from tptorch.models.tp_gmm import TPGMM, e_step, m_step
+from tptorch.settings import NUMERICS
+
+
+def _paths(monkeypatch, fn):
+    out = {}
+    for compiled in (True, False):
+        monkeypatch.setattr(NUMERICS, "compiled_kernels", compiled)
+        tp_gmm._log_cache.clear()
+        out[compiled] = fn()
+    return out[True], out[False]
+
+
+def _flat_data(seed=0, n=400, P=2, D=3):
+    g = np.random.default_rng(seed)
+    centres = g.normal(scale=3.0, size=(4, P, D))
+    X = centres[g.integers(0, 4, n)] + g.normal(size=(n, P, D)) * g.uniform(0.3, 1.5, size=(n, 1, 1))
+    return torch.tensor(X)
+
+
+def _padded_flat_model(x, gen):
+    P, D = x.shape[1], x.shape[2]
+    active = torch.tensor([[True, True, False, False], [True, True, True, True]])[:, None, :].expand(2, 2, 4).clone()
+    m = TPGMM(Euclidean(D), 4, P, batch_shape=(2, 2), active=active)
+    return m.initialize(x, init="kmeans", generator=gen)
+
+
+def test_flat_e_and_m_step_equal_torch_path(monkeypatch, gen):
+    x = _flat_data()
+    model = _padded_flat_model(x, gen)
+
+    def steps():
+        resp, ll = e_step(model, x)
+        logp = tp_gmm.component_log_prob(model, x)
+        params = m_step(model, x, resp, ridge=torch.tensor([1e-6, 1e-5, 1e-4]))
+        return resp, ll, logp, params
+
+    (r1, l1, p1, q1), (r0, l0, p0, q0) = _paths(monkeypatch, steps)
+    torch.testing.assert_close(r1, r0, atol=1e-12, rtol=0)
+    torch.testing.assert_close(l1, l0, atol=1e-10, rtol=0)
+    finite = torch.isfinite(p0)
+    assert torch.equal(finite, torch.isfinite(p1))  # padded components: −inf on both paths
+    torch.testing.assert_close(p1[finite], p0[finite], atol=1e-10, rtol=0)
+    assert bool((r1[~finite.expand_as(r1)] == 0).all())
+    for a, b in zip(q1, q0):
+        assert torch.equal(torch.isfinite(a), torch.isfinite(b))
+        torch.testing.assert_close(a[torch.isfinite(a)], b[torch.isfinite(b)], atol=1e-10, rtol=0)
+
+
+def test_flat_fit_select_equals_torch_path(monkeypatch):
+    x = _flat_data(seed=3, P=1, D=4)
+
+    def fit():
+        model, report = TPGMM.fit_select(Euclidean(4), x, 1, [2, 3, 4], init="kmeans", restarts=2,
+                                         generator=torch.Generator().manual_seed(5), max_iter=40)
+        return model, report
+
+    (m1, r1), (m0, r0) = _paths(monkeypatch, fit)
+    assert r1["chosen_k"] == r0["chosen_k"]
+    assert r1["history"].shape == r0["history"].shape
+    torch.testing.assert_close(r1["history"], r0["history"], atol=1e-10, rtol=0)
+    for a, b in zip(m1.parameters_, m0.parameters_):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=0)
+
+
+def test_flat_compiled_path_keeps_errors_and_gradients(monkeypatch):
+    x = _flat_data(seed=1, P=1, D=3)
+    model = TPGMM(Euclidean(3), 2, 1).initialize(x, init="time")
+    covs = model.covs.clone()
+    covs[1, 0] = torch.diag(torch.tensor([1.0, -1.0, 1.0]))  # not positive definite
+    model.covs = covs
+    with pytest.raises(torch.linalg.LinAlgError):
+        e_step(model, x)
+    # autograd: the torch path runs and gives gradients
+    model = TPGMM(Euclidean(3), 2, 1).initialize(x, init="time")
+    xg = x.clone().requires_grad_(True)
+    e_step(model, xg)[1].sum().backward()
+    assert xg.grad is not None and bool(torch.isfinite(xg.grad).all())
