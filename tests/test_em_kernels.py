@@ -90,3 +90,75 @@ def test_flat_compiled_path_keeps_errors_and_gradients(monkeypatch):
     xg = x.clone().requires_grad_(True)
     e_step(model, xg)[1].sum().backward()
     assert xg.grad is not None and bool(torch.isfinite(xg.grad).all())
+
+
+def _robot_data(gen, n=150):
+    from tptorch.manifolds.quaternion import rotvec_to_quat
+
+    t = torch.linspace(0, 1, n)
+    pos = torch.stack([0.3 * torch.cos(2 * t), 0.3 * torch.sin(2 * t), 0.2 * t], -1) + 0.01 * torch.randn(n, 3, generator=gen)
+    # rotations up to ~2.5 rad, some near the identity (the Taylor branch of the log)
+    rv = torch.stack([2.5 * t, torch.zeros_like(t), t], -1) + 0.05 * torch.randn(n, 3, generator=gen)
+    rv[:10] *= 1e-3
+    robot = torch.cat([pos, rotvec_to_quat(rv), 0.04 + 0.01 * torch.randn(n, 1, generator=gen)], -1)
+    frames = Frame.from_pose(torch.tensor([[0.0, 0, 0, 1, 0, 0, 0], [0.4, 0.1, 0, 0.8, 0, 0.6, 0]]))
+    return frames.apply_inverse(robot[:, None, :]), t.clamp(max=0.999)
+
+
+def test_tangent_e_and_m_step_equal_torch_path(monkeypatch, gen):
+    x, phase = _robot_data(gen)
+    active = torch.tensor([[True, True, True, False], [True, True, True, True]])
+    model = TPGMM(ROBOT, 4, 2, batch_shape=(2,), active=active)
+    model.initialize(x, init="time", phase=phase)
+
+    def steps():
+        resp, ll = e_step(model, x)
+        logp = tp_gmm.component_log_prob(model, x)
+        warm = m_step(model, x, resp)
+        cold = m_step(model, x, resp, warm_start=False)
+        return resp, ll, logp, warm, cold
+
+    (r1, l1, p1, w1, c1), (r0, l0, p0, w0, c0) = _paths(monkeypatch, steps)
+    torch.testing.assert_close(r1, r0, atol=1e-12, rtol=0)
+    torch.testing.assert_close(l1, l0, atol=1e-10, rtol=0)
+    finite = torch.isfinite(p0)
+    assert torch.equal(finite, torch.isfinite(p1))
+    torch.testing.assert_close(p1[finite], p0[finite], atol=1e-10, rtol=0)
+    for q1, q0 in ((w1, w0), (c1, c0)):
+        for a, b in zip(q1, q0):
+            assert torch.equal(torch.isfinite(a), torch.isfinite(b))
+            torch.testing.assert_close(a[torch.isfinite(a)], b[torch.isfinite(b)], atol=1e-10, rtol=0)
+
+
+def test_tangent_logs_equal_manifold_log(gen):
+    """The fused log loop against the manifold's own (torch) log, padded components zero."""
+    from tptorch import _em_kernels
+
+    x, _ = _robot_data(gen, n=60)
+    mu = ROBOT.exp(ROBOT.identity((3, 2)), 0.5 * torch.randn(3, 2, 7, generator=gen))
+    mu[1, 0, 3:7] = x[5, 0, 3:7]  # a mean on a data point: the zero rotation
+    active = torch.tensor([True, False, True])
+    qa, qt, fa, ft, D = ROBOT.kernel_layout
+    v = torch.empty(3, 2, D, 60)
+    _em_kernels.tangent_logs(x.contiguous().numpy(), mu.numpy(), active.numpy(), qa, qt, fa, ft, v.numpy())
+    with torch.no_grad():
+        ref = torch.cat([f.log(a, b) for f, a, b in zip(ROBOT.factors, ROBOT.split_point(mu[:, :, None]),
+                                                          ROBOT.split_point(x.transpose(0, 1)[None]))], -1)
+    got = v.transpose(-1, -2)
+    torch.testing.assert_close(got[active], ref[active], atol=1e-12, rtol=0)
+    assert bool((got[1] == 0).all())
+
+
+def test_tangent_fit_select_equals_torch_path_and_never_decreases(monkeypatch, gen):
+    x, phase = _robot_data(gen, n=200)
+
+    def fit():
+        model, report = TPGMM.fit_select(ROBOT, x, 2, [2, 3, 5], phase=phase, max_iter=25, tol=0.0)
+        return model, report
+
+    (m1, r1), (m0, r0) = _paths(monkeypatch, fit)
+    assert r1["chosen_k"] == r0["chosen_k"]
+    torch.testing.assert_close(r1["history"], r0["history"], atol=1e-10, rtol=0)
+    assert bool((r1["history"].diff(dim=0) >= -1e-12).all())  # generalised EM: monotone
+    for a, b in zip(m1.parameters_, m0.parameters_):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=0)

@@ -10,10 +10,10 @@ do all the small work of one step in one compiled call, per component and frame,
 formulas as the torch code of :mod:`tptorch.models.tp_gmm` (the tests compare both paths entry
 by entry); the products over samples stay in torch (BLAS).
 
-Curved manifolds (R^n × S^3 × R^m with one S^3 factor): :func:`tangent_e_step` fuses the log
-maps of every (component, frame, sample) with the whitening by the Cholesky factor, and
-:func:`tangent_m_step` fuses the warm-started Karcher step, the log maps at the new means and
-both scatter matrices, so no (K, P, N, D) tensor of tangent vectors goes through torch.
+Curved manifolds (R^n × S^3 × R^m with one S^3 factor): :func:`tangent_logs` computes the log
+maps of every (component, frame, sample) in one loop, :func:`tangent_log_density` whitens them
+by the Cholesky factors and sums the frames, and :func:`weighted_moments` gives the Karcher step
+and the scatter matrices of the M-step: no batched torch product over (K, P, N, D) tensors.
 
 Same conditions as :mod:`tptorch._kernels` (float64 CPU tensors, no autograd,
 ``NUMERICS.compiled_kernels``).
@@ -25,9 +25,13 @@ import math
 
 import numpy as np
 
-from ._kernels import AVAILABLE, _jit, _relative_rotvec, _rotvec_quat, usable  # noqa: F401
+from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _jit, numba, usable  # noqa: F401
 
-__all__ = ["AVAILABLE", "usable", "flat_e_weights", "flat_m_step"]
+# Sums over samples in any order (vectorised; changes rounding only), as tptorch._kernels._dot.
+_jit_sum = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"}) if AVAILABLE else _jit
+
+__all__ = ["AVAILABLE", "usable", "flat_e_weights", "flat_m_step", "tangent_logs", "tangent_log_density",
+           "weighted_moments", "keep_blocks"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _EPS10 = 10.0 * np.finfo(np.float64).eps
@@ -170,4 +174,140 @@ def flat_m_step(S, s0, centre, ridge, n_samples, mu_old, cov_old, active, log_w,
                     cov[c, p, i, j] = v
                     cov[c, p, j, i] = v
                     t += 1
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Curved manifolds: R^n × S^3 × R^m with one S^3 factor (the layout of tptorch._kernels.log)
+# --------------------------------------------------------------------------------------------
+
+
+@_jit
+def tangent_logs(x, mu, active, qa, qt, flat_a, flat_t, v):
+    """v[c, p, :, n] = log(mu[c, p], x[n, p]) for x (N, P, A), mu (C, P, A) → v (C, P, D, N)
+    (sample index last, for the vectorised sums below); zeros for inactive components. The same
+    arithmetic as :func:`tptorch._kernels.manifold_log` (differences on flat factors,
+    Log(x ⊗ μ⁻¹) on the hemisphere w ≥ 0), looped without index arrays."""
+    N, P, A = x.shape
+    C = mu.shape[0]
+    D = v.shape[2]
+    nf = flat_t.shape[0]
+    for c in range(C):
+        if not active[c]:
+            for p in range(P):
+                for d in range(D):
+                    for n in range(N):
+                        v[c, p, d, n] = 0.0
+            continue
+        for p in range(P):
+            m = mu[c, p]
+            o = v[c, p]
+            for k in range(nf):
+                a = flat_a[k]
+                t = flat_t[k]
+                ma = m[a]
+                for n in range(N):
+                    o[t, n] = x[n, p, a] - ma
+            bw, bx, by, bz = m[qa], -m[qa + 1], -m[qa + 2], -m[qa + 3]
+            for n in range(N):
+                y = x[n, p]
+                aw, ax, ay, az = y[qa], y[qa + 1], y[qa + 2], y[qa + 3]
+                w = aw * bw - ax * bx - ay * by - az * bz
+                qx = aw * bx + ax * bw + ay * bz - az * by
+                qy = aw * by - ax * bz + ay * bw + az * bx
+                qz = aw * bz + ax * by - ay * bx + az * bw
+                if w < 0.0:
+                    w, qx, qy, qz = -w, -qx, -qy, -qz
+                sq = qx * qx + qy * qy + qz * qz
+                if sq < _SMALL_SINE_SQ:
+                    t = sq / (w * w)
+                    f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
+                else:
+                    nn = math.sqrt(sq)
+                    f = 2.0 * math.atan2(nn, w) / nn
+                o[qt, n] = f * qx
+                o[qt + 1, n] = f * qy
+                o[qt + 2, n] = f * qz
+    return 0
+
+
+@_jit_sum
+def tangent_log_density(v, cov, log_w, active, with_weights, logp):
+    """log Π_p N(v[c, p, :, n] | 0, Σ[c, p]) (+ log_w[c] when ``with_weights``) → logp (N, C),
+    −inf for inactive components; v (C, P, D, N) tangent vectors at the means (sample index
+    last), cov (C, P, D, D). Returns the index of the first covariance that is not positive
+    definite, or −1."""
+    C, P, D, N = v.shape
+    L = np.empty((D, D))
+    Li = np.empty((D, D))
+    z = np.empty(N)
+    acc = np.empty(N)
+    for c in range(C):
+        if not active[c]:
+            for n in range(N):
+                logp[n, c] = -np.inf
+            continue
+        const = -0.5 * P * D * _LOG_2PI
+        for n in range(N):
+            acc[n] = 0.0
+        for p in range(P):
+            if not _cholesky(cov[c, p], L, D):
+                return c
+            for i in range(D):
+                const -= math.log(L[i, i])
+            _lower_inverse(L, Li, D)
+            u = v[c, p]
+            for i in range(D):
+                for n in range(N):
+                    z[n] = 0.0
+                for j in range(i + 1):
+                    lij = Li[i, j]
+                    uj = u[j]
+                    for n in range(N):
+                        z[n] += lij * uj[n]
+                for n in range(N):
+                    acc[n] += z[n] * z[n]
+        if with_weights:
+            const += log_w[c]
+        for n in range(N):
+            logp[n, c] = const - 0.5 * acc[n]
+    return -1
+
+
+@_jit_sum
+def weighted_moments(w, v, first, second):
+    """first[c, p] = Σ_n w[c, n] v[c, p, :, n], second[c, p] = Σ_n w[c, n] v[c, p, :, n] v[c, p, :, n]ᵀ
+    for w (C, N), v (C, P, D, N)."""
+    C, P, D, N = v.shape
+    wv = np.empty(N)
+    for c in range(C):
+        wc = w[c]
+        for p in range(P):
+            u = v[c, p]
+            for i in range(D):
+                ui = u[i]
+                s = 0.0
+                for n in range(N):
+                    a = wc[n] * ui[n]
+                    wv[n] = a
+                    s += a
+                first[c, p, i] = s
+                for j in range(i + 1):
+                    uj = u[j]
+                    t = 0.0
+                    for n in range(N):
+                        t += wv[n] * uj[n]
+                    second[c, p, i, j] = t
+                    second[c, p, j, i] = t
+    return 0
+
+
+@_jit
+def keep_blocks(keep, src, dst):
+    """dst[c, p] = src[c, p] wherever keep[c, p] (in place; blocks (D, N))."""
+    C, P = keep.shape
+    for c in range(C):
+        for p in range(P):
+            if keep[c, p]:
+                dst[c, p, :, :] = src[c, p, :, :]
     return 0

@@ -591,10 +591,9 @@ def component_log_prob(model: TPGMM, x: Tensor) -> Tensor:
     data spread over the component width: harmless in float64).
     """
     R, K, P, A, D, _, mu, cov, active = _flat(model)
-    if model.manifold.is_flat:
-        fast = _flat_logits(model, x, with_weights=False)
-        if fast is not None:
-            return fast.transpose(0, 1).reshape(*model.batch_shape, x.shape[0], K)
+    fast = _compiled_logits(model, x, with_weights=False)
+    if fast is not None:
+        return fast.transpose(0, 1).reshape(*model.batch_shape, x.shape[0], K)
     L = torch.linalg.cholesky(cov)  # (R, K, P, D, D)
     half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (R, K, P)
     N = x.shape[0]
@@ -639,25 +638,44 @@ def _data_logs(manifold: Manifold, mu: Tensor, x: Tensor, active: Tensor) -> Ten
     the M-step after it need the same tangent vectors at the same means (read-only)."""
     R, K, P, A = mu.shape
     tracked = torch.is_grad_enabled() and (mu.requires_grad or x.requires_grad)
-    key = (repr(manifold), mu.data_ptr(), mu._version, tuple(mu.shape), x.data_ptr(), x._version, tuple(x.shape),
-           active.data_ptr(), active._version)
-    owners = tuple(t if t._base is None else t._base for t in (mu, x))  # views die, their bases persist
+    key, owners = _log_key(manifold, mu, x, active)
     hit = _log_cache.get("entry")
     if not tracked and hit is not None and hit[0] == key and all(r() is o for r, o in zip(hit[2], owners)):
         return hit[1]
     xt = x.transpose(0, 1)  # (P, N, A)
     flat_active = active.reshape(R * K)
-    if bool(flat_active.all()):
+    from .. import _em_kernels
+
+    if manifold.kernel_layout is not None and not tracked and _em_kernels.usable(mu, x):
+        qa, qt, flat_a, flat_t, D = manifold.kernel_layout
+        vt = torch.empty(R, K, P, D, x.shape[0], dtype=x.dtype)  # sample index last (the kernels' sums)
+        _em_kernels.tangent_logs(x.contiguous().numpy(), mu.reshape(R * K, P, A).contiguous().numpy(),
+                                 flat_active.contiguous().numpy(), qa, qt, flat_a, flat_t, vt.view(R * K, P, D, -1).numpy())
+        v = vt.transpose(-1, -2)
+    elif bool(flat_active.all()):
         v = manifold.log(mu.unsqueeze(-2), xt)
     else:
         idx = flat_active.nonzero().squeeze(-1)
         v_active = manifold.log(mu.reshape(R * K, P, A)[idx].unsqueeze(-2), xt)  # (n_active, P, N, D)
         v = v_active.new_zeros(R * K, *v_active.shape[1:]).index_copy(0, idx, v_active).view(R, K, P, *v_active.shape[2:])
     if not tracked:
-        import weakref
-
-        _log_cache["entry"] = (key, v, tuple(weakref.ref(o) for o in owners))
+        _store_logs(manifold, mu, x, active, v)
     return v
+
+
+def _log_key(manifold: Manifold, mu: Tensor, x: Tensor, active: Tensor):
+    key = (repr(manifold), mu.data_ptr(), mu._version, tuple(mu.shape), x.data_ptr(), x._version, tuple(x.shape),
+           active.data_ptr(), active._version)
+    owners = tuple(t if t._base is None else t._base for t in (mu, x))  # views die, their bases persist
+    return key, owners
+
+
+def _store_logs(manifold: Manifold, mu: Tensor, x: Tensor, active: Tensor, v: Tensor) -> None:
+    """Keep ``v = log(μ, x)`` as :func:`_data_logs`' last result for these exact tensors."""
+    import weakref
+
+    key, owners = _log_key(manifold, mu, x, active)
+    _log_cache["entry"] = (key, v, tuple(weakref.ref(o) for o in owners))
 
 
 _feature_cache: dict = {}
@@ -705,10 +723,37 @@ def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Ten
     return torch.addmm(const, feats, W).view(x.shape[0], R, K)
 
 
-def _flat_e_step(model: TPGMM, x: Tensor):
-    """:func:`e_step` on flat manifolds with the compiled kernels: the same responsibilities in
-    probability space (one exponential per entry; the floors give the same zeros), or None."""
-    logits = _flat_logits(model, x, with_weights=True)
+def _curved_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
+    """Curved manifolds with a compiled layout (one S^3 factor): log-densities (plus log-weights
+    when ``with_weights``) ``(N, R, K)`` from the tangent vectors of :func:`_data_logs` whitened in
+    :func:`tptorch._em_kernels.tangent_log_density`; None where the kernels cannot stand in."""
+    from .. import _em_kernels
+
+    M = model.manifold
+    if M.kernel_layout is None or not _em_kernels.usable(x, model.means, model.covs, model.log_weights):
+        return None
+    R, K, P, A, D, log_w, mu, cov, active = _flat(model)
+    v = _data_logs(M, mu, x, active)  # (R, K, P, N, D)
+    N = x.shape[0]
+    logp = torch.empty(N, R * K, dtype=x.dtype)
+    bad = _em_kernels.tangent_log_density(v.transpose(-1, -2).reshape(R * K, P, D, N).contiguous().numpy(), cov.reshape(R * K, P, D, D).contiguous().numpy(),
+                                          log_w.reshape(-1).contiguous().numpy(), active.reshape(-1).contiguous().numpy(),
+                                          with_weights, logp.numpy())
+    if bad >= 0:
+        return None
+    return logp.view(N, R, K)
+
+
+def _compiled_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
+    if model.manifold.is_flat:
+        return _flat_logits(model, x, with_weights=with_weights)
+    return _curved_logits(model, x, with_weights=with_weights)
+
+
+def _compiled_e_step(model: TPGMM, x: Tensor):
+    """:func:`e_step` with the compiled kernels: the same responsibilities in probability space
+    (one exponential per entry; the floors give the same zeros), or None."""
+    logits = _compiled_logits(model, x, with_weights=True)
     if logits is None:
         return None
     top = logits.amax(-1, keepdim=True)  # (N, R, 1)
@@ -731,10 +776,9 @@ def e_step(model: TPGMM, x: Tensor):
     (padded ones exactly 0); log-responsibilities are clamped at ``NUMERICS.log_floor`` before
     ``exp``, and those below ``NUMERICS.log_zero`` give exactly 0.
     """
-    if model.manifold.is_flat:
-        fast = _flat_e_step(model, x)
-        if fast is not None:
-            return fast
+    fast = _compiled_e_step(model, x)
+    if fast is not None:
+        return fast
     logp = component_log_prob(model, x) + model.log_weights.unsqueeze(-2)
     loglik = torch.logsumexp(logp, -1)
     log_resp = (logp - loglik.unsqueeze(-1)).clamp(min=NUMERICS.log_floor)
@@ -773,6 +817,8 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     its term of the EM objective (a generalised EM step): the log-likelihood never decreases,
     ridge included. Returns :class:`TPGMMParameters`; ``model`` is not modified.
     """
+    from .. import _em_kernels
+
     M = model.manifold
     if M.is_flat:
         fast = _flat_m_step(model, x, resp, ridge)
@@ -811,13 +857,16 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
         tol = NUMERICS.iteration_tolerance if tol is None else tol
         v_start = _data_logs(M, mu, x, active)  # (R, K, P, N, D); the E-step's when warm
         v = v_start
-        for _ in range(max_iter):
-            step = (wp.unsqueeze(-2) @ v).squeeze(-2)  # (R, K, P, D)
+        moments = _compiled_moments if _em_kernels.usable(w, v_start) else _torch_moments
+        step, scatter_start = moments(w, v_start)
+        for it in range(max_iter):
+            if it:
+                step = moments(w, v)[0]
             mu = M.exp(mu, step)
             v = _data_logs(M, mu, x, active)
             if float(step.abs().amax()) < tol:
                 break
-        scatter = (wp.unsqueeze(-1) * v).transpose(-1, -2) @ v
+        scatter = moments(w, v)[1] if max_iter else scatter_start
         cov = scatter
     r = _resolve_ridge(ridge, M, cov)
     cov = cov + torch.diag_embed(r.expand(*cov.shape[:-1]))
@@ -828,7 +877,7 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
         # objective Q; elsewhere keep the old one. Then Q never decreases, hence neither does
         # the log-likelihood. Per unit responsibility the term is -log det Σ - tr(Σ⁻¹ S) (+ const),
         # S the weighted scatter of the data in the tangent space at the mean.
-        scatter_old = (wp.unsqueeze(-1) * v_start).transpose(-1, -2) @ v_start
+        scatter_old = scatter_start
         better = _gaussian_term(cov, scatter) >= _gaussian_term(cov_old, scatter_old)
         mu = torch.where(better[..., None], mu, mu_old)
         cov = torch.where(better[..., None, None], cov, cov_old)
@@ -838,8 +887,22 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
     mu = torch.where(act[:, :, None, None], mu, mu_old)
     cov = torch.where(act[:, :, None, None, None], cov, cov_old)
     b = model.batch_shape
-    return TPGMMParameters(log_w.reshape(*b, K), M.canonicalize(mu).reshape(*b, K, P, A),
-                           cov.reshape(*b, K, P, D, D))
+    mu_out = M.canonicalize(mu).reshape(*b, K, P, A)
+    if not M.is_flat and M.kernel_layout is not None and _em_kernels.usable(mu_out, x):
+        # The next E-step's tangent vectors, log(new means, x), are at hand: v where a
+        # (component, frame) took its new Gaussian, v_start where it kept the old one (padded
+        # components: zeros in both). The compiled log is exactly invariant to the sign the
+        # canonicalisation picks for a quaternion (it folds onto w ≥ 0 itself).
+        if warm_start and not bool(better.all()):
+            vt = v.transpose(-1, -2).contiguous()  # the kernel's buffer (sample index last): no copy
+            if vt.data_ptr() == v_start.data_ptr():  # no Karcher step taken: do not overwrite v_start
+                vt = vt.clone()
+            _em_kernels.keep_blocks((~better).reshape(R * K, P).contiguous().numpy(),
+                                    v_start.transpose(-1, -2).reshape(R * K, P, D, N).contiguous().numpy(),
+                                    vt.view(R * K, P, D, N).numpy())
+            v = vt.transpose(-1, -2)
+        _store_logs(M, mu_out.reshape(R, K, P, A), x, active, v)
+    return TPGMMParameters(log_w.reshape(*b, K), mu_out, cov.reshape(*b, K, P, D, D))
 
 
 def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Optional[TPGMMParameters]:
@@ -868,6 +931,25 @@ def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Opt
                             active.reshape(-1).contiguous().numpy(), log_w.numpy(), mu.numpy(), cov.numpy())
     b = model.batch_shape
     return TPGMMParameters(log_w.view(*b, K), mu.view(*b, K, P, A), cov.view(*b, K, P, D, D))
+
+
+def _torch_moments(w: Tensor, v: Tensor):
+    """(Σ_n w_n v_n, Σ_n w_n v_n v_nᵀ) for w (R, K, N), v (R, K, P, N, D) → (R, K, P, D), (R, K, P, D, D)."""
+    wp = w.unsqueeze(2).expand(*v.shape[:-1])
+    return (wp.unsqueeze(-2) @ v).squeeze(-2), (wp.unsqueeze(-1) * v).transpose(-1, -2) @ v
+
+
+def _compiled_moments(w: Tensor, v: Tensor):
+    """:func:`_torch_moments` in :func:`tptorch._em_kernels.weighted_moments` (one pass over v)."""
+    from .. import _em_kernels
+
+    R, K, P, N, D = v.shape
+    first = torch.empty(R, K, P, D, dtype=v.dtype)
+    second = torch.empty(R, K, P, D, D, dtype=v.dtype)
+    _em_kernels.weighted_moments(w.reshape(R * K, N).contiguous().numpy(),
+                                 v.transpose(-1, -2).reshape(R * K, P, D, N).contiguous().numpy(),
+                                 first.view(R * K, P, D).numpy(), second.view(R * K, P, D, D).numpy())
+    return first, second
 
 
 def _gaussian_term(cov: Tensor, scatter: Tensor) -> Tensor:
