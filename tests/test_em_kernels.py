@@ -140,7 +140,7 @@ def test_tangent_logs_equal_manifold_log(gen):
     active = torch.tensor([True, False, True])
     qa, qt, fa, ft, D = ROBOT.kernel_layout
     v = torch.empty(3, 2, D, 60)
-    _em_kernels.tangent_logs(x.contiguous().numpy(), mu.numpy(), active.numpy(), qa, qt, fa, ft, v.numpy())
+    _em_kernels.tangent_logs(x.permute(1, 2, 0).contiguous().numpy(), mu.numpy(), active.numpy(), qa, qt, fa, ft, v.numpy())
     with torch.no_grad():
         ref = torch.cat([f.log(a, b) for f, a, b in zip(ROBOT.factors, ROBOT.split_point(mu[:, :, None]),
                                                           ROBOT.split_point(x.transpose(0, 1)[None]))], -1)

@@ -182,13 +182,88 @@ def flat_m_step(S, s0, centre, ridge, n_samples, mu_old, cov_old, active, log_w,
 # --------------------------------------------------------------------------------------------
 
 
+# atan on [0, 1] by Cephes' rational approximation (atan.c, relative error ~2e-16): no library call,
+# so the loops below vectorise (a call to atan2 costs more than the rest of a log map).
+_PIO2 = math.pi / 2
+_PIO4 = math.pi / 4
+_MOREBITS = 6.123233995736765886130e-17
+_P0, _P1, _P2, _P3, _P4 = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
+                           -1.228866684490136173410e2, -6.485021904942025371773e1)
+_Q0, _Q1, _Q2, _Q3, _Q4 = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
+                           4.853903996359136964868e2, 1.945506571482613964425e2)
+
+
 @_jit
-def tangent_logs(x, mu, active, qa, qt, flat_a, flat_t, v):
-    """v[c, p, :, n] = log(mu[c, p], x[n, p]) for x (N, P, A), mu (C, P, A) → v (C, P, D, N)
-    (sample index last, for the vectorised sums below); zeros for inactive components. The same
-    arithmetic as :func:`tptorch._kernels.manifold_log` (differences on flat factors,
-    Log(x ⊗ μ⁻¹) on the hemisphere w ≥ 0), looped without index arrays."""
-    N, P, A = x.shape
+def _atan2_nonnegative(n, w):
+    """atan2(n, w) for n, w ≥ 0, not both 0 (within a few ulps of math.atan2)."""
+    swap = n > w
+    hi = n if swap else w
+    lo = w if swap else n
+    r = lo / hi
+    big = r > 0.66
+    x = (r - 1.0) / (r + 1.0) if big else r
+    z = x * x
+    p = (((_P0 * z + _P1) * z + _P2) * z + _P3) * z + _P4
+    q = ((((z + _Q0) * z + _Q1) * z + _Q2) * z + _Q3) * z + _Q4
+    t = x + x * (z * p / q)
+    t = (_PIO4 + (t + 0.5 * _MOREBITS)) if big else t
+    return (_PIO2 - t + _MOREBITS) if swap else t
+
+
+@_jit
+def _quaternion_log_row(yw, yx, yy, yz, bw, bx, by, bz, ox, oy, oz):
+    """(ox, oy, oz)[n] = Log(y_n ⊗ b) on the hemisphere w ≥ 0 for quaternions y_n (rows yw..yz)
+    and b = μ⁻¹ (one loop over samples on separate rows: vectorised)."""
+    for n in range(yw.shape[0]):
+        aw, ax, ay, az = yw[n], yx[n], yy[n], yz[n]
+        w = aw * bw - ax * bx - ay * by - az * bz
+        qx = aw * bx + ax * bw + ay * bz - az * by
+        qy = aw * by - ax * bz + ay * bw + az * bx
+        qz = aw * bz + ax * by - ay * bx + az * bw
+        sgn = -1.0 if w < 0.0 else 1.0
+        w = sgn * w
+        sq = qx * qx + qy * qy + qz * qz
+        nn = math.sqrt(sq)
+        # Near the identity: 2 atan2(|v|, w) / |v| by its Taylor series in t = |v|²/w².
+        iw = 1.0 / w
+        t = sq * iw * iw
+        small = 2.0 * iw * (1.0 - t / 3.0 + t * t / 5.0)
+        # Else 2 atan2(|v|, w) / |v| with atan2 as _atan2_nonnegative, its divisions merged.
+        swap = nn > w
+        hi = nn if swap else w
+        lo = w if swap else nn
+        big = lo > 0.66 * hi
+        x = (lo - hi) / (lo + hi) if big else lo / hi
+        z = x * x
+        pp = (((_P0 * z + _P1) * z + _P2) * z + _P3) * z + _P4
+        qq = ((((z + _Q0) * z + _Q1) * z + _Q2) * z + _Q3) * z + _Q4
+        base = (_PIO4 + 0.5 * _MOREBITS) if big else 0.0
+        # angle = base + s (s = x (1 + z pp / qq)), or π/2 + MOREBITS − (base + s) when swapped
+        A = (_PIO2 + _MOREBITS - base) if swap else base
+        B = -1.0 if swap else 1.0
+        large = 2.0 * (A * qq + B * x * (qq + z * pp)) / (qq * nn)
+        f = sgn * (small if sq < _SMALL_SINE_SQ else large)
+        ox[n] = f * qx
+        oy[n] = f * qy
+        oz[n] = f * qz
+    return 0
+
+
+@_jit
+def _difference_row(y, m, out):
+    for n in range(y.shape[0]):
+        out[n] = y[n] - m
+    return 0
+
+
+@_jit
+def tangent_logs(xt, mu, active, qa, qt, flat_a, flat_t, v):
+    """v[c, p, :, n] = log(mu[c, p], x[n, p]) for the data transposed xt (P, A, N) and means
+    mu (C, P, A) → v (C, P, D, N) (sample index last, for the vectorised sums below); zeros for
+    inactive components. The formulas of :func:`tptorch._kernels.manifold_log` (differences on
+    flat factors, Log(x ⊗ μ⁻¹) on the hemisphere w ≥ 0, the same Taylor branch near the identity),
+    with atan2 by :func:`_atan2_nonnegative` (equal to rounding)."""
+    P, A, N = xt.shape
     C = mu.shape[0]
     D = v.shape[2]
     nf = flat_t.shape[0]
@@ -202,33 +277,54 @@ def tangent_logs(x, mu, active, qa, qt, flat_a, flat_t, v):
         for p in range(P):
             m = mu[c, p]
             o = v[c, p]
+            y = xt[p]
             for k in range(nf):
-                a = flat_a[k]
-                t = flat_t[k]
-                ma = m[a]
-                for n in range(N):
-                    o[t, n] = x[n, p, a] - ma
-            bw, bx, by, bz = m[qa], -m[qa + 1], -m[qa + 2], -m[qa + 3]
-            for n in range(N):
-                y = x[n, p]
-                aw, ax, ay, az = y[qa], y[qa + 1], y[qa + 2], y[qa + 3]
-                w = aw * bw - ax * bx - ay * by - az * bz
-                qx = aw * bx + ax * bw + ay * bz - az * by
-                qy = aw * by - ax * bz + ay * bw + az * bx
-                qz = aw * bz + ax * by - ay * bx + az * bw
-                if w < 0.0:
-                    w, qx, qy, qz = -w, -qx, -qy, -qz
-                sq = qx * qx + qy * qy + qz * qz
-                if sq < _SMALL_SINE_SQ:
-                    t = sq / (w * w)
-                    f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
-                else:
-                    nn = math.sqrt(sq)
-                    f = 2.0 * math.atan2(nn, w) / nn
-                o[qt, n] = f * qx
-                o[qt + 1, n] = f * qy
-                o[qt + 2, n] = f * qz
+                _difference_row(y[flat_a[k]], m[flat_a[k]], o[flat_t[k]])
+            _quaternion_log_row(y[qa], y[qa + 1], y[qa + 2], y[qa + 3], m[qa], -m[qa + 1], -m[qa + 2], -m[qa + 3],
+                                o[qt], o[qt + 1], o[qt + 2])
     return 0
+
+
+# One loop over samples per call, on separate rows: LLVM vectorises these (written inline in the
+# loops over components it does not, for fear of aliasing).
+@_jit
+def _scale_row(a, x, out):
+    for n in range(x.shape[0]):
+        out[n] = a * x[n]
+    return 0
+
+
+@_jit_sum
+def _axpy_row(a, x, out):
+    for n in range(x.shape[0]):
+        out[n] += a * x[n]
+    return 0
+
+
+@_jit_sum
+def _square_add_row(z, acc):
+    for n in range(z.shape[0]):
+        acc[n] += z[n] * z[n]
+    return 0
+
+
+@_jit_sum
+def _product_row(w, u, out):
+    """out = w * u elementwise; returns Σ out."""
+    s = 0.0
+    for n in range(w.shape[0]):
+        a = w[n] * u[n]
+        out[n] = a
+        s += a
+    return s
+
+
+@_jit_sum
+def _dot_row(a, b):
+    s = 0.0
+    for n in range(a.shape[0]):
+        s += a[n] * b[n]
+    return s
 
 
 @_jit_sum
@@ -258,15 +354,10 @@ def tangent_log_density(v, cov, log_w, active, with_weights, logp):
             _lower_inverse(L, Li, D)
             u = v[c, p]
             for i in range(D):
-                for n in range(N):
-                    z[n] = 0.0
-                for j in range(i + 1):
-                    lij = Li[i, j]
-                    uj = u[j]
-                    for n in range(N):
-                        z[n] += lij * uj[n]
-                for n in range(N):
-                    acc[n] += z[n] * z[n]
+                _scale_row(Li[i, 0], u[0], z)
+                for j in range(1, i + 1):
+                    _axpy_row(Li[i, j], u[j], z)
+                _square_add_row(z, acc)
         if with_weights:
             const += log_w[c]
         for n in range(N):
@@ -285,18 +376,9 @@ def weighted_moments(w, v, first, second):
         for p in range(P):
             u = v[c, p]
             for i in range(D):
-                ui = u[i]
-                s = 0.0
-                for n in range(N):
-                    a = wc[n] * ui[n]
-                    wv[n] = a
-                    s += a
-                first[c, p, i] = s
+                first[c, p, i] = _product_row(wc, u[i], wv)
                 for j in range(i + 1):
-                    uj = u[j]
-                    t = 0.0
-                    for n in range(N):
-                        t += wv[n] * uj[n]
+                    t = _dot_row(wv, u[j])
                     second[c, p, i, j] = t
                     second[c, p, j, i] = t
     return 0

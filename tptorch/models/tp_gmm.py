@@ -649,7 +649,7 @@ def _data_logs(manifold: Manifold, mu: Tensor, x: Tensor, active: Tensor) -> Ten
     if manifold.kernel_layout is not None and not tracked and _em_kernels.usable(mu, x):
         qa, qt, flat_a, flat_t, D = manifold.kernel_layout
         vt = torch.empty(R, K, P, D, x.shape[0], dtype=x.dtype)  # sample index last (the kernels' sums)
-        _em_kernels.tangent_logs(x.contiguous().numpy(), mu.reshape(R * K, P, A).contiguous().numpy(),
+        _em_kernels.tangent_logs(x.permute(1, 2, 0).contiguous().numpy(), mu.reshape(R * K, P, A).contiguous().numpy(),
                                  flat_active.contiguous().numpy(), qa, qt, flat_a, flat_t, vt.view(R * K, P, D, -1).numpy())
         v = vt.transpose(-1, -2)
     elif bool(flat_active.all()):
