@@ -7,8 +7,9 @@ Prints ONE JSON line:
   ``*.npz`` the run uses synthetic demonstrations (counts as in the paper's Fig. 2) and says so in
   ``demos_source``;
 - ``tphsmm_fit_s``: one TP-HSMM fit on the robot manifold, 15 demonstrations × 200 steps, 2
-  frames, K = 18 (synthetic smooth trajectories), with scikit-learn's GaussianMixture on the same
-  samples flattened to R^16 as an anchor in the same run (``sklearn_gmm_fit_same_samples_s``);
+  frames, K = 18 (synthetic smooth trajectories; ``tphsmm_fit_cpu_s`` its CPU time), with
+  scikit-learn's GaussianMixture on the same 3000 samples flattened to R^16 as an anchor in the
+  same run (``sklearn_gmm_fit_same_samples_s``);
 - ``em_iter_ms``: one EM iteration (E-step + M-step) of the Euclidean special case, N = 3000,
   D = 7, K = 18, full covariances (median over repeats), and ``sklearn_em_iter_ms``: one iteration
   of ``sklearn.mixture.GaussianMixture`` on the same data and size, measured in the same run
@@ -188,13 +189,15 @@ def time_em(repeats: int):
 
 def time_tphsmm(repeats: int = 3):
     """TP-HSMM fit on the robot manifold: 15 demonstrations × 200 steps seen from 2 frames, K = 18
-    (EM on the padded batch, then the left-to-right dynamics), best of ``repeats``. Anchor in the
-    same run: scikit-learn's GaussianMixture (K = 18, full covariances, k-means start) on the same
-    samples flattened to R^16 (tangent coordinates ignored: a flat stand-in, not the same model)."""
+    (EM on all 3000 samples, then the left-to-right dynamics), best of ``repeats`` after one
+    untimed fit (wall clock, and the process's CPU time: on a loaded machine the CPU time is the
+    quiet machine's wall time). Anchor in the same run: scikit-learn's GaussianMixture (K = 18,
+    full covariances, k-means start) on the same 3000 samples flattened to R^16 (tangent
+    coordinates ignored: a flat stand-in, not the same model)."""
     from sklearn.mixture import GaussianMixture
 
     from tptorch.manifolds import ROBOT
-    from tptorch.models.tp_hsmm import DEFAULT_SUBSAMPLE, TPHSMM
+    from tptorch.models.tp_hsmm import TPHSMM
 
     gen = torch.Generator().manual_seed(0)
     down = torch.tensor([0.0, 1.0, 0.0, 0.0])
@@ -210,14 +213,17 @@ def time_tphsmm(repeats: int = 3):
             grip = _smooth(torch.tensor([0.08]), torch.tensor([0.03]), 200)
             frames.append(torch.cat([pos, q, grip], -1))
         sequences.append(torch.stack(frames, 1))  # (200, 2, 8)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+    times, cpu = [], []
+    for _ in range(repeats + 1):  # the first fit loads the compiled kernels: not timed
+        t, c = time.perf_counter(), time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             TPHSMM(ROBOT, 18, 2).fit(sequences, generator=torch.Generator().manual_seed(0))
         times.append(time.perf_counter() - t)
-    X = torch.cat([s[::DEFAULT_SUBSAMPLE].reshape(-1, 16) for s in sequences]).numpy()
+        cpu.append(time.process_time() - c)
+    times, cpu = times[1:], cpu[1:]
+    # The same samples as the fit (every step of every demonstration, both frames side by side).
+    X = torch.cat([s.reshape(-1, 16) for s in sequences]).numpy()
     sk = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -226,7 +232,8 @@ def time_tphsmm(repeats: int = 3):
             GaussianMixture(18, covariance_type="full", max_iter=100, tol=1e-6, random_state=0,
                             reg_covar=1e-6).fit(X)
         sk.append(time.perf_counter() - t)
-    return {"tphsmm_fit_s": round(min(times), 4), "tphsmm_fit_samples": int(X.shape[0]),
+    return {"tphsmm_fit_s": round(min(times), 4), "tphsmm_fit_cpu_s": round(min(cpu), 4),
+            "tphsmm_fit_samples": int(X.shape[0]),
             "sklearn_gmm_fit_same_samples_s": round(min(sk), 4)}
 
 
