@@ -153,3 +153,38 @@ def test_gradients_take_the_torch_path():
     assert e.grad is not None and torch.isfinite(e.grad).all()
     with torch.no_grad():
         torch.testing.assert_close(hsmm.log_likelihood(model, e), value.detach(), rtol=1e-12, atol=1e-10)
+
+
+def test_default_max_duration_follows_changed_buffers(monkeypatch):
+    """The default D is kept between calls only while the duration buffers are unchanged."""
+    model = HSMMDynamics.left_to_right(3, torch.tensor([4.0, 5.0, 6.0], dtype=DTYPE), torch.ones(3, dtype=DTYPE))
+    e = torch.zeros(40, 3, dtype=DTYPE)
+    first = hsmm.forward_log(model, e)
+    assert hsmm._resolve_max_duration(model, None) == model.max_duration
+    with torch.no_grad():
+        model.duration_mean.mul_(3.0)  # in place: D grows
+    assert hsmm._resolve_max_duration(model, None) == model.max_duration > 12
+    (fast, ref) = _both(lambda: hsmm.forward_log(model, e), monkeypatch)
+    torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-10)
+    assert not torch.equal(torch.isfinite(fast), torch.isfinite(first))  # long states: no early segment ends
+
+
+def test_unfloor_in_place_equals_torch():
+    x = torch.tensor([[0.0, hsmm.LOG_ZERO, hsmm._ZERO_THRESHOLD, hsmm._ZERO_THRESHOLD * 0.999, -5.0]], dtype=DTYPE)
+    ref = hsmm._unfloor(x)
+    out = x.clone()
+    _kernels.unfloor_inplace(out.numpy(), hsmm._ZERO_THRESHOLD)
+    assert torch.equal(out, ref)
+
+
+def test_bad_log_emission_still_named(monkeypatch):
+    model = HSMMDynamics.left_to_right(2, torch.tensor([3.0, 3.0], dtype=DTYPE), torch.ones(2, dtype=DTYPE))
+    e = torch.zeros(10, 2, dtype=DTYPE)
+    e[3, 1] = -math.inf  # allowed
+    assert torch.isfinite(hsmm.forward_log(model, e)).any()
+    e[4, 0] = math.nan
+    with pytest.raises(ValueError, match="log_emission: expected no NaN"):
+        hsmm.forward_log(model, e)
+    e[4, 0] = math.inf
+    with pytest.raises(ValueError, match=r"log_emission: expected log-densities < \+inf"):
+        hsmm.forward_log(model, e)

@@ -756,6 +756,16 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
 
 
 @_jit
+def unfloor_inplace(a, threshold):
+    """a[...] = −inf wherever a ≤ threshold (tptorch.models.hsmm._unfloor, in place)."""
+    flat = a.reshape(-1)
+    for e in range(flat.shape[0]):
+        if flat[e] <= threshold:
+            flat[e] = -np.inf
+    return 0
+
+
+@_jit
 def hsmm_viterbi(emission, log_duration, log_initial, log_transition, log_zero, final_state,
                  delta_out, states_out):
     """Maximising recursion and backtracking of tptorch.models.hsmm.viterbi, floors kept.

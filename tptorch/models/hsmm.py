@@ -181,6 +181,8 @@ def _check_log_emission(dynamics: "HSMMDynamics", log_emission) -> Tensor:
             f"log_emission: expected shape (..., T, K) with T >= 1 and K = {K} (the dynamics' number "
             f"of states), got {tuple(log_emission.shape)}"
         )
+    if bool(torch.isfinite(log_emission).all()):  # the usual case: one pass
+        return log_emission.to(dtype=dynamics.log_transition.dtype, device=dynamics.log_transition.device)
     if bool(torch.isnan(log_emission).any()):
         n = int(torch.isnan(log_emission).sum())
         raise ValueError(
@@ -194,7 +196,15 @@ def _check_log_emission(dynamics: "HSMMDynamics", log_emission) -> Tensor:
 
 def _resolve_max_duration(dynamics: "HSMMDynamics", max_duration) -> int:
     if max_duration is None:
-        return dynamics.max_duration
+        # dynamics.max_duration, kept while the duration buffers are the same tensors, unchanged
+        params = (dynamics.duration_mean, dynamics.duration_std)
+        key = tuple(p._version for p in params)
+        cached = dynamics.__dict__.get("_max_duration_cache")
+        if cached is not None and cached[0] == key and all(a is b for a, b in zip(cached[1], params)):
+            return cached[2]
+        D = dynamics.max_duration
+        dynamics.__dict__["_max_duration_cache"] = (key, params, D)
+        return D
     return _check_positive_int(max_duration, "max_duration")
 
 
@@ -609,18 +619,23 @@ def _compiled_inputs(dynamics: HSMMDynamics, log_emission: Tensor, max_duration:
     return (_floor(log_emission).contiguous().numpy(),) + model
 
 
-def _forward_recursion(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int) -> Tensor:
-    """α (B, T, K) with LOG_ZERO floors: compiled where possible (same values to rounding; the
-    tests compare both), else :func:`_explicit_duration_recursion` in torch."""
+def _forward_recursion(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int, *,
+                       unfloor: bool = False) -> Tensor:
+    """α (B, T, K) with LOG_ZERO floors (``unfloor``: mapped back to −inf as :func:`_unfloor`):
+    compiled where possible (same values to rounding; the tests compare both), else
+    :func:`_explicit_duration_recursion` in torch."""
     inputs = _compiled_inputs(dynamics, log_emission, max_duration)
     if inputs is None:
-        return _explicit_duration_recursion(dynamics, log_emission, max_duration, maximise=False)[0]
+        alpha = _explicit_duration_recursion(dynamics, log_emission, max_duration, maximise=False)[0]
+        return _unfloor(alpha) if unfloor else alpha
     from .. import _kernels
 
     emission, log_duration, duration, log_initial, log_transition, transition = inputs
     alpha = torch.empty(log_emission.shape, dtype=torch.float64)
     _kernels.hsmm_forward(emission, log_duration, duration, log_initial, log_transition, transition,
                           LOG_ZERO, NUMERICS.log_floor, alpha.numpy())
+    if unfloor:
+        _kernels.unfloor_inplace(alpha.numpy(), _ZERO_THRESHOLD)
     return alpha
 
 
@@ -648,10 +663,11 @@ def forward_log(dynamics: HSMMDynamics, log_emission: Tensor, max_duration: int 
     log_emission = _check_log_emission(dynamics, log_emission)
     D = _resolve_max_duration(dynamics, max_duration)
     batch_shape, (T, K) = log_emission.shape[:-2], log_emission.shape[-2:]
+    if not normalise:
+        return _forward_recursion(dynamics, log_emission.reshape(-1, T, K), D, unfloor=True).reshape(*batch_shape, T, K)
     alpha = _forward_recursion(dynamics, log_emission.reshape(-1, T, K), D)
-    if normalise:
-        impossible = alpha <= _ZERO_THRESHOLD
-        alpha = torch.where(impossible, torch.full_like(alpha, LOG_ZERO), _log_normalise(alpha, dim=-1))
+    impossible = alpha <= _ZERO_THRESHOLD
+    alpha = torch.where(impossible, torch.full_like(alpha, LOG_ZERO), _log_normalise(alpha, dim=-1))
     return _unfloor(alpha).reshape(*batch_shape, T, K)
 
 
