@@ -188,3 +188,25 @@ def test_bad_log_emission_still_named(monkeypatch):
     e[4, 0] = math.inf
     with pytest.raises(ValueError, match=r"log_emission: expected log-densities < \+inf"):
         hsmm.forward_log(model, e)
+
+
+def test_vectorised_exp_and_logsumexp_rows():
+    """The kernels' exp (no library call) within a few ulps of libm, floors as torch's."""
+    import numpy as np
+
+    x = np.concatenate([-np.logspace(-6, np.log10(699.0), 3000), np.linspace(-1.0, 30.0, 500), [0.0, -700.0, -800.0, -1e300]])
+    out = np.empty_like(x)
+    _kernels._exp_rows(x, out, len(x), -700.0, np.empty(len(x), dtype=np.int64))
+    ref = np.exp(np.maximum(x, -700.0))
+    assert np.max(np.abs(out - ref) / ref) < 1e-15
+    assert out[np.nonzero(x == 0.0)[0][0]] == 1.0
+    g = torch.Generator().manual_seed(4)
+    for scale in (1.0, 100.0, 1e4):
+        row = torch.randn(5, 30, generator=g, dtype=DTYPE) * scale
+        row[:, :3] = hsmm.LOG_ZERO
+        ref = hsmm._logsumexp(row, dim=-1)
+        for r, v in zip(row, ref):
+            got = _kernels._lse_clamped_rows(r.numpy().copy(), 30, NUMERICS.log_floor, np.empty(30), np.empty(30, dtype=np.int64))
+            assert got == pytest.approx(float(v), rel=1e-14, abs=1e-12)
+    assert _kernels._lse_clamped_rows(np.full(4, hsmm.LOG_ZERO), 4, NUMERICS.log_floor, np.empty(4),
+                                      np.empty(4, dtype=np.int64)) == hsmm.LOG_ZERO

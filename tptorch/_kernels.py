@@ -637,22 +637,52 @@ def _dot(p, y, n):
     return s
 
 
+# exp by Cephes' rational approximation (exp.c; within a few ulps of libm) in a loop without
+# library calls, so it vectorises: the log-space fallbacks of the forward recursion below take a
+# short row of exponentials at a time, and with libm's scalar calls they were most of its time.
+_EXP_LOG2E = 1.4426950408889634
+_EXP_C1 = 6.93145751953125e-1
+_EXP_C2 = 1.42860682030941723212e-6
+_EXP_P0, _EXP_P1, _EXP_P2 = 1.26177193074810590878e-4, 3.02994407707441961300e-2, 9.99999999999999999910e-1
+_EXP_Q0, _EXP_Q1, _EXP_Q2, _EXP_Q3 = (3.00198505138664455042e-6, 2.52448340349684104192e-3,
+                                      2.27265548208155028766e-1, 2.00000000000000000009e0)
+
+
 @_jit
-def _lse_clamped(x, n, floor, exp_floor):
-    """torch's hsmm._logsumexp of x[:n]: max + log Σ exp(max(x − max, floor))."""
+def _exp_rows(x, out, n, floor, bits):
+    """out[k] = exp(x[k]) if x[k] ≥ floor else exp(floor), for k < n and x ≤ 700, floor ≥ −1000
+    (the scale 2^m stays a normal number). ``bits`` int64 scratch of length ≥ n."""
+    for k in range(n):
+        v = x[k] if x[k] >= floor else floor
+        m = math.floor(_EXP_LOG2E * v + 0.5)
+        r = v - m * _EXP_C1
+        r = r - m * _EXP_C2
+        rr = r * r
+        pr = r * ((_EXP_P0 * rr + _EXP_P1) * rr + _EXP_P2)
+        r = pr / ((((_EXP_Q0 * rr + _EXP_Q1) * rr + _EXP_Q2) * rr + _EXP_Q3) - pr)
+        out[k] = 1.0 + 2.0 * r
+        bits[k] = (np.int64(m) + 1023) << 52
+    scale = bits.view(np.float64)
+    for k in range(n):
+        out[k] = out[k] * scale[k]
+
+
+@_jit
+def _lse_clamped_rows(x, n, floor, work, bits):
+    """torch's hsmm._logsumexp of x[:n], max + log Σ exp(max(x − max, floor)), with the
+    exponentials of :func:`_exp_rows` (``work`` and ``bits`` scratch of length ≥ n)."""
     shift = x[0]
     for k in range(1, n):
         if x[k] > shift:
             shift = x[k]
     if shift < -1e20:  # |shift| so large that adding log(total) ∈ [0, log n] leaves it unchanged
         return shift
+    for k in range(n):
+        work[k] = x[k] - shift
+    _exp_rows(work, work, n, floor, bits)
     total = 0.0
     for k in range(n):
-        v = x[k] - shift
-        if v < floor:
-            total += exp_floor
-        else:
-            total += math.exp(v)
+        total += work[k]
     return shift + math.log(total)
 
 
@@ -667,7 +697,6 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
     """
     B, T, K = emission.shape
     D = log_duration.shape[1]
-    exp_floor = math.exp(floor)
     # Per state, a ring of the D segments that end at t, slot (t - d + 1) mod D for duration d:
     # L[i, q] = their log-probability (entering at the start, emissions since) minus offset[i],
     # P[i, q] = exp(L[i, q]).
@@ -685,6 +714,8 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
     enter = np.empty(K)
     prob = np.empty(K)
     scratch = np.empty(max(K, D))
+    work = np.empty(max(K, D))
+    bits = np.empty(max(K, D), dtype=np.int64)
     into = np.ascontiguousarray(transition.T)  # into[i, j] = a_ji: contiguous rows for the dot products
     for b in range(B):
         for i in range(K):
@@ -712,7 +743,7 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
                     else:
                         for j in range(K):
                             scratch[j] = prev[j] + log_transition[j, i]
-                        enter[i] = _lse_clamped(scratch, K, floor, exp_floor)
+                        enter[i] = _lse_clamped_rows(scratch, K, floor, work, bits)
             h = t % D
             shift = D - 1 - h
             for i in range(K):
@@ -740,7 +771,7 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
                     o = offset[i]
                     for q in range(D):
                         scratch[q] = (l[q] + o) + ly[q + shift]
-                    a = _lse_clamped(scratch, D, floor, exp_floor)
+                    a = _lse_clamped_rows(scratch, D, floor, work, bits)
                     # Re-anchor the offset at the window's largest entry (if it holds a real one).
                     top = l[0]
                     for q in range(1, D):
