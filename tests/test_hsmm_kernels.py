@@ -206,7 +206,22 @@ def test_vectorised_exp_and_logsumexp_rows():
         row[:, :3] = hsmm.LOG_ZERO
         ref = hsmm._logsumexp(row, dim=-1)
         for r, v in zip(row, ref):
-            got = _kernels._lse_clamped_rows(r.numpy().copy(), 30, NUMERICS.log_floor, np.empty(30), np.empty(30, dtype=np.int64))
+            got = _kernels._lse_clamped_rows(r.numpy().copy(), 30, NUMERICS.log_floor, np.empty(31), np.empty(31, dtype=np.int64), 0)
             assert got == pytest.approx(float(v), rel=1e-14, abs=1e-12)
-    assert _kernels._lse_clamped_rows(np.full(4, hsmm.LOG_ZERO), 4, NUMERICS.log_floor, np.empty(4),
-                                      np.empty(4, dtype=np.int64)) == hsmm.LOG_ZERO
+    assert _kernels._lse_clamped_rows(np.full(4, hsmm.LOG_ZERO), 4, NUMERICS.log_floor, np.empty(5),
+                                      np.empty(5, dtype=np.int64), 0) == hsmm.LOG_ZERO
+
+
+def test_logsumexp_rows_with_floored_entries_counted():
+    """Entries that are floored log 0 may be left out and counted: the same value."""
+    import numpy as np
+
+    g = torch.Generator().manual_seed(6)
+    full = torch.randn(12, generator=g, dtype=DTYPE) * 300.0
+    full[[1, 4, 5, 9]] = full[[1, 4, 5, 9]] + hsmm.LOG_ZERO  # a_ji = 0: floored log 0 added
+    kept = full[[0, 2, 3, 6, 7, 8, 10, 11]]
+    scratch = lambda: (np.empty(13), np.empty(13, dtype=np.int64))  # noqa: E731
+    a = _kernels._lse_clamped_rows(full.numpy().copy(), 12, NUMERICS.log_floor, *scratch(), 0)
+    b = _kernels._lse_clamped_rows(kept.numpy().copy(), 8, NUMERICS.log_floor, *scratch(), 4)
+    assert a == pytest.approx(b, rel=1e-15, abs=1e-12)
+    assert a == pytest.approx(float(hsmm._logsumexp(full, dim=-1)), rel=1e-14, abs=1e-12)

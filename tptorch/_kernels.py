@@ -668,9 +668,10 @@ def _exp_rows(x, out, n, floor, bits):
 
 
 @_jit
-def _lse_clamped_rows(x, n, floor, work, bits):
-    """torch's hsmm._logsumexp of x[:n], max + log Σ exp(max(x − max, floor)), with the
-    exponentials of :func:`_exp_rows` (``work`` and ``bits`` scratch of length ≥ n)."""
+def _lse_clamped_rows(x, n, floor, work, bits, n_floored):
+    """torch's hsmm._logsumexp of x[:n] and ``n_floored`` more entries far below the others
+    (≤ max + floor; e.g. log 0 floored), max + log Σ exp(max(x − max, floor)), with the
+    exponentials of :func:`_exp_rows` (``work`` and ``bits`` scratch of length ≥ n + 1)."""
     shift = x[0]
     for k in range(1, n):
         if x[k] > shift:
@@ -679,10 +680,13 @@ def _lse_clamped_rows(x, n, floor, work, bits):
         return shift
     for k in range(n):
         work[k] = x[k] - shift
-    _exp_rows(work, work, n, floor, bits)
+    work[n] = floor
+    _exp_rows(work, work, n + 1, floor, bits)
     total = 0.0
     for k in range(n):
         total += work[k]
+    if n_floored:
+        total += n_floored * work[n]
     return shift + math.log(total)
 
 
@@ -714,9 +718,17 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
     enter = np.empty(K)
     prob = np.empty(K)
     scratch = np.empty(max(K, D))
-    work = np.empty(max(K, D))
-    bits = np.empty(max(K, D), dtype=np.int64)
+    work = np.empty(max(K, D) + 1)
+    bits = np.empty(max(K, D) + 1, dtype=np.int64)
     into = np.ascontiguousarray(transition.T)  # into[i, j] = a_ji: contiguous rows for the dot products
+    # pred[i, :n_pred[i]]: the states j with a_ji possible (log a_ji above the floored log 0)
+    pred = np.empty((K, K), dtype=np.int64)
+    n_pred = np.zeros(K, dtype=np.int64)
+    for i in range(K):
+        for j in range(K):
+            if log_transition[j, i] > log_zero:
+                pred[i, n_pred[i]] = j
+                n_pred[i] += 1
     for b in range(B):
         for i in range(K):
             offset[i] = 0.0
@@ -741,9 +753,18 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
                     if s > _SUM_FLOOR:
                         enter[i] = m + math.log(s)
                     else:
-                        for j in range(K):
-                            scratch[j] = prev[j] + log_transition[j, i]
-                        enter[i] = _lse_clamped_rows(scratch, K, floor, work, bits)
+                        # Log space over the possible predecessors; each impossible one
+                        # (a_ji = 0, floored log) adds exactly what the floor gives.
+                        n = n_pred[i]
+                        if n == 0:
+                            for j in range(K):
+                                scratch[j] = prev[j] + log_transition[j, i]
+                            enter[i] = _lse_clamped_rows(scratch, K, floor, work, bits, 0)
+                        else:
+                            for q in range(n):
+                                j = pred[i, q]
+                                scratch[q] = prev[j] + log_transition[j, i]
+                            enter[i] = _lse_clamped_rows(scratch, n, floor, work, bits, K - n)
             h = t % D
             shift = D - 1 - h
             for i in range(K):
@@ -771,7 +792,7 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
                     o = offset[i]
                     for q in range(D):
                         scratch[q] = (l[q] + o) + ly[q + shift]
-                    a = _lse_clamped_rows(scratch, D, floor, work, bits)
+                    a = _lse_clamped_rows(scratch, D, floor, work, bits, 0)
                     # Re-anchor the offset at the window's largest entry (if it holds a real one).
                     top = l[0]
                     for q in range(1, D):
