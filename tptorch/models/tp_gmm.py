@@ -240,9 +240,12 @@ class TPGMM(torch.nn.Module):
                     raise ValueError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
             self.manifold.check_point(mu, "means")
             Gaussian(self.manifold, mu, cov)  # validates symmetry / positive definiteness
-        self.log_weights = lw.to(self.log_weights)
-        self.means = mu.to(self.means)
-        self.covs = cov.to(self.covs)
+        # The registered buffers replaced directly (what Module.__setattr__ does for a buffer
+        # name, without its per-call checks: this runs once per EM iteration).
+        buffers = self._buffers
+        buffers["log_weights"] = lw.to(self.log_weights)
+        buffers["means"] = mu.to(self.means)
+        buffers["covs"] = cov.to(self.covs)
         return self
 
     def component_gaussians(self) -> Gaussian:
