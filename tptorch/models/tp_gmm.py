@@ -18,7 +18,9 @@ components than the largest are *padded*: the ``active (..., K)`` mask switches 
 (batch, N, K, P) — no Python loop over samples, components or frames: Cholesky factors of the
 covariances, triangular inverses, one batched matmul for the Mahalanobis terms; the M-step is
 weighted statistics batched over (batch, K, P), with a warm-started Karcher mean on curved
-manifolds.
+manifolds. Where no autograd is needed (float64 CPU tensors), the same computations run in the
+compiled kernels of :mod:`tptorch._em_kernels` (``NUMERICS.compiled_kernels = False`` keeps the
+torch path; ``tests/test_em_kernels.py`` compares both entry by entry).
 
 Numerics. Responsibilities are ``exp`` of log-responsibilities clamped to
 ``NUMERICS.log_floor`` (a clamped value contributes at most e^-700 ≈ 1e-304, below anything
