@@ -746,8 +746,10 @@ def hsmm_forward(emission, log_duration, duration, log_initial, log_transition, 
                     if prev[j] > m:
                         m = prev[j]
                 for j in range(K):
-                    v = prev[j] - m
-                    prob[j] = math.exp(v) if v > floor else 0.0
+                    work[j] = prev[j] - m
+                _exp_rows(work, prob, K, floor, bits)
+                for j in range(K):
+                    prob[j] = prob[j] if work[j] > floor else 0.0
                 for i in range(K):
                     s = _dot(prob, into[i], K)
                     if s > _SUM_FLOOR:
