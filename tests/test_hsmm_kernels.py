@@ -153,3 +153,75 @@ def test_gradients_take_the_torch_path():
     assert e.grad is not None and torch.isfinite(e.grad).all()
     with torch.no_grad():
         torch.testing.assert_close(hsmm.log_likelihood(model, e), value.detach(), rtol=1e-12, atol=1e-10)
+
+
+def test_default_max_duration_follows_changed_buffers(monkeypatch):
+    """The default D is kept between calls only while the duration buffers are unchanged."""
+    model = HSMMDynamics.left_to_right(3, torch.tensor([4.0, 5.0, 6.0], dtype=DTYPE), torch.ones(3, dtype=DTYPE))
+    e = torch.zeros(40, 3, dtype=DTYPE)
+    first = hsmm.forward_log(model, e)
+    assert hsmm._resolve_max_duration(model, None) == model.max_duration
+    with torch.no_grad():
+        model.duration_mean.mul_(3.0)  # in place: D grows
+    assert hsmm._resolve_max_duration(model, None) == model.max_duration > 12
+    (fast, ref) = _both(lambda: hsmm.forward_log(model, e), monkeypatch)
+    torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-10)
+    assert not torch.equal(torch.isfinite(fast), torch.isfinite(first))  # long states: no early segment ends
+
+
+def test_unfloor_in_place_equals_torch():
+    x = torch.tensor([[0.0, hsmm.LOG_ZERO, hsmm._ZERO_THRESHOLD, hsmm._ZERO_THRESHOLD * 0.999, -5.0]], dtype=DTYPE)
+    ref = hsmm._unfloor(x)
+    out = x.clone()
+    _kernels.unfloor_inplace(out.numpy(), hsmm._ZERO_THRESHOLD)
+    assert torch.equal(out, ref)
+
+
+def test_bad_log_emission_still_named(monkeypatch):
+    model = HSMMDynamics.left_to_right(2, torch.tensor([3.0, 3.0], dtype=DTYPE), torch.ones(2, dtype=DTYPE))
+    e = torch.zeros(10, 2, dtype=DTYPE)
+    e[3, 1] = -math.inf  # allowed
+    assert torch.isfinite(hsmm.forward_log(model, e)).any()
+    e[4, 0] = math.nan
+    with pytest.raises(ValueError, match="log_emission: expected no NaN"):
+        hsmm.forward_log(model, e)
+    e[4, 0] = math.inf
+    with pytest.raises(ValueError, match=r"log_emission: expected log-densities < \+inf"):
+        hsmm.forward_log(model, e)
+
+
+def test_vectorised_exp_and_logsumexp_rows():
+    """The kernels' exp (no library call) within a few ulps of libm, floors as torch's."""
+    import numpy as np
+
+    x = np.concatenate([-np.logspace(-6, np.log10(699.0), 3000), np.linspace(-1.0, 30.0, 500), [0.0, -700.0, -800.0, -1e300]])
+    out = np.empty_like(x)
+    _kernels._exp_rows(x, out, len(x), -700.0, np.empty(len(x), dtype=np.int64))
+    ref = np.exp(np.maximum(x, -700.0))
+    assert np.max(np.abs(out - ref) / ref) < 1e-15
+    assert out[np.nonzero(x == 0.0)[0][0]] == 1.0
+    g = torch.Generator().manual_seed(4)
+    for scale in (1.0, 100.0, 1e4):
+        row = torch.randn(5, 30, generator=g, dtype=DTYPE) * scale
+        row[:, :3] = hsmm.LOG_ZERO
+        ref = hsmm._logsumexp(row, dim=-1)
+        for r, v in zip(row, ref):
+            got = _kernels._lse_clamped_rows(r.numpy().copy(), 30, NUMERICS.log_floor, np.empty(31), np.empty(31, dtype=np.int64), 0)
+            assert got == pytest.approx(float(v), rel=1e-14, abs=1e-12)
+    assert _kernels._lse_clamped_rows(np.full(4, hsmm.LOG_ZERO), 4, NUMERICS.log_floor, np.empty(5),
+                                      np.empty(5, dtype=np.int64), 0) == hsmm.LOG_ZERO
+
+
+def test_logsumexp_rows_with_floored_entries_counted():
+    """Entries that are floored log 0 may be left out and counted: the same value."""
+    import numpy as np
+
+    g = torch.Generator().manual_seed(6)
+    full = torch.randn(12, generator=g, dtype=DTYPE) * 300.0
+    full[[1, 4, 5, 9]] = full[[1, 4, 5, 9]] + hsmm.LOG_ZERO  # a_ji = 0: floored log 0 added
+    kept = full[[0, 2, 3, 6, 7, 8, 10, 11]]
+    scratch = lambda: (np.empty(13), np.empty(13, dtype=np.int64))  # noqa: E731
+    a = _kernels._lse_clamped_rows(full.numpy().copy(), 12, NUMERICS.log_floor, *scratch(), 0)
+    b = _kernels._lse_clamped_rows(kept.numpy().copy(), 8, NUMERICS.log_floor, *scratch(), 4)
+    assert a == pytest.approx(b, rel=1e-15, abs=1e-12)
+    assert a == pytest.approx(float(hsmm._logsumexp(full, dim=-1)), rel=1e-14, abs=1e-12)

@@ -1,0 +1,395 @@
+"""Compiled (numba) kernels for EM of :mod:`tptorch.models.tp_gmm`, used where autograd is not.
+
+One EM iteration on R^n is two matrix products over the samples (the quadratic-form features
+times the per-component weights in the E-step, responsibilities times the features in the
+M-step) and, around them, a few dozen torch operations on tiny tensors: Cholesky factors of
+the K·P covariances, their inverses, log-determinants, the weights of the expanded quadratic
+form, the moments' division, the ridge. For D = 7 and K = 18 those small operations cost more
+than the products (each one a dispatch and a pass over a few hundred numbers). The kernels here
+do all the small work of one step in one compiled call, per component and frame, with the same
+formulas as the torch code of :mod:`tptorch.models.tp_gmm` (the tests compare both paths entry
+by entry); the products over samples stay in torch (BLAS).
+
+Curved manifolds (R^n × S^3 × R^m with one S^3 factor): :func:`tangent_logs` computes the log
+maps of every (component, frame, sample) in one loop, :func:`tangent_log_density` whitens them
+by the Cholesky factors and sums the frames, and :func:`weighted_moments` gives the Karcher step
+and the scatter matrices of the M-step: no batched torch product over (K, P, N, D) tensors.
+
+Same conditions as :mod:`tptorch._kernels` (float64 CPU tensors, no autograd,
+``NUMERICS.compiled_kernels``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _jit, numba, usable  # noqa: F401
+
+# Sums over samples in any order (vectorised; changes rounding only), as tptorch._kernels._dot.
+_jit_sum = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"}) if AVAILABLE else _jit
+
+__all__ = ["AVAILABLE", "usable", "flat_e_weights", "flat_m_step", "tangent_logs", "tangent_log_density",
+           "weighted_moments", "keep_blocks"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+_EPS10 = 10.0 * np.finfo(np.float64).eps
+
+
+@_jit
+def _cholesky(A, L, D):
+    """Lower Cholesky factor of A (D, D) into L; False when A is not positive definite."""
+    for j in range(D):
+        s = A[j, j]
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, D):
+            t = A[i, j]
+            for m in range(j):
+                t -= L[i, m] * L[j, m]
+            L[i, j] = t / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@_jit
+def _lower_inverse(L, Li, D):
+    """Li = L⁻¹ (lower triangular) by forward substitution."""
+    for j in range(D):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, D):
+            s = 0.0
+            for m in range(j, i):
+                s += L[i, m] * Li[m, j]
+            Li[i, j] = -s / L[i, i]
+        for i in range(j):
+            Li[i, j] = 0.0
+
+
+@_jit
+def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
+    """Weights of the expanded quadratic form of :func:`tptorch.models.tp_gmm.component_log_prob`.
+
+    mu (C, P, D) means, cov (C, P, D, D), centre (P, D) the data centre, log_w (C,), active (C,)
+    bool; C = R·K flattened components. Writes W (P·F, C) with F = D(D+1)/2 + D: per frame the
+    upper triangle of −½Λ (off-diagonal entries doubled, −Λ_ij) then Λ(μ − centre); and const (C):
+    Σ_p (−½ (μ−c)ᵀΛ(μ−c) − ½ log det Σ) − ½ P D log 2π (+ log_w when ``with_weights``), −inf for
+    inactive components. Returns the index of the first covariance that is not positive
+    definite, or −1.
+    """
+    C, P, D = mu.shape
+    T = D * (D + 1) // 2
+    F = T + D
+    L = np.empty((D, D))
+    Li = np.empty((D, D))
+    prec = np.empty((D, D))
+    mc = np.empty(D)
+    pm = np.empty(D)
+    for c in range(C):
+        if not active[c]:
+            for r in range(P * F):
+                W[r, c] = 0.0
+            const[c] = -np.inf
+            continue
+        total = 0.0
+        for p in range(P):
+            if not _cholesky(cov[c, p], L, D):
+                return c
+            half_logdet = 0.0
+            for i in range(D):
+                half_logdet += math.log(L[i, i])
+            _lower_inverse(L, Li, D)
+            for i in range(D):
+                for j in range(i, D):
+                    s = 0.0
+                    for m in range(j, D):
+                        s += Li[m, i] * Li[m, j]
+                    prec[i, j] = s
+                    prec[j, i] = s
+            for i in range(D):
+                mc[i] = mu[c, p, i] - centre[p, i]
+            quad = 0.0
+            for i in range(D):
+                s = 0.0
+                for j in range(D):
+                    s += prec[i, j] * mc[j]
+                pm[i] = s
+                quad += s * mc[i]
+            base = p * F
+            t = 0
+            for i in range(D):
+                for j in range(i, D):
+                    W[base + t, c] = prec[i, j] * (-0.5 if i == j else -1.0)
+                    t += 1
+            for i in range(D):
+                W[base + T + i, c] = pm[i]
+            total += -0.5 * quad - half_logdet
+        total -= 0.5 * P * D * _LOG_2PI
+        if with_weights:
+            total += log_w[c]
+        const[c] = total
+    return -1
+
+
+@_jit
+def flat_m_step(S, s0, centre, ridge, n_samples, mu_old, cov_old, active, log_w, mu, cov):
+    """M-step on R^n from the weighted sums of the features (see :func:`flat_e_weights`).
+
+    S (C, P, F): Σ_n r_nc [upper triangle of x̃x̃ᵀ, x̃] per frame (x̃ the data centred at
+    ``centre``), s0 (C,) Σ_n r_nc; ridge (D,). Writes log_w (C,), mu (C, P, D), cov (C, P, D, D)
+    as :func:`tptorch.models.tp_gmm.m_step` (inactive components keep their old parameters).
+    """
+    C, P, F = S.shape
+    D = centre.shape[1]
+    T = D * (D + 1) // 2
+    mc = np.empty(D)
+    for c in range(C):
+        if not active[c]:
+            log_w[c] = -np.inf
+            for p in range(P):
+                for i in range(D):
+                    mu[c, p, i] = mu_old[c, p, i]
+                    for j in range(D):
+                        cov[c, p, i, j] = cov_old[c, p, i, j]
+            continue
+        nk = s0[c] + _EPS10
+        log_w[c] = math.log(nk / n_samples)
+        wsum = s0[c] / nk
+        for p in range(P):
+            for i in range(D):
+                mc[i] = (S[c, p, T + i] / nk) / wsum
+                mu[c, p, i] = mc[i] + centre[p, i]
+            t = 0
+            for i in range(D):
+                for j in range(i, D):
+                    v = S[c, p, t] / nk - wsum * mc[i] * mc[j]
+                    if i == j:
+                        v += ridge[i]
+                    cov[c, p, i, j] = v
+                    cov[c, p, j, i] = v
+                    t += 1
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Curved manifolds: R^n × S^3 × R^m with one S^3 factor (the layout of tptorch._kernels.log)
+# --------------------------------------------------------------------------------------------
+
+
+# atan on [0, 1] by Cephes' rational approximation (atan.c, relative error ~2e-16): no library call,
+# so the loops below vectorise (a call to atan2 costs more than the rest of a log map).
+_PIO2 = math.pi / 2
+_PIO4 = math.pi / 4
+_MOREBITS = 6.123233995736765886130e-17
+_P0, _P1, _P2, _P3, _P4 = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
+                           -1.228866684490136173410e2, -6.485021904942025371773e1)
+_Q0, _Q1, _Q2, _Q3, _Q4 = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
+                           4.853903996359136964868e2, 1.945506571482613964425e2)
+
+
+@_jit
+def _atan2_nonnegative(n, w):
+    """atan2(n, w) for n, w ≥ 0, not both 0 (within a few ulps of math.atan2)."""
+    swap = n > w
+    hi = n if swap else w
+    lo = w if swap else n
+    r = lo / hi
+    big = r > 0.66
+    x = (r - 1.0) / (r + 1.0) if big else r
+    z = x * x
+    p = (((_P0 * z + _P1) * z + _P2) * z + _P3) * z + _P4
+    q = ((((z + _Q0) * z + _Q1) * z + _Q2) * z + _Q3) * z + _Q4
+    t = x + x * (z * p / q)
+    t = (_PIO4 + (t + 0.5 * _MOREBITS)) if big else t
+    return (_PIO2 - t + _MOREBITS) if swap else t
+
+
+@_jit
+def _quaternion_log_row(yw, yx, yy, yz, bw, bx, by, bz, ox, oy, oz):
+    """(ox, oy, oz)[n] = Log(y_n ⊗ b) on the hemisphere w ≥ 0 for quaternions y_n (rows yw..yz)
+    and b = μ⁻¹ (one loop over samples on separate rows: vectorised)."""
+    for n in range(yw.shape[0]):
+        aw, ax, ay, az = yw[n], yx[n], yy[n], yz[n]
+        w = aw * bw - ax * bx - ay * by - az * bz
+        qx = aw * bx + ax * bw + ay * bz - az * by
+        qy = aw * by - ax * bz + ay * bw + az * bx
+        qz = aw * bz + ax * by - ay * bx + az * bw
+        sgn = -1.0 if w < 0.0 else 1.0
+        w = sgn * w
+        sq = qx * qx + qy * qy + qz * qz
+        nn = math.sqrt(sq)
+        # Near the identity: 2 atan2(|v|, w) / |v| by its Taylor series in t = |v|²/w².
+        iw = 1.0 / w
+        t = sq * iw * iw
+        small = 2.0 * iw * (1.0 - t / 3.0 + t * t / 5.0)
+        # Else 2 atan2(|v|, w) / |v| with atan2 as _atan2_nonnegative, its divisions merged.
+        swap = nn > w
+        hi = nn if swap else w
+        lo = w if swap else nn
+        big = lo > 0.66 * hi
+        x = (lo - hi) / (lo + hi) if big else lo / hi
+        z = x * x
+        pp = (((_P0 * z + _P1) * z + _P2) * z + _P3) * z + _P4
+        qq = ((((z + _Q0) * z + _Q1) * z + _Q2) * z + _Q3) * z + _Q4
+        base = (_PIO4 + 0.5 * _MOREBITS) if big else 0.0
+        # angle = base + s (s = x (1 + z pp / qq)), or π/2 + MOREBITS − (base + s) when swapped
+        A = (_PIO2 + _MOREBITS - base) if swap else base
+        B = -1.0 if swap else 1.0
+        large = 2.0 * (A * qq + B * x * (qq + z * pp)) / (qq * nn)
+        f = sgn * (small if sq < _SMALL_SINE_SQ else large)
+        ox[n] = f * qx
+        oy[n] = f * qy
+        oz[n] = f * qz
+    return 0
+
+
+@_jit
+def _difference_row(y, m, out):
+    for n in range(y.shape[0]):
+        out[n] = y[n] - m
+    return 0
+
+
+@_jit
+def tangent_logs(xt, mu, active, qa, qt, flat_a, flat_t, v):
+    """v[c, p, :, n] = log(mu[c, p], x[n, p]) for the data transposed xt (P, A, N) and means
+    mu (C, P, A) → v (C, P, D, N) (sample index last, for the vectorised sums below); zeros for
+    inactive components. The formulas of :func:`tptorch._kernels.manifold_log` (differences on
+    flat factors, Log(x ⊗ μ⁻¹) on the hemisphere w ≥ 0, the same Taylor branch near the identity),
+    with atan2 by :func:`_atan2_nonnegative` (equal to rounding)."""
+    P, A, N = xt.shape
+    C = mu.shape[0]
+    D = v.shape[2]
+    nf = flat_t.shape[0]
+    for c in range(C):
+        if not active[c]:
+            for p in range(P):
+                for d in range(D):
+                    for n in range(N):
+                        v[c, p, d, n] = 0.0
+            continue
+        for p in range(P):
+            m = mu[c, p]
+            o = v[c, p]
+            y = xt[p]
+            for k in range(nf):
+                _difference_row(y[flat_a[k]], m[flat_a[k]], o[flat_t[k]])
+            _quaternion_log_row(y[qa], y[qa + 1], y[qa + 2], y[qa + 3], m[qa], -m[qa + 1], -m[qa + 2], -m[qa + 3],
+                                o[qt], o[qt + 1], o[qt + 2])
+    return 0
+
+
+# One loop over samples per call, on separate rows: LLVM vectorises these (written inline in the
+# loops over components it does not, for fear of aliasing).
+@_jit
+def _scale_row(a, x, out):
+    for n in range(x.shape[0]):
+        out[n] = a * x[n]
+    return 0
+
+
+@_jit_sum
+def _axpy_row(a, x, out):
+    for n in range(x.shape[0]):
+        out[n] += a * x[n]
+    return 0
+
+
+@_jit_sum
+def _square_add_row(z, acc):
+    for n in range(z.shape[0]):
+        acc[n] += z[n] * z[n]
+    return 0
+
+
+@_jit_sum
+def _product_row(w, u, out):
+    """out = w * u elementwise; returns Σ out."""
+    s = 0.0
+    for n in range(w.shape[0]):
+        a = w[n] * u[n]
+        out[n] = a
+        s += a
+    return s
+
+
+@_jit_sum
+def _dot_row(a, b):
+    s = 0.0
+    for n in range(a.shape[0]):
+        s += a[n] * b[n]
+    return s
+
+
+@_jit_sum
+def tangent_log_density(v, cov, log_w, active, with_weights, logp):
+    """log Π_p N(v[c, p, :, n] | 0, Σ[c, p]) (+ log_w[c] when ``with_weights``) → logp (N, C),
+    −inf for inactive components; v (C, P, D, N) tangent vectors at the means (sample index
+    last), cov (C, P, D, D). Returns the index of the first covariance that is not positive
+    definite, or −1."""
+    C, P, D, N = v.shape
+    L = np.empty((D, D))
+    Li = np.empty((D, D))
+    z = np.empty(N)
+    acc = np.empty(N)
+    for c in range(C):
+        if not active[c]:
+            for n in range(N):
+                logp[n, c] = -np.inf
+            continue
+        const = -0.5 * P * D * _LOG_2PI
+        for n in range(N):
+            acc[n] = 0.0
+        for p in range(P):
+            if not _cholesky(cov[c, p], L, D):
+                return c
+            for i in range(D):
+                const -= math.log(L[i, i])
+            _lower_inverse(L, Li, D)
+            u = v[c, p]
+            for i in range(D):
+                _scale_row(Li[i, 0], u[0], z)
+                for j in range(1, i + 1):
+                    _axpy_row(Li[i, j], u[j], z)
+                _square_add_row(z, acc)
+        if with_weights:
+            const += log_w[c]
+        for n in range(N):
+            logp[n, c] = const - 0.5 * acc[n]
+    return -1
+
+
+@_jit_sum
+def weighted_moments(w, v, first, second):
+    """first[c, p] = Σ_n w[c, n] v[c, p, :, n], second[c, p] = Σ_n w[c, n] v[c, p, :, n] v[c, p, :, n]ᵀ
+    for w (C, N), v (C, P, D, N)."""
+    C, P, D, N = v.shape
+    wv = np.empty(N)
+    for c in range(C):
+        wc = w[c]
+        for p in range(P):
+            u = v[c, p]
+            for i in range(D):
+                first[c, p, i] = _product_row(wc, u[i], wv)
+                for j in range(i + 1):
+                    t = _dot_row(wv, u[j])
+                    second[c, p, i, j] = t
+                    second[c, p, j, i] = t
+    return 0
+
+
+@_jit
+def keep_blocks(keep, src, dst):
+    """dst[c, p] = src[c, p] wherever keep[c, p] (in place; blocks (D, N))."""
+    C, P = keep.shape
+    for c in range(C):
+        for p in range(P):
+            if keep[c, p]:
+                dst[c, p, :, :] = src[c, p, :, :]
+    return 0
