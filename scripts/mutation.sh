@@ -3,11 +3,19 @@
 #
 #   bash scripts/mutation.sh                     # the default scope below
 #   bash scripts/mutation.sh tptorch/frames.py   # only these files (globs relative to the repo)
+#   MUTATION_WORKERS=2 bash scripts/mutation.sh  # two workers (an idle two-core machine)
+#   MUTATION_KEEP=1 bash scripts/mutation.sh NAME...   # re-run these mutants in the existing
+#                                                # work folder (after adding tests; see below)
 #
 # Runs in a copy of the working tree (under $MUTATION_DIR, default /tmp/tptorch-mutation), so the
-# checkout itself is never mutated. mutmut first runs the fast suite once and records which tests
-# reach which function; every mutant is then tested only by the fast tests that reach its function
-# (coverage-selected). One worker, niced: the development machine has two shared cores.
+# checkout itself is never mutated. mutmut first runs the selected fast tests once and records
+# which tests reach which function; every mutant is then tested only by the tests that reach its
+# function (coverage-selected), fastest first, stopping at the first failure (pytest -x), each
+# mutant under a CPU-time limit derived from its tests' recorded durations. Niced (19): the
+# development machine has two shared cores.
+# Lines that only build a message are not mutated (`raise ...Error(...)`, `warnings.warn(...)` and
+# lines holding nothing but string literals): a changed word in an error message is not a
+# numerical bug, and the messages are tested where they matter (tests/test_*errors*, the checks).
 # Needs the `mutation` extra: pip install -e ".[test,mutation]".
 # Results: the score and every surviving mutant are printed and written to
 # $MUTATION_DIR/work/mutation-report.txt (survivors with their diffs).
@@ -20,10 +28,27 @@ MUTMUT=$(dirname "$PY")/mutmut
 [ -x "$MUTMUT" ] || MUTMUT=mutmut
 DIR=${MUTATION_DIR:-/tmp/tptorch-mutation}
 WORKERS=${MUTATION_WORKERS:-1}
+# The fast unit and oracle tests that exercise the core directly. Not selected: the command-line
+# and training tests (they spawn processes or train the five shipped skills: minutes per mutant),
+# and tests that only repeat what these reach faster.
 TESTS=${MUTATION_TESTS:-"tests/test_manifolds.py tests/test_gaussian.py tests/test_kernels.py tests/test_frames.py
     tests/test_hsmm.py tests/test_tp_gmm.py tests/test_tp_hsmm.py tests/test_conditions.py tests/test_skill.py
-    tests/test_planning.py tests/test_control.py tests/test_data.py tests/test_oracles.py tests/test_mutants.py"}
-NICE=${MUTATION_NICE:-15}
+    tests/test_planning.py tests/test_control.py tests/test_data.py tests/test_oracles.py tests/test_mutants.py
+    tests/test_mutants_core.py"}
+NICE=${MUTATION_NICE:-19}
+# test paths that do not exist (yet) are left out: pytest would refuse the whole selection
+EXISTING=""
+for t in $TESTS; do [ -e "${t%%::*}" ] && EXISTING="$EXISTING $t"; done
+TESTS=$EXISTING
+
+if [ "${MUTATION_KEEP:-0}" = 1 ]; then
+    # Re-run named mutants (or all not yet killed) against the current tests of the checkout.
+    cd "$DIR/work"
+    (cd "$ROOT" && git ls-files -co --exclude-standard -z tests | tar --null -T - -cf -) | tar -xf -
+    export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+    nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" "$@" || true
+    exit 0
+fi
 
 if [ "$#" -gt 0 ]; then
     SCOPE=("$@")
@@ -46,50 +71,97 @@ cd "$DIR/work"
     echo "do_not_mutate ="
     echo "    tptorch/_kernels.py"
     echo "    */__init__.py"
+    # message-only lines (see the header)
+    echo "do_not_mutate_patterns ="
+    echo '    ^\s*raise\s+\w+(Error|Exception|Warning)\('
+    echo '    warnings\.warn\('
+    echo '    ^\s*(f|r|rf|fr)?"[^"]*"[\s),]*$'
     echo "also_copy ="
     echo "    assets"
     echo "    configs"
     echo "    plan.py"
     echo "    train.py"
     echo "    benchmarks"
-    printf 'pytest_add_cli_args =\n    -m\n    not slow\n    -p\n    no:cacheprovider\n'
+    printf 'pytest_add_cli_args =\n    -m\n    not slow\n    -p\n    no:cacheprovider\n    -p\n    mutation_order\n'
 
-    # The fast unit and oracle tests (command-line and training tests spawn processes: minutes).
     echo "pytest_add_cli_args_test_selection ="
     for t in $TESTS; do echo "    $t"; done
     echo "process_isolation = forkserver"
-    echo "timeout_multiplier = 5.0"
-    echo "timeout_constant = 20.0"
+    # CPU-time limit per mutant: 2 x multiplier x (recorded test time + constant) seconds.
+    echo "timeout_multiplier = 3.0"
+    echo "timeout_constant = 5.0"
 } > setup.cfg
+mkdir -p "$DIR/site"
 # An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
 # drop its import finder there, so that `import tptorch` finds mutants/tptorch.
-mkdir -p "$DIR/site"
 cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
 import sys
 sys.meta_path[:] = [f for f in sys.meta_path if "Editable" not in getattr(f, "__name__", type(f).__name__)]
 PYEOF
+# Fastest tests first, so that with -x a mutant is usually killed by its cheapest test.
+cat > "$DIR/site/mutation_order.py" <<'PYEOF'
+import json
+import os
+
+
+def pytest_collection_modifyitems(session, config, items):
+    try:
+        with open(os.path.join("mutants", "mutmut-stats.json") if os.path.isdir("mutants")
+                  else "mutmut-stats.json") as f:
+            duration = json.load(f)["duration_by_test"]
+    except (OSError, ValueError, KeyError):
+        return
+    items.sort(key=lambda item: duration.get(item.nodeid, duration.get("mutants/" + item.nodeid, 1e9)))
+PYEOF
 export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 start=$(date +%s)
-nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" || true
+SAMPLE=${MUTATION_SAMPLE:-1}
+if [ "$SAMPLE" = 1 ]; then
+    nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" || true
+else
+    # A seeded random sample of each file's mutants (a fraction SAMPLE, at least one per file):
+    # generate all mutants (quick), pick the names, let mutmut test only those.
+    nice -n "$NICE" "$PY" - "$SAMPLE" "${MUTATION_SEED:-0}" > sample.txt <<'PYEOF'
+import contextlib, glob, io, json, math, os, random, sys
+from mutmut.__main__ import create_mutants
+from mutmut.utils.file_utils import copy_src_dir, setup_source_paths
+os.makedirs("mutants", exist_ok=True)
+with contextlib.redirect_stdout(io.StringIO()):
+    copy_src_dir()
+    setup_source_paths()
+    create_mutants(1)
+frac, seed = float(sys.argv[1]), int(sys.argv[2])
+for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):
+    names = sorted(json.load(open(f))["exit_code_by_key"])
+    for n in sorted(random.Random(f"{seed}:{f}").sample(names, max(1, math.ceil(frac * len(names))))):
+        print(n)
+PYEOF
+    echo "sampled $(wc -l < sample.txt) mutants (fraction $SAMPLE, seed ${MUTATION_SEED:-0})"
+    xargs -s 1000000 -a sample.txt nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
+    tail -5 mutmut-run.log
+fi
 end=$(date +%s)
 {
+    [ "$SAMPLE" = 1 ] || echo "sample: fraction $SAMPLE, seed ${MUTATION_SEED:-0}, $(wc -l < sample.txt) mutants"
     echo "scope: ${SCOPE[*]}"
     echo "tests: $TESTS" | tr -s ' \n' ' '
     echo
     echo "wall time: $((end - start)) s"
-    # Per-mutant results from mutmut's own records (mutants/**/*.meta): counts, then every
-    # survivor and every mutant no selected test reaches, with its diff.
+    # Per-mutant results from mutmut's own records (mutants/**/*.meta): counts per file, then
+    # every survivor and every mutant no selected test reaches, with its diff.
     "$PY" - <<'PYEOF'
 import collections, glob, json
 names = {0: "survived", 1: "killed", 3: "killed", 33: "no tests", 5: "no tests", None: "not checked",
          36: "timeout", 24: "timeout", -24: "timeout", 152: "timeout", 255: "timeout"}
-result = {}
+result, per_file = {}, collections.defaultdict(collections.Counter)
 for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):
     for k, v in json.load(open(f))["exit_code_by_key"].items():
         result[k] = names.get(v, f"exit {v}")
+        per_file[f[len("mutants/"):-len(".meta")]][result[k]] += 1
+for f, c in per_file.items():
+    print(f"{f}: {sum(c.values())} mutants, " + ", ".join(f"{k} {c[k]}" for k in sorted(c)))
 count = collections.Counter(result.values())
-for k in sorted(count):
-    print(f"{k}: {count[k]}")
+print("all: " + ", ".join(f"{k} {count[k]}" for k in sorted(count)))
 tested = len(result) - count["not checked"]
 print(f"score (killed + timeout) / checked: {(count['killed'] + count['timeout']) / max(tested, 1):.1%}")
 open("mutants-to-show.txt", "w").write("\n".join(k for k, v in result.items() if v in ("survived", "no tests")))
@@ -102,5 +174,5 @@ PYEOF
         "$MUTMUT" show "$m" 2>/dev/null | grep '^[-+][^-+]' || true
     done < mutants-to-show.txt
 } > mutation-report.txt
-head -12 mutation-report.txt
+grep -m1 -n "== surviving" mutation-report.txt >/dev/null && sed '/== surviving/q' mutation-report.txt
 echo "full report: $DIR/work/mutation-report.txt"
