@@ -34,72 +34,77 @@ WORKERS=${MUTATION_WORKERS:-1}
 TESTS=${MUTATION_TESTS:-"tests/test_manifolds.py tests/test_gaussian.py tests/test_kernels.py tests/test_frames.py
     tests/test_hsmm.py tests/test_tp_gmm.py tests/test_tp_hsmm.py tests/test_conditions.py tests/test_skill.py
     tests/test_planning.py tests/test_control.py tests/test_data.py tests/test_oracles.py tests/test_mutants.py
-    tests/test_mutants_core.py"}
+    tests/test_rn_frames_gmr.py tests/test_lasa.py tests/test_models_sklearn.py tests/test_planning_batch.py
+    tests/test_product_convergence.py tests/test_hsmm_kernels.py tests/test_decision_rule.py tests/test_api.py
+    tests/test_backends.py tests/test_nelder_mead.py tests/test_mutants_core.py"}
 NICE=${MUTATION_NICE:-19}
 # test paths that do not exist (yet) are left out: pytest would refuse the whole selection
 EXISTING=""
 for t in $TESTS; do [ -e "${t%%::*}" ] && EXISTING="$EXISTING $t"; done
 TESTS=$EXISTING
 
-if [ "${MUTATION_KEEP:-0}" = 1 ]; then
-    # Re-run named mutants (or all not yet killed) against the current tests of the checkout.
+KEEP=${MUTATION_KEEP:-0}
+if [ "$KEEP" = 1 ]; then
+    # Re-run named mutants (default: the sample, or all) in the existing work folder against the
+    # checkout's current tests (new test files must be in the selection of the first run).
     cd "$DIR/work"
     (cd "$ROOT" && git ls-files -co --exclude-standard -z tests | tar --null -T - -cf -) | tar -xf -
     export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-    nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" "$@" || true
-    exit 0
-fi
-
-if [ "$#" -gt 0 ]; then
-    SCOPE=("$@")
+    [ "$#" -gt 0 ] && printf '%s\n' "$@" > rerun.txt
+    SCOPE=($(sed -n '/^only_mutate =/,/^do_not_mutate =/p' setup.cfg | sed '1d;$d'))
+    TESTS=$(sed -n '/^pytest_add_cli_args_test_selection =/,/^process_isolation/p' setup.cfg | sed '1d;$d' | tr -s ' \n' ' ')
 else
-    SCOPE=(tptorch/gaussian.py "tptorch/manifolds/*.py" tptorch/frames.py "tptorch/models/*.py"
-           tptorch/skill.py "tptorch/planning/*.py" "tptorch/control/*.py")
-fi
+    if [ "$#" -gt 0 ]; then
+        SCOPE=("$@")
+    else
+        SCOPE=(tptorch/gaussian.py "tptorch/manifolds/*.py" tptorch/frames.py "tptorch/models/*.py"
+               tptorch/skill.py "tptorch/planning/*.py" "tptorch/control/*.py")
+    fi
 
-rm -rf "$DIR"
-mkdir -p "$DIR/work"
-# The working tree as it is (tracked and untracked, not ignored files), without build outputs.
-git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$DIR/work"
-cd "$DIR/work"
-{
-    echo "[mutmut]"
-    echo "source_paths = tptorch"
-    echo "only_mutate ="
-    for s in "${SCOPE[@]}"; do echo "    $s"; done
-    # numba-compiled twins and import-time glue are not mutated (mutmut skips decorated functions).
-    echo "do_not_mutate ="
-    echo "    tptorch/_kernels.py"
-    echo "    */__init__.py"
-    # message-only lines (see the header)
-    echo "do_not_mutate_patterns ="
-    echo '    ^\s*raise\s+\w+(Error|Exception|Warning)\('
-    echo '    warnings\.warn\('
-    echo '    ^\s*(f|r|rf|fr)?"[^"]*"[\s),]*$'
-    echo "also_copy ="
-    echo "    assets"
-    echo "    configs"
-    echo "    plan.py"
-    echo "    train.py"
-    echo "    benchmarks"
-    printf 'pytest_add_cli_args =\n    -m\n    not slow\n    -p\n    no:cacheprovider\n    -p\n    mutation_order\n'
+    rm -rf "$DIR"
+    mkdir -p "$DIR/work"
+    # The working tree as it is (tracked and untracked, not ignored files), without build outputs.
+    git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$DIR/work"
+    cd "$DIR/work"
+    {
+        echo "[mutmut]"
+        echo "source_paths = tptorch"
+        echo "only_mutate ="
+        for s in "${SCOPE[@]}"; do echo "    $s"; done
+        # numba-compiled twins and import-time glue are not mutated (mutmut skips decorated functions).
+        echo "do_not_mutate ="
+        echo "    tptorch/_kernels.py"
+        echo "    */__init__.py"
+        # message-only lines (see the header)
+        echo "do_not_mutate_patterns ="
+        echo '    ^\s*raise\s+\w+(Error|Exception|Warning)\('
+        echo '    warnings\.warn\('
+        echo '    ^\s*(f|r|rf|fr)?"[^"]*"[\s),]*$'
+        echo "also_copy ="
+        echo "    assets"
+        echo "    configs"
+        echo "    plan.py"
+        echo "    train.py"
+        echo "    benchmarks"
+        echo "    examples"
+        printf 'pytest_add_cli_args =\n    -m\n    not slow\n    -p\n    no:cacheprovider\n    -p\n    mutation_order\n'
 
-    echo "pytest_add_cli_args_test_selection ="
-    for t in $TESTS; do echo "    $t"; done
-    echo "process_isolation = forkserver"
-    # CPU-time limit per mutant: 2 x multiplier x (recorded test time + constant) seconds.
-    echo "timeout_multiplier = 3.0"
-    echo "timeout_constant = 5.0"
-} > setup.cfg
-mkdir -p "$DIR/site"
-# An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
-# drop its import finder there, so that `import tptorch` finds mutants/tptorch.
-cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
+        echo "pytest_add_cli_args_test_selection ="
+        for t in $TESTS; do echo "    $t"; done
+        echo "process_isolation = forkserver"
+        # CPU-time limit per mutant: 2 x multiplier x (recorded test time + constant) seconds.
+        echo "timeout_multiplier = 3.0"
+        echo "timeout_constant = 5.0"
+    } > setup.cfg
+    mkdir -p "$DIR/site"
+    # An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
+    # drop its import finder there, so that `import tptorch` finds mutants/tptorch.
+    cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
 import sys
 sys.meta_path[:] = [f for f in sys.meta_path if "Editable" not in getattr(f, "__name__", type(f).__name__)]
 PYEOF
-# Fastest tests first, so that with -x a mutant is usually killed by its cheapest test.
-cat > "$DIR/site/mutation_order.py" <<'PYEOF'
+    # Fastest tests first, so that with -x a mutant is usually killed by its cheapest test.
+    cat > "$DIR/site/mutation_order.py" <<'PYEOF'
 import json
 import os
 
@@ -113,15 +118,22 @@ def pytest_collection_modifyitems(session, config, items):
         return
     items.sort(key=lambda item: duration.get(item.nodeid, duration.get("mutants/" + item.nodeid, 1e9)))
 PYEOF
-export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+    export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+fi
 start=$(date +%s)
 SAMPLE=${MUTATION_SAMPLE:-1}
+[ "$KEEP" = 1 ] && [ -e sample.txt ] && SAMPLE=$(sed -n 's/^fraction //p' sample-info.txt)
 if [ "$SAMPLE" = 1 ]; then
-    nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" || true
+    if [ "$KEEP" = 1 ] && [ "$#" -gt 0 ]; then
+        xargs -s 1000000 -a rerun.txt nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
+    else
+        nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
+    fi
+    tail -5 mutmut-run.log
 else
     # A seeded random sample of each file's mutants (a fraction SAMPLE, at least one per file):
     # generate all mutants (quick), pick the names, let mutmut test only those.
-    nice -n "$NICE" "$PY" - "$SAMPLE" "${MUTATION_SEED:-0}" > sample.txt <<'PYEOF'
+    [ "$KEEP" = 1 ] || nice -n "$NICE" "$PY" - "$SAMPLE" "${MUTATION_SEED:-0}" > sample.txt <<'PYEOF'
 import contextlib, glob, io, json, math, os, random, sys
 from mutmut.__main__ import create_mutants
 from mutmut.utils.file_utils import copy_src_dir, setup_source_paths
@@ -129,19 +141,26 @@ os.makedirs("mutants", exist_ok=True)
 with contextlib.redirect_stdout(io.StringIO()):
     copy_src_dir()
     setup_source_paths()
-    create_mutants(1)
+    create_mutants(2)
 frac, seed = float(sys.argv[1]), int(sys.argv[2])
 for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):
     names = sorted(json.load(open(f))["exit_code_by_key"])
     for n in sorted(random.Random(f"{seed}:{f}").sample(names, max(1, math.ceil(frac * len(names))))):
         print(n)
 PYEOF
+    [ "$KEEP" = 1 ] || echo "fraction $SAMPLE" > sample-info.txt
     echo "sampled $(wc -l < sample.txt) mutants (fraction $SAMPLE, seed ${MUTATION_SEED:-0})"
-    xargs -s 1000000 -a sample.txt nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
+    NAMES=sample.txt
+    [ "$KEEP" = 1 ] && [ "$#" -gt 0 ] && NAMES=rerun.txt
+    xargs -s 1000000 -a "$NAMES" nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
     tail -5 mutmut-run.log
 fi
 end=$(date +%s)
+# CPU seconds of all child processes (mutmut, its fork server and workers): with the wall time
+# this says what an idle machine would take.
+cpu=$(times | tail -1 | awk '{for (i = 1; i <= 2; i++) {split($i, a, /[ms]/); s += a[1] * 60 + a[2]} printf "%.0f", s}')
 {
+    echo "CPU time of the run (user + system, all processes): $cpu s"
     [ "$SAMPLE" = 1 ] || echo "sample: fraction $SAMPLE, seed ${MUTATION_SEED:-0}, $(wc -l < sample.txt) mutants"
     echo "scope: ${SCOPE[*]}"
     echo "tests: $TESTS" | tr -s ' \n' ' '

@@ -40,13 +40,22 @@ def test_write_gif_replays_the_run(tmp_path):
         env.close()
 
 
-def test_train_help_lists_the_subcommands():
+def test_train_help_lists_the_subcommands(capsys):
     r = subprocess.run([sys.executable, "train.py", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "library" in r.stdout and "fit" in r.stdout
+    # The refused Lightning subcommands in-process (the entry point is the one run above; each
+    # extra interpreter costs seconds of imports).
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    capsys.readouterr()
     for gone in ("validate", "test", "predict"):
-        r = subprocess.run([sys.executable, "train.py", gone], cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert r.returncode == 2 and "train.py" in r.stderr and "fit" in r.stderr, (gone, r.stderr)
+        rc = mod.main([gone])
+        err = capsys.readouterr().err
+        assert rc == 2 and "train.py" in err and "fit" in err and repr(gone) in err, (gone, err)
 
 
 @pytest.mark.parametrize("engine", ["plain", "lightning"])
