@@ -122,7 +122,8 @@ PYEOF
 fi
 start=$(date +%s)
 SAMPLE=${MUTATION_SAMPLE:-1}
-[ "$KEEP" = 1 ] && [ -e sample.txt ] && SAMPLE=$(sed -n 's/^fraction //p' sample-info.txt)
+SEED=${MUTATION_SEED:-0}
+if [ "$KEEP" = 1 ] && [ -e sample-info.txt ]; then read -r SAMPLE SEED < sample-info.txt; fi
 if [ "$SAMPLE" = 1 ]; then
     if [ "$KEEP" = 1 ] && [ "$#" -gt 0 ]; then
         xargs -s 1000000 -a rerun.txt nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
@@ -133,7 +134,7 @@ if [ "$SAMPLE" = 1 ]; then
 else
     # A seeded random sample of each file's mutants (a fraction SAMPLE, at least one per file):
     # generate all mutants (quick), pick the names, let mutmut test only those.
-    [ "$KEEP" = 1 ] || nice -n "$NICE" "$PY" - "$SAMPLE" "${MUTATION_SEED:-0}" > sample.txt <<'PYEOF'
+    [ "$KEEP" = 1 ] || nice -n "$NICE" "$PY" - "$SAMPLE" "$SEED" > sample.txt <<'PYEOF'
 import contextlib, glob, io, json, math, os, random, sys
 from mutmut.__main__ import create_mutants
 from mutmut.utils.file_utils import copy_src_dir, setup_source_paths
@@ -148,8 +149,8 @@ for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):
     for n in sorted(random.Random(f"{seed}:{f}").sample(names, max(1, math.ceil(frac * len(names))))):
         print(n)
 PYEOF
-    [ "$KEEP" = 1 ] || echo "fraction $SAMPLE" > sample-info.txt
-    echo "sampled $(wc -l < sample.txt) mutants (fraction $SAMPLE, seed ${MUTATION_SEED:-0})"
+    [ "$KEEP" = 1 ] || echo "$SAMPLE $SEED" > sample-info.txt
+    echo "sampled $(wc -l < sample.txt) mutants (fraction $SAMPLE, seed $SEED)"
     NAMES=sample.txt
     [ "$KEEP" = 1 ] && [ "$#" -gt 0 ] && NAMES=rerun.txt
     xargs -s 1000000 -a "$NAMES" nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
@@ -161,7 +162,7 @@ end=$(date +%s)
 cpu=$(times | tail -1 | awk '{for (i = 1; i <= 2; i++) {split($i, a, /[ms]/); s += a[1] * 60 + a[2]} printf "%.0f", s}')
 {
     echo "CPU time of the run (user + system, all processes): $cpu s"
-    [ "$SAMPLE" = 1 ] || echo "sample: fraction $SAMPLE, seed ${MUTATION_SEED:-0}, $(wc -l < sample.txt) mutants"
+    [ "$SAMPLE" = 1 ] || echo "sample: fraction $SAMPLE, seed $SEED, $(wc -l < sample.txt) mutants"
     echo "scope: ${SCOPE[*]}"
     echo "tests: $TESTS" | tr -s ' \n' ' '
     echo

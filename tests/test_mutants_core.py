@@ -133,3 +133,128 @@ def test_expected_horizon_sums_the_mean_durations_at_least_one_step_each():
     assert expected_horizon(skill) == 14           # 1 + 3.4 + 10 = 14.4
     assert expected_horizon(skill, scale=1.5) == 22  # 21.6
     assert expected_horizon(skill, scale=0.1) == 1   # 1.44
+
+
+# -- frames.py: broadcasting, indexing, identities, homogeneous matrices -----------------------
+
+def test_frame_to_pose_and_indexing_broadcast_position_and_rotation():
+    a = _poses(1, 4)[0]
+    pos = torch.tensor(np.random.default_rng(5).normal(size=(3, 3)))  # 3 origins, one rotation
+    f = Frame(pos, torch.tensor(a[3:]))
+    pose = f.to_pose()
+    assert pose.shape == (3, 7)
+    np.testing.assert_array_equal(pose[:, :3].numpy(), pos.numpy())
+    np.testing.assert_array_equal(pose[:, 3:].numpy(), np.broadcast_to(a[3:], (3, 4)))
+    g = f[1]
+    np.testing.assert_array_equal(g.position.numpy(), pos[1].numpy())
+    np.testing.assert_array_equal(g.rotation.numpy(), a[3:])
+    # one origin, a batch of rotations: the other way round
+    q = torch.tensor(_poses(2, 6)[:, 3:])
+    h = Frame(pos[0], q)
+    assert h.to_pose().shape == (2, 7) and h[1].position.shape == (3,)
+    np.testing.assert_array_equal(h[1].rotation.numpy(), q[1].numpy())
+    np.testing.assert_allclose(h[1].apply_points(torch.zeros(3)).numpy(), pos[0].numpy(), atol=0)
+
+
+def test_linear_frame_identity_and_homogeneous_matrix():
+    from tptorch.frames import LinearFrame
+
+    f = LinearFrame.identity(4, batch_shape=(2,))
+    assert f.A.shape == (2, 4, 4) and f.b.shape == (2, 4)
+    np.testing.assert_array_equal(f.A.numpy(), np.broadcast_to(np.eye(4), (2, 4, 4)))
+    np.testing.assert_array_equal(f.b.numpy(), np.zeros((2, 4)))
+    x = torch.randn(2, 4, dtype=torch.float64)
+    torch.testing.assert_close(f.apply(x), x, rtol=0, atol=0)
+    rng = np.random.default_rng(7)
+    A, b = rng.normal(size=(2, 3, 3)) + 3 * np.eye(3), rng.normal(size=(2, 3))
+    M = LinearFrame(torch.tensor(A), torch.tensor(b)).to_matrix().numpy()
+    want = np.zeros((2, 4, 4))
+    want[:, :3, :3], want[:, :3, 3], want[:, 3, 3] = A, b, 1.0
+    np.testing.assert_array_equal(M, want)
+    p = rng.normal(size=(2, 3))
+    homog = np.einsum("bij,bj->bi", M, np.concatenate([p, np.ones((2, 1))], -1))[:, :3]
+    np.testing.assert_allclose(LinearFrame(torch.tensor(A), torch.tensor(b)).apply(torch.tensor(p)).numpy(),
+                               homog, rtol=1e-13)
+
+
+def test_product_manifolds_compare_by_their_factors():
+    from tptorch.manifolds import POSE, ROBOT, Euclidean, Product, UnitQuaternion
+
+    assert Product(Euclidean(3), UnitQuaternion()) == POSE
+    assert not (Product(Euclidean(3), UnitQuaternion()) != POSE)
+    assert POSE != ROBOT and not (POSE == ROBOT)
+    assert Product(Euclidean(3), UnitQuaternion(), Euclidean(1)) == ROBOT
+    assert Product(UnitQuaternion(), Euclidean(3)) != POSE
+    assert POSE != Euclidean(7)
+
+
+# -- models: GMM.fit_predict against scikit-learn, TP-HSMM likelihood by enumeration -----------
+
+def test_gmm_fit_predict_labels_match_sklearn_up_to_permutation():
+    from sklearn.mixture import GaussianMixture
+
+    from tptorch.models.gmm import GMM
+
+    rng = np.random.default_rng(0)
+    centres = np.array([[0.0, 0.0], [6.0, 0.0], [0.0, 6.0]])
+    X = np.concatenate([c + rng.normal(scale=0.7, size=(60, 2)) for c in centres])
+    ours = GMM(3, random_state=0).fit_predict(torch.tensor(X)).numpy()
+    theirs = GaussianMixture(3, random_state=0).fit_predict(X)
+    assert len(np.unique(ours)) == 3
+    # the same partition: a one-to-one map between the label sets
+    pairs = set(zip(ours.tolist(), theirs.tolist()))
+    assert len(pairs) == 3
+    truth = np.repeat(np.arange(3), 60)
+    assert len(set(zip(ours.tolist(), truth.tolist()))) == 3
+
+
+def test_tp_hsmm_log_likelihood_by_enumeration_with_the_documented_duration_support():
+    import itertools
+
+    import oracle
+    from tptorch.manifolds import ROBOT
+    from tptorch.models.hsmm import HSMMDynamics
+    from tptorch.models.tp_gmm import TPGMMParameters
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    rng = np.random.default_rng(12)
+    K, P, T = 3, 2, 5
+    mu = np.array([[oracle.exp(np.r_[0, 0, 0, 1, 0, 0, 0, 0.04], 0.3 * rng.normal(size=7)) for _ in range(P)]
+                   for _ in range(K)])
+    covs = np.array([[np.diag(rng.uniform(0.05, 0.3, size=7)) for _ in range(P)] for _ in range(K)])
+    x = np.array([[oracle.exp(mu[t % K, p], 0.2 * rng.normal(size=7)) for p in range(P)] for t in range(T)])
+    initial = np.array([0.5, 0.3, 0.2])
+    trans = np.array([[0.0, 0.6, 0.4], [0.3, 0.0, 0.7], [0.5, 0.5, 0.0]])
+    dmean, dstd = np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3])
+    model = TPHSMM(ROBOT, K, P)
+    model.gmm.set_parameters(TPGMMParameters(torch.full((K,), 1.0 / K).log(), torch.tensor(mu), torch.tensor(covs)))
+    model.dynamics = HSMMDynamics.from_probabilities(initial, trans, dmean, dstd)
+    # the default duration support: D = ceil(max_k(mean_k + 4 std_k)) = ceil(2.2 + 6.4) = 9
+    D = 9
+    pmf = np.exp(-0.5 * ((np.arange(1, D + 1)[None] - dmean[:, None]) / dstd[:, None]) ** 2)
+    pmf /= pmf.sum(1, keepdims=True)
+    em = np.array([[sum(oracle.logpdf(mu[k, p], covs[k, p], x[t, p]) for p in range(P)) for k in range(K)]
+                   for t in range(T)])
+    total = 0.0
+    for n in range(1, T + 1):
+        for durs in itertools.product(range(1, T + 1), repeat=n):
+            if sum(durs) != T:
+                continue
+            for states in itertools.product(range(K), repeat=n):
+                p, s0 = initial[states[0]], 0
+                for j, (s, d) in enumerate(zip(states, durs)):
+                    if j:
+                        p *= trans[states[j - 1], s]
+                    p *= pmf[s, d - 1] * np.exp(em[s0:s0 + d, s].sum())
+                    s0 += d
+                total += p
+    np.testing.assert_allclose(float(model.log_likelihood(torch.tensor(x))), np.log(total), rtol=1e-10)
+
+
+def test_frame_identity_is_the_identity_map_in_the_requested_dtype():
+    f = Frame.identity((2,), dtype=torch.float32)
+    np.testing.assert_array_equal(f.rotation.numpy(), np.tile([1.0, 0, 0, 0], (2, 1)))
+    np.testing.assert_array_equal(f.position.numpy(), np.zeros((2, 3)))
+    assert f.position.dtype == f.rotation.dtype == torch.float32
+    pose = torch.tensor(_poses(2, 8))
+    torch.testing.assert_close(Frame.identity((2,)).apply(pose), pose, rtol=0, atol=1e-15)
