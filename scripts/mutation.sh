@@ -92,9 +92,11 @@ else
         echo "pytest_add_cli_args_test_selection ="
         for t in $TESTS; do echo "    $t"; done
         echo "process_isolation = forkserver"
-        # CPU-time limit per mutant: 2 x multiplier x (recorded test time + constant) seconds.
+        # Limits per mutant: 2 x multiplier x (recorded test time + constant) CPU seconds, half that
+        # wall-clock. The constant covers pytest's start and fixture setup (not in the recorded
+        # times): with 5 s, mutants whose tests need a 2-3 s fixture timed out on a loaded machine.
         echo "timeout_multiplier = 3.0"
-        echo "timeout_constant = 5.0"
+        echo "timeout_constant = 20.0"
     } > setup.cfg
     mkdir -p "$DIR/site"
     # An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
@@ -118,8 +120,46 @@ def pytest_collection_modifyitems(session, config, items):
         return
     items.sort(key=lambda item: duration.get(item.nodeid, duration.get("mutants/" + item.nodeid, 1e9)))
 PYEOF
+    # The compiled kernels (numba, cache=True) take seconds to load in a fresh process: load them
+    # once in mutmut's fork server (it imports tests/conftest.py), not in every forked test run.
+    cat > "$DIR/site/mutation_warm.py" <<'PYEOF'
+"""Loads tptorch's compiled (numba, cache=True) kernels once in mutmut's fork server, so that the
+forked test processes do not each load them from the cache (seconds per mutant). Written by
+scripts/mutation.sh into its work folder; never part of the tests."""
+import os
+
+if os.environ.get("MUTANT_UNDER_TEST", "") != "stats":
+    try:
+        import numpy as np
+        import torch
+
+        from tptorch.frames import Frame
+        from tptorch.gaussian import Gaussian, product
+        from tptorch.manifolds import ROBOT
+        from tptorch.models import hsmm
+        from tptorch.models.hsmm import HSMMDynamics
+
+        g = torch.Generator().manual_seed(0)
+        mu = ROBOT.exp(ROBOT.identity((3, 2)), 0.1 * torch.randn(3, 2, 7, generator=g, dtype=torch.float64))
+        A = torch.randn(3, 2, 7, 7, generator=g, dtype=torch.float64)
+        gs = Gaussian(ROBOT, mu, A @ A.transpose(-1, -2) + torch.eye(7, dtype=torch.float64))
+        p = product(gs[0], gs[1], gs[2])
+        Frame.identity((2,)).apply_gaussian(p)
+        p.log_prob(mu)
+        dyn = HSMMDynamics.from_probabilities(np.array([0.6, 0.4]), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                                              np.array([2.0, 3.0]), np.array([1.0, 1.0]))
+        em = torch.randn(6, 2, generator=g, dtype=torch.float64)
+        hsmm.forward_log(dyn, em)
+        hsmm.log_likelihood(dyn, em)
+        hsmm.viterbi(dyn, em)
+        hsmm.most_likely_states(dyn, 6)
+    except Exception:  # best effort: a failure here only costs speed
+        pass
+PYEOF
     export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 fi
+# (the work copy's conftest only; the checkout's tests are untouched)
+grep -q mutation_warm tests/conftest.py || printf '\nimport mutation_warm  # noqa: F401,E402 (scripts/mutation.sh)\n' >> tests/conftest.py
 start=$(date +%s)
 SAMPLE=${MUTATION_SAMPLE:-1}
 SEED=${MUTATION_SEED:-0}

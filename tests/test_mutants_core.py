@@ -7,12 +7,17 @@ numpy, closed forms.
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
 from tptorch.frames import Frame
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _poses(n, seed):
@@ -258,3 +263,136 @@ def test_frame_identity_is_the_identity_map_in_the_requested_dtype():
     assert f.position.dtype == f.rotation.dtype == torch.float32
     pose = torch.tensor(_poses(2, 8))
     torch.testing.assert_close(Frame.identity((2,)).apply(pose), pose, rtol=0, atol=1e-15)
+
+
+# -- planning/optimize.py: shared candidates start the search ----------------------------------
+
+def test_search_starts_from_the_best_of_the_estimate_and_the_shared_candidates():
+    """With no search generations the result is the best of (the scene's start, every shared
+    candidate), by the closed-form confidence of a quadratic toy skill, chunked or not."""
+    from test_planning import Place, _scene
+
+    from tptorch.planning import FreeSlot, optimize_free_parameters
+
+    a, y0, sigma, s = np.array([0.40, 0.20]), 0.3, 0.05, 0.3
+
+    def closed_form(v):
+        return 5.0 - ((v[..., :2] - a) ** 2).sum(-1) / (2 * sigma**2) - (v[..., 3] - y0) ** 2 / (2 * s**2)
+
+    init = torch.tensor([[0.41, 0.20, 0.02, 0.3],    # better than every candidate
+                         [0.70, -0.3, 0.02, 1.0],
+                         [0.55, 0.05, 0.02, -0.5]], dtype=torch.float64)[:, None]
+    cands = torch.tensor([[0.50, 0.10, 0.02, 0.0], [0.44, 0.25, 0.02, 0.5], [0.30, 0.30, 0.02, 0.2]],
+                         dtype=torch.float64)[:, None]
+    all_v = np.concatenate([init.numpy()[:, None, 0].repeat(1, 1), np.broadcast_to(cands.numpy()[None, :, 0], (3, 3, 4))], 1)
+    want = all_v[np.arange(3), closed_form(all_v).argmax(1)]
+    assert want[0].tolist() == init[0, 0].tolist() and want[1].tolist() == cands[1, 0].tolist()
+    robot, objects = _scene(3, torch.Generator().manual_seed(0))
+    for chunk in (4096, 2):
+        res = optimize_free_parameters([Place(a.tolist(), y0)], robot.double(), {k: v.double() for k, v in objects.items()},
+                                       [FreeSlot(0, "d")], init, candidates=cands, generations=0, chunk_size=chunk)
+        np.testing.assert_allclose(res.vectors[:, 0].numpy(), want, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(res.confidence.numpy(), closed_form(want), rtol=1e-12)
+
+
+# -- control/lqt.py: observation-free HSMM state marginals by enumeration ---------------------
+
+def _segmentations(T, K, D):
+    import itertools
+
+    for n in range(1, T + 1):
+        for durs in itertools.product(range(1, min(D, T) + 1), repeat=n):
+            if sum(durs) == T:
+                for states in itertools.product(range(K), repeat=n):
+                    yield states, durs
+
+
+@pytest.mark.parametrize("final_state", [None, 2])
+def test_state_marginals_by_enumeration(final_state):
+    from tptorch.control.lqt import state_marginals
+    from tptorch.models.hsmm import HSMMDynamics
+
+    initial = np.array([0.5, 0.3, 0.2])
+    trans = np.array([[0.0, 0.6, 0.4], [0.3, 0.0, 0.7], [0.5, 0.5, 0.0]])
+    dmean, dstd = np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3])
+    dyn = HSMMDynamics.from_probabilities(initial, trans, dmean, dstd)
+    T, K, D = 6, 3, 9  # D: the documented default support ceil(max_k(mean_k + 4 std_k))
+    pmf = np.exp(-0.5 * ((np.arange(1, D + 1)[None] - dmean[:, None]) / dstd[:, None]) ** 2)
+    pmf /= pmf.sum(1, keepdims=True)
+    gamma = np.zeros((T, K))
+    for states, durs in _segmentations(T, K, D):
+        if final_state is not None and states[-1] != final_state:
+            continue
+        p, t0, cover = initial[states[0]], 0, []
+        for j, (s, d) in enumerate(zip(states, durs)):
+            if j:
+                p *= trans[states[j - 1], s]
+            p *= pmf[s, d - 1]
+            cover += [s] * d
+        gamma[np.arange(T), cover] += p
+    gamma /= gamma.sum(1, keepdims=True)
+    got = state_marginals(dyn, T, final_state=final_state)
+    assert got.dtype == torch.float64
+    np.testing.assert_allclose(got.numpy(), gamma, rtol=1e-12, atol=1e-14)
+    for bad in (True, 2.5, 0, -3):
+        with pytest.raises(ValueError, match="horizon"):
+            state_marginals(dyn, bad)
+
+
+# -- control/reference.py: the reference of a learned skill ------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def _translate_skill():
+    """translate (free destination d), fitted as tests/quick_skills.py does, alone."""
+    import yaml
+
+    from tptorch import data
+    from tptorch.models.conditions import ConditionRegularization
+    from tptorch.skill import Skill, SkillSpec
+
+    cfg = ROOT / "configs" / "skills" / "translate.yaml"
+    reg = ConditionRegularization(**yaml.safe_load(cfg.read_text())["model"]["condition_regularization"])
+    demos = data.load(ROOT / "assets" / "demos" / "translate.npz")
+    skill, _ = Skill.fit(SkillSpec.from_config(cfg), demos, n_components=4, max_iter=30, condition_regularization=reg)
+    d = demos[0]
+    scene = (d.robot[0], {k: v[0] for k, v in d.objects.items()}, {k: v for k, v in d.free_parameters.items()})
+    return skill, scene
+
+
+def test_reference_is_a_double_integrator_path_at_the_rate_and_uses_the_free_destination():
+    """Positions of a double integrator with piecewise-constant accelerations satisfy
+    x_{t+1} − x_t = dt (v_t + v_{t+1}) / 2 exactly, with dt = 1 / rate; a different destination d
+    (a free parameter) moves the end of the reference with it."""
+    from tptorch.control.reference import reference_trajectory
+
+    skill, (robot, objects, free) = _translate_skill()
+    rate = 50.0
+    ref = reference_trajectory(skill, robot, objects, free, rate_hz=rate)
+    x, v = ref.states[:, :3].numpy(), ref.velocities[:, :3].numpy()
+    np.testing.assert_allclose(np.diff(x, axis=0), (v[1:] + v[:-1]) / (2 * rate), rtol=0, atol=1e-9)
+    assert ref.duration_s == pytest.approx(ref.states.shape[0] / rate)
+    # the reference ends near the effect model's end pose for this d; moving d by 10 cm in y
+    # moves the end by about as much
+    moved = {"d": free["d"].clone()}
+    moved["d"][1] += 0.10
+    ref2 = reference_trajectory(skill, robot, objects, moved, rate_hz=rate)
+    shift = ref2.states[-1, :3] - ref.states[-1, :3]
+    assert 0.07 < float(shift[1]) < 0.13 and float(shift[:2].norm()) < 0.14
+
+
+def test_reference_floor_raises_the_path_and_rederives_the_vertical_velocity():
+    from tptorch.control.reference import reference_trajectory
+
+    skill, (robot, objects, free) = _translate_skill()
+    rate = 50.0
+    ref = reference_trajectory(skill, robot, objects, free, rate_hz=rate)
+    level = float(ref.states[:, 2].min()) + 0.6 * float(ref.states[:, 2].max() - ref.states[:, 2].min())
+    raised = reference_trajectory(skill, robot, objects, free, rate_hz=rate,
+                                  floor=lambda xs: torch.full((xs.shape[0],), level), floor_approach_s=0.0)
+    z = raised.states[:, 2].numpy()
+    np.testing.assert_allclose(z, np.maximum(ref.states[:, 2].numpy(), level), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(raised.velocities[:, 2].numpy(), np.gradient(z, 1.0 / rate), rtol=1e-12, atol=1e-12)
+    # the other coordinates are the unfloored reference's
+    np.testing.assert_array_equal(raised.states[:, :2].numpy(), ref.states[:, :2].numpy())
+    with pytest.raises(ValueError, match="floor: expected"):
+        reference_trajectory(skill, robot, objects, free, floor=lambda xs: torch.zeros(3))
