@@ -396,3 +396,50 @@ def test_reference_floor_raises_the_path_and_rederives_the_vertical_velocity():
     np.testing.assert_array_equal(raised.states[:, :2].numpy(), ref.states[:, :2].numpy())
     with pytest.raises(ValueError, match="floor: expected"):
         reference_trajectory(skill, robot, objects, free, floor=lambda xs: torch.zeros(3))
+
+
+def test_frame_unsqueeze_inserts_the_axis_where_asked():
+    f = Frame(torch.zeros(2, 3, 3, dtype=torch.float64), torch.tensor([1.0, 0, 0, 0], dtype=torch.float64))
+    assert f.unsqueeze(-1).batch_shape == (2, 3, 1)
+    assert f.unsqueeze(-2).batch_shape == (2, 1, 3)
+    assert f.unsqueeze(-3).batch_shape == (1, 2, 3)
+    assert f.unsqueeze(0).batch_shape == (1, 2, 3) and f.unsqueeze(1).batch_shape == (2, 1, 3)
+
+
+def test_pose_and_robot_manifolds_are_built_from_their_factors():
+    from tptorch.manifolds import Euclidean, Product, UnitQuaternion
+    from tptorch.manifolds.product import pose_manifold, robot_manifold
+
+    pose, robot = pose_manifold(), robot_manifold()
+    assert [type(f) for f in pose.factors] == [Euclidean, UnitQuaternion]
+    assert [type(f) for f in robot.factors] == [Euclidean, UnitQuaternion, Euclidean]
+    assert [f.dim for f in robot.factors] == [3, 3, 1] and robot.dim == 7 and pose.dim == 6
+    assert robot == Product(Euclidean(3), UnitQuaternion(), Euclidean(1))
+
+
+# -- models/tp_gmm.py: sampling a batch of scenes ----------------------------------------------
+
+def test_tp_gmm_samples_follow_the_affinely_mapped_components_in_every_scene():
+    from tptorch.frames import LinearFrame
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMM, TPGMMParameters
+
+    mu = torch.tensor([[[0.0, 0.0]], [[3.0, -1.0]]], dtype=torch.float64)            # (K=2, P=1, 2)
+    cov = torch.tensor([[[[0.04, 0.01], [0.01, 0.02]]], [[[0.01, 0.0], [0.0, 0.09]]]], dtype=torch.float64)
+    w = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    model = TPGMM(Euclidean(2), 2, 1)
+    model.set_parameters(TPGMMParameters(w.log(), mu, cov))
+    A = torch.tensor([[[2.0, 0.0], [0.0, 1.0]], [[0.0, -1.0], [1.0, 0.0]]], dtype=torch.float64)  # 2 scenes
+    b = torch.tensor([[1.0, 1.0], [-2.0, 0.5]], dtype=torch.float64)
+    n = 4000
+    x, k = model.sample(n, [LinearFrame(A, b)], generator=torch.Generator().manual_seed(3))
+    assert x.shape == (n, 2, 2) and k.shape == (n, 2)
+    for s in range(2):
+        for c in range(2):
+            sel = x[k[:, s] == c, s].numpy()
+            assert abs(len(sel) / n - float(w[c])) < 0.03
+            m_world = A[s].numpy() @ mu[c, 0].numpy() + b[s].numpy()
+            S_world = A[s].numpy() @ cov[c, 0].numpy() @ A[s].numpy().T
+            se = np.sqrt(np.diag(S_world) / len(sel))
+            assert np.all(np.abs(sel.mean(0) - m_world) < 5 * se)
+            np.testing.assert_allclose(np.cov(sel.T), S_world, rtol=0.15, atol=0.1 * S_world.max())
