@@ -443,3 +443,46 @@ def test_tp_gmm_samples_follow_the_affinely_mapped_components_in_every_scene():
             se = np.sqrt(np.diag(S_world) / len(sel))
             assert np.all(np.abs(sel.mean(0) - m_world) < 5 * se)
             np.testing.assert_allclose(np.cov(sel.T), S_world, rtol=0.15, atol=0.1 * S_world.max())
+
+
+# -- models/gmm.py: restarts are seeded; time init uses the demonstrations' lengths ------------
+
+def test_gmm_restarts_are_reproducible_from_the_seed_and_differ_across_seeds():
+    from tptorch.models.gmm import GMM
+
+    X = torch.rand(300, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    def fit(seed):
+        torch.manual_seed(1000 + seed * 7 + len(str(torch.initial_seed())))  # the global RNG must not matter
+        return GMM(4, n_init=3, max_iter=1, random_state=seed).fit(X)
+    a, b, c = fit(0), fit(0), fit(5)
+    np.testing.assert_array_equal(a.means_.numpy(), b.means_.numpy())
+    assert not np.array_equal(a.means_.numpy(), c.means_.numpy())
+
+
+def test_gmm_time_init_splits_each_demonstration_by_its_length():
+    import warnings
+
+    from tptorch.models.gmm import GMM
+
+    # two demonstrations of 30 and 20 steps, each going from a cluster near 0 to one near 10
+    d1 = np.r_[np.zeros(15), np.full(15, 10.0)][:, None] + 0.01 * np.arange(30)[:, None] % 0.07
+    d2 = np.r_[np.zeros(10), np.full(10, 10.0)][:, None] + 0.01 * np.arange(20)[:, None] % 0.05
+    X = torch.tensor(np.concatenate([d1, d2]))
+    with warnings.catch_warnings():
+        # taken as one demonstration (lengths dropped) it warns, and splits it wrongly
+        warnings.filterwarnings("error", message=".*ONE demonstration")
+        g = GMM(2, init="time", max_iter=1, tol=1e-12).fit(X, lengths=[30, 20])
+    # the two clusters (the time-split start is already exact for them)
+    np.testing.assert_allclose(sorted(g.means_[:, 0].tolist()),
+                               [np.r_[d1[:15, 0], d2[:10, 0]].mean(), np.r_[d1[15:, 0], d2[10:, 0]].mean()], atol=1e-9)
+
+
+def test_skill_spec_from_config_defaults_to_every_frame(tmp_path):
+    from tptorch.skill import SkillSpec
+
+    p = tmp_path / "s.yaml"
+    p.write_text("data:\n  skill: carry\n  objects: [o, b]\n  free_parameters: [d]\n")
+    spec = SkillSpec.from_config(p)
+    assert (spec.name, spec.objects, spec.free_parameters, spec.frames) == ("carry", ("o", "b"), ("d",), ("o", "b", "d", "r"))
+    p.write_text("data:\n  skill: carry\n  objects: [o]\n  frames: [r, o]\n")
+    assert SkillSpec.from_config(p).frames == ("r", "o")
