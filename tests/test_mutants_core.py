@@ -486,3 +486,34 @@ def test_skill_spec_from_config_defaults_to_every_frame(tmp_path):
     assert (spec.name, spec.objects, spec.free_parameters, spec.frames) == ("carry", ("o", "b"), ("d",), ("o", "b", "d", "r"))
     p.write_text("data:\n  skill: carry\n  objects: [o]\n  frames: [r, o]\n")
     assert SkillSpec.from_config(p).frames == ("r", "o")
+
+
+def test_gmm_defaults_are_scikit_learns():
+    from sklearn.mixture import GaussianMixture
+
+    from tptorch.models.gmm import GMM
+
+    ours, theirs = GMM(), GaussianMixture()
+    assert (ours.n_components, ours.n_init, ours.max_iter, ours.tol, ours.reg_covar) == \
+        (theirs.n_components, theirs.n_init, theirs.max_iter, theirs.tol, theirs.reg_covar)
+    assert ours.init == "kmeans" and theirs.init_params == "kmeans"
+    with pytest.raises(ValueError, match="n_init"):
+        GMM(2, init="time", n_init=2)
+    GMM(2, init="time", n_init=1)
+
+
+def test_product_stats_count_the_entries_of_iterative_products():
+    from tptorch.gaussian import PRODUCT_STATS, Gaussian, product
+    from tptorch.manifolds import ROBOT
+
+    g = torch.Generator().manual_seed(2)
+    mu = ROBOT.exp(ROBOT.identity((2, 5)), 0.2 * torch.randn(2, 5, 7, generator=g, dtype=torch.float64))
+    A = torch.randn(2, 5, 7, 7, generator=g, dtype=torch.float64)
+    gs = Gaussian(ROBOT, mu, A @ A.transpose(-1, -2) + 0.5 * torch.eye(7, dtype=torch.float64))
+    PRODUCT_STATS.reset()
+    assert PRODUCT_STATS.as_dict() == {"entries": 0, "fallback": 0, "not_converged": 0}
+    product(gs[0], gs[1])
+    assert PRODUCT_STATS.as_dict() == {"entries": 5, "fallback": 0, "not_converged": 0}
+    product(gs[0, :3], gs[1, :3])
+    assert PRODUCT_STATS.as_dict()["entries"] == 8
+    PRODUCT_STATS.reset()
