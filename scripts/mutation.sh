@@ -199,7 +199,8 @@ fi
 end=$(date +%s)
 # CPU seconds of all child processes (mutmut, its fork server and workers): with the wall time
 # this says what an idle machine would take.
-cpu=$(times | tail -1 | awk '{for (i = 1; i <= 2; i++) {split($i, a, /[ms]/); s += a[1] * 60 + a[2]} printf "%.0f", s}')
+times > times.txt  # (not in a pipe: a subshell would report its own times)
+cpu=$(tail -1 times.txt | awk '{for (i = 1; i <= 2; i++) {split($i, a, /[ms]/); s += a[1] * 60 + a[2]} printf "%.0f", s}')
 {
     echo "CPU time of the run (user + system, all processes): $cpu s"
     [ "$SAMPLE" = 1 ] || echo "sample: fraction $SAMPLE, seed $SEED, $(wc -l < sample.txt) mutants"

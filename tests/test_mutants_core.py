@@ -517,3 +517,66 @@ def test_product_stats_count_the_entries_of_iterative_products():
     product(gs[0, :3], gs[1, :3])
     assert PRODUCT_STATS.as_dict()["entries"] == 8
     PRODUCT_STATS.reset()
+
+
+def test_vector_from_pose_yaw_is_the_heading_of_the_rotated_x_axis_also_when_tilted():
+    from tptorch.planning import vector_from_pose
+
+    poses = _poses(50, 9)
+    v = vector_from_pose(torch.tensor(poses)).numpy()
+    R = Rotation.from_quat(np.c_[poses[:, 4:7], poses[:, 3]]).as_matrix()
+    np.testing.assert_allclose(v[:, 3], np.arctan2(R[:, 1, 0], R[:, 0, 0]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(v[:, :3], poses[:, :3])
+
+
+# -- models/gmr.py: closed-form GMR of a 2-D mixture at 1-D inputs -----------------------------
+
+def test_gmr_of_a_planar_mixture_matches_the_closed_form():
+    from scipy.stats import norm
+
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.gmr import GMR, condition
+
+    w = np.array([0.35, 0.65])
+    mu = np.array([[0.0, 1.0], [2.0, -1.0]])
+    S = np.array([[[0.5, 0.3], [0.3, 0.4]], [[0.8, -0.2], [-0.2, 0.3]]])
+    x = np.linspace(-1.0, 3.0, 9)
+    h = w[:, None] * norm.pdf(x[None], mu[:, :1], np.sqrt(S[:, 0, :1]))
+    h /= h.sum(0)
+    m_k = mu[:, 1:] + S[:, 1, :1] / S[:, 0, :1] * (x[None] - mu[:, :1])     # (K, N)
+    v_k = (S[:, 1, 1] - S[:, 1, 0] ** 2 / S[:, 0, 0])[:, None]
+    mean = (h * m_k).sum(0)
+    var = (h * (v_k + m_k ** 2)).sum(0) - mean ** 2
+    mix = (torch.tensor(w).log(), Gaussian(Euclidean(2), torch.tensor(mu), torch.tensor(S)))
+    gmr = GMR(mix, [0])
+    assert gmr.manifold is mix[1].manifold and gmr.input_dims == [0]
+    for res in (gmr.predict(torch.tensor(x)), gmr.predict(torch.tensor(x)[:, None]),
+                condition(*mix, torch.tensor(x), [0])):
+        np.testing.assert_allclose(res.mean[:, 0].numpy(), mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(res.cov[:, 0, 0].numpy(), var, rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(res.responsibilities.numpy(), h.T, rtol=1e-12, atol=1e-14)
+
+
+def test_reproduce_defaults_to_the_summed_mean_durations_and_ends_at_the_last_component():
+    from tptorch.control.lqt import reproduce
+    from tptorch.frames import LinearFrame
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.hsmm import HSMMDynamics
+    from tptorch.models.tp_gmm import TPGMMParameters
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    model = TPHSMM(Euclidean(2), 2, 1)
+    mu = torch.tensor([[[0.0, 0.0]], [[1.0, 0.5]]], dtype=torch.float64)
+    cov = (1e-4 * torch.eye(2, dtype=torch.float64)).expand(2, 1, 2, 2).clone()
+    model.gmm.set_parameters(TPGMMParameters(torch.tensor([0.5, 0.5], dtype=torch.float64).log(), mu, cov))
+    model.dynamics = HSMMDynamics.from_probabilities(np.array([1.0, 0.0]), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                                                     np.array([3.4, 5.2]), np.array([1.0, 1.0]))
+    A = torch.tensor([[0.0, -2.0], [2.0, 0.0]], dtype=torch.float64)
+    b = torch.tensor([0.3, -0.1], dtype=torch.float64)
+    out = reproduce(model, [LinearFrame(A, b)], torch.tensor([0.3, -0.1], dtype=torch.float64))
+    assert out.states.shape == (9, 2) and out.state_sequence.shape == (9,)  # round(3.4 + 5.2)
+    assert out.state_sequence[0] == 0 and out.state_sequence[-1] == 1
+    end = (A @ mu[1, 0] + b).numpy()                                          # (-0.7, 1.9)
+    assert np.linalg.norm(out.states[-1].numpy() - end) < 0.05
+    assert reproduce(model, [LinearFrame(A, b)], torch.tensor([0.3, -0.1], dtype=torch.float64), horizon=12).states.shape == (12, 2)
