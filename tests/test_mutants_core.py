@@ -451,10 +451,10 @@ def test_gmm_restarts_are_reproducible_from_the_seed_and_differ_across_seeds():
     from tptorch.models.gmm import GMM
 
     X = torch.rand(300, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
-    def fit(seed):
-        torch.manual_seed(1000 + seed * 7 + len(str(torch.initial_seed())))  # the global RNG must not matter
+    def fit(seed, global_seed):
+        torch.manual_seed(global_seed)  # must not matter: the seed alone decides
         return GMM(4, n_init=3, max_iter=1, random_state=seed).fit(X)
-    a, b, c = fit(0), fit(0), fit(5)
+    a, b, c = fit(0, 1), fit(0, 2), fit(5, 1)
     np.testing.assert_array_equal(a.means_.numpy(), b.means_.numpy())
     assert not np.array_equal(a.means_.numpy(), c.means_.numpy())
 
@@ -580,3 +580,43 @@ def test_reproduce_defaults_to_the_summed_mean_durations_and_ends_at_the_last_co
     end = (A @ mu[1, 0] + b).numpy()                                          # (-0.7, 1.9)
     assert np.linalg.norm(out.states[-1].numpy() - end) < 0.05
     assert reproduce(model, [LinearFrame(A, b)], torch.tensor([0.3, -0.1], dtype=torch.float64), horizon=12).states.shape == (12, 2)
+
+
+def test_lqt_of_one_step_has_no_controls_of_the_input_width():
+    from tptorch.control.lqt import double_integrator, lqt
+
+    A, B = double_integrator(3, 0.1)
+    z0 = torch.arange(6, dtype=torch.float64)
+    z, u = lqt(A, B, torch.eye(6, dtype=torch.float64)[None], torch.zeros(1, 6, dtype=torch.float64),
+               torch.eye(3, dtype=torch.float64), z0)
+    assert z.shape == (1, 6) and u.shape == (0, 3)
+    torch.testing.assert_close(z[0], z0, rtol=0, atol=0)
+
+
+def test_linear_frame_indexing_keeps_the_offsets():
+    from tptorch.frames import LinearFrame
+
+    A = torch.eye(2, dtype=torch.float64).expand(3, 2, 2) * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)[:, None, None]
+    b = torch.tensor([[1.0, 0.0], [0.0, 1.0], [2.0, 2.0]], dtype=torch.float64)
+    f = LinearFrame(A, b)[2]
+    np.testing.assert_array_equal(f.A.numpy(), 3 * np.eye(2))
+    np.testing.assert_array_equal(f.b.numpy(), [2.0, 2.0])
+    np.testing.assert_array_equal(f.apply(torch.tensor([1.0, -1.0], dtype=torch.float64)).numpy(), [5.0, -1.0])
+
+
+def test_tp_hsmm_kmeans_fit_is_reproducible_from_its_generator_alone():
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    # uniform data: k-means ends in a different local optimum for a different start
+    rng = np.random.default_rng(4)
+    seqs = [torch.tensor(rng.uniform(size=(20, 1, 2))) for _ in range(3)]
+    def fit(global_seed):
+        torch.manual_seed(global_seed)
+        m = TPHSMM(Euclidean(2), 5, 1)
+        return m.fit(seqs, init="kmeans", max_iter=1, generator=torch.Generator().manual_seed(0))
+    a, b = fit(1), fit(2)
+    np.testing.assert_array_equal(a.gmm.means.detach().numpy(), b.gmm.means.detach().numpy())
+    torch.manual_seed(1)
+    c = TPHSMM(Euclidean(2), 5, 1).fit(seqs, init="kmeans", max_iter=1, generator=torch.Generator().manual_seed(7))
+    assert not np.array_equal(a.gmm.means.detach().numpy(), c.gmm.means.detach().numpy())
