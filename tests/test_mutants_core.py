@@ -620,3 +620,23 @@ def test_tp_hsmm_kmeans_fit_is_reproducible_from_its_generator_alone():
     torch.manual_seed(1)
     c = TPHSMM(Euclidean(2), 5, 1).fit(seqs, init="kmeans", max_iter=1, generator=torch.Generator().manual_seed(7))
     assert not np.array_equal(a.gmm.means.detach().numpy(), c.gmm.means.detach().numpy())
+
+
+def test_chain_dynamics_are_the_segment_durations_mean_and_population_std():
+    """Three demonstrations of three well separated levels held for known durations: the chain
+    topology's durations are their mean and (maximum-likelihood, ddof = 0) standard deviation."""
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMMParameters
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    lengths = np.array([[5, 10, 15], [8, 6, 12], [12, 9, 20]])
+    rng = np.random.default_rng(0)
+    seqs = [torch.tensor(np.concatenate([np.full(n, 10.0 * k) for k, n in enumerate(row)])[:, None, None]
+                         + 0.01 * rng.normal(size=(row.sum(), 1, 1))) for row in lengths]
+    model = TPHSMM(Euclidean(1), 3, 1)
+    model.gmm.set_parameters(TPGMMParameters(torch.full((3,), 1 / 3, dtype=torch.float64).log(),
+                                             torch.tensor([[[0.0]], [[10.0]], [[20.0]]], dtype=torch.float64),
+                                             torch.full((3, 1, 1, 1), 0.01, dtype=torch.float64)))
+    dyn = model.fit_dynamics(seqs, topology="chain")
+    np.testing.assert_allclose(dyn.duration_mean.numpy(), lengths.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(dyn.duration_std.numpy(), lengths.std(0, ddof=0), rtol=1e-12)
