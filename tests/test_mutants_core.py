@@ -640,3 +640,26 @@ def test_chain_dynamics_are_the_segment_durations_mean_and_population_std():
     dyn = model.fit_dynamics(seqs, topology="chain")
     np.testing.assert_allclose(dyn.duration_mean.numpy(), lengths.mean(0), rtol=1e-12)
     np.testing.assert_allclose(dyn.duration_std.numpy(), lengths.std(0, ddof=0), rtol=1e-12)
+
+
+def test_linear_frame_without_offset_is_linear():
+    from tptorch.frames import LinearFrame
+
+    A = torch.tensor([[0.0, -1.0], [1.0, 0.0]], dtype=torch.float64)
+    f = LinearFrame(A)
+    assert f.b.shape == (2,) and f.batch_shape == ()
+    np.testing.assert_array_equal(f.apply(torch.tensor([2.0, 1.0], dtype=torch.float64)).numpy(), [-1.0, 2.0])
+    g = LinearFrame(A.expand(3, 2, 2))
+    assert g.b.shape == (3, 2) and not g.b.any()
+
+
+def test_covariance_symmetry_is_checked_relative_to_its_scale():
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import Euclidean
+
+    mean = torch.zeros(2, dtype=torch.float64)
+    big = torch.tensor([[1e6, 1.0], [1.0 + 1e-4, 2e6]], dtype=torch.float64)     # asymmetric by 1e-10 relative
+    Gaussian(Euclidean(2), mean, big)
+    small = torch.tensor([[1e-6, 0.0], [1e-13, 2e-6]], dtype=torch.float64)     # by 1e-7 relative
+    with pytest.raises(ValueError, match="symmetric"):
+        Gaussian(Euclidean(2), mean, small)
