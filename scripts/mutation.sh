@@ -3,7 +3,9 @@
 #
 #   bash scripts/mutation.sh                     # the default scope below
 #   bash scripts/mutation.sh tptorch/frames.py   # only these files (globs relative to the repo)
-#   MUTATION_WORKERS=2 bash scripts/mutation.sh  # two workers (an idle two-core machine)
+#   MUTATION_WORKERS=2 bash scripts/mutation.sh  # two workers (an idle two-core machine): the
+#                                                # default 15 % sample in about 45 min
+#   MUTATION_SAMPLE=1 bash scripts/mutation.sh   # every mutant (hours)
 #   MUTATION_KEEP=1 bash scripts/mutation.sh NAME...   # re-run these mutants in the existing
 #                                                # work folder (after adding tests; see below)
 #
@@ -161,9 +163,15 @@ fi
 # (the work copy's conftest only; the checkout's tests are untouched)
 grep -q mutation_warm tests/conftest.py || printf '\nimport mutation_warm  # noqa: F401,E402 (scripts/mutation.sh)\n' >> tests/conftest.py
 start=$(date +%s)
-SAMPLE=${MUTATION_SAMPLE:-1}
+# Default: a 15 % sample of each file (about 1800 of the core's 12 300 mutants): about 45 min
+# with MUTATION_WORKERS=2 on an idle two-core machine, estimated from the CPU seconds per mutant
+# measured here (docs/testing.md). MUTATION_SAMPLE=1: every mutant (about 4-5 hours).
+SAMPLE=${MUTATION_SAMPLE:-0.15}
 SEED=${MUTATION_SEED:-0}
-if [ "$KEEP" = 1 ] && [ -e sample-info.txt ]; then read -r SAMPLE SEED < sample-info.txt; fi
+if [ "$KEEP" = 1 ]; then
+    SAMPLE=1
+    [ -e sample-info.txt ] && read -r SAMPLE SEED < sample-info.txt
+fi
 if [ "$SAMPLE" = 1 ]; then
     if [ "$KEEP" = 1 ] && [ "$#" -gt 0 ]; then
         xargs -s 1000000 -a rerun.txt nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
