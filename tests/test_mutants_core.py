@@ -663,3 +663,54 @@ def test_covariance_symmetry_is_checked_relative_to_its_scale():
     small = torch.tensor([[1e-6, 0.0], [1e-13, 2e-6]], dtype=torch.float64)     # by 1e-7 relative
     with pytest.raises(ValueError, match="symmetric"):
         Gaussian(Euclidean(2), mean, small)
+
+
+# -- planning/decision.py: the JSON of a candidate (plan.py's output) -------------------------
+
+def test_candidate_json_reports_each_skill_the_predicted_states_and_the_free_parameters():
+    """Toy skills with closed-form confidences (tests/test_planning.py): the inserted candidate
+    place → pick, its free destination d, every skill's confidence at the predicted states."""
+    from test_planning import Pick, Place, _scene
+
+    from tptorch.planning import plan_task, pose_from_vector
+    from tptorch.planning.task import Task
+
+    pick, place = Pick([0.45, 0.25], 0.01, c0=5.0), Place([0.45, 0.25], 0.0, sigma=0.3, c0=5.0)
+    task = Task(name="t", sequence=("pick",), transitions=(("place",),))
+    robot, _ = _scene(1, torch.Generator().manual_seed(0))
+    o = pose_from_vector(torch.tensor([[0.2, -0.3, 0.01, 0.0]]))
+    d = plan_task(task, {"pick": pick, "place": place}, robot, {"o": o}, method="gradient", steps=60)
+    cand = next(c for c in d.candidates if c.sequence == ("place", "pick"))
+    js = cand.to_json(0)
+    assert js["sequence"] == ["place", "pick"] and js["kind"] == "inserted" and js["insert_at"] == 0
+    v = cand.free_vectors[0, 0]
+    dest = pose_from_vector(v)
+    fp = js["free_parameters"]
+    assert list(fp) == [cand.slots[0].key]
+    (entry,) = fp.values()
+    np.testing.assert_allclose(entry["position"], v[:3].numpy(), atol=1e-4)
+    assert entry["yaw"] == pytest.approx(float(v[3]), abs=1e-4) and len(entry["position"]) == 3
+    np.testing.assert_allclose(entry["pose"], dest.numpy(), atol=1e-5)
+    # per skill: place at d (closed form), then pick with o moved to d
+    c_place = float(place.confidence(robot, {"o": o}, {"d": dest[None]}))
+    c_pick = float(pick.confidence(robot, {"o": dest[None]}, {}))
+    assert [s["skill"] for s in js["per_skill"]] == ["place", "pick"]
+    assert js["per_skill"][0]["confidence"] == pytest.approx(c_place, abs=1e-9)
+    assert js["per_skill"][1]["confidence"] == pytest.approx(c_pick, abs=1e-9)
+    assert js["per_skill"][1]["trajectory_term"] == pytest.approx(c_pick, abs=1e-9)
+    assert js["confidence"] == pytest.approx(float(cand.confidence[0]))
+    # predicted states: the start, after place (o at d), after pick (unchanged)
+    assert len(js["predicted_states"]) == 3
+    np.testing.assert_allclose(js["predicted_states"][0]["objects"]["o"], o[0].numpy(), atol=1e-4)
+    np.testing.assert_allclose(js["predicted_states"][1]["objects"]["o"], dest.numpy(), atol=1e-4)
+    np.testing.assert_allclose(js["predicted_states"][2]["robot"], robot[0].numpy(), atol=1e-4)
+    assert d.candidates[0].to_json(0)["free_parameters"] == {}
+
+
+def test_load_task_names_the_task_file_in_its_errors(tmp_path):
+    from tptorch.planning.task import load_task
+
+    with pytest.raises(FileNotFoundError, match="task file"):
+        load_task(tmp_path / "missing.yaml")
+    with pytest.raises(ValueError, match="task file"):
+        load_task(tmp_path)  # a directory
