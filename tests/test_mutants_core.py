@@ -714,3 +714,41 @@ def test_load_task_names_the_task_file_in_its_errors(tmp_path):
         load_task(tmp_path / "missing.yaml")
     with pytest.raises(ValueError, match="task file"):
         load_task(tmp_path)  # a directory
+
+
+# -- results must not depend on torch's default dtype (the tests run with float64; users' is float32)
+
+@pytest.fixture
+def float32_default():
+    torch.set_default_dtype(torch.float32)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(torch.float64)
+
+
+def _dtype_sensitive_results():
+    from tptorch.control.lqt import state_marginals, track_gaussians
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.gmm import GMM
+    from tptorch.models.hsmm import HSMMDynamics
+
+    dyn = HSMMDynamics.from_probabilities(np.array([0.5, 0.3, 0.2]), np.array([[0.0, 0.6, 0.4], [0.3, 0.0, 0.7], [0.5, 0.5, 0.0]]),
+                                          np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3]))
+    gamma = state_marginals(dyn, 6, final_state=2)
+    means = torch.tensor([[0.0, 0.0], [1.0, 0.5], [2.0, -0.3]], dtype=torch.float64)
+    prec = torch.tensor([1e4, 3e3, 1e4], dtype=torch.float64)[:, None, None] * torch.eye(2, dtype=torch.float64)
+    track = track_gaussians(Euclidean(2), means, prec, torch.tensor([0, 0, 1, 1, 1, 2, 2]),
+                            torch.zeros(2, dtype=torch.float64), dt=0.1, control_cost=1e-3)
+    X = torch.rand(200, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 1.000001
+    g = GMM(3, max_iter=3, random_state=0).fit(X)
+    return gamma, track.states, g.means_
+
+
+def test_results_do_not_depend_on_the_default_dtype(float32_default):
+    in32 = _dtype_sensitive_results()
+    torch.set_default_dtype(torch.float64)
+    in64 = _dtype_sensitive_results()
+    for a, b in zip(in32, in64):
+        assert a.dtype == b.dtype == torch.float64
+        torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-14)
