@@ -752,3 +752,23 @@ def test_results_do_not_depend_on_the_default_dtype(float32_default):
     for a, b in zip(in32, in64):
         assert a.dtype == b.dtype == torch.float64
         torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-14)
+
+
+def test_manifold_names_round_trip():
+    from tptorch.manifolds import POSE, ROBOT, Euclidean, UnitQuaternion
+    from tptorch.models.tp_gmm import manifold_from_name, manifold_name
+
+    for m, name in ((ROBOT, "robot"), (POSE, "pose"), (Euclidean(5), "euclidean(5)"), (UnitQuaternion(), "quaternion")):
+        assert manifold_name(m) == name
+        assert repr(manifold_from_name(name)) == repr(m)
+
+
+def test_load_library_reads_the_saved_skills(tmp_path):
+    from tptorch.skill import load_library
+
+    skill, (robot, objects, free) = _translate_skill()
+    skill.save(tmp_path / "translate.skill")
+    lib = load_library(tmp_path)
+    assert list(lib) == ["translate"]
+    r, o, f = robot[None], {k: v[None] for k, v in objects.items()}, {k: v[None] for k, v in free.items()}
+    torch.testing.assert_close(lib["translate"].confidence(r, o, f), skill.confidence(r, o, f), rtol=0, atol=0)
