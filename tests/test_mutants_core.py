@@ -710,9 +710,9 @@ def test_candidate_json_reports_each_skill_the_predicted_states_and_the_free_par
 def test_load_task_names_the_task_file_in_its_errors(tmp_path):
     from tptorch.planning.task import load_task
 
-    with pytest.raises(FileNotFoundError, match="task file"):
+    with pytest.raises(FileNotFoundError, match=r"^task file .*missing\.yaml does not exist"):
         load_task(tmp_path / "missing.yaml")
-    with pytest.raises(ValueError, match="task file"):
+    with pytest.raises(ValueError, match="is a directory; expected a YAML task file$"):
         load_task(tmp_path)  # a directory
 
 
