@@ -17,7 +17,7 @@
 # development machine has two shared cores.
 # Lines that only build a message are not mutated (`raise ...Error(...)`, `warnings.warn(...)` and
 # lines holding nothing but string literals): a changed word in an error message is not a
-# numerical bug, and the messages are tested where they matter (tests/test_*errors*, the checks).
+# numerical bug, and the messages that matter (field name and fix) have tests of their own.
 # Needs the `mutation` extra: pip install -e ".[test,mutation]".
 # Results: the score and every surviving mutant are printed and written to
 # $MUTATION_DIR/work/mutation-report.txt (survivors with their diffs).
