@@ -3,11 +3,21 @@
 #
 #   bash scripts/mutation.sh                     # the default scope below
 #   bash scripts/mutation.sh tptorch/frames.py   # only these files (globs relative to the repo)
+#   MUTATION_WORKERS=2 bash scripts/mutation.sh  # two workers (an idle two-core machine): the
+#                                                # default 15 % sample in about 45 min
+#   MUTATION_SAMPLE=1 bash scripts/mutation.sh   # every mutant (hours)
+#   MUTATION_KEEP=1 bash scripts/mutation.sh NAME...   # re-run these mutants in the existing
+#                                                # work folder (after adding tests; see below)
 #
 # Runs in a copy of the working tree (under $MUTATION_DIR, default /tmp/tptorch-mutation), so the
-# checkout itself is never mutated. mutmut first runs the fast suite once and records which tests
-# reach which function; every mutant is then tested only by the fast tests that reach its function
-# (coverage-selected). One worker, niced: the development machine has two shared cores.
+# checkout itself is never mutated. mutmut first runs the selected fast tests once and records
+# which tests reach which function; every mutant is then tested only by the tests that reach its
+# function (coverage-selected), fastest first, stopping at the first failure (pytest -x), each
+# mutant under a CPU-time limit derived from its tests' recorded durations. Niced (19): the
+# development machine has two shared cores.
+# Lines that only build a message are not mutated (`raise ...Error(...)`, `warnings.warn(...)` and
+# lines holding nothing but string literals): a changed word in an error message is not a
+# numerical bug, and the messages that matter (field name and fix) have tests of their own.
 # Needs the `mutation` extra: pip install -e ".[test,mutation]".
 # Results: the score and every surviving mutant are printed and written to
 # $MUTATION_DIR/work/mutation-report.txt (survivors with their diffs).
@@ -20,76 +30,207 @@ MUTMUT=$(dirname "$PY")/mutmut
 [ -x "$MUTMUT" ] || MUTMUT=mutmut
 DIR=${MUTATION_DIR:-/tmp/tptorch-mutation}
 WORKERS=${MUTATION_WORKERS:-1}
+# The fast unit and oracle tests that exercise the core directly. Not selected: the command-line
+# and training tests (they spawn processes or train the five shipped skills: minutes per mutant),
+# and tests that only repeat what these reach faster.
 TESTS=${MUTATION_TESTS:-"tests/test_manifolds.py tests/test_gaussian.py tests/test_kernels.py tests/test_frames.py
     tests/test_hsmm.py tests/test_tp_gmm.py tests/test_tp_hsmm.py tests/test_conditions.py tests/test_skill.py
-    tests/test_planning.py tests/test_control.py tests/test_data.py tests/test_oracles.py tests/test_mutants.py"}
-NICE=${MUTATION_NICE:-15}
+    tests/test_planning.py tests/test_control.py tests/test_data.py tests/test_oracles.py tests/test_mutants.py
+    tests/test_rn_frames_gmr.py tests/test_lasa.py tests/test_models_sklearn.py tests/test_planning_batch.py
+    tests/test_product_convergence.py tests/test_hsmm_kernels.py tests/test_decision_rule.py tests/test_api.py
+    tests/test_backends.py tests/test_nelder_mead.py tests/test_mutants_core.py"}
+NICE=${MUTATION_NICE:-19}
+# test paths that do not exist (yet) are left out: pytest would refuse the whole selection
+EXISTING=""
+for t in $TESTS; do [ -e "${t%%::*}" ] && EXISTING="$EXISTING $t"; done
+TESTS=$EXISTING
 
-if [ "$#" -gt 0 ]; then
-    SCOPE=("$@")
+KEEP=${MUTATION_KEEP:-0}
+if [ "$KEEP" = 1 ]; then
+    # Re-run named mutants (default: the sample, or all) in the existing work folder against the
+    # checkout's current tests (new test files must be in the selection of the first run).
+    cd "$DIR/work"
+    (cd "$ROOT" && git ls-files -co --exclude-standard -z tests | tar --null -T - -cf -) | tar -xf -
+    export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+    [ "$#" -gt 0 ] && printf '%s\n' "$@" > rerun.txt
+    SCOPE=($(sed -n '/^only_mutate =/,/^do_not_mutate =/p' setup.cfg | sed '1d;$d'))
+    TESTS=$(sed -n '/^pytest_add_cli_args_test_selection =/,/^process_isolation/p' setup.cfg | sed '1d;$d' | tr -s ' \n' ' ')
 else
-    SCOPE=(tptorch/gaussian.py "tptorch/manifolds/*.py" tptorch/frames.py "tptorch/models/*.py"
-           tptorch/skill.py "tptorch/planning/*.py" "tptorch/control/*.py")
-fi
+    if [ "$#" -gt 0 ]; then
+        SCOPE=("$@")
+    else
+        SCOPE=(tptorch/gaussian.py "tptorch/manifolds/*.py" tptorch/frames.py "tptorch/models/*.py"
+               tptorch/skill.py "tptorch/planning/*.py" "tptorch/control/*.py")
+    fi
 
-rm -rf "$DIR"
-mkdir -p "$DIR/work"
-# The working tree as it is (tracked and untracked, not ignored files), without build outputs.
-git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$DIR/work"
-cd "$DIR/work"
-{
-    echo "[mutmut]"
-    echo "source_paths = tptorch"
-    echo "only_mutate ="
-    for s in "${SCOPE[@]}"; do echo "    $s"; done
-    # numba-compiled twins and import-time glue are not mutated (mutmut skips decorated functions).
-    echo "do_not_mutate ="
-    echo "    tptorch/_kernels.py"
-    echo "    */__init__.py"
-    echo "also_copy ="
-    echo "    assets"
-    echo "    configs"
-    echo "    plan.py"
-    echo "    train.py"
-    echo "    benchmarks"
-    printf 'pytest_add_cli_args =\n    -m\n    not slow\n    -p\n    no:cacheprovider\n'
+    rm -rf "$DIR"
+    mkdir -p "$DIR/work"
+    # The working tree as it is (tracked and untracked, not ignored files), without build outputs.
+    git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$DIR/work"
+    cd "$DIR/work"
+    {
+        echo "[mutmut]"
+        echo "source_paths = tptorch"
+        echo "only_mutate ="
+        for s in "${SCOPE[@]}"; do echo "    $s"; done
+        # numba-compiled twins and import-time glue are not mutated (mutmut skips decorated functions).
+        echo "do_not_mutate ="
+        echo "    tptorch/_kernels.py"
+        echo "    */__init__.py"
+        # message-only lines (see the header)
+        echo "do_not_mutate_patterns ="
+        echo '    ^\s*raise\s+\w+(Error|Exception|Warning)\('
+        echo '    warnings\.warn\('
+        echo '    ^\s*(f|r|rf|fr)?"[^"]*"[\s),]*$'
+        echo "also_copy ="
+        echo "    assets"
+        echo "    configs"
+        echo "    plan.py"
+        echo "    train.py"
+        echo "    benchmarks"
+        echo "    examples"
+        printf 'pytest_add_cli_args =\n    -m\n    not slow\n    -p\n    no:cacheprovider\n    -p\n    mutation_order\n'
 
-    # The fast unit and oracle tests (command-line and training tests spawn processes: minutes).
-    echo "pytest_add_cli_args_test_selection ="
-    for t in $TESTS; do echo "    $t"; done
-    echo "process_isolation = forkserver"
-    echo "timeout_multiplier = 5.0"
-    echo "timeout_constant = 20.0"
-} > setup.cfg
-# An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
-# drop its import finder there, so that `import tptorch` finds mutants/tptorch.
-mkdir -p "$DIR/site"
-cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
+        echo "pytest_add_cli_args_test_selection ="
+        for t in $TESTS; do echo "    $t"; done
+        echo "process_isolation = forkserver"
+        # Limits per mutant: 2 x multiplier x (recorded test time + constant) CPU seconds, half that
+        # wall-clock. The constant covers pytest's start and fixture setup (not in the recorded
+        # times): with 5 s, mutants whose tests need a 2-3 s fixture timed out on a loaded machine.
+        echo "timeout_multiplier = 3.0"
+        echo "timeout_constant = 20.0"
+    } > setup.cfg
+    mkdir -p "$DIR/site"
+    # An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
+    # drop its import finder there, so that `import tptorch` finds mutants/tptorch.
+    cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
 import sys
 sys.meta_path[:] = [f for f in sys.meta_path if "Editable" not in getattr(f, "__name__", type(f).__name__)]
 PYEOF
-export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+    # Fastest tests first, so that with -x a mutant is usually killed by its cheapest test.
+    cat > "$DIR/site/mutation_order.py" <<'PYEOF'
+import json
+import os
+
+
+def pytest_collection_modifyitems(session, config, items):
+    try:
+        with open(os.path.join("mutants", "mutmut-stats.json") if os.path.isdir("mutants")
+                  else "mutmut-stats.json") as f:
+            duration = json.load(f)["duration_by_test"]
+    except (OSError, ValueError, KeyError):
+        return
+    items.sort(key=lambda item: duration.get(item.nodeid, duration.get("mutants/" + item.nodeid, 1e9)))
+PYEOF
+    # The compiled kernels (numba, cache=True) take seconds to load in a fresh process: load them
+    # once in mutmut's fork server (it imports tests/conftest.py), not in every forked test run.
+    cat > "$DIR/site/mutation_warm.py" <<'PYEOF'
+"""Loads tptorch's compiled (numba, cache=True) kernels once in mutmut's fork server, so that the
+forked test processes do not each load them from the cache (seconds per mutant). Written by
+scripts/mutation.sh into its work folder; never part of the tests."""
+import os
+
+if os.environ.get("MUTANT_UNDER_TEST", "") != "stats":
+    try:
+        import numpy as np
+        import torch
+
+        from tptorch.frames import Frame
+        from tptorch.gaussian import Gaussian, product
+        from tptorch.manifolds import ROBOT
+        from tptorch.models import hsmm
+        from tptorch.models.hsmm import HSMMDynamics
+
+        g = torch.Generator().manual_seed(0)
+        mu = ROBOT.exp(ROBOT.identity((3, 2)), 0.1 * torch.randn(3, 2, 7, generator=g, dtype=torch.float64))
+        A = torch.randn(3, 2, 7, 7, generator=g, dtype=torch.float64)
+        gs = Gaussian(ROBOT, mu, A @ A.transpose(-1, -2) + torch.eye(7, dtype=torch.float64))
+        p = product(gs[0], gs[1], gs[2])
+        Frame.identity((2,)).apply_gaussian(p)
+        p.log_prob(mu)
+        dyn = HSMMDynamics.from_probabilities(np.array([0.6, 0.4]), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                                              np.array([2.0, 3.0]), np.array([1.0, 1.0]))
+        em = torch.randn(6, 2, generator=g, dtype=torch.float64)
+        hsmm.forward_log(dyn, em)
+        hsmm.log_likelihood(dyn, em)
+        hsmm.viterbi(dyn, em)
+        hsmm.most_likely_states(dyn, 6)
+    except Exception:  # best effort: a failure here only costs speed
+        pass
+PYEOF
+    export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+fi
+# (the work copy's conftest only; the checkout's tests are untouched)
+grep -q mutation_warm tests/conftest.py || printf '\nimport mutation_warm  # noqa: F401,E402 (scripts/mutation.sh)\n' >> tests/conftest.py
 start=$(date +%s)
-nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" || true
+# Default: a 15 % sample of each file (about 1800 of the core's 12 300 mutants): about 45 min
+# with MUTATION_WORKERS=2 on an idle two-core machine, estimated from the CPU seconds per mutant
+# measured here (docs/testing.md). MUTATION_SAMPLE=1: every mutant (about 4-5 hours).
+SAMPLE=${MUTATION_SAMPLE:-0.15}
+SEED=${MUTATION_SEED:-0}
+if [ "$KEEP" = 1 ]; then
+    SAMPLE=1
+    [ -e sample-info.txt ] && read -r SAMPLE SEED < sample-info.txt
+fi
+if [ "$SAMPLE" = 1 ]; then
+    if [ "$KEEP" = 1 ] && [ "$#" -gt 0 ]; then
+        xargs -s 1000000 -a rerun.txt nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
+    else
+        nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
+    fi
+    tail -5 mutmut-run.log
+else
+    # A seeded random sample of each file's mutants (a fraction SAMPLE, at least one per file):
+    # generate all mutants (quick), pick the names, let mutmut test only those.
+    [ "$KEEP" = 1 ] || nice -n "$NICE" "$PY" - "$SAMPLE" "$SEED" > sample.txt <<'PYEOF'
+import contextlib, glob, io, json, math, os, random, sys
+from mutmut.__main__ import create_mutants
+from mutmut.utils.file_utils import copy_src_dir, setup_source_paths
+os.makedirs("mutants", exist_ok=True)
+with contextlib.redirect_stdout(io.StringIO()):
+    copy_src_dir()
+    setup_source_paths()
+    create_mutants(2)
+frac, seed = float(sys.argv[1]), int(sys.argv[2])
+for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):
+    names = sorted(json.load(open(f))["exit_code_by_key"])
+    for n in sorted(random.Random(f"{seed}:{f}").sample(names, max(1, math.ceil(frac * len(names))))):
+        print(n)
+PYEOF
+    [ "$KEEP" = 1 ] || echo "$SAMPLE $SEED" > sample-info.txt
+    echo "sampled $(wc -l < sample.txt) mutants (fraction $SAMPLE, seed $SEED)"
+    NAMES=sample.txt
+    [ "$KEEP" = 1 ] && [ "$#" -gt 0 ] && NAMES=rerun.txt
+    xargs -s 1000000 -a "$NAMES" nice -n "$NICE" "$MUTMUT" run --max-children "$WORKERS" > mutmut-run.log 2>&1 || true
+    tail -5 mutmut-run.log
+fi
 end=$(date +%s)
+# CPU seconds of all child processes (mutmut, its fork server and workers): with the wall time
+# this says what an idle machine would take.
+times > times.txt  # (not in a pipe: a subshell would report its own times)
+cpu=$(tail -1 times.txt | awk '{for (i = 1; i <= 2; i++) {split($i, a, /[ms]/); s += a[1] * 60 + a[2]} printf "%.0f", s}')
 {
+    echo "CPU time of the run (user + system, all processes): $cpu s"
+    [ "$SAMPLE" = 1 ] || echo "sample: fraction $SAMPLE, seed $SEED, $(wc -l < sample.txt) mutants"
     echo "scope: ${SCOPE[*]}"
     echo "tests: $TESTS" | tr -s ' \n' ' '
     echo
     echo "wall time: $((end - start)) s"
-    # Per-mutant results from mutmut's own records (mutants/**/*.meta): counts, then every
-    # survivor and every mutant no selected test reaches, with its diff.
+    # Per-mutant results from mutmut's own records (mutants/**/*.meta): counts per file, then
+    # every survivor and every mutant no selected test reaches, with its diff.
     "$PY" - <<'PYEOF'
 import collections, glob, json
 names = {0: "survived", 1: "killed", 3: "killed", 33: "no tests", 5: "no tests", None: "not checked",
          36: "timeout", 24: "timeout", -24: "timeout", 152: "timeout", 255: "timeout"}
-result = {}
+result, per_file = {}, collections.defaultdict(collections.Counter)
 for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):
     for k, v in json.load(open(f))["exit_code_by_key"].items():
         result[k] = names.get(v, f"exit {v}")
+        per_file[f[len("mutants/"):-len(".meta")]][result[k]] += 1
+for f, c in per_file.items():
+    print(f"{f}: {sum(c.values())} mutants, " + ", ".join(f"{k} {c[k]}" for k in sorted(c)))
 count = collections.Counter(result.values())
-for k in sorted(count):
-    print(f"{k}: {count[k]}")
+print("all: " + ", ".join(f"{k} {count[k]}" for k in sorted(count)))
 tested = len(result) - count["not checked"]
 print(f"score (killed + timeout) / checked: {(count['killed'] + count['timeout']) / max(tested, 1):.1%}")
 open("mutants-to-show.txt", "w").write("\n".join(k for k, v in result.items() if v in ("survived", "no tests")))
@@ -102,5 +243,5 @@ PYEOF
         "$MUTMUT" show "$m" 2>/dev/null | grep '^[-+][^-+]' || true
     done < mutants-to-show.txt
 } > mutation-report.txt
-head -12 mutation-report.txt
+grep -m1 -n "== surviving" mutation-report.txt >/dev/null && sed '/== surviving/q' mutation-report.txt
 echo "full report: $DIR/work/mutation-report.txt"

@@ -1,0 +1,774 @@
+"""Tests written to kill mutants that survived scripts/mutation.sh in frames, gaussian, skill,
+planning, control and models (see docs/testing.md, "Mutation testing").
+
+Every expected value is computed a second way: scipy's Rotation, 4×4 homogeneous matrices in
+numpy, closed forms.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from tptorch.frames import Frame
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _poses(n, seed):
+    rng = np.random.default_rng(seed)
+    q = Rotation.random(n, random_state=seed).as_quat()  # x y z w
+    q = np.concatenate([q[:, 3:], q[:, :3]], -1)         # w x y z
+    return np.concatenate([rng.normal(size=(n, 3)), q], -1)
+
+
+def _homogeneous(pose):
+    T = np.eye(4)
+    q = pose[3:]
+    T[:3, :3] = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    T[:3, 3] = pose[:3]
+    return T
+
+
+def test_frame_inverse_compose_and_points_match_homogeneous_matrices():
+    a, b = _poses(4, 1), _poses(4, 2)
+    Fa, Fb = Frame.from_pose(torch.tensor(a)), Frame.from_pose(torch.tensor(b))
+    p = np.random.default_rng(3).normal(size=(4, 3))
+    inv, comp = Fa.inverse(), Fa.compose(Fb)
+    world = Fa.apply_points(torch.tensor(p))
+    for i in range(4):
+        Ta, Tb = _homogeneous(a[i]), _homogeneous(b[i])
+        Ti = np.linalg.inv(Ta)
+        np.testing.assert_allclose(inv.position[i].numpy(), Ti[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(inv.rotation_matrix[i].numpy(), Ti[:3, :3], atol=1e-12)
+        Tc = Ta @ Tb
+        np.testing.assert_allclose(comp.position[i].numpy(), Tc[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(comp.rotation_matrix[i].numpy(), Tc[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(world[i].numpy(), Ta[:3, :3] @ p[i] + Ta[:3, 3], atol=1e-12)
+
+
+# -- planning/task.py ---------------------------------------------------------------------------
+
+def test_task_from_dict_reads_every_field_and_the_defaults():
+    from tptorch.planning.task import Task, load_task
+
+    t = Task.from_dict({"sequence": ["a", "b"]}, source="here")
+    assert (t.name, t.sequence, t.alternatives, t.transitions, t.c_min, t.alpha) == \
+        ("here", ("a", "b"), (), (), -10.0, 10.0)
+    t = Task.from_dict({"name": "n", "sequence": ("a",), "alternatives": [["b", "c"], ["d"]],
+                        "transitions": [["e", "f"]], "decision": {"c_min": "-3.5", "alpha": 2},
+                        "description": "ignored"})
+    assert (t.name, t.sequence, t.alternatives, t.transitions) == ("n", ("a",), (("b", "c"), ("d",)), (("e", "f"),))
+    assert (t.c_min, t.alpha) == (-3.5, 2.0) and isinstance(t.alpha, float)
+    assert t.skill_names() == {"a", "b", "c", "d", "e", "f"}
+    t.check_skills(["a", "b", "c", "d", "e", "f", "g"])
+    with pytest.raises(ValueError, match=r"unknown skill\(s\) \['e', 'f'\]"):
+        t.check_skills(["a", "b", "c", "d"])
+    # the shipped task files: the paper's a_1 / a'_1 and the insertion macro
+    t1 = load_task("configs/tasks/task1.yaml")
+    assert (t1.name, t1.sequence) == ("task1", ("grasp_top", "drop"))
+    assert t1.alternatives == (("grasp_top", "translate", "grasp_top", "drop"),)
+    assert t1.transitions == (("grasp_top", "translate"),) and (t1.c_min, t1.alpha) == (-10.0, 10.0)
+
+
+@pytest.mark.parametrize("d, field", [
+    ([], "expected a mapping"),
+    ({"sequence": ["a"], "extra": 1}, "unknown key"),
+    ({"name": "x"}, "missing 'sequence'"),
+    ({"sequence": ["a"], "decision": [1]}, "decision: expected a mapping"),
+    ({"sequence": ["a"], "decision": {"beta": 1}}, "decision: unknown key"),
+    ({"sequence": ["a"], "decision": {"alpha": 0}}, "decision.alpha"),
+    ({"sequence": ["a"], "decision": {"alpha": -1}}, "decision.alpha"),
+    ({"sequence": ["a"], "decision": {"c_min": "nan"}}, "decision.c_min"),
+    ({"sequence": ["a"], "alternatives": "ab"}, "alternatives: expected a list"),
+    ({"sequence": ["a"], "transitions": {"a": 1}}, "transitions: expected a list"),
+    ({"sequence": "ab"}, "t.sequence: expected a non-empty list"),
+    ({"sequence": []}, "t.sequence: expected a non-empty list"),
+    ({"sequence": ["a", ""]}, "t.sequence: expected skill names"),
+    ({"sequence": ["a", 3]}, "t.sequence: expected skill names"),
+    ({"sequence": ["a"], "alternatives": [["a"], []]}, r"t.alternatives\[1\]"),
+    ({"sequence": ["a"], "transitions": [[1]]}, r"t.transitions\[0\]"),
+])
+def test_task_from_dict_rejects_bad_fields_by_name(d, field):
+    from tptorch.planning.task import Task
+
+    with pytest.raises(ValueError, match=field):
+        Task.from_dict(d, source="t")
+
+
+# -- control/reference.py: keep_above ---------------------------------------------------------
+
+def test_keep_above_clamps_without_braking_and_brakes_exponentially():
+    from tptorch.control.reference import keep_above
+
+    z = torch.tensor([0.3, -0.2, 0.1, 0.5, -1.0], dtype=torch.float64)
+    low = torch.tensor([0.0, 0.0, 0.2, 0.1, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(keep_above(z, low, approach_s=0.0), torch.maximum(z, low), rtol=0, atol=0)
+    # A drop from 1 m to far below a floor at 0.25 m: the height above the floor decays as
+    # k^t with k = exp(-dt / approach_s), dt = 1 / rate.
+    rate, tau, T = 40.0, 0.1, 30
+    z = torch.cat([torch.ones(1), torch.full((T - 1,), -5.0)]).double()
+    low = torch.full((T,), 0.25, dtype=torch.float64)
+    out = keep_above(z, low, rate_hz=rate, approach_s=tau)
+    k = np.exp(-1.0 / (rate * tau))
+    np.testing.assert_allclose(out.numpy(), 0.25 + 0.75 * k ** np.arange(T), rtol=1e-13)
+    assert out.dtype == torch.float64
+    # rising or level stretches above the floor are kept as they are; a first value below the
+    # floor is raised to it
+    z = torch.tensor([-1.0, 0.5, 0.6, 0.6, 0.9], dtype=torch.float64)
+    out = keep_above(z, torch.zeros(5, dtype=torch.float64), approach_s=0.25)
+    torch.testing.assert_close(out, torch.tensor([0.0, 0.5, 0.6, 0.6, 0.9], dtype=torch.float64), rtol=0, atol=0)
+    # float32 stays float32
+    assert keep_above(z.float(), torch.zeros(5), approach_s=0.25).dtype == torch.float32
+    with pytest.raises(ValueError, match="floor_approach_s"):
+        keep_above(z, torch.zeros(5), approach_s=-0.1)
+
+
+def test_expected_horizon_sums_the_mean_durations_at_least_one_step_each():
+    from types import SimpleNamespace
+
+    from tptorch.control.reference import expected_horizon
+
+    skill = SimpleNamespace(dynamics=SimpleNamespace(duration_mean=torch.tensor([0.2, 3.4, 10.0], dtype=torch.float64)))
+    assert expected_horizon(skill) == 14           # 1 + 3.4 + 10 = 14.4
+    assert expected_horizon(skill, scale=1.5) == 22  # 21.6
+    assert expected_horizon(skill, scale=0.1) == 1   # 1.44
+
+
+# -- frames.py: broadcasting, indexing, identities, homogeneous matrices -----------------------
+
+def test_frame_to_pose_and_indexing_broadcast_position_and_rotation():
+    a = _poses(1, 4)[0]
+    pos = torch.tensor(np.random.default_rng(5).normal(size=(3, 3)))  # 3 origins, one rotation
+    f = Frame(pos, torch.tensor(a[3:]))
+    pose = f.to_pose()
+    assert pose.shape == (3, 7)
+    np.testing.assert_array_equal(pose[:, :3].numpy(), pos.numpy())
+    np.testing.assert_array_equal(pose[:, 3:].numpy(), np.broadcast_to(a[3:], (3, 4)))
+    g = f[1]
+    np.testing.assert_array_equal(g.position.numpy(), pos[1].numpy())
+    np.testing.assert_array_equal(g.rotation.numpy(), a[3:])
+    # one origin, a batch of rotations: the other way round
+    q = torch.tensor(_poses(2, 6)[:, 3:])
+    h = Frame(pos[0], q)
+    assert h.to_pose().shape == (2, 7) and h[1].position.shape == (3,)
+    np.testing.assert_array_equal(h[1].rotation.numpy(), q[1].numpy())
+    np.testing.assert_allclose(h[1].apply_points(torch.zeros(3)).numpy(), pos[0].numpy(), atol=0)
+
+
+def test_linear_frame_identity_and_homogeneous_matrix():
+    from tptorch.frames import LinearFrame
+
+    f = LinearFrame.identity(4, batch_shape=(2,))
+    assert f.A.shape == (2, 4, 4) and f.b.shape == (2, 4)
+    np.testing.assert_array_equal(f.A.numpy(), np.broadcast_to(np.eye(4), (2, 4, 4)))
+    np.testing.assert_array_equal(f.b.numpy(), np.zeros((2, 4)))
+    x = torch.randn(2, 4, dtype=torch.float64)
+    torch.testing.assert_close(f.apply(x), x, rtol=0, atol=0)
+    rng = np.random.default_rng(7)
+    A, b = rng.normal(size=(2, 3, 3)) + 3 * np.eye(3), rng.normal(size=(2, 3))
+    M = LinearFrame(torch.tensor(A), torch.tensor(b)).to_matrix().numpy()
+    want = np.zeros((2, 4, 4))
+    want[:, :3, :3], want[:, :3, 3], want[:, 3, 3] = A, b, 1.0
+    np.testing.assert_array_equal(M, want)
+    p = rng.normal(size=(2, 3))
+    homog = np.einsum("bij,bj->bi", M, np.concatenate([p, np.ones((2, 1))], -1))[:, :3]
+    np.testing.assert_allclose(LinearFrame(torch.tensor(A), torch.tensor(b)).apply(torch.tensor(p)).numpy(),
+                               homog, rtol=1e-13)
+
+
+def test_product_manifolds_compare_by_their_factors():
+    from tptorch.manifolds import POSE, ROBOT, Euclidean, Product, UnitQuaternion
+
+    assert Product(Euclidean(3), UnitQuaternion()) == POSE
+    assert not (Product(Euclidean(3), UnitQuaternion()) != POSE)
+    assert POSE != ROBOT and not (POSE == ROBOT)
+    assert Product(Euclidean(3), UnitQuaternion(), Euclidean(1)) == ROBOT
+    assert Product(UnitQuaternion(), Euclidean(3)) != POSE
+    assert POSE != Euclidean(7)
+
+
+# -- models: GMM.fit_predict against scikit-learn, TP-HSMM likelihood by enumeration -----------
+
+def test_gmm_fit_predict_labels_match_sklearn_up_to_permutation():
+    from sklearn.mixture import GaussianMixture
+
+    from tptorch.models.gmm import GMM
+
+    rng = np.random.default_rng(0)
+    centres = np.array([[0.0, 0.0], [6.0, 0.0], [0.0, 6.0]])
+    X = np.concatenate([c + rng.normal(scale=0.7, size=(60, 2)) for c in centres])
+    ours = GMM(3, random_state=0).fit_predict(torch.tensor(X)).numpy()
+    theirs = GaussianMixture(3, random_state=0).fit_predict(X)
+    assert len(np.unique(ours)) == 3
+    # the same partition: a one-to-one map between the label sets
+    pairs = set(zip(ours.tolist(), theirs.tolist()))
+    assert len(pairs) == 3
+    truth = np.repeat(np.arange(3), 60)
+    assert len(set(zip(ours.tolist(), truth.tolist()))) == 3
+
+
+def test_tp_hsmm_log_likelihood_by_enumeration_with_the_documented_duration_support():
+    import itertools
+
+    import oracle
+    from tptorch.manifolds import ROBOT
+    from tptorch.models.hsmm import HSMMDynamics
+    from tptorch.models.tp_gmm import TPGMMParameters
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    rng = np.random.default_rng(12)
+    K, P, T = 3, 2, 5
+    mu = np.array([[oracle.exp(np.r_[0, 0, 0, 1, 0, 0, 0, 0.04], 0.3 * rng.normal(size=7)) for _ in range(P)]
+                   for _ in range(K)])
+    covs = np.array([[np.diag(rng.uniform(0.05, 0.3, size=7)) for _ in range(P)] for _ in range(K)])
+    x = np.array([[oracle.exp(mu[t % K, p], 0.2 * rng.normal(size=7)) for p in range(P)] for t in range(T)])
+    initial = np.array([0.5, 0.3, 0.2])
+    trans = np.array([[0.0, 0.6, 0.4], [0.3, 0.0, 0.7], [0.5, 0.5, 0.0]])
+    dmean, dstd = np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3])
+    model = TPHSMM(ROBOT, K, P)
+    model.gmm.set_parameters(TPGMMParameters(torch.full((K,), 1.0 / K).log(), torch.tensor(mu), torch.tensor(covs)))
+    model.dynamics = HSMMDynamics.from_probabilities(initial, trans, dmean, dstd)
+    # the default duration support: D = ceil(max_k(mean_k + 4 std_k)) = ceil(2.2 + 6.4) = 9
+    D = 9
+    pmf = np.exp(-0.5 * ((np.arange(1, D + 1)[None] - dmean[:, None]) / dstd[:, None]) ** 2)
+    pmf /= pmf.sum(1, keepdims=True)
+    em = np.array([[sum(oracle.logpdf(mu[k, p], covs[k, p], x[t, p]) for p in range(P)) for k in range(K)]
+                   for t in range(T)])
+    total = 0.0
+    for n in range(1, T + 1):
+        for durs in itertools.product(range(1, T + 1), repeat=n):
+            if sum(durs) != T:
+                continue
+            for states in itertools.product(range(K), repeat=n):
+                p, s0 = initial[states[0]], 0
+                for j, (s, d) in enumerate(zip(states, durs)):
+                    if j:
+                        p *= trans[states[j - 1], s]
+                    p *= pmf[s, d - 1] * np.exp(em[s0:s0 + d, s].sum())
+                    s0 += d
+                total += p
+    np.testing.assert_allclose(float(model.log_likelihood(torch.tensor(x))), np.log(total), rtol=1e-10)
+
+
+def test_frame_identity_is_the_identity_map_in_the_requested_dtype():
+    f = Frame.identity((2,), dtype=torch.float32)
+    np.testing.assert_array_equal(f.rotation.numpy(), np.tile([1.0, 0, 0, 0], (2, 1)))
+    np.testing.assert_array_equal(f.position.numpy(), np.zeros((2, 3)))
+    assert f.position.dtype == f.rotation.dtype == torch.float32
+    pose = torch.tensor(_poses(2, 8))
+    torch.testing.assert_close(Frame.identity((2,)).apply(pose), pose, rtol=0, atol=1e-15)
+
+
+# -- planning/optimize.py: shared candidates start the search ----------------------------------
+
+def test_search_starts_from_the_best_of_the_estimate_and_the_shared_candidates():
+    """With no search generations the result is the best of (the scene's start, every shared
+    candidate), by the closed-form confidence of a quadratic toy skill, chunked or not."""
+    from test_planning import Place, _scene
+
+    from tptorch.planning import FreeSlot, optimize_free_parameters
+
+    a, y0, sigma, s = np.array([0.40, 0.20]), 0.3, 0.05, 0.3
+
+    def closed_form(v):
+        return 5.0 - ((v[..., :2] - a) ** 2).sum(-1) / (2 * sigma**2) - (v[..., 3] - y0) ** 2 / (2 * s**2)
+
+    init = torch.tensor([[0.41, 0.20, 0.02, 0.3],    # better than every candidate
+                         [0.70, -0.3, 0.02, 1.0],
+                         [0.55, 0.05, 0.02, -0.5]], dtype=torch.float64)[:, None]
+    cands = torch.tensor([[0.50, 0.10, 0.02, 0.0], [0.44, 0.25, 0.02, 0.5], [0.30, 0.30, 0.02, 0.2]],
+                         dtype=torch.float64)[:, None]
+    all_v = np.concatenate([init.numpy()[:, None, 0].repeat(1, 1), np.broadcast_to(cands.numpy()[None, :, 0], (3, 3, 4))], 1)
+    want = all_v[np.arange(3), closed_form(all_v).argmax(1)]
+    assert want[0].tolist() == init[0, 0].tolist() and want[1].tolist() == cands[1, 0].tolist()
+    robot, objects = _scene(3, torch.Generator().manual_seed(0))
+    for chunk in (4096, 2):
+        res = optimize_free_parameters([Place(a.tolist(), y0)], robot.double(), {k: v.double() for k, v in objects.items()},
+                                       [FreeSlot(0, "d")], init, candidates=cands, generations=0, chunk_size=chunk)
+        np.testing.assert_allclose(res.vectors[:, 0].numpy(), want, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(res.confidence.numpy(), closed_form(want), rtol=1e-12)
+
+
+# -- control/lqt.py: observation-free HSMM state marginals by enumeration ---------------------
+
+def _segmentations(T, K, D):
+    import itertools
+
+    for n in range(1, T + 1):
+        for durs in itertools.product(range(1, min(D, T) + 1), repeat=n):
+            if sum(durs) == T:
+                for states in itertools.product(range(K), repeat=n):
+                    yield states, durs
+
+
+@pytest.mark.parametrize("final_state", [None, 2])
+def test_state_marginals_by_enumeration(final_state):
+    from tptorch.control.lqt import state_marginals
+    from tptorch.models.hsmm import HSMMDynamics
+
+    initial = np.array([0.5, 0.3, 0.2])
+    trans = np.array([[0.0, 0.6, 0.4], [0.3, 0.0, 0.7], [0.5, 0.5, 0.0]])
+    dmean, dstd = np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3])
+    dyn = HSMMDynamics.from_probabilities(initial, trans, dmean, dstd)
+    T, K, D = 6, 3, 9  # D: the documented default support ceil(max_k(mean_k + 4 std_k))
+    pmf = np.exp(-0.5 * ((np.arange(1, D + 1)[None] - dmean[:, None]) / dstd[:, None]) ** 2)
+    pmf /= pmf.sum(1, keepdims=True)
+    gamma = np.zeros((T, K))
+    for states, durs in _segmentations(T, K, D):
+        if final_state is not None and states[-1] != final_state:
+            continue
+        p, t0, cover = initial[states[0]], 0, []
+        for j, (s, d) in enumerate(zip(states, durs)):
+            if j:
+                p *= trans[states[j - 1], s]
+            p *= pmf[s, d - 1]
+            cover += [s] * d
+        gamma[np.arange(T), cover] += p
+    gamma /= gamma.sum(1, keepdims=True)
+    got = state_marginals(dyn, T, final_state=final_state)
+    assert got.dtype == torch.float64
+    np.testing.assert_allclose(got.numpy(), gamma, rtol=1e-12, atol=1e-14)
+    for bad in (True, 2.5, 0, -3):
+        with pytest.raises(ValueError, match="horizon"):
+            state_marginals(dyn, bad)
+
+
+# -- control/reference.py: the reference of a learned skill ------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def _translate_skill():
+    """translate (free destination d), fitted as tests/quick_skills.py does, alone."""
+    import yaml
+
+    from tptorch import data
+    from tptorch.models.conditions import ConditionRegularization
+    from tptorch.skill import Skill, SkillSpec
+
+    cfg = ROOT / "configs" / "skills" / "translate.yaml"
+    reg = ConditionRegularization(**yaml.safe_load(cfg.read_text())["model"]["condition_regularization"])
+    demos = data.load(ROOT / "assets" / "demos" / "translate.npz")
+    skill, _ = Skill.fit(SkillSpec.from_config(cfg), demos, n_components=4, max_iter=30, condition_regularization=reg)
+    d = demos[0]
+    scene = (d.robot[0], {k: v[0] for k, v in d.objects.items()}, {k: v for k, v in d.free_parameters.items()})
+    return skill, scene
+
+
+def test_reference_is_a_double_integrator_path_at_the_rate_and_uses_the_free_destination():
+    """Positions of a double integrator with piecewise-constant accelerations satisfy
+    x_{t+1} − x_t = dt (v_t + v_{t+1}) / 2 exactly, with dt = 1 / rate; a different destination d
+    (a free parameter) moves the end of the reference with it."""
+    from tptorch.control.reference import reference_trajectory
+
+    skill, (robot, objects, free) = _translate_skill()
+    rate = 50.0
+    ref = reference_trajectory(skill, robot, objects, free, rate_hz=rate)
+    x, v = ref.states[:, :3].numpy(), ref.velocities[:, :3].numpy()
+    np.testing.assert_allclose(np.diff(x, axis=0), (v[1:] + v[:-1]) / (2 * rate), rtol=0, atol=1e-9)
+    assert ref.duration_s == pytest.approx(ref.states.shape[0] / rate)
+    # the reference ends near the effect model's end pose for this d; moving d by 10 cm in y
+    # moves the end by about as much
+    moved = {"d": free["d"].clone()}
+    moved["d"][1] += 0.10
+    ref2 = reference_trajectory(skill, robot, objects, moved, rate_hz=rate)
+    shift = ref2.states[-1, :3] - ref.states[-1, :3]
+    assert 0.07 < float(shift[1]) < 0.13 and float(shift[:2].norm()) < 0.14
+
+
+def test_reference_floor_raises_the_path_and_rederives_the_vertical_velocity():
+    from tptorch.control.reference import reference_trajectory
+
+    skill, (robot, objects, free) = _translate_skill()
+    rate = 50.0
+    ref = reference_trajectory(skill, robot, objects, free, rate_hz=rate)
+    level = float(ref.states[:, 2].min()) + 0.6 * float(ref.states[:, 2].max() - ref.states[:, 2].min())
+    raised = reference_trajectory(skill, robot, objects, free, rate_hz=rate,
+                                  floor=lambda xs: torch.full((xs.shape[0],), level), floor_approach_s=0.0)
+    z = raised.states[:, 2].numpy()
+    np.testing.assert_allclose(z, np.maximum(ref.states[:, 2].numpy(), level), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(raised.velocities[:, 2].numpy(), np.gradient(z, 1.0 / rate), rtol=1e-12, atol=1e-12)
+    # the other coordinates are the unfloored reference's
+    np.testing.assert_array_equal(raised.states[:, :2].numpy(), ref.states[:, :2].numpy())
+    with pytest.raises(ValueError, match="floor: expected"):
+        reference_trajectory(skill, robot, objects, free, floor=lambda xs: torch.zeros(3))
+
+
+def test_frame_unsqueeze_inserts_the_axis_where_asked():
+    f = Frame(torch.zeros(2, 3, 3, dtype=torch.float64), torch.tensor([1.0, 0, 0, 0], dtype=torch.float64))
+    assert f.unsqueeze(-1).batch_shape == (2, 3, 1)
+    assert f.unsqueeze(-2).batch_shape == (2, 1, 3)
+    assert f.unsqueeze(-3).batch_shape == (1, 2, 3)
+    assert f.unsqueeze(0).batch_shape == (1, 2, 3) and f.unsqueeze(1).batch_shape == (2, 1, 3)
+
+
+def test_pose_and_robot_manifolds_are_built_from_their_factors():
+    from tptorch.manifolds import Euclidean, Product, UnitQuaternion
+    from tptorch.manifolds.product import pose_manifold, robot_manifold
+
+    pose, robot = pose_manifold(), robot_manifold()
+    assert [type(f) for f in pose.factors] == [Euclidean, UnitQuaternion]
+    assert [type(f) for f in robot.factors] == [Euclidean, UnitQuaternion, Euclidean]
+    assert [f.dim for f in robot.factors] == [3, 3, 1] and robot.dim == 7 and pose.dim == 6
+    assert robot == Product(Euclidean(3), UnitQuaternion(), Euclidean(1))
+
+
+# -- models/tp_gmm.py: sampling a batch of scenes ----------------------------------------------
+
+def test_tp_gmm_samples_follow_the_affinely_mapped_components_in_every_scene():
+    from tptorch.frames import LinearFrame
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMM, TPGMMParameters
+
+    mu = torch.tensor([[[0.0, 0.0]], [[3.0, -1.0]]], dtype=torch.float64)            # (K=2, P=1, 2)
+    cov = torch.tensor([[[[0.04, 0.01], [0.01, 0.02]]], [[[0.01, 0.0], [0.0, 0.09]]]], dtype=torch.float64)
+    w = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    model = TPGMM(Euclidean(2), 2, 1)
+    model.set_parameters(TPGMMParameters(w.log(), mu, cov))
+    A = torch.tensor([[[2.0, 0.0], [0.0, 1.0]], [[0.0, -1.0], [1.0, 0.0]]], dtype=torch.float64)  # 2 scenes
+    b = torch.tensor([[1.0, 1.0], [-2.0, 0.5]], dtype=torch.float64)
+    n = 4000
+    x, k = model.sample(n, [LinearFrame(A, b)], generator=torch.Generator().manual_seed(3))
+    assert x.shape == (n, 2, 2) and k.shape == (n, 2)
+    for s in range(2):
+        for c in range(2):
+            sel = x[k[:, s] == c, s].numpy()
+            assert abs(len(sel) / n - float(w[c])) < 0.03
+            m_world = A[s].numpy() @ mu[c, 0].numpy() + b[s].numpy()
+            S_world = A[s].numpy() @ cov[c, 0].numpy() @ A[s].numpy().T
+            se = np.sqrt(np.diag(S_world) / len(sel))
+            assert np.all(np.abs(sel.mean(0) - m_world) < 5 * se)
+            np.testing.assert_allclose(np.cov(sel.T), S_world, rtol=0.15, atol=0.1 * S_world.max())
+
+
+# -- models/gmm.py: restarts are seeded; time init uses the demonstrations' lengths ------------
+
+def test_gmm_restarts_are_reproducible_from_the_seed_and_differ_across_seeds():
+    from tptorch.models.gmm import GMM
+
+    X = torch.rand(300, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    def fit(seed, global_seed):
+        torch.manual_seed(global_seed)  # must not matter: the seed alone decides
+        return GMM(4, n_init=3, max_iter=1, random_state=seed).fit(X)
+    a, b, c = fit(0, 1), fit(0, 2), fit(5, 1)
+    np.testing.assert_array_equal(a.means_.numpy(), b.means_.numpy())
+    assert not np.array_equal(a.means_.numpy(), c.means_.numpy())
+
+
+def test_gmm_time_init_splits_each_demonstration_by_its_length():
+    import warnings
+
+    from tptorch.models.gmm import GMM
+
+    # two demonstrations of 30 and 20 steps, each going from a cluster near 0 to one near 10
+    d1 = np.r_[np.zeros(15), np.full(15, 10.0)][:, None] + 0.01 * np.arange(30)[:, None] % 0.07
+    d2 = np.r_[np.zeros(10), np.full(10, 10.0)][:, None] + 0.01 * np.arange(20)[:, None] % 0.05
+    X = torch.tensor(np.concatenate([d1, d2]))
+    with warnings.catch_warnings():
+        # taken as one demonstration (lengths dropped) it warns, and splits it wrongly
+        warnings.filterwarnings("error", message=".*ONE demonstration")
+        g = GMM(2, init="time", max_iter=1, tol=1e-12).fit(X, lengths=[30, 20])
+    # the two clusters (the time-split start is already exact for them)
+    np.testing.assert_allclose(sorted(g.means_[:, 0].tolist()),
+                               [np.r_[d1[:15, 0], d2[:10, 0]].mean(), np.r_[d1[15:, 0], d2[10:, 0]].mean()], atol=1e-9)
+
+
+def test_skill_spec_from_config_defaults_to_every_frame(tmp_path):
+    from tptorch.skill import SkillSpec
+
+    p = tmp_path / "s.yaml"
+    p.write_text("data:\n  skill: carry\n  objects: [o, b]\n  free_parameters: [d]\n")
+    spec = SkillSpec.from_config(p)
+    assert (spec.name, spec.objects, spec.free_parameters, spec.frames) == ("carry", ("o", "b"), ("d",), ("o", "b", "d", "r"))
+    p.write_text("data:\n  skill: carry\n  objects: [o]\n  frames: [r, o]\n")
+    assert SkillSpec.from_config(p).frames == ("r", "o")
+
+
+def test_gmm_defaults_are_scikit_learns():
+    from sklearn.mixture import GaussianMixture
+
+    from tptorch.models.gmm import GMM
+
+    ours, theirs = GMM(), GaussianMixture()
+    assert (ours.n_components, ours.n_init, ours.max_iter, ours.tol, ours.reg_covar) == \
+        (theirs.n_components, theirs.n_init, theirs.max_iter, theirs.tol, theirs.reg_covar)
+    assert ours.init == "kmeans" and theirs.init_params == "kmeans"
+    with pytest.raises(ValueError, match="n_init"):
+        GMM(2, init="time", n_init=2)
+    GMM(2, init="time", n_init=1)
+
+
+def test_product_stats_count_the_entries_of_iterative_products():
+    from tptorch.gaussian import PRODUCT_STATS, Gaussian, product
+    from tptorch.manifolds import ROBOT
+
+    g = torch.Generator().manual_seed(2)
+    mu = ROBOT.exp(ROBOT.identity((2, 5)), 0.2 * torch.randn(2, 5, 7, generator=g, dtype=torch.float64))
+    A = torch.randn(2, 5, 7, 7, generator=g, dtype=torch.float64)
+    gs = Gaussian(ROBOT, mu, A @ A.transpose(-1, -2) + 0.5 * torch.eye(7, dtype=torch.float64))
+    PRODUCT_STATS.reset()
+    assert PRODUCT_STATS.as_dict() == {"entries": 0, "fallback": 0, "not_converged": 0}
+    product(gs[0], gs[1])
+    assert PRODUCT_STATS.as_dict() == {"entries": 5, "fallback": 0, "not_converged": 0}
+    product(gs[0, :3], gs[1, :3])
+    assert PRODUCT_STATS.as_dict()["entries"] == 8
+    PRODUCT_STATS.reset()
+
+
+def test_vector_from_pose_yaw_is_the_heading_of_the_rotated_x_axis_also_when_tilted():
+    from tptorch.planning import vector_from_pose
+
+    poses = _poses(50, 9)
+    v = vector_from_pose(torch.tensor(poses)).numpy()
+    R = Rotation.from_quat(np.c_[poses[:, 4:7], poses[:, 3]]).as_matrix()
+    np.testing.assert_allclose(v[:, 3], np.arctan2(R[:, 1, 0], R[:, 0, 0]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(v[:, :3], poses[:, :3])
+
+
+# -- models/gmr.py: closed-form GMR of a 2-D mixture at 1-D inputs -----------------------------
+
+def test_gmr_of_a_planar_mixture_matches_the_closed_form():
+    from scipy.stats import norm
+
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.gmr import GMR, condition
+
+    w = np.array([0.35, 0.65])
+    mu = np.array([[0.0, 1.0], [2.0, -1.0]])
+    S = np.array([[[0.5, 0.3], [0.3, 0.4]], [[0.8, -0.2], [-0.2, 0.3]]])
+    x = np.linspace(-1.0, 3.0, 9)
+    h = w[:, None] * norm.pdf(x[None], mu[:, :1], np.sqrt(S[:, 0, :1]))
+    h /= h.sum(0)
+    m_k = mu[:, 1:] + S[:, 1, :1] / S[:, 0, :1] * (x[None] - mu[:, :1])     # (K, N)
+    v_k = (S[:, 1, 1] - S[:, 1, 0] ** 2 / S[:, 0, 0])[:, None]
+    mean = (h * m_k).sum(0)
+    var = (h * (v_k + m_k ** 2)).sum(0) - mean ** 2
+    mix = (torch.tensor(w).log(), Gaussian(Euclidean(2), torch.tensor(mu), torch.tensor(S)))
+    gmr = GMR(mix, [0])
+    assert gmr.manifold is mix[1].manifold and gmr.input_dims == [0]
+    for res in (gmr.predict(torch.tensor(x)), gmr.predict(torch.tensor(x)[:, None]),
+                condition(*mix, torch.tensor(x), [0])):
+        np.testing.assert_allclose(res.mean[:, 0].numpy(), mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(res.cov[:, 0, 0].numpy(), var, rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(res.responsibilities.numpy(), h.T, rtol=1e-12, atol=1e-14)
+
+
+def test_reproduce_defaults_to_the_summed_mean_durations_and_ends_at_the_last_component():
+    from tptorch.control.lqt import reproduce
+    from tptorch.frames import LinearFrame
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.hsmm import HSMMDynamics
+    from tptorch.models.tp_gmm import TPGMMParameters
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    model = TPHSMM(Euclidean(2), 2, 1)
+    mu = torch.tensor([[[0.0, 0.0]], [[1.0, 0.5]]], dtype=torch.float64)
+    cov = (1e-4 * torch.eye(2, dtype=torch.float64)).expand(2, 1, 2, 2).clone()
+    model.gmm.set_parameters(TPGMMParameters(torch.tensor([0.5, 0.5], dtype=torch.float64).log(), mu, cov))
+    model.dynamics = HSMMDynamics.from_probabilities(np.array([1.0, 0.0]), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                                                     np.array([3.4, 5.2]), np.array([1.0, 1.0]))
+    A = torch.tensor([[0.0, -2.0], [2.0, 0.0]], dtype=torch.float64)
+    b = torch.tensor([0.3, -0.1], dtype=torch.float64)
+    out = reproduce(model, [LinearFrame(A, b)], torch.tensor([0.3, -0.1], dtype=torch.float64))
+    assert out.states.shape == (9, 2) and out.state_sequence.shape == (9,)  # round(3.4 + 5.2)
+    assert out.state_sequence[0] == 0 and out.state_sequence[-1] == 1
+    end = (A @ mu[1, 0] + b).numpy()                                          # (-0.7, 1.9)
+    assert np.linalg.norm(out.states[-1].numpy() - end) < 0.05
+    assert reproduce(model, [LinearFrame(A, b)], torch.tensor([0.3, -0.1], dtype=torch.float64), horizon=12).states.shape == (12, 2)
+
+
+def test_lqt_of_one_step_has_no_controls_of_the_input_width():
+    from tptorch.control.lqt import double_integrator, lqt
+
+    A, B = double_integrator(3, 0.1)
+    z0 = torch.arange(6, dtype=torch.float64)
+    z, u = lqt(A, B, torch.eye(6, dtype=torch.float64)[None], torch.zeros(1, 6, dtype=torch.float64),
+               torch.eye(3, dtype=torch.float64), z0)
+    assert z.shape == (1, 6) and u.shape == (0, 3)
+    torch.testing.assert_close(z[0], z0, rtol=0, atol=0)
+
+
+def test_linear_frame_indexing_keeps_the_offsets():
+    from tptorch.frames import LinearFrame
+
+    A = torch.eye(2, dtype=torch.float64).expand(3, 2, 2) * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)[:, None, None]
+    b = torch.tensor([[1.0, 0.0], [0.0, 1.0], [2.0, 2.0]], dtype=torch.float64)
+    f = LinearFrame(A, b)[2]
+    np.testing.assert_array_equal(f.A.numpy(), 3 * np.eye(2))
+    np.testing.assert_array_equal(f.b.numpy(), [2.0, 2.0])
+    np.testing.assert_array_equal(f.apply(torch.tensor([1.0, -1.0], dtype=torch.float64)).numpy(), [5.0, -1.0])
+
+
+def test_tp_hsmm_kmeans_fit_is_reproducible_from_its_generator_alone():
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    # uniform data: k-means ends in a different local optimum for a different start
+    rng = np.random.default_rng(4)
+    seqs = [torch.tensor(rng.uniform(size=(20, 1, 2))) for _ in range(3)]
+    def fit(global_seed):
+        torch.manual_seed(global_seed)
+        m = TPHSMM(Euclidean(2), 5, 1)
+        return m.fit(seqs, init="kmeans", max_iter=1, generator=torch.Generator().manual_seed(0))
+    a, b = fit(1), fit(2)
+    np.testing.assert_array_equal(a.gmm.means.detach().numpy(), b.gmm.means.detach().numpy())
+    torch.manual_seed(1)
+    c = TPHSMM(Euclidean(2), 5, 1).fit(seqs, init="kmeans", max_iter=1, generator=torch.Generator().manual_seed(7))
+    assert not np.array_equal(a.gmm.means.detach().numpy(), c.gmm.means.detach().numpy())
+
+
+def test_chain_dynamics_are_the_segment_durations_mean_and_population_std():
+    """Three demonstrations of three well separated levels held for known durations: the chain
+    topology's durations are their mean and (maximum-likelihood, ddof = 0) standard deviation."""
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMMParameters
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    lengths = np.array([[5, 10, 15], [8, 6, 12], [12, 9, 20]])
+    rng = np.random.default_rng(0)
+    seqs = [torch.tensor(np.concatenate([np.full(n, 10.0 * k) for k, n in enumerate(row)])[:, None, None]
+                         + 0.01 * rng.normal(size=(row.sum(), 1, 1))) for row in lengths]
+    model = TPHSMM(Euclidean(1), 3, 1)
+    model.gmm.set_parameters(TPGMMParameters(torch.full((3,), 1 / 3, dtype=torch.float64).log(),
+                                             torch.tensor([[[0.0]], [[10.0]], [[20.0]]], dtype=torch.float64),
+                                             torch.full((3, 1, 1, 1), 0.01, dtype=torch.float64)))
+    dyn = model.fit_dynamics(seqs, topology="chain")
+    np.testing.assert_allclose(dyn.duration_mean.numpy(), lengths.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(dyn.duration_std.numpy(), lengths.std(0, ddof=0), rtol=1e-12)
+
+
+def test_linear_frame_without_offset_is_linear():
+    from tptorch.frames import LinearFrame
+
+    A = torch.tensor([[0.0, -1.0], [1.0, 0.0]], dtype=torch.float64)
+    f = LinearFrame(A)
+    assert f.b.shape == (2,) and f.batch_shape == ()
+    np.testing.assert_array_equal(f.apply(torch.tensor([2.0, 1.0], dtype=torch.float64)).numpy(), [-1.0, 2.0])
+    g = LinearFrame(A.expand(3, 2, 2))
+    assert g.b.shape == (3, 2) and not g.b.any()
+
+
+def test_covariance_symmetry_is_checked_relative_to_its_scale():
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import Euclidean
+
+    mean = torch.zeros(2, dtype=torch.float64)
+    big = torch.tensor([[1e6, 1.0], [1.0 + 1e-4, 2e6]], dtype=torch.float64)     # asymmetric by 1e-10 relative
+    Gaussian(Euclidean(2), mean, big)
+    small = torch.tensor([[1e-6, 0.0], [1e-13, 2e-6]], dtype=torch.float64)     # by 1e-7 relative
+    with pytest.raises(ValueError, match="symmetric"):
+        Gaussian(Euclidean(2), mean, small)
+
+
+# -- planning/decision.py: the JSON of a candidate (plan.py's output) -------------------------
+
+def test_candidate_json_reports_each_skill_the_predicted_states_and_the_free_parameters():
+    """Toy skills with closed-form confidences (tests/test_planning.py): the inserted candidate
+    place → pick, its free destination d, every skill's confidence at the predicted states."""
+    from test_planning import Pick, Place, _scene
+
+    from tptorch.planning import plan_task, pose_from_vector
+    from tptorch.planning.task import Task
+
+    pick, place = Pick([0.45, 0.25], 0.01, c0=5.0), Place([0.45, 0.25], 0.0, sigma=0.3, c0=5.0)
+    task = Task(name="t", sequence=("pick",), transitions=(("place",),))
+    robot, _ = _scene(1, torch.Generator().manual_seed(0))
+    o = pose_from_vector(torch.tensor([[0.2, -0.3, 0.01, 0.0]]))
+    d = plan_task(task, {"pick": pick, "place": place}, robot, {"o": o}, method="gradient", steps=60)
+    cand = next(c for c in d.candidates if c.sequence == ("place", "pick"))
+    js = cand.to_json(0)
+    assert js["sequence"] == ["place", "pick"] and js["kind"] == "inserted" and js["insert_at"] == 0
+    v = cand.free_vectors[0, 0]
+    dest = pose_from_vector(v)
+    fp = js["free_parameters"]
+    assert list(fp) == [cand.slots[0].key]
+    (entry,) = fp.values()
+    np.testing.assert_allclose(entry["position"], v[:3].numpy(), atol=1e-4)
+    assert entry["yaw"] == pytest.approx(float(v[3]), abs=1e-4) and len(entry["position"]) == 3
+    np.testing.assert_allclose(entry["pose"], dest.numpy(), atol=1e-5)
+    # per skill: place at d (closed form), then pick with o moved to d
+    c_place = float(place.confidence(robot, {"o": o}, {"d": dest[None]}))
+    c_pick = float(pick.confidence(robot, {"o": dest[None]}, {}))
+    assert [s["skill"] for s in js["per_skill"]] == ["place", "pick"]
+    assert js["per_skill"][0]["confidence"] == pytest.approx(c_place, abs=1e-9)
+    assert js["per_skill"][1]["confidence"] == pytest.approx(c_pick, abs=1e-9)
+    assert js["per_skill"][1]["trajectory_term"] == pytest.approx(c_pick, abs=1e-9)
+    assert js["confidence"] == pytest.approx(float(cand.confidence[0]))
+    # predicted states: the start, after place (o at d), after pick (unchanged)
+    assert len(js["predicted_states"]) == 3
+    np.testing.assert_allclose(js["predicted_states"][0]["objects"]["o"], o[0].numpy(), atol=1e-4)
+    np.testing.assert_allclose(js["predicted_states"][1]["objects"]["o"], dest.numpy(), atol=1e-4)
+    np.testing.assert_allclose(js["predicted_states"][2]["robot"], robot[0].numpy(), atol=1e-4)
+    assert d.candidates[0].to_json(0)["free_parameters"] == {}
+
+
+def test_load_task_names_the_task_file_in_its_errors(tmp_path):
+    from tptorch.planning.task import load_task
+
+    with pytest.raises(FileNotFoundError, match=r"^task file .*missing\.yaml does not exist"):
+        load_task(tmp_path / "missing.yaml")
+    with pytest.raises(ValueError, match="is a directory; expected a YAML task file$"):
+        load_task(tmp_path)  # a directory
+
+
+# -- results must not depend on torch's default dtype (the tests run with float64; users' is float32)
+
+@pytest.fixture
+def float32_default():
+    torch.set_default_dtype(torch.float32)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(torch.float64)
+
+
+def _dtype_sensitive_results():
+    from tptorch.control.lqt import state_marginals, track_gaussians
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.gmm import GMM
+    from tptorch.models.hsmm import HSMMDynamics
+
+    dyn = HSMMDynamics.from_probabilities(np.array([0.5, 0.3, 0.2]), np.array([[0.0, 0.6, 0.4], [0.3, 0.0, 0.7], [0.5, 0.5, 0.0]]),
+                                          np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3]))
+    gamma = state_marginals(dyn, 6, final_state=2)
+    means = torch.tensor([[0.0, 0.0], [1.0, 0.5], [2.0, -0.3]], dtype=torch.float64)
+    prec = torch.tensor([1e4, 3e3, 1e4], dtype=torch.float64)[:, None, None] * torch.eye(2, dtype=torch.float64)
+    track = track_gaussians(Euclidean(2), means, prec, torch.tensor([0, 0, 1, 1, 1, 2, 2]),
+                            torch.zeros(2, dtype=torch.float64), dt=0.1, control_cost=1e-3)
+    X = torch.rand(200, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 1.000001
+    g = GMM(3, max_iter=3, random_state=0).fit(X)
+    return gamma, track.states, g.means_
+
+
+def test_results_do_not_depend_on_the_default_dtype(float32_default):
+    in32 = _dtype_sensitive_results()
+    torch.set_default_dtype(torch.float64)
+    in64 = _dtype_sensitive_results()
+    for a, b in zip(in32, in64):
+        assert a.dtype == b.dtype == torch.float64
+        torch.testing.assert_close(a, b, rtol=1e-14, atol=1e-14)
+
+
+def test_manifold_names_round_trip():
+    from tptorch.manifolds import POSE, ROBOT, Euclidean, UnitQuaternion
+    from tptorch.models.tp_gmm import manifold_from_name, manifold_name
+
+    for m, name in ((ROBOT, "robot"), (POSE, "pose"), (Euclidean(5), "euclidean(5)"), (UnitQuaternion(), "quaternion")):
+        assert manifold_name(m) == name
+        assert repr(manifold_from_name(name)) == repr(m)
+
+
+def test_load_library_reads_the_saved_skills(tmp_path):
+    from tptorch.skill import load_library
+
+    skill, (robot, objects, free) = _translate_skill()
+    skill.save(tmp_path / "translate.skill")
+    lib = load_library(tmp_path)
+    assert list(lib) == ["translate"]
+    r, o, f = robot[None], {k: v[None] for k, v in objects.items()}, {k: v[None] for k, v in free.items()}
+    torch.testing.assert_close(lib["translate"].confidence(r, o, f), skill.confidence(r, o, f), rtol=0, atol=0)
