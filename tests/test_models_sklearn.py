@@ -312,3 +312,21 @@ def test_chain_dynamics_visit_every_state_and_add_up_to_a_demonstration():
     assert torch.equal(torch.unique_consecutive(seq), torch.arange(6))
     with pytest.raises(ValueError, match="topology"):
         m.fit_dynamics(seqs, topology="ring")
+
+
+def test_max_iter_zero_keeps_the_start_and_bad_values_name_the_field():
+    """max_iter=0 returns the given start (its log-likelihood from scipy), no IndexError; negative
+    or non-integer max_iter and a negative tol are refused with the field named."""
+    from scipy.stats import multivariate_normal as mvn
+
+    X = np.random.default_rng(0).normal(size=(200, 2))
+    w = np.array([0.3, 0.7])
+    m = np.array([[0.0, 0.0], [1.0, 1.0]])
+    P = np.stack([np.eye(2), 2 * np.eye(2)])
+    g = GMM(2, max_iter=0, weights_init=w, means_init=m, precisions_init=P).fit(X)
+    ref = np.log(w[0] * mvn(m[0], np.eye(2)).pdf(X) + w[1] * mvn(m[1], np.eye(2) / 2).pdf(X)).mean()
+    assert g.score(X) == pytest.approx(ref, abs=1e-12)
+    assert g.n_iter_ == 0
+    for kw, field in (({"max_iter": -1}, "max_iter"), ({"max_iter": 2.5}, "max_iter"), ({"tol": -1e-3}, "tol")):
+        with pytest.raises(ValueError, match=field):
+            GMM(2, **kw)

@@ -66,6 +66,11 @@ class GMM:
         if init == "time" and n_init > 1:
             raise ValueError("n_init: init='time' is deterministic, restarts would be identical; use n_init=1 "
                              "or init='kmeans'")
+        if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
+            raise ValueError(f"max_iter: expected a non-negative int (EM iterations; 0 keeps the start), "
+                             f"got {max_iter!r}")
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol >= 0:
+            raise ValueError(f"tol: expected a non-negative float, got {tol!r}")
         if not (isinstance(reg_covar, (int, float)) and reg_covar >= 0):
             raise ValueError(f"reg_covar: expected a non-negative float, got {reg_covar!r}")
         if manifold is not None and not isinstance(manifold, Manifold):

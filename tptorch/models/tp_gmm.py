@@ -355,6 +355,11 @@ class TPGMM(torch.nn.Module):
         demonstration. ``n_init > 1`` (unbatched models, ``init="kmeans"``): that many restarts
         fitted as one batch, the best final log-likelihood kept (scikit-learn's ``n_init``).
         """
+        if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
+            raise ValueError(f"max_iter: expected a non-negative int (EM iterations; 0 keeps the start), "
+                             f"got {max_iter!r}")
+        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not tol >= 0:
+            raise ValueError(f"tol: expected a non-negative float (nats per sample), got {tol!r}")
         x, phase = self._prepare(x, phase, lengths, init)
         if n_init != 1:
             return self._fit_restarts(x, n_init, init=init, max_iter=max_iter, tol=tol, ridge=ridge,
@@ -385,7 +390,7 @@ class TPGMM(torch.nn.Module):
         if not converged:
             resp, loglik = e_step(self, x)
             history.append(loglik.mean(-1))
-            if float((history[-1] - history[-2]).abs().max()) >= tol:
+            if len(history) > 1 and float((history[-1] - history[-2]).abs().max()) >= tol:
                 warn(f"TPGMM.fit: EM not converged after {max_iter} iterations (last change "
                      f"{float((history[-1] - history[-2]).abs().max()):.2e} >= tol {tol:.0e} nats per sample)")
         self.history = torch.stack(history)
