@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from tptorch import gaussian
 from tptorch.gaussian import PRODUCT_STATS, Gaussian, _fixed_point_residual, product
@@ -87,7 +89,8 @@ def test_fallback_entries_equal_on_both_paths(monkeypatch):
 
 def _coupled(n, generator):
     """Factors whose positions and orientations are strongly correlated, world means ~1-3 rad
-    apart (as benchmarks/gaussians.py's random frames): some have no fixed point."""
+    apart (as benchmarks/gaussians.py's random frames): for some, the product mean lies beyond a
+    factor's cut locus."""
     A = torch.randn(2, n, 7, 7, generator=generator)
     scales = torch.tensor([1e-4, 1e-4, 1e-4, 0.02, 0.02, 0.02, 1e-4]).sqrt()
     cov = scales[:, None] * (A @ A.transpose(-1, -2) / 7 + 0.2 * torch.eye(7)) * scales[None, :]
@@ -96,8 +99,42 @@ def _coupled(n, generator):
     return [Gaussian(M, means[i], cov[i]) for i in range(2)]
 
 
+def _continued_equation(means, precisions, mu):
+    """Independently of the library (numpy, scipy): with the factors' quaternions put on the first
+    factor's hemisphere, the residual r_p = Log(μ ⊗ m_p⁻¹) of the *signed* relative quaternion
+    (angle 2·atan2(|u|, w) ∈ [0, 2π)), the transports T_p = rotation by r_p / 2; returns
+    G = Σ_p T_p Λ_p r_p, Σ_p T_p Λ_p T_pᵀ and the largest residual angle of each entry."""
+    means, precisions, mu = means.numpy(), precisions.numpy(), mu.numpy()
+    F, n = means.shape[:2]
+    G = np.zeros((n, 7))
+    lam = np.zeros((n, 7, 7))
+    angle = np.zeros(n)
+    for e in range(n):
+        q0 = means[0, e, 3:7]
+        for p in range(F):
+            qp = means[p, e, 3:7] * (1.0 if q0 @ means[p, e, 3:7] >= 0 else -1.0)
+            wxyz = _hamilton(mu[e, 3:7], qp * np.array([1, -1, -1, -1]))  # μ ⊗ m_p⁻¹, its own sign
+            w, u = wxyz[0], wxyz[1:]
+            theta = 2 * np.arctan2(np.linalg.norm(u), w)
+            rot = theta * u / np.linalg.norm(u) if np.linalg.norm(u) > 0 else np.zeros(3)
+            r = np.r_[mu[e, :3] - means[p, e, :3], rot, mu[e, 7:] - means[p, e, 7:]]
+            T = np.eye(7)
+            T[3:6, 3:6] = Rotation.from_rotvec(0.5 * rot).as_matrix()
+            G[e] += T @ precisions[p, e] @ r
+            lam[e] += T @ precisions[p, e] @ T.T
+            angle[e] = max(angle[e], theta)
+    return G, lam, angle
+
+
+def _hamilton(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
 @pytest.mark.parametrize("path", ["compiled", "torch"])
-def test_products_without_a_fixed_point_say_so_and_are_counted(path, monkeypatch):
+def test_products_beyond_a_cut_locus_converge_on_the_continued_equation_and_say_so(path, monkeypatch):
     monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
     a, b = _coupled(600, torch.Generator().manual_seed(4))
     PRODUCT_STATS.reset()
@@ -106,10 +143,18 @@ def test_products_without_a_fixed_point_say_so_and_are_counted(path, monkeypatch
         p = product(a, b)
     messages = [str(w.message) for w in caught if issubclass(w.category, NumericalWarning)]
     stats = PRODUCT_STATS.as_dict()
-    # Every entry either is a fixed point (step below tolerance there) or is counted and reported.
+    assert stats["not_converged"] == 0
     ms, Ps = torch.stack([a.mean, b.mean]), torch.stack([a.precision, b.precision])
     residual = _fixed_point_residual(M, ms, Ps, p.mean)
-    assert int((residual > 1e-8).sum()) == stats["not_converged"]
-    assert stats["not_converged"] >= 1  # this seed has products without a fixed point: the warning path runs
-    assert len(messages) == 1 and f"{stats['not_converged']} of 600 not converged" in messages[0]
-    assert "no fixed point" in messages[0]
+    beyond = residual > 1e-8
+    # Every entry solves the principal equation except those counted and reported as beyond a
+    # cut locus (this seed has some: the warning path runs).
+    assert int(beyond.sum()) == stats["beyond_cut_locus"] >= 1
+    assert len(messages) == 1 and f"{stats['beyond_cut_locus']} of 600 have their mean beyond" in messages[0]
+    # Those solve the continued equation, with some residual angle past π, and their precision is
+    # the sum of the continuously transported precisions.
+    G, lam, angle = _continued_equation(ms[:, beyond], Ps[:, beyond], p.mean[beyond])
+    scale = np.abs(Ps[:, beyond].numpy()).max()
+    assert np.abs(G).max() < 1e-8 * scale
+    assert (angle > np.pi).all()
+    np.testing.assert_allclose(p.precision[beyond].numpy(), lam, rtol=1e-9, atol=1e-9 * scale)

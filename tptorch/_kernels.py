@@ -32,6 +32,7 @@ try:  # numba is a dependency; the torch path is the fallback if it cannot be im
     import numba
 
     _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+    _jit_parallel = numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised only without numba
     numba = None
@@ -39,6 +40,18 @@ except ImportError:  # pragma: no cover - exercised only without numba
 
     def _jit(f):
         return f
+
+    _jit_parallel = _jit
+
+
+def chunk_count(n: int) -> int:
+    """Blocks of a batch of ``n`` entries for the parallel kernels: one below 512 entries (thread
+    start-up would dominate), else four per numba thread (``numba.get_num_threads()``: all cores
+    unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` says otherwise), so that a few slow
+    entries do not leave a thread idle."""
+    if n < 512:
+        return 1
+    return min(n, 4 * numba.get_num_threads())
 
 
 def usable(*tensors) -> bool:
@@ -98,21 +111,26 @@ def _rotvec_quat(v0, v1, v2):
 
 
 @_jit
-def _log_transport(m, a0, mu, b0, out, R):
+def _log_transport(m, a0, mu, b0, out, R, sign):
     """``out[0:3]`` = Log(mu ⊗ m⁻¹) as :func:`_relative_rotvec`, and ``R`` = the rotation matrix of
     Exp(out / 2) (the transport of a tangent vector along that log), both from the relative
     quaternion (one atan2 and two square roots instead of a further cos/sin pair). Returns (cos(θ/2), sin(θ/2)) of the
-    normalised relative quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`."""
+    normalised relative quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`.
+    ``sign`` 0: the hemisphere w ≥ 0 (θ ≤ π); ±1: the relative quaternion times ``sign``, no
+    hemisphere picked (the log continued across the cut locus, θ < 2π; see :func:`newton_product`)."""
     aw, ax, ay, az = mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3]
     bw, bx, by, bz = m[a0], -m[a0 + 1], -m[a0 + 2], -m[a0 + 3]
     w = aw * bw - ax * bx - ay * by - az * bz
     x = aw * bx + ax * bw + ay * bz - az * by
     y = aw * by - ax * bz + ay * bw + az * bx
     z = aw * bz + ax * by - ay * bx + az * bw
-    if w < 0.0:
+    if sign == 0.0:
+        if w < 0.0:
+            w, x, y, z = -w, -x, -y, -z
+    elif sign < 0.0:
         w, x, y, z = -w, -x, -y, -z
     sq = x * x + y * y + z * z
-    if sq < _SMALL_SINE_SQ:
+    if sq < _SMALL_SINE_SQ and w > 0.0:
         t = sq / (w * w)
         f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
     else:
@@ -218,7 +236,7 @@ def _solve(H, g, out, D):
 
 
 @_jit
-def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G, step):
+def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G, step, signs):
     """Newton step (into ``step``) for G(μ) = Σ_p T_p Λ_p log(m_p, μ) = 0 at μ = ``mu``.
     Returns False when the Newton system is singular or not finite."""
     F = means.shape[0]
@@ -234,7 +252,7 @@ def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, J
         # Residual r = log(m_p, μ): differences on flat factors, relative rotation on S^3.
         for k in range(nf):
             r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
-        cos_half, sin_half = _log_transport(m, qa, mu, qa, rq, R)
+        cos_half, sin_half = _log_transport(m, qa, mu, qa, rq, R, signs[p])
         for i in range(D):
             s = 0.0
             for j in range(D):
@@ -310,7 +328,7 @@ def _exp_inplace(mu, step, qa, qt, flat_a, flat_t):
 
 
 @_jit
-def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step):
+def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step, signs):
     """Step of the plain fixed-point iteration at μ = ``mu``: δ = −H₀⁻¹ G(μ) with
     H₀ = Σ_p T_p Λ_p T_pᵀ (the factors multiplied in the tangent space at μ) and
     G(μ) = Σ_p T_p Λ_p log(m_p, μ) (no trust region: a first step beyond π/2 is what lets the
@@ -328,7 +346,7 @@ def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w,
         P = precisions[p, e]
         for k in range(nf):
             r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
-        _log_transport(m, qa, mu, qa, rq, R)
+        _log_transport(m, qa, mu, qa, rq, R, signs[p])
         for i in range(D):
             s = 0.0
             for j in range(D):
@@ -369,8 +387,175 @@ def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w,
 
 
 @_jit
+def _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G, step,
+                 signs, threshold, tol, damping, max_iter, steps):
+    """Newton's iteration on ``mu`` in place. Undamped (``damping`` = 1): at most ``max_iter``
+    steps; converged (that step taken) once the step is below ``threshold``; gives up after four
+    steps that do not halve the best step. Damped: steps scaled by ``damping``, at most ``steps``;
+    converged (the full step taken) once it is below ``tol``; gives up when the step has not
+    halved within 4·``max_iter`` steps. Returns whether it converged."""
+    best = math.inf
+    stalled = 0
+    n_steps = max_iter if damping == 1.0 else steps
+    for _ in range(n_steps):
+        if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
+                            H, G, step, signs):
+            return False
+        size = 0.0
+        for i in range(D):
+            size = max(size, abs(step[i]))
+        if size < (threshold if damping == 1.0 else tol):
+            # Quadratic convergence: after a step s the error is O(s²); take it and stop.
+            _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+            return True
+        if size < 0.5 * best:
+            best = size
+            stalled = 0
+        else:
+            stalled += 1
+            if stalled >= (4 if damping == 1.0 else 4 * max_iter):  # the step stopped shrinking
+                return False
+        if damping != 1.0:
+            for i in range(D):
+                step[i] *= damping
+        _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+    return False
+
+
+@_jit
+def _product_entry(means, precisions, e, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
+                   fallback_iterations, mu_out, lam_out, r, w, G, step, H, R, Jinv, Jh, M3, mu, trial,
+                   trial_step, signs, damping_levels):
+    """One batch entry of :func:`newton_product`; returns its status."""
+    F, n, A = means.shape
+    D = precisions.shape[-1]
+    threshold = 0.1 * math.sqrt(tol)
+    status = 0
+    for p in range(F):
+        signs[p] = 0.0
+    for i in range(A):
+        mu[i] = means[0, e, i]
+    if fixed_iterations >= 0:
+        for _ in range(fixed_iterations):
+            if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
+                                H, G, step, signs):
+                status = 3
+                break
+            _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+    elif not _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G,
+                          step, signs, threshold, tol, 1.0, max_iter, 0):
+        # Damped fixed-point iteration from the first factor's mean: linear, but it
+        # converges where Newton's steps stop shrinking (factors far apart).
+        status = 2
+        for i in range(A):
+            mu[i] = means[0, e, i]
+        size = _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step, signs)
+        damping = 1.0
+        best = size
+        since = 0
+        for _ in range(fallback_iterations):
+            if not math.isfinite(size) or since >= max_iter:
+                break  # singular, or the step has not halved in max_iter steps: no fixed point near
+            if size < tol:
+                _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+                status = 1
+                break
+            for i in range(A):
+                trial[i] = mu[i]
+            for i in range(D):
+                trial_step[i] = damping * step[i]
+            _exp_inplace(trial, trial_step, qa, qt, flat_a, flat_t)
+            new_size = _fixed_point_step(means, precisions, e, trial, D, qa, qt, flat_a, flat_t, r, w, R,
+                                         H, G, trial_step, signs)
+            since += 1
+            if new_size < 0.5 * best:
+                best = new_size
+                since = 0
+            if new_size < 2.0 * size:  # non-monotone: the plain iteration's steps may grow a little
+                for i in range(A):
+                    mu[i] = trial[i]
+                for i in range(D):
+                    step[i] = trial_step[i]
+                size = new_size
+                damping = min(1.0, 2.0 * damping)
+            else:
+                damping *= 0.5
+                if damping < 1e-6:
+                    break
+        if status == 2 and fallback_iterations > 0:
+            # Continuation across the cut locus: the factors' quaternions keep the signs that put
+            # them on the first factor's hemisphere and each residual is the log of the signed
+            # relative quaternion (angle up to 2π), so it grows continuously past angle π instead
+            # of jumping to the antipodal representative (the product mean of strongly
+            # correlated factors may lie beyond a factor's cut locus, where the equation with the
+            # principal logs has no solution). Newton from each factor's mean, then damped.
+            for p in range(F):
+                dot = 0.0
+                for i in range(4):
+                    dot += means[p, e, qa + i] * means[0, e, qa + i]
+                signs[p] = -1.0 if dot < 0.0 else 1.0
+            found = False
+            for k in range(damping_levels.shape[0]):
+                for start in range(F):
+                    for i in range(A):
+                        mu[i] = means[start, e, i]
+                    for i in range(4):
+                        mu[qa + i] *= signs[start]
+                    if _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
+                                    H, G, step, signs, threshold, tol, damping_levels[k], max_iter,
+                                    fallback_iterations):
+                        found = True
+                        break
+                if found:
+                    break
+            if found:
+                # A fixed point of the principal equation too when no residual passed angle π.
+                status = 4
+                for p in range(F):
+                    _log_transport(means[p, e], qa, mu, qa, r, R, signs[p])
+                    if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
+                        status = 5
+                if status == 4:
+                    for p in range(F):
+                        signs[p] = 0.0
+            else:
+                for p in range(F):
+                    signs[p] = 0.0
+                for i in range(A):  # the fallback's start, as before
+                    mu[i] = means[0, e, i]
+    for i in range(A):
+        mu_out[e, i] = mu[i]
+    # Precision at the mean: Σ_p T_p Λ_p T_pᵀ (T_p rotates the S^3 rows and columns by R_p).
+    L = lam_out[e]
+    for i in range(D):
+        for j in range(D):
+            L[i, j] = 0.0
+    for p in range(F):
+        m = means[p, e]
+        P = precisions[p, e]
+        _log_transport(m, qa, mu, qa, r, R, signs[p])
+        for i in range(D):
+            for j in range(D):
+                H[i, j] = P[i, j]
+        # Rows of the S^3 block: H[o, :] = R P[o, :]
+        for j in range(D):
+            a0, a1, a2 = P[qt, j], P[qt + 1, j], P[qt + 2, j]
+            for i in range(3):
+                H[qt + i, j] = R[i, 0] * a0 + R[i, 1] * a1 + R[i, 2] * a2
+        # Columns: L += H with H[:, o] ← H[:, o] Rᵀ
+        for i in range(D):
+            a0, a1, a2 = H[i, qt], H[i, qt + 1], H[i, qt + 2]
+            for j in range(D):
+                if j < qt or j >= qt + 3:
+                    L[i, j] += H[i, j]
+            for j in range(3):
+                L[i, qt + j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
+    return status
+
+
+@_jit_parallel
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   fallback_iterations, mu_out, lam_out, status_out):
+                   fallback_iterations, damping_levels, chunks, mu_out, lam_out, status_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
@@ -379,136 +564,45 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     ``tol`` (at most ``max_iter`` steps); an entry where Newton stalls restarts from the first
     factor's mean with the damped fixed-point iteration (at most ``fallback_iterations`` steps; a
     step is halved while the step at the new point would be more than twice as long, and doubled
-    back after each success) until its
-    step is below ``tol``, giving up when the step has not halved within ``max_iter`` tries. Writes the product mean ``mu_out (n, A)``, its precision
-    ``lam_out (n, D, D)`` = Σ_p T_p Λ_p T_pᵀ at that mean and ``status_out (n,)``: 0 Newton
-    converged, 1 the fallback converged, 2 neither (the mean is the fallback's point of smallest
-    step), 3 the Newton system became singular with ``fixed_iterations``. Returns the number of
-    entries with status ≥ 2.
+    back after each success) until its step is below ``tol``, giving up when the step has not
+    halved within ``max_iter`` tries. Where that fails too, Newton's iteration runs on the
+    residuals continued across the cut locus (see :func:`_product_entry`) with the steps scaled by
+    each of ``damping_levels`` in turn (1 first: undamped), each from every factor's mean.
+    Writes the product mean ``mu_out (n, A)``, its precision ``lam_out (n, D, D)`` =
+    Σ_p T_p Λ_p T_pᵀ at that mean and ``status_out (n,)``: 0 Newton converged, 1 the fallback
+    converged, 2 nothing converged (the mean is the first factor's), 3 the Newton system became
+    singular with ``fixed_iterations``, 4 the continuation converged to a fixed point with every
+    residual angle below π (a fixed point of the principal equation), 5 it converged with some
+    residual beyond π (the mean and the transports T_p of the precision are the continued ones).
+    Entries run in ``chunks`` contiguous blocks in parallel (numba threads). Returns the number
+    of entries with status 2.
     """
     F, n, A = means.shape
     D = precisions.shape[-1]
-    r = np.empty(D)
-    w = np.empty(D)
-    G = np.empty(D)
-    step = np.empty(D)
-    H = np.empty((D, D))
-    R = np.empty((3, 3))
-    Jinv = np.empty((3, 3))
-    Jh = np.empty((3, 3))
-    M3 = np.empty((3, 3))
-    mu = np.empty(A)
-    trial = np.empty(A)
-    trial_step = np.empty(D)
-    threshold = 0.1 * math.sqrt(tol)
+    chunks = min(n, max(chunks, 1))
+    for c in numba.prange(chunks):
+        r = np.empty(D)
+        w = np.empty(D)
+        G = np.empty(D)
+        step = np.empty(D)
+        H = np.empty((D, D))
+        R = np.empty((3, 3))
+        Jinv = np.empty((3, 3))
+        Jh = np.empty((3, 3))
+        M3 = np.empty((3, 3))
+        mu = np.empty(A)
+        trial = np.empty(A)
+        trial_step = np.empty(D)
+        signs = np.empty(F)
+        for e in range(c * n // chunks, (c + 1) * n // chunks):
+            status_out[e] = _product_entry(means, precisions, e, qa, qt, flat_a, flat_t, tol, max_iter,
+                                           fixed_iterations, fallback_iterations, mu_out, lam_out, r, w, G,
+                                           step, H, R, Jinv, Jh, M3, mu, trial, trial_step, signs,
+                                           damping_levels)
     failed = 0
     for e in range(n):
-        status = 0
-        for i in range(A):
-            mu[i] = means[0, e, i]
-        ok = True
-        if fixed_iterations >= 0:
-            for _ in range(fixed_iterations):
-                if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
-                                    H, G, step):
-                    ok = False
-                    break
-                _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-        else:
-            best = math.inf
-            stalled = 0
-            ok = False
-            for _ in range(max_iter):
-                if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
-                                    H, G, step):
-                    break
-                size = 0.0
-                for i in range(D):
-                    size = max(size, abs(step[i]))
-                if size < threshold:
-                    # Quadratic convergence: after a step s the error is O(s²); take it and stop.
-                    _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-                    ok = True
-                    break
-                if size < 0.5 * best:
-                    best = size
-                    stalled = 0
-                else:
-                    stalled += 1
-                    if stalled >= 4:  # the step stopped shrinking: near a cut locus
-                        break
-                _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-            if not ok:
-                # Damped fixed-point iteration from the first factor's mean: linear, but it
-                # converges where Newton's steps stop shrinking (factors far apart).
-                status = 2
-                for i in range(A):
-                    mu[i] = means[0, e, i]
-                size = _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step)
-                damping = 1.0
-                best = size
-                since = 0
-                for _ in range(fallback_iterations):
-                    if not math.isfinite(size) or since >= max_iter:
-                        break  # singular, or the step has not halved in max_iter steps: no fixed point near
-                    if size < tol:
-                        _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-                        status = 1
-                        break
-                    for i in range(A):
-                        trial[i] = mu[i]
-                    for i in range(D):
-                        trial_step[i] = damping * step[i]
-                    _exp_inplace(trial, trial_step, qa, qt, flat_a, flat_t)
-                    new_size = _fixed_point_step(means, precisions, e, trial, D, qa, qt, flat_a, flat_t, r, w, R,
-                                                 H, G, trial_step)
-                    since += 1
-                    if new_size < 0.5 * best:
-                        best = new_size
-                        since = 0
-                    if new_size < 2.0 * size:  # non-monotone: the plain iteration's steps may grow a little
-                        for i in range(A):
-                            mu[i] = trial[i]
-                        for i in range(D):
-                            step[i] = trial_step[i]
-                        size = new_size
-                        damping = min(1.0, 2.0 * damping)
-                    else:
-                        damping *= 0.5
-                        if damping < 1e-6:
-                            break
-        if fixed_iterations >= 0 and not ok:
-            status = 3
-        status_out[e] = status
-        if status >= 2:
+        if status_out[e] == 2:
             failed += 1
-        for i in range(A):
-            mu_out[e, i] = mu[i]
-        # Precision at the mean: Σ_p T_p Λ_p T_pᵀ (T_p rotates the S^3 rows and columns by R_p).
-        L = lam_out[e]
-        for i in range(D):
-            for j in range(D):
-                L[i, j] = 0.0
-        for p in range(F):
-            m = means[p, e]
-            P = precisions[p, e]
-            _log_transport(m, qa, mu, qa, r, R)
-            for i in range(D):
-                for j in range(D):
-                    H[i, j] = P[i, j]
-            # Rows of the S^3 block: H[o, :] = R P[o, :]
-            for j in range(D):
-                a0, a1, a2 = P[qt, j], P[qt + 1, j], P[qt + 2, j]
-                for i in range(3):
-                    H[qt + i, j] = R[i, 0] * a0 + R[i, 1] * a1 + R[i, 2] * a2
-            # Columns: L += H with H[:, o] ← H[:, o] Rᵀ
-            for i in range(D):
-                a0, a1, a2 = H[i, qt], H[i, qt + 1], H[i, qt + 2]
-                for j in range(D):
-                    if j < qt or j >= qt + 3:
-                        L[i, j] += H[i, j]
-                for j in range(3):
-                    L[i, qt + j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
     return failed
 
 

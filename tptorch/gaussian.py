@@ -277,9 +277,21 @@ def product(
     ``max_iter`` (factors far apart, e.g. orientations 2.3–3 rad apart) restart from the first
     mean with the damped fixed-point iteration (the textbook iteration above, its step halved
     while the next step would be more than twice as long), which converges linearly where Newton
-    does not; entries where that finds no fixed point either (its step stops halving; strongly
-    disagreeing factors may have none) are reported in one warning that says so, and all of
-    them are counted in :data:`PRODUCT_STATS`. ``iterations=k`` runs exactly k steps on the whole batch (a fixed
+    does not. Where that finds no fixed point either, there usually is none: with positions and
+    orientations strongly correlated, the product's orientation extrapolates (as a Euclidean
+    product of correlated Gaussians may lie outside its factors' means) past angle π from a
+    factor's mean, its cut locus, where that factor's log jumps to the antipodal rotation vector.
+    Those entries are solved on the double cover S^3 instead: the factors' quaternions keep the
+    sign that puts them on the first factor's hemisphere, each S^3 residual is the log of the
+    signed relative quaternion ``μ ⊗ m_p⁻¹`` (angle up to 2π, continuous across angle π), and
+    Newton's iteration (undamped, then with steps scaled by each of
+    :data:`CONTINUATION_DAMPING`, each from every factor's mean) solves the same equation with
+    those residuals and transports. A solution with every residual angle below π is a fixed
+    point of the principal equation (returned as such); otherwise the mean (its quaternion's sign
+    being the continued one) and the precision Σ T_p Λ_p T_pᵀ are the continued ones, reported in
+    one warning and counted in ``PRODUCT_STATS.beyond_cut_locus``. Entries where nothing
+    converges (none on the benchmarks' workloads) get the first factor's mean, one warning, and
+    ``PRODUCT_STATS.not_converged``; all fallback entries are counted in :data:`PRODUCT_STATS`. ``iterations=k`` runs exactly k steps on the whole batch (a fixed
     cost and autograd graph, as planning uses). On flat manifolds one step is exact.
 
     Where no autograd is needed (float64 CPU tensors, no input requiring a gradient) and the
@@ -367,21 +379,36 @@ def product(
         failed[active] = True
     ms = means.reshape(-1, n, A)
     Ps = precisions.reshape(-1, n, D, D)
+    beyond = None
     if bool(failed.any()):
         stalled = failed.nonzero().flatten()
+        steps = FALLBACK_ITERATIONS_PER_ITERATION * max_iter
         fallback_mu, fallback_ok, residual = _fixed_point_fallback(M, ms[:, stalled], Ps[:, stalled], tol,
-                                                                   FALLBACK_ITERATIONS_PER_ITERATION * max_iter, max_iter)
+                                                                   steps, max_iter)
         mu = mu.index_copy(0, stalled, fallback_mu)
-        _record(n, int(stalled.numel()), int((~fallback_ok).sum()))
-        failed = torch.zeros_like(failed).index_copy(0, stalled, ~fallback_ok)
-        if bool(failed.any()):
-            _warn_not_converged(M, int(failed.sum()), n, int(stalled.numel()), tol, max_iter,
-                                float(residual[~fallback_ok].max()), stacklevel=4)
+        still = stalled[~fallback_ok]
+        n_failed = n_beyond = 0
+        if still.numel() and steps > 0 and M.kernel_layout is not None:
+            cont_mu, status = _continuation(M, ms[:, still], Ps[:, still], tol, max_iter, steps)
+            mu = mu.index_copy(0, still, cont_mu)
+            beyond = still[status == 5]
+            n_beyond = int(beyond.numel())
+            still = still[status == 2]
+        n_failed = int(still.numel())
+        _record(n, int(stalled.numel()), n_failed, n_beyond)
+        if n_failed:
+            residual = _fixed_point_residual(M, ms[:, still], Ps[:, still], mu[still])
+            _warn_not_converged(M, n_failed, n, int(stalled.numel()), tol, max_iter, float(residual.max()),
+                                stacklevel=4)
+        if n_beyond:
+            _warn_beyond_cut_locus(M, n_beyond, n, stacklevel=4)
     else:
-        _record(n, 0, 0)
-    out = _at_point(M, mu, ms, Ps)
-    g = Gaussian(M, out.mean.reshape(*batch, A), None, precision=out._precision.reshape(*batch, D, D), validate=False)
-    g._precision_tril = out._precision_tril.reshape(*batch, D, D)
+        _record(n, 0, 0, 0)
+    lam = M.transport_bilinear(ms, mu, Ps).sum(0)
+    if beyond is not None and beyond.numel():
+        lam = lam.index_copy(0, beyond, _at_point_cover(M, mu[beyond], _aligned(M, ms[:, beyond]), Ps[:, beyond]))
+    g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
+    g._precision_tril = torch.linalg.cholesky(g._precision)
     return g
 
 
@@ -412,15 +439,20 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     fixed = -1 if iterations is None else int(iterations)
     status = np.empty(n, dtype=np.int64)
     failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
-                                     FALLBACK_ITERATIONS_PER_ITERATION * max_iter, mu.numpy(), lam.numpy(), status)
+                                     FALLBACK_ITERATIONS_PER_ITERATION * max_iter,
+                                     np.asarray(CONTINUATION_DAMPING, dtype=np.float64),
+                                     _kernels.chunk_count(n), mu.numpy(), lam.numpy(), status)
     if iterations is None:
         fallback = int((status >= 1).sum())
-        _record(n, fallback, int(failed))
+        n_beyond = int((status == 5).sum())
+        _record(n, fallback, int(failed), n_beyond)
         if failed:
-            bad = torch.from_numpy(status >= 2)
+            bad = torch.from_numpy(status == 2)
             residual = _fixed_point_residual(M, ms[:, bad], Ps[:, bad], mu[bad])
             _warn_not_converged(M, int(failed), n, fallback, tol, max_iter,
                                 float(residual.max()), stacklevel=5)
+        if n_beyond:
+            _warn_beyond_cut_locus(M, n_beyond, n, stacklevel=5)
     g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
     g._precision_tril = torch.linalg.cholesky(g._precision)
     return g
@@ -434,8 +466,9 @@ FALLBACK_ITERATIONS_PER_ITERATION = 20
 class ProductStats:
     """Counts of iterative Gaussian products (to tolerance) since the last :meth:`reset`:
     ``entries`` computed, ``fallback`` entries where Newton stalled and the damped fixed-point
-    iteration took over, ``not_converged`` entries where that also failed (each reported in a
-    :class:`~tptorch.settings.NumericalWarning` as well). Read by callers that summarise a run
+    iteration took over, ``beyond_cut_locus`` entries solved only with a factor's log continued
+    across its cut locus (see :func:`product`), ``not_converged`` entries where nothing converged
+    (both reported in a :class:`~tptorch.settings.NumericalWarning` as well). Read by callers that summarise a run
     (``plan.py``'s JSON) without relying on warning filters. Global and not thread-safe."""
 
     def __init__(self) -> None:
@@ -445,19 +478,31 @@ class ProductStats:
         self.entries = 0
         self.fallback = 0
         self.not_converged = 0
+        self.beyond_cut_locus = 0
 
     def as_dict(self) -> dict:
-        return {"entries": self.entries, "fallback": self.fallback, "not_converged": self.not_converged}
+        return {"entries": self.entries, "fallback": self.fallback, "not_converged": self.not_converged,
+                "beyond_cut_locus": self.beyond_cut_locus}
 
 
 #: Process-wide :class:`ProductStats`.
 PRODUCT_STATS = ProductStats()
 
 
-def _record(entries: int, fallback: int, not_converged: int) -> None:
+def _record(entries: int, fallback: int, not_converged: int, beyond_cut_locus: int) -> None:
     PRODUCT_STATS.entries += entries
     PRODUCT_STATS.fallback += fallback
     PRODUCT_STATS.not_converged += not_converged
+    PRODUCT_STATS.beyond_cut_locus += beyond_cut_locus
+
+
+def _warn_beyond_cut_locus(M, count, n, stacklevel):
+    warn(f"Gaussian product on {M}: {count} of {n} have their mean beyond a factor's cut locus (a residual "
+         "rotation of more than π): the tangent-space equation with principal logs has no solution there "
+         "(strongly position-orientation-correlated factors extrapolate the orientation), and the returned "
+         "mean solves it with the logs continued across the cut locus (quaternion signs kept from the first "
+         "factor's hemisphere); tptorch.gaussian.PRODUCT_STATS.beyond_cut_locus counts them",
+         stacklevel=stacklevel)
 
 
 def _warn_not_converged(M, failed, n, fallback, tol, max_iter, residual, stacklevel):
@@ -537,13 +582,137 @@ def _at_point(M: Manifold, mu: Tensor, means, precisions) -> Gaussian:
     return g
 
 
-def _newton_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
+def _cover_rotvec(q: Tensor) -> Tensor:
+    """Log at the identity of quaternions ``(..., 4)`` *without* picking the hemisphere w ≥ 0:
+    the rotation vector of angle 2·atan2(|u|, w) ∈ [0, 2π), so that q and −q differ (the log on
+    S^3, the double cover of the rotations). Equals :func:`quat_to_rotvec` where w ≥ 0."""
+    from .manifolds.quaternion import quat_to_rotvec
+
+    w, u = q[..., :1], q[..., 1:]
+    n = u.norm(dim=-1, keepdim=True)
+    far = 2.0 * torch.atan2(n, w) / n.clamp_min(1e-300) * u
+    return torch.where(w >= 0, quat_to_rotvec(q), far)
+
+
+def _residuals(M: Manifold, means: Tensor, mu: Tensor, cover: bool = False) -> Tensor:
+    """``log(m_p, μ)`` for factor means ``(F, ..., A)``; with ``cover``, the S^3 part is instead
+    the continued log of ``μ ⊗ m_p⁻¹`` (:func:`_cover_rotvec`, no hemisphere picked: a residual
+    grows past the cut locus, angle π, up to 2π instead of jumping to its antipodal
+    representative). Where every such angle is below π both agree."""
+    if not cover:
+        return M.log(means, mu)
+    from .manifolds import Product, UnitQuaternion
+    from .manifolds.quaternion import quat_conjugate, quat_multiply
+
+    factors = M.factors if isinstance(M, Product) else (M,)
+    a_slices = M.ambient_slices if isinstance(M, Product) else [slice(0, M.ambient_dim)]
+    mu = mu.expand_as(means)
+    parts = []
+    for f, s in zip(factors, a_slices):
+        if isinstance(f, UnitQuaternion):
+            parts.append(_cover_rotvec(quat_multiply(mu[..., s], quat_conjugate(means[..., s]))))
+        else:
+            parts.append(f.log(means[..., s], mu[..., s]))
+    return torch.cat(parts, -1)
+
+
+def _aligned(M: Manifold, means: Tensor) -> Tensor:
+    """Factor means ``(F, ..., A)`` with each quaternion's sign flipped onto the hemisphere of the
+    first factor's (the same points; the continuation's branch)."""
+    qa = M.kernel_layout[0]
+    q = means[..., qa:qa + 4]
+    sign = torch.where((q * q[:1]).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(means.dtype)
+    return torch.cat([means[..., :qa], sign * q, means[..., qa + 4:]], -1)
+
+
+#: Damping factors of the continued Newton iteration of :func:`product` (tried in turn, each
+#: from every factor's mean; the compiled kernel's are :data:`tptorch._kernels.CONTINUATION_DAMPING`).
+CONTINUATION_DAMPING = (1.0, 0.5, 0.25)
+
+
+def _newton_loop(M: Manifold, mu: Tensor, ms, Ps, tol: float, damping: float, max_iter: int, steps: int,
+                 cover: bool):
+    """Newton's iteration from ``mu (m, A)`` per entry, as the compiled kernel's ``_newton_loop``:
+    undamped, at most ``max_iter`` steps, converged (that step taken) below 0.1·√tol, given up
+    after four steps that do not halve the best step; damped (steps scaled by ``damping``), at
+    most ``steps``, converged (the full step taken) below ``tol``, given up when the step has not
+    halved within 4·``max_iter`` steps. Returns (mean (m, A), converged (m,))."""
+    m = mu.shape[0]
+    out = mu.clone()
+    converged = torch.zeros(m, dtype=torch.bool, device=mu.device)
+    best = mu.new_full((m,), float("inf"))
+    stalled = torch.zeros(m, dtype=torch.long, device=mu.device)
+    active = torch.arange(m, device=mu.device)
+    threshold = 0.1 * math.sqrt(tol) if damping == 1.0 else tol
+    patience = 4 if damping == 1.0 else 4 * max_iter
+    mu_a = mu
+    for _ in range(max_iter if damping == 1.0 else steps):
+        if not active.numel():
+            break
+        step = _newton_step(M, mu_a, ms, Ps, cover=cover)
+        size = _step_size(step)
+        singular = ~torch.isfinite(step).all(-1)
+        done = (size < threshold) & ~singular
+        out.index_copy_(0, active[done], M.exp(mu_a[done], step[done]))
+        converged[active[done]] = True
+        improved = size < 0.5 * best[active]
+        best[active] = torch.where(improved, size, best[active])
+        stalled[active] = torch.where(improved, 0, stalled[active] + 1)
+        keep = ~done & ~singular & (stalled[active] < patience)
+        active = active[keep]
+        mu_a = M.exp(mu_a[keep], damping * step[keep] if damping != 1.0 else step[keep])
+        ms, Ps = ms[:, keep], Ps[:, keep]
+    return out, converged
+
+
+def _continuation(M: Manifold, ms, Ps, tol: float, max_iter: int, steps: int):
+    """Newton on the residuals continued across the cut locus (:func:`_residuals` with the means
+    :func:`_aligned`), undamped, then damped by each of :data:`CONTINUATION_DAMPING`, each from
+    every factor's mean, for entries ``(F, m, ...)`` where the other iterations failed; as the
+    compiled kernel. Returns (mean (m, A), status (m,): 4 converged with every residual angle
+    below π, 5 beyond it, 2 none; the mean is then the first factor's)."""
+    aligned = _aligned(M, ms)
+    m = ms.shape[1]
+    mu = ms[0].clone()
+    status = torch.full((m,), 2, dtype=torch.long, device=ms.device)
+    for damping in CONTINUATION_DAMPING:
+        for start in range(ms.shape[0]):
+            todo = (status == 2).nonzero().flatten()
+            if not todo.numel():
+                break
+            got, ok = _newton_loop(M, aligned[start, todo], aligned[:, todo], Ps[:, todo], tol, damping,
+                                   max_iter, steps, cover=True)
+            mu.index_copy_(0, todo[ok], got[ok])
+            status.index_fill_(0, todo[ok], 4)
+    found = status == 4
+    if bool(found.any()):
+        qt = M.kernel_layout[1]
+        r = _residuals(M, aligned[:, found], mu[found], cover=True)[..., qt:qt + 3]
+        beyond = ((r * r).sum(-1) > math.pi ** 2).any(0)
+        status[found.nonzero().flatten()[beyond]] = 5
+    return mu, status
+
+
+def _at_point_cover(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
+    """Σ_p T_p Λ_p T_pᵀ at ``mu`` with the continued transports (rotations by half the continued
+    residuals, means :func:`_aligned`)."""
+    from .manifolds.quaternion import quat_to_matrix, rotvec_to_quat
+
+    qt = M.kernel_layout[1]
+    r = _residuals(M, means, mu, cover=True)[..., qt:qt + 3]
+    T = torch.eye(M.dim, dtype=mu.dtype).expand(*r.shape[:-1], M.dim, M.dim).clone()
+    T[..., qt:qt + 3, qt:qt + 3] = quat_to_matrix(rotvec_to_quat(0.5 * r))
+    return (T @ precisions @ T.transpose(-1, -2)).sum(0)
+
+
+def _newton_step(M: Manifold, mu: Tensor, means, precisions, cover: bool = False) -> Tensor:
     """Newton step δ (tangent at μ) for G(μ) = Σ_p T_p Λ_p r_p = 0, r_p = log(m_p, μ).
 
     For an S^3 factor, T_p is the rotation by r_p / 2 and dr_p/dδ = J_l(r_p)⁻¹ (δ a world-frame
     perturbation μ → Exp(δ) μ); the derivative of T_p applied to w = Λ_p r_p adds
     -½ [T_p w]× J_l(r_p / 2) J_l(r_p)⁻¹. Flat factors contribute identities. Rotation parts of the
-    step are limited to π/2 (a trust region for factors far apart).
+    step are limited to π/2 (a trust region for factors far apart). With ``cover`` the
+    residuals are continued across the cut locus (:func:`_residuals`).
     """
     from .manifolds import Product, UnitQuaternion
     from .manifolds.quaternion import hat, left_jacobian, left_jacobian_inverse, quat_to_matrix, rotvec_to_quat
@@ -551,7 +720,7 @@ def _newton_step(M: Manifold, mu: Tensor, means, precisions) -> Tensor:
     factors = M.factors if isinstance(M, Product) else (M,)
     t_slices = M.tangent_slices if isinstance(M, Product) else [slice(0, M.dim)]
     # means (F, ..., A) and precisions (F, ..., D, D): all factors at once.
-    r = M.log(means, mu)
+    r = _residuals(M, means, mu, cover)
     w = (precisions @ r.unsqueeze(-1)).squeeze(-1)
     tracked = torch.is_grad_enabled() and (means.requires_grad or precisions.requires_grad or mu.requires_grad)
     X = precisions.expand(*r.shape[:-1], M.dim, M.dim)
