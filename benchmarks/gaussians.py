@@ -9,7 +9,8 @@ scenario uses independent, uniformly random frames (world means up to π apart).
 Baseline: the same algorithm (Newton on the product's fixed-point equation) in a plain numpy loop, one configuration at a time (the shape of
 code that evaluates scenes one by one), measured on a subset in the same run.
 
-Prints one JSON line.
+``products_per_s`` uses the library's default (numba threads: all cores; the product kernel runs
+entries in parallel), ``products_per_s_1_thread`` one numba thread. Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import json
 import time
 import warnings
 
+import numba
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
@@ -149,7 +151,8 @@ def main():
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    result = {"n": args.n, "manifold": str(ROBOT), "torch_threads": torch.get_num_threads()}
+    result = {"n": args.n, "manifold": str(ROBOT), "torch_threads": torch.get_num_threads(),
+              "numba_threads": numba.get_num_threads()}
     for scenario in ("disagreeing", "random"):
         local, frames = make_problem(args.n, 0, scenario)
         for g in local:
@@ -161,16 +164,26 @@ def main():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             batched(local, frames)
-        # Entries where Newton stalled and the damped fixed-point iteration took over, and those
-        # where that found no fixed point either.
+        # Entries where Newton stalled and a fallback took over, those solved with a factor's log
+        # continued across its cut locus (no principal fixed point), and those where nothing converged.
         result[f"{key}fallback"] = PRODUCT_STATS.fallback
+        result[f"{key}beyond_cut_locus"] = PRODUCT_STATS.beyond_cut_locus
         result[f"{key}not_converged"] = PRODUCT_STATS.not_converged
         warnings.simplefilter("ignore")
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)
+        one = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            batched(local, frames)
+            one.append(time.perf_counter() - t)
+        numba.set_num_threads(threads)
         for _ in range(args.repeats):
             t = time.perf_counter()
             p = batched(local, frames)
             times.append(time.perf_counter() - t)
         best = min(times)
+        result[f"{key}products_per_s_1_thread"] = round(args.n / min(one))
         t = time.perf_counter()
         ref = numpy_loop(local, frames, args.baseline_n)
         loop_s = time.perf_counter() - t

@@ -111,15 +111,16 @@ def _rotvec_quat(v0, v1, v2):
 
 
 @_jit
-def _log_transport(m, a0, mu, b0, out, R, sign):
-    """``out[0:3]`` = Log(mu ⊗ m⁻¹) as :func:`_relative_rotvec`, and ``R`` = the rotation matrix of
-    Exp(out / 2) (the transport of a tangent vector along that log), both from the relative
-    quaternion (one atan2 and two square roots instead of a further cos/sin pair). Returns (cos(θ/2), sin(θ/2)) of the
-    normalised relative quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`.
-    ``sign`` 0: the hemisphere w ≥ 0 (θ ≤ π); ±1: the relative quaternion times ``sign``, no
-    hemisphere picked (the log continued across the cut locus, θ < 2π; see :func:`newton_product`)."""
-    aw, ax, ay, az = mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3]
-    bw, bx, by, bz = m[a0], -m[a0 + 1], -m[a0 + 2], -m[a0 + 3]
+def _log_transport(mq, p, muq, sign, out, R):
+    """``out[0:3]`` = Log(μ ⊗ m_p⁻¹) for the quaternions ``muq (4,)`` and ``mq[p] (4,)``, a world-frame
+    rotation vector, and ``R`` = the rotation matrix of Exp(out / 2) (the transport of a tangent
+    vector along that log), both from the relative quaternion (one atan2 and two square roots
+    instead of a further cos/sin pair). Returns (cos(θ/2), sin(θ/2)) of the normalised relative
+    quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`. ``sign`` 0: the hemisphere
+    w ≥ 0 (θ ≤ π, the principal log); ±1: the relative quaternion times ``sign``, no hemisphere
+    picked (the log continued across the cut locus, θ < 2π; see :func:`newton_product`)."""
+    aw, ax, ay, az = muq[0], muq[1], muq[2], muq[3]
+    bw, bx, by, bz = mq[p, 0], -mq[p, 1], -mq[p, 2], -mq[p, 3]
     w = aw * bw - ax * bx - ay * by - az * bz
     x = aw * bx + ax * bw + ay * bz - az * by
     y = aw * by - ax * bz + ay * bw + az * bx
@@ -140,7 +141,7 @@ def _log_transport(m, a0, mu, b0, out, R, sign):
     out[1] = f * y
     out[2] = f * z
     norm = math.sqrt(w * w + sq)
-    c = w / norm  # cos(θ/2) ≥ 0
+    c = w / norm  # cos(θ/2)
     # Exp(r/2) = (cos(θ/4), sin(θ/4) axis) with cos(θ/4) = sqrt((1 + cos(θ/2)) / 2) and
     # sin(θ/4) axis = v / (2 cos(θ/4) |q|) (sin(θ/2) = 2 sin(θ/4) cos(θ/4)).
     hw = math.sqrt(0.5 * (1.0 + c))
@@ -236,160 +237,189 @@ def _solve(H, g, out, D):
 
 
 @_jit
-def _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G, step, signs):
-    """Newton step (into ``step``) for G(μ) = Σ_p T_p Λ_p log(m_p, μ) = 0 at μ = ``mu``.
-    Returns False when the Newton system is singular or not finite."""
-    F = means.shape[0]
-    nf = flat_t.shape[0]
-    for i in range(D):
-        G[i] = 0.0
-        for j in range(D):
-            H[i, j] = 0.0
-    rq = r[qt:qt + 3]
-    for p in range(F):
-        m = means[p, e]
-        P = precisions[p, e]
-        # Residual r = log(m_p, μ): differences on flat factors, relative rotation on S^3.
-        for k in range(nf):
-            r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
-        cos_half, sin_half = _log_transport(m, qa, mu, qa, rq, R, signs[p])
-        for i in range(D):
-            s = 0.0
-            for j in range(D):
-                s += P[i, j] * r[j]
-            w[i] = s
-        _jacobians_from_half_angle(rq, cos_half, sin_half, Jinv, Jh)
-        for i in range(3):  # Jh ← J_l(r/2) J_l(r)⁻¹, row by row in place (only the product is needed)
-            a0, a1, a2 = Jh[i, 0], Jh[i, 1], Jh[i, 2]
-            for j in range(3):
-                Jh[i, j] = a0 * Jinv[0, j] + a1 * Jinv[1, j] + a2 * Jinv[2, j]
-        # G += T w: flat rows as they are, the S^3 rows rotated by R.
-        for k in range(nf):
-            G[flat_t[k]] += w[flat_t[k]]
-        Rw0 = R[0, 0] * w[qt] + R[0, 1] * w[qt + 1] + R[0, 2] * w[qt + 2]
-        Rw1 = R[1, 0] * w[qt] + R[1, 1] * w[qt + 1] + R[1, 2] * w[qt + 2]
-        Rw2 = R[2, 0] * w[qt] + R[2, 1] * w[qt + 1] + R[2, 2] * w[qt + 2]
-        G[qt] += Rw0
-        G[qt + 1] += Rw1
-        G[qt + 2] += Rw2
-        # H += T Λ J + E. Flat rows: Λ's rows, S^3 columns times J⁻¹.
-        for a in range(nf):
-            i = flat_t[a]
-            for b in range(nf):
-                H[i, flat_t[b]] += P[i, flat_t[b]]
-            for j in range(3):
-                H[i, qt + j] += P[i, qt] * Jinv[0, j] + P[i, qt + 1] * Jinv[1, j] + P[i, qt + 2] * Jinv[2, j]
-        # S^3 rows: R times Λ's rows (flat columns as they are, S^3 columns times J⁻¹).
-        for i in range(3):
-            for b in range(nf):
-                j = flat_t[b]
-                H[qt + i, j] += R[i, 0] * P[qt, j] + R[i, 1] * P[qt + 1, j] + R[i, 2] * P[qt + 2, j]
-            for j in range(3):  # M3 = R Λ_oo
-                M3[i, j] = R[i, 0] * P[qt, qt + j] + R[i, 1] * P[qt + 1, qt + j] + R[i, 2] * P[qt + 2, qt + j]
-        # Curvature term E = -½ [R w]× J_l(r/2) J_l(r)⁻¹ on the S^3 block (Jh holds the product).
-        for i in range(3):
-            for j in range(3):
-                if i == 0:
-                    e_ij = -Rw2 * Jh[1, j] + Rw1 * Jh[2, j]
-                elif i == 1:
-                    e_ij = Rw2 * Jh[0, j] - Rw0 * Jh[2, j]
-                else:
-                    e_ij = -Rw1 * Jh[0, j] + Rw0 * Jh[1, j]
-                H[qt + i, qt + j] += (M3[i, 0] * Jinv[0, j] + M3[i, 1] * Jinv[1, j] + M3[i, 2] * Jinv[2, j]
-                                      - 0.5 * e_ij)
-    for i in range(D):
-        G[i] = -G[i]
-    if not _solve(H, G, step, D):
-        return False
-    for i in range(D):
-        if not math.isfinite(step[i]):
+def _flat_cholesky(F, nf, Pl, Lff):
+    """Lower Cholesky factor of Σ_p Λ_p[f, f] (the flat block of every step's matrix: it does not
+    depend on μ) into ``Lff``; returns False unless positive definite."""
+    for i in range(nf):
+        for j in range(nf):
+            v = 0.0
+            for p in range(F):
+                v += Pl[p, 3 + i, 3 + j]
+            Lff[i, j] = v
+    for j in range(nf):
+        s = Lff[j, j]
+        for k in range(j):
+            s -= Lff[j, k] * Lff[j, k]
+        if not s > 0.0:
             return False
-    # Trust region: rotation steps at most π/2.
-    n = math.sqrt(step[qt] ** 2 + step[qt + 1] ** 2 + step[qt + 2] ** 2)
-    if n > 0.5 * math.pi:
-        s = (0.5 * math.pi) / n
-        step[qt] *= s
-        step[qt + 1] *= s
-        step[qt + 2] *= s
+        d = math.sqrt(s)
+        Lff[j, j] = d
+        for i in range(j + 1, nf):
+            s = Lff[i, j]
+            for k in range(j):
+                s -= Lff[i, k] * Lff[j, k]
+            Lff[i, j] = s / d
     return True
 
 
 @_jit
-def _exp_inplace(mu, step, qa, qt, flat_a, flat_t):
-    """μ ← exp(μ, step): add on flat factors, Exp(step) ⊗ q on S^3."""
-    for k in range(flat_t.shape[0]):
-        mu[flat_a[k]] += step[flat_t[k]]
-    aw, ax, ay, az = _rotvec_quat(step[qt], step[qt + 1], step[qt + 2])
-    bw, bx, by, bz = mu[qa], mu[qa + 1], mu[qa + 2], mu[qa + 3]
-    mu[qa] = aw * bw - ax * bx - ay * by - az * bz
-    mu[qa + 1] = aw * bx + ax * bw + ay * bz - az * by
-    mu[qa + 2] = aw * by - ax * bz + ay * bw + az * bx
-    mu[qa + 3] = aw * bz + ax * by - ay * bx + az * bw
+def _cholesky_solve(L, b, off, nf):
+    """b[off:off + nf] ← (L Lᵀ)⁻¹ b[off:off + nf] in place."""
+    for i in range(nf):
+        s = b[off + i]
+        for k in range(i):
+            s -= L[i, k] * b[off + k]
+        b[off + i] = s / L[i, i]
+    for i in range(nf - 1, -1, -1):
+        s = b[off + i]
+        for k in range(i + 1, nf):
+            s -= L[k, i] * b[off + k]
+        b[off + i] = s / L[i, i]
 
 
 @_jit
-def _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step, signs):
-    """Step of the plain fixed-point iteration at μ = ``mu``: δ = −H₀⁻¹ G(μ) with
-    H₀ = Σ_p T_p Λ_p T_pᵀ (the factors multiplied in the tangent space at μ) and
-    G(μ) = Σ_p T_p Λ_p log(m_p, μ) (no trust region: a first step beyond π/2 is what lets the
-    iteration leave two far-apart factors' midpoint region). Returns the step's
-    largest entry, or inf when H₀ is singular or the step not finite."""
-    F = means.shape[0]
-    nf = flat_t.shape[0]
+def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3, H, G, step):
+    """One step at μ = (``muq``, ``muf``) into ``step``, in the entry's permuted tangent order
+    (S^3 rotation vector first, then the flat coordinates; ``Pl (F, D, D)`` the precisions in that
+    order, ``mq (F, 4)`` / ``mf (F, nf)`` the factors' quaternions and flat coordinates, ``Lff``
+    the Cholesky factor of the flat block Σ_p Λ_p[f, f] from :func:`_flat_cholesky`).
+
+    ``newton``: Newton's step for G(μ) = Σ_p T_p Λ_p r_p = 0, r_p = log(m_p, μ). T_p is the
+    rotation by r_p / 2 and dr_p/dδ = J_l(r_p)⁻¹ (δ a world-frame perturbation μ → Exp(δ) μ); the
+    derivative of T_p applied to w = Λ_p r_p adds −½ [T_p w]× J_l(r_p / 2) J_l(r_p)⁻¹; flat
+    coordinates contribute identities. Its rotation part is limited to π/2 (a trust region).
+    Otherwise the plain fixed-point step −H₀⁻¹ G(μ), H₀ = Σ_p T_p Λ_p T_pᵀ (no trust region: a
+    first step beyond π/2 is what lets that iteration leave two far-apart factors' midpoint
+    region). ``signs`` picks each factor's log (:func:`_log_transport`). The linear system is
+    solved by its Schur complement on the rotation block (the flat block's Cholesky factor is
+    fixed). Returns the step's largest entry, or inf when the system is singular or the step not
+    finite. ``H`` holds the S^3 rows (3, D) and, from row 3, the flat rows' S^3 columns."""
+    D = 3 + nf
     for i in range(D):
         G[i] = 0.0
         for j in range(D):
             H[i, j] = 0.0
-    rq = r[qt:qt + 3]
     for p in range(F):
-        m = means[p, e]
-        P = precisions[p, e]
+        cos_half, sin_half = _log_transport(mq, p, muq, signs[p], r, R)
         for k in range(nf):
-            r[flat_t[k]] = mu[flat_a[k]] - m[flat_a[k]]
-        _log_transport(m, qa, mu, qa, rq, R, signs[p])
+            r[3 + k] = muf[k] - mf[p, k]
         for i in range(D):
             s = 0.0
             for j in range(D):
-                s += P[i, j] * r[j]
+                s += Pl[p, i, j] * r[j]
             w[i] = s
-        for k in range(nf):
-            G[flat_t[k]] += w[flat_t[k]]
+        Rw0 = R[0, 0] * w[0] + R[0, 1] * w[1] + R[0, 2] * w[2]
+        Rw1 = R[1, 0] * w[0] + R[1, 1] * w[1] + R[1, 2] * w[2]
+        Rw2 = R[2, 0] * w[0] + R[2, 1] * w[1] + R[2, 2] * w[2]
+        G[0] += Rw0
+        G[1] += Rw1
+        G[2] += Rw2
+        for k in range(3, D):
+            G[k] += w[k]
+        # S^3 rows of the flat columns: R Λ_of (both kinds of step).
         for i in range(3):
-            G[qt + i] += R[i, 0] * w[qt] + R[i, 1] * w[qt + 1] + R[i, 2] * w[qt + 2]
-        # H += T P Tᵀ, T = I with R on the S^3 block.
-        for i in range(D):
-            ri = i - qt
-            for j in range(D):
-                rj = j - qt
-                if 0 <= ri < 3:
-                    if 0 <= rj < 3:
-                        v = 0.0
-                        for a in range(3):
-                            for c in range(3):
-                                v += R[ri, a] * P[qt + a, qt + c] * R[rj, c]
-                    else:
-                        v = R[ri, 0] * P[qt, j] + R[ri, 1] * P[qt + 1, j] + R[ri, 2] * P[qt + 2, j]
-                elif 0 <= rj < 3:
-                    v = P[i, qt] * R[rj, 0] + P[i, qt + 1] * R[rj, 1] + P[i, qt + 2] * R[rj, 2]
-                else:
-                    v = P[i, j]
-                H[i, j] += v
-    for i in range(D):
-        G[i] = -G[i]
-    if not _solve(H, G, step, D):
+            for j in range(3, D):
+                H[i, j] += R[i, 0] * Pl[p, 0, j] + R[i, 1] * Pl[p, 1, j] + R[i, 2] * Pl[p, 2, j]
+        for i in range(3):  # M3 = R Λ_oo
+            for j in range(3):
+                M3[i, j] = R[i, 0] * Pl[p, 0, j] + R[i, 1] * Pl[p, 1, j] + R[i, 2] * Pl[p, 2, j]
+        if newton:
+            _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh)
+            for i in range(3):  # Jh ← J_l(r/2) J_l(r)⁻¹, row by row in place
+                a0, a1, a2 = Jh[i, 0], Jh[i, 1], Jh[i, 2]
+                for j in range(3):
+                    Jh[i, j] = a0 * Jinv[0, j] + a1 * Jinv[1, j] + a2 * Jinv[2, j]
+            # Flat rows of the S^3 columns: Λ_fo J⁻¹.
+            for i in range(3, D):
+                a0, a1, a2 = Pl[p, i, 0], Pl[p, i, 1], Pl[p, i, 2]
+                for j in range(3):
+                    H[i, j] += a0 * Jinv[0, j] + a1 * Jinv[1, j] + a2 * Jinv[2, j]
+            # S^3 block: R Λ_oo J⁻¹ − ½ [R w]× J_l(r/2) J_l(r)⁻¹.
+            for j in range(3):
+                H[0, j] += (M3[0, 0] * Jinv[0, j] + M3[0, 1] * Jinv[1, j] + M3[0, 2] * Jinv[2, j]
+                            - 0.5 * (-Rw2 * Jh[1, j] + Rw1 * Jh[2, j]))
+                H[1, j] += (M3[1, 0] * Jinv[0, j] + M3[1, 1] * Jinv[1, j] + M3[1, 2] * Jinv[2, j]
+                            - 0.5 * (Rw2 * Jh[0, j] - Rw0 * Jh[2, j]))
+                H[2, j] += (M3[2, 0] * Jinv[0, j] + M3[2, 1] * Jinv[1, j] + M3[2, 2] * Jinv[2, j]
+                            - 0.5 * (-Rw1 * Jh[0, j] + Rw0 * Jh[1, j]))
+        else:
+            # Flat rows of the S^3 columns: Λ_fo Rᵀ; S^3 block: R Λ_oo Rᵀ.
+            for i in range(3, D):
+                a0, a1, a2 = Pl[p, i, 0], Pl[p, i, 1], Pl[p, i, 2]
+                for j in range(3):
+                    H[i, j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
+            for i in range(3):
+                for j in range(3):
+                    H[i, j] += M3[i, 0] * R[j, 0] + M3[i, 1] * R[j, 1] + M3[i, 2] * R[j, 2]
+    # [H_oo H_of; H_fo H_ff] step = −G: with y = H_ff⁻¹ (−G_f) and X = H_ff⁻¹ H_fo,
+    # (H_oo − H_of X) step_o = −G_o − H_of y and step_f = y − X step_o.
+    for k in range(3, D):
+        step[k] = -G[k]
+    _cholesky_solve(Lff, step, 3, nf)
+    for j in range(3):  # X's columns, in place of H_fo's
+        for k in range(nf):
+            r[3 + k] = H[3 + k, j]
+        _cholesky_solve(Lff, r, 3, nf)
+        for k in range(nf):
+            H[3 + k, j] = r[3 + k]
+    for i in range(3):
+        b = -G[i]
+        for k in range(3, D):
+            b -= H[i, k] * step[k]
+        w[i] = b
+        for j in range(3):
+            s = H[i, j]
+            for k in range(3, D):
+                s -= H[i, k] * H[k, j]
+            M3[i, j] = s
+    c00 = M3[1, 1] * M3[2, 2] - M3[1, 2] * M3[2, 1]
+    c01 = M3[1, 2] * M3[2, 0] - M3[1, 0] * M3[2, 2]
+    c02 = M3[1, 0] * M3[2, 1] - M3[1, 1] * M3[2, 0]
+    det = M3[0, 0] * c00 + M3[0, 1] * c01 + M3[0, 2] * c02
+    if det == 0.0 or not math.isfinite(det):
         return math.inf
-    size = 0.0
+    inv = 1.0 / det
+    step[0] = inv * (c00 * w[0] + (M3[0, 2] * M3[2, 1] - M3[0, 1] * M3[2, 2]) * w[1]
+                     + (M3[0, 1] * M3[1, 2] - M3[0, 2] * M3[1, 1]) * w[2])
+    step[1] = inv * (c01 * w[0] + (M3[0, 0] * M3[2, 2] - M3[0, 2] * M3[2, 0]) * w[1]
+                     + (M3[0, 2] * M3[1, 0] - M3[0, 0] * M3[1, 2]) * w[2])
+    step[2] = inv * (c02 * w[0] + (M3[0, 1] * M3[2, 0] - M3[0, 0] * M3[2, 1]) * w[1]
+                     + (M3[0, 0] * M3[1, 1] - M3[0, 1] * M3[1, 0]) * w[2])
+    for k in range(3, D):
+        step[k] -= H[k, 0] * step[0] + H[k, 1] * step[1] + H[k, 2] * step[2]
     for i in range(D):
         if not math.isfinite(step[i]):
             return math.inf
+    if newton:  # trust region: rotation steps at most π/2
+        n = math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2)
+        if n > 0.5 * math.pi:
+            s = (0.5 * math.pi) / n
+            step[0] *= s
+            step[1] *= s
+            step[2] *= s
+    size = 0.0
+    for i in range(D):
         size = max(size, abs(step[i]))
     return size
 
 
 @_jit
-def _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G, step,
-                 signs, threshold, tol, damping, max_iter, steps):
-    """Newton's iteration on ``mu`` in place. Undamped (``damping`` = 1): at most ``max_iter``
+def _exp_inplace(muq, muf, step, scale, nf):
+    """μ ← exp(μ, scale · step): add on flat coordinates, Exp(step) ⊗ q on S^3."""
+    for k in range(nf):
+        muf[k] += scale * step[3 + k]
+    aw, ax, ay, az = _rotvec_quat(scale * step[0], scale * step[1], scale * step[2])
+    bw, bx, by, bz = muq[0], muq[1], muq[2], muq[3]
+    muq[0] = aw * bw - ax * bx - ay * by - az * bz
+    muq[1] = aw * bx + ax * bw + ay * bz - az * by
+    muq[2] = aw * by - ax * bz + ay * bw + az * bx
+    muq[3] = aw * bz + ax * by - ay * bx + az * bw
+
+
+@_jit
+def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
+                 damping, max_iter, steps):
+    """Newton's iteration on μ in place. Undamped (``damping`` = 1): at most ``max_iter``
     steps; converged (that step taken) once the step is below ``threshold``; gives up after four
     steps that do not halve the best step. Damped: steps scaled by ``damping``, at most ``steps``;
     converged (the full step taken) once it is below ``tol``; gives up when the step has not
@@ -398,15 +428,12 @@ def _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, J
     stalled = 0
     n_steps = max_iter if damping == 1.0 else steps
     for _ in range(n_steps):
-        if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
-                            H, G, step, signs):
+        size = _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, True, r, w, R, Jinv, Jh, M3, H, G, step)
+        if not math.isfinite(size):
             return False
-        size = 0.0
-        for i in range(D):
-            size = max(size, abs(step[i]))
         if size < (threshold if damping == 1.0 else tol):
             # Quadratic convergence: after a step s the error is O(s²); take it and stop.
-            _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+            _exp_inplace(muq, muf, step, 1.0, nf)
             return True
         if size < 0.5 * best:
             best = size
@@ -415,147 +442,114 @@ def _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, J
             stalled += 1
             if stalled >= (4 if damping == 1.0 else 4 * max_iter):  # the step stopped shrinking
                 return False
-        if damping != 1.0:
-            for i in range(D):
-                step[i] *= damping
-        _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
+        _exp_inplace(muq, muf, step, damping, nf)
     return False
 
 
 @_jit
-def _product_entry(means, precisions, e, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   fallback_iterations, mu_out, lam_out, r, w, G, step, H, R, Jinv, Jh, M3, mu, trial,
-                   trial_step, signs, damping_levels):
-    """One batch entry of :func:`newton_product`; returns its status."""
-    F, n, A = means.shape
-    D = precisions.shape[-1]
+def _start(mq, mf, start, sign, muq, muf, nf):
+    for i in range(4):
+        muq[i] = sign * mq[start, i]
+    for k in range(nf):
+        muf[k] = mf[start, k]
+
+
+@_jit
+def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations, damping_levels,
+                   r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf, trial_step, signs):
+    """One batch entry of :func:`newton_product` (its data loaded in the permuted order); leaves
+    the mean in ``muq``, ``muf`` and the logs to use for the precision in ``signs``; returns its
+    status."""
+    D = 3 + nf
     threshold = 0.1 * math.sqrt(tol)
-    status = 0
     for p in range(F):
         signs[p] = 0.0
-    for i in range(A):
-        mu[i] = means[0, e, i]
+    _start(mq, mf, 0, 1.0, muq, muf, nf)
+    if not _flat_cholesky(F, nf, Pl, Lff):
+        return 3 if fixed_iterations >= 0 else 2
     if fixed_iterations >= 0:
         for _ in range(fixed_iterations):
-            if not _newton_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
-                                H, G, step, signs):
-                status = 3
-                break
-            _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-    elif not _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3, H, G,
-                          step, signs, threshold, tol, 1.0, max_iter, 0):
-        # Damped fixed-point iteration from the first factor's mean: linear, but it
-        # converges where Newton's steps stop shrinking (factors far apart).
-        status = 2
-        for i in range(A):
-            mu[i] = means[0, e, i]
-        size = _fixed_point_step(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, H, G, step, signs)
-        damping = 1.0
-        best = size
-        since = 0
-        for _ in range(fallback_iterations):
-            if not math.isfinite(size) or since >= max_iter:
-                break  # singular, or the step has not halved in max_iter steps: no fixed point near
-            if size < tol:
-                _exp_inplace(mu, step, qa, qt, flat_a, flat_t)
-                status = 1
-                break
-            for i in range(A):
-                trial[i] = mu[i]
+            if not math.isfinite(_step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, True, r, w, R, Jinv, Jh, M3, H, G,
+                                       step)):
+                return 3
+            _exp_inplace(muq, muf, step, 1.0, nf)
+        return 0
+    if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
+                    1.0, max_iter, 0):
+        return 0
+    # Damped fixed-point iteration from the first factor's mean: linear, but it converges where
+    # Newton's steps stop shrinking (factors far apart).
+    _start(mq, mf, 0, 1.0, muq, muf, nf)
+    size = _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)
+    damping = 1.0
+    best = size
+    since = 0
+    for _ in range(fallback_iterations):
+        if not math.isfinite(size) or since >= max_iter:
+            break  # singular, or the step has not halved in max_iter steps: no fixed point near
+        if size < tol:
+            _exp_inplace(muq, muf, step, 1.0, nf)
+            return 1
+        for i in range(4):
+            tq[i] = muq[i]
+        for k in range(nf):
+            tf[k] = muf[k]
+        _exp_inplace(tq, tf, step, damping, nf)
+        new_size = _step(F, nf, mq, mf, Pl, Lff, tq, tf, signs, False, r, w, R, Jinv, Jh, M3, H, G, trial_step)
+        since += 1
+        if new_size < 0.5 * best:
+            best = new_size
+            since = 0
+        if new_size < 2.0 * size:  # non-monotone: the plain iteration's steps may grow a little
+            for i in range(4):
+                muq[i] = tq[i]
+            for k in range(nf):
+                muf[k] = tf[k]
             for i in range(D):
-                trial_step[i] = damping * step[i]
-            _exp_inplace(trial, trial_step, qa, qt, flat_a, flat_t)
-            new_size = _fixed_point_step(means, precisions, e, trial, D, qa, qt, flat_a, flat_t, r, w, R,
-                                         H, G, trial_step, signs)
-            since += 1
-            if new_size < 0.5 * best:
-                best = new_size
-                since = 0
-            if new_size < 2.0 * size:  # non-monotone: the plain iteration's steps may grow a little
-                for i in range(A):
-                    mu[i] = trial[i]
-                for i in range(D):
-                    step[i] = trial_step[i]
-                size = new_size
-                damping = min(1.0, 2.0 * damping)
-            else:
-                damping *= 0.5
-                if damping < 1e-6:
-                    break
-        if status == 2 and fallback_iterations > 0:
-            # Continuation across the cut locus: the factors' quaternions keep the signs that put
-            # them on the first factor's hemisphere and each residual is the log of the signed
-            # relative quaternion (angle up to 2π), so it grows continuously past angle π instead
-            # of jumping to the antipodal representative (the product mean of strongly
-            # correlated factors may lie beyond a factor's cut locus, where the equation with the
-            # principal logs has no solution). Newton from each factor's mean, then damped.
-            for p in range(F):
-                dot = 0.0
-                for i in range(4):
-                    dot += means[p, e, qa + i] * means[0, e, qa + i]
-                signs[p] = -1.0 if dot < 0.0 else 1.0
-            found = False
-            for k in range(damping_levels.shape[0]):
-                for start in range(F):
-                    for i in range(A):
-                        mu[i] = means[start, e, i]
-                    for i in range(4):
-                        mu[qa + i] *= signs[start]
-                    if _newton_loop(means, precisions, e, mu, D, qa, qt, flat_a, flat_t, r, w, R, Jinv, Jh, M3,
-                                    H, G, step, signs, threshold, tol, damping_levels[k], max_iter,
-                                    fallback_iterations):
-                        found = True
-                        break
-                if found:
-                    break
-            if found:
+                step[i] = trial_step[i]
+            size = new_size
+            damping = min(1.0, 2.0 * damping)
+        else:
+            damping *= 0.5
+            if damping < 1e-6:
+                break
+    if fallback_iterations <= 0:
+        _start(mq, mf, 0, 1.0, muq, muf, nf)
+        return 2
+    # Continuation across the cut locus: the factors' quaternions keep the signs that put them on
+    # the first factor's hemisphere and each residual is the log of the signed relative
+    # quaternion (angle up to 2π), so it grows continuously past angle π instead of jumping to
+    # the antipodal representative (the product mean of strongly correlated factors may lie
+    # beyond a factor's cut locus, where the equation with the principal logs has no solution).
+    # Newton from each factor's mean, undamped, then damped.
+    for p in range(F):
+        dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
+        signs[p] = -1.0 if dot < 0.0 else 1.0
+    for k in range(damping_levels.shape[0]):
+        for start in range(F):
+            _start(mq, mf, start, signs[start], muq, muf, nf)
+            if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold,
+                            tol, damping_levels[k], max_iter, fallback_iterations):
                 # A fixed point of the principal equation too when no residual passed angle π.
-                status = 4
+                beyond = False
                 for p in range(F):
-                    _log_transport(means[p, e], qa, mu, qa, r, R, signs[p])
+                    _log_transport(mq, p, muq, signs[p], r, R)
                     if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
-                        status = 5
-                if status == 4:
-                    for p in range(F):
-                        signs[p] = 0.0
-            else:
+                        beyond = True
+                if beyond:
+                    return 5
                 for p in range(F):
                     signs[p] = 0.0
-                for i in range(A):  # the fallback's start, as before
-                    mu[i] = means[0, e, i]
-    for i in range(A):
-        mu_out[e, i] = mu[i]
-    # Precision at the mean: Σ_p T_p Λ_p T_pᵀ (T_p rotates the S^3 rows and columns by R_p).
-    L = lam_out[e]
-    for i in range(D):
-        for j in range(D):
-            L[i, j] = 0.0
+                return 4
     for p in range(F):
-        m = means[p, e]
-        P = precisions[p, e]
-        _log_transport(m, qa, mu, qa, r, R, signs[p])
-        for i in range(D):
-            for j in range(D):
-                H[i, j] = P[i, j]
-        # Rows of the S^3 block: H[o, :] = R P[o, :]
-        for j in range(D):
-            a0, a1, a2 = P[qt, j], P[qt + 1, j], P[qt + 2, j]
-            for i in range(3):
-                H[qt + i, j] = R[i, 0] * a0 + R[i, 1] * a1 + R[i, 2] * a2
-        # Columns: L += H with H[:, o] ← H[:, o] Rᵀ
-        for i in range(D):
-            a0, a1, a2 = H[i, qt], H[i, qt + 1], H[i, qt + 2]
-            for j in range(D):
-                if j < qt or j >= qt + 3:
-                    L[i, j] += H[i, j]
-            for j in range(3):
-                L[i, qt + j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
-    return status
+        signs[p] = 0.0
+    _start(mq, mf, 0, 1.0, muq, muf, nf)  # nothing converged: the first factor's mean
+    return 2
 
 
 @_jit_parallel
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   fallback_iterations, damping_levels, chunks, mu_out, lam_out, status_out):
+                   fallback_iterations, damping_levels, chunks, mu_out, lam_out, tril_out, status_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
@@ -568,37 +562,101 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     halved within ``max_iter`` tries. Where that fails too, Newton's iteration runs on the
     residuals continued across the cut locus (see :func:`_product_entry`) with the steps scaled by
     each of ``damping_levels`` in turn (1 first: undamped), each from every factor's mean.
+
     Writes the product mean ``mu_out (n, A)``, its precision ``lam_out (n, D, D)`` =
-    Σ_p T_p Λ_p T_pᵀ at that mean and ``status_out (n,)``: 0 Newton converged, 1 the fallback
-    converged, 2 nothing converged (the mean is the first factor's), 3 the Newton system became
-    singular with ``fixed_iterations``, 4 the continuation converged to a fixed point with every
-    residual angle below π (a fixed point of the principal equation), 5 it converged with some
-    residual beyond π (the mean and the transports T_p of the precision are the continued ones).
-    Entries run in ``chunks`` contiguous blocks in parallel (numba threads). Returns the number
-    of entries with status 2.
+    Σ_p T_p Λ_p T_pᵀ at that mean, the precision's lower Cholesky factor ``tril_out (n, D, D)``
+    (NaN where the precision is not positive definite) and ``status_out (n,)``: 0 Newton
+    converged, 1 the fallback converged, 2 nothing converged (the mean is the first factor's), 3
+    the Newton system became singular with ``fixed_iterations``, 4 the continuation converged to
+    a fixed point with every residual angle below π (a fixed point of the principal equation), 5
+    it converged with some residual beyond π (the mean and the transports T_p of the precision
+    are the continued ones). Each entry is copied into local arrays in a permuted tangent order
+    (rotation first) so that the inner loops have fixed shapes. Entries run in ``chunks``
+    contiguous blocks in parallel (numba threads). Returns the number of entries with status 2.
     """
     F, n, A = means.shape
     D = precisions.shape[-1]
+    nf = D - 3
+    perm = np.empty(D, dtype=np.int64)
+    for i in range(3):
+        perm[i] = qt + i
+    for k in range(nf):
+        perm[3 + k] = flat_t[k]
     chunks = min(n, max(chunks, 1))
     for c in numba.prange(chunks):
         r = np.empty(D)
         w = np.empty(D)
         G = np.empty(D)
         step = np.empty(D)
+        trial_step = np.empty(D)
         H = np.empty((D, D))
         R = np.empty((3, 3))
         Jinv = np.empty((3, 3))
         Jh = np.empty((3, 3))
         M3 = np.empty((3, 3))
-        mu = np.empty(A)
-        trial = np.empty(A)
-        trial_step = np.empty(D)
+        muq = np.empty(4)
+        tq = np.empty(4)
+        muf = np.empty(max(nf, 1))
+        tf = np.empty(max(nf, 1))
         signs = np.empty(F)
+        mq = np.empty((F, 4))
+        mf = np.empty((F, max(nf, 1)))
+        Pl = np.empty((F, D, D))
+        Lp = np.empty((D, D))
+        Lff = np.empty((max(nf, 1), max(nf, 1)))
         for e in range(c * n // chunks, (c + 1) * n // chunks):
-            status_out[e] = _product_entry(means, precisions, e, qa, qt, flat_a, flat_t, tol, max_iter,
-                                           fixed_iterations, fallback_iterations, mu_out, lam_out, r, w, G,
-                                           step, H, R, Jinv, Jh, M3, mu, trial, trial_step, signs,
-                                           damping_levels)
+            for p in range(F):
+                for i in range(4):
+                    mq[p, i] = means[p, e, qa + i]
+                for k in range(nf):
+                    mf[p, k] = means[p, e, flat_a[k]]
+                for i in range(D):
+                    for j in range(D):
+                        Pl[p, i, j] = precisions[p, e, perm[i], perm[j]]
+            status_out[e] = _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations,
+                                           damping_levels, r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf,
+                                           trial_step, signs)
+            for i in range(4):
+                mu_out[e, qa + i] = muq[i]
+            for k in range(nf):
+                mu_out[e, flat_a[k]] = muf[k]
+            # Precision at the mean: Σ_p T_p Λ_p T_pᵀ (T_p rotates the S^3 rows and columns by R_p).
+            for i in range(D):
+                for j in range(D):
+                    Lp[i, j] = 0.0
+            for p in range(F):
+                _log_transport(mq, p, muq, signs[p], r, R)
+                for i in range(3):
+                    for j in range(D):
+                        M3_ij = R[i, 0] * Pl[p, 0, j] + R[i, 1] * Pl[p, 1, j] + R[i, 2] * Pl[p, 2, j]
+                        H[i, j] = M3_ij  # rows of the S^3 block: R Λ[o, :]
+                for i in range(3, D):
+                    for j in range(D):
+                        H[i, j] = Pl[p, i, j]
+                for i in range(D):  # columns: H[:, o] Rᵀ
+                    a0, a1, a2 = H[i, 0], H[i, 1], H[i, 2]
+                    for j in range(3):
+                        Lp[i, j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
+                    for j in range(3, D):
+                        Lp[i, j] += H[i, j]
+            L = lam_out[e]
+            for i in range(D):
+                for j in range(D):
+                    L[perm[i], perm[j]] = Lp[i, j]
+            # Its Cholesky factor, in the original order.
+            T = tril_out[e]
+            for j in range(D):
+                s = L[j, j]
+                for k in range(j):
+                    s -= T[j, k] * T[j, k]
+                d = math.sqrt(s) if s > 0.0 else math.nan
+                T[j, j] = d
+                for i in range(j + 1, D):
+                    s = L[i, j]
+                    for k in range(j):
+                        s -= T[i, k] * T[j, k]
+                    T[i, j] = s / d
+                    T[j, i] = 0.0
     failed = 0
     for e in range(n):
         if status_out[e] == 2:

@@ -433,6 +433,7 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     Ps = precisions.detach().reshape(F, n, D, D).contiguous()
     mu = torch.empty(n, A, dtype=torch.float64)
     lam = torch.empty(n, D, D, dtype=torch.float64)
+    tril = torch.empty(n, D, D, dtype=torch.float64)
     qa, qt, flat_a, flat_t = layout
     max_iter = NUMERICS.max_iterations if max_iter is None else int(max_iter)
     tol = NUMERICS.iteration_tolerance if tol is None else float(tol)
@@ -441,7 +442,7 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
                                      FALLBACK_ITERATIONS_PER_ITERATION * max_iter,
                                      np.asarray(CONTINUATION_DAMPING, dtype=np.float64),
-                                     _kernels.chunk_count(n), mu.numpy(), lam.numpy(), status)
+                                     _kernels.chunk_count(n), mu.numpy(), lam.numpy(), tril.numpy(), status)
     if iterations is None:
         fallback = int((status >= 1).sum())
         n_beyond = int((status == 5).sum())
@@ -454,7 +455,9 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
         if n_beyond:
             _warn_beyond_cut_locus(M, n_beyond, n, stacklevel=5)
     g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
-    g._precision_tril = torch.linalg.cholesky(g._precision)
+    if bool(torch.isnan(tril).any()):  # not positive definite: torch's error names it
+        tril = torch.linalg.cholesky(lam)
+    g._precision_tril = tril.reshape(*batch, D, D)
     return g
 
 
