@@ -158,3 +158,42 @@ def test_products_beyond_a_cut_locus_converge_on_the_continued_equation_and_say_
     assert np.abs(G).max() < 1e-8 * scale
     assert (angle > np.pi).all()
     np.testing.assert_allclose(p.precision[beyond].numpy(), lam, rtol=1e-9, atol=1e-9 * scale)
+
+
+def test_continued_entries_equal_on_both_paths(monkeypatch):
+    """The continuation (and its damped retries) runs the same steps in the compiled kernel and in
+    batched torch: same statuses, means and precisions entry by entry."""
+    a, b = _coupled(600, torch.Generator().manual_seed(4))
+    out = {}
+    for path in ("compiled", "torch"):
+        monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
+        PRODUCT_STATS.reset()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            out[path] = (product(a, b), PRODUCT_STATS.as_dict())
+    assert out["compiled"][1] == out["torch"][1] and out["torch"][1]["beyond_cut_locus"] >= 1
+    fast, ref = out["compiled"][0], out["torch"][0]
+    # The same quaternion sign too: on the continued branch the sign carries the branch.
+    torch.testing.assert_close(fast.mean, ref.mean, rtol=0, atol=1e-10)
+    torch.testing.assert_close(fast.precision, ref.precision, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(fast.precision_tril, ref.precision_tril, rtol=1e-8, atol=1e-8)
+
+
+def test_without_the_fallbacks_stalled_entries_are_reported_not_converged(monkeypatch):
+    """With no fallback steps allowed, the entries where Newton stalls get the first factor's mean
+    and are counted as not converged, on both paths."""
+    a, b = _coupled(600, torch.Generator().manual_seed(4))
+    monkeypatch.setattr(gaussian, "FALLBACK_ITERATIONS_PER_ITERATION", 0)
+    for path in ("compiled", "torch"):
+        monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
+        PRODUCT_STATS.reset()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            p = product(a, b)
+        stats = PRODUCT_STATS.as_dict()
+        assert stats["not_converged"] == stats["fallback"] >= 1 and stats["beyond_cut_locus"] == 0
+        ms, Ps = torch.stack([a.mean, b.mean]), torch.stack([a.precision, b.precision])
+        bad = _fixed_point_residual(M, ms, Ps, p.mean) > 1e-8
+        assert int(bad.sum()) == stats["not_converged"]
+        assert torch.equal(p.mean[bad], a.mean[bad])
+        assert any("not converged" in str(w.message) for w in caught)

@@ -547,6 +547,88 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
     return 2
 
 
+@_jit
+def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
+                     damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out):
+    """Entries ``lo:hi`` of :func:`newton_product` (one thread's block; scratch arrays of its own)."""
+    F = means.shape[0]
+    D = precisions.shape[-1]
+    nf = D - 3
+    r = np.empty(D)
+    w = np.empty(D)
+    G = np.empty(D)
+    step = np.empty(D)
+    trial_step = np.empty(D)
+    H = np.empty((D, D))
+    R = np.empty((3, 3))
+    Jinv = np.empty((3, 3))
+    Jh = np.empty((3, 3))
+    M3 = np.empty((3, 3))
+    muq = np.empty(4)
+    tq = np.empty(4)
+    muf = np.empty(max(nf, 1))
+    tf = np.empty(max(nf, 1))
+    signs = np.empty(F)
+    mq = np.empty((F, 4))
+    mf = np.empty((F, max(nf, 1)))
+    Pl = np.empty((F, D, D))
+    Lp = np.empty((D, D))
+    Lff = np.empty((max(nf, 1), max(nf, 1)))
+    for e in range(lo, hi):
+        for p in range(F):
+            for i in range(4):
+                mq[p, i] = means[p, e, qa + i]
+            for k in range(nf):
+                mf[p, k] = means[p, e, flat_a[k]]
+            for i in range(D):
+                for j in range(D):
+                    Pl[p, i, j] = precisions[p, e, perm[i], perm[j]]
+        status_out[e] = _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations,
+                                       damping_levels, r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf,
+                                       trial_step, signs)
+        for i in range(4):
+            mu_out[e, qa + i] = muq[i]
+        for k in range(nf):
+            mu_out[e, flat_a[k]] = muf[k]
+        # Precision at the mean: Σ_p T_p Λ_p T_pᵀ (T_p rotates the S^3 rows and columns by R_p).
+        for i in range(D):
+            for j in range(D):
+                Lp[i, j] = 0.0
+        for p in range(F):
+            _log_transport(mq, p, muq, signs[p], r, R)
+            for i in range(3):
+                for j in range(D):
+                    M3_ij = R[i, 0] * Pl[p, 0, j] + R[i, 1] * Pl[p, 1, j] + R[i, 2] * Pl[p, 2, j]
+                    H[i, j] = M3_ij  # rows of the S^3 block: R Λ[o, :]
+            for i in range(3, D):
+                for j in range(D):
+                    H[i, j] = Pl[p, i, j]
+            for i in range(D):  # columns: H[:, o] Rᵀ
+                a0, a1, a2 = H[i, 0], H[i, 1], H[i, 2]
+                for j in range(3):
+                    Lp[i, j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
+                for j in range(3, D):
+                    Lp[i, j] += H[i, j]
+        L = lam_out[e]
+        for i in range(D):
+            for j in range(D):
+                L[perm[i], perm[j]] = Lp[i, j]
+        # Its Cholesky factor, in the original order.
+        T = tril_out[e]
+        for j in range(D):
+            s = L[j, j]
+            for k in range(j):
+                s -= T[j, k] * T[j, k]
+            d = math.sqrt(s) if s > 0.0 else math.nan
+            T[j, j] = d
+            for i in range(j + 1, D):
+                s = L[i, j]
+                for k in range(j):
+                    s -= T[i, k] * T[j, k]
+                T[i, j] = s / d
+                T[j, i] = 0.0
+
+
 @_jit_parallel
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
                    fallback_iterations, damping_levels, chunks, mu_out, lam_out, tril_out, status_out):
@@ -576,89 +658,39 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     """
     F, n, A = means.shape
     D = precisions.shape[-1]
-    nf = D - 3
+    perm = _permutation(qt, flat_t, D)
+    chunks = min(n, max(chunks, 1))
+    for c in numba.prange(chunks):
+        _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
+                         damping_levels, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out, tril_out,
+                         status_out)
+    return _count_failed(status_out)
+
+
+@_jit
+def newton_product_serial(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
+                          fallback_iterations, damping_levels, chunks, mu_out, lam_out, tril_out, status_out):
+    """:func:`newton_product` on the calling thread (small batches: no thread start-up)."""
+    D = precisions.shape[-1]
+    _product_entries(means, precisions, qa, _permutation(qt, flat_t, D), flat_a, tol, max_iter, fixed_iterations,
+                     fallback_iterations, damping_levels, 0, means.shape[1], mu_out, lam_out, tril_out, status_out)
+    return _count_failed(status_out)
+
+
+@_jit
+def _permutation(qt, flat_t, D):
     perm = np.empty(D, dtype=np.int64)
     for i in range(3):
         perm[i] = qt + i
-    for k in range(nf):
+    for k in range(D - 3):
         perm[3 + k] = flat_t[k]
-    chunks = min(n, max(chunks, 1))
-    for c in numba.prange(chunks):
-        r = np.empty(D)
-        w = np.empty(D)
-        G = np.empty(D)
-        step = np.empty(D)
-        trial_step = np.empty(D)
-        H = np.empty((D, D))
-        R = np.empty((3, 3))
-        Jinv = np.empty((3, 3))
-        Jh = np.empty((3, 3))
-        M3 = np.empty((3, 3))
-        muq = np.empty(4)
-        tq = np.empty(4)
-        muf = np.empty(max(nf, 1))
-        tf = np.empty(max(nf, 1))
-        signs = np.empty(F)
-        mq = np.empty((F, 4))
-        mf = np.empty((F, max(nf, 1)))
-        Pl = np.empty((F, D, D))
-        Lp = np.empty((D, D))
-        Lff = np.empty((max(nf, 1), max(nf, 1)))
-        for e in range(c * n // chunks, (c + 1) * n // chunks):
-            for p in range(F):
-                for i in range(4):
-                    mq[p, i] = means[p, e, qa + i]
-                for k in range(nf):
-                    mf[p, k] = means[p, e, flat_a[k]]
-                for i in range(D):
-                    for j in range(D):
-                        Pl[p, i, j] = precisions[p, e, perm[i], perm[j]]
-            status_out[e] = _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations,
-                                           damping_levels, r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf,
-                                           trial_step, signs)
-            for i in range(4):
-                mu_out[e, qa + i] = muq[i]
-            for k in range(nf):
-                mu_out[e, flat_a[k]] = muf[k]
-            # Precision at the mean: Σ_p T_p Λ_p T_pᵀ (T_p rotates the S^3 rows and columns by R_p).
-            for i in range(D):
-                for j in range(D):
-                    Lp[i, j] = 0.0
-            for p in range(F):
-                _log_transport(mq, p, muq, signs[p], r, R)
-                for i in range(3):
-                    for j in range(D):
-                        M3_ij = R[i, 0] * Pl[p, 0, j] + R[i, 1] * Pl[p, 1, j] + R[i, 2] * Pl[p, 2, j]
-                        H[i, j] = M3_ij  # rows of the S^3 block: R Λ[o, :]
-                for i in range(3, D):
-                    for j in range(D):
-                        H[i, j] = Pl[p, i, j]
-                for i in range(D):  # columns: H[:, o] Rᵀ
-                    a0, a1, a2 = H[i, 0], H[i, 1], H[i, 2]
-                    for j in range(3):
-                        Lp[i, j] += a0 * R[j, 0] + a1 * R[j, 1] + a2 * R[j, 2]
-                    for j in range(3, D):
-                        Lp[i, j] += H[i, j]
-            L = lam_out[e]
-            for i in range(D):
-                for j in range(D):
-                    L[perm[i], perm[j]] = Lp[i, j]
-            # Its Cholesky factor, in the original order.
-            T = tril_out[e]
-            for j in range(D):
-                s = L[j, j]
-                for k in range(j):
-                    s -= T[j, k] * T[j, k]
-                d = math.sqrt(s) if s > 0.0 else math.nan
-                T[j, j] = d
-                for i in range(j + 1, D):
-                    s = L[i, j]
-                    for k in range(j):
-                        s -= T[i, k] * T[j, k]
-                    T[i, j] = s / d
-                    T[j, i] = 0.0
+    return perm
+
+
+@_jit
+def _count_failed(status_out):
     failed = 0
-    for e in range(n):
+    for e in range(status_out.shape[0]):
         if status_out[e] == 2:
             failed += 1
     return failed

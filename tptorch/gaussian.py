@@ -439,10 +439,12 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     tol = NUMERICS.iteration_tolerance if tol is None else float(tol)
     fixed = -1 if iterations is None else int(iterations)
     status = np.empty(n, dtype=np.int64)
-    failed = _kernels.newton_product(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
+    chunks = _kernels.chunk_count(n)
+    kernel = _kernels.newton_product if chunks > 1 else _kernels.newton_product_serial
+    failed = kernel(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
                                      FALLBACK_ITERATIONS_PER_ITERATION * max_iter,
                                      np.asarray(CONTINUATION_DAMPING, dtype=np.float64),
-                                     _kernels.chunk_count(n), mu.numpy(), lam.numpy(), tril.numpy(), status)
+                                     chunks, mu.numpy(), lam.numpy(), tril.numpy(), status)
     if iterations is None:
         fallback = int((status >= 1).sum())
         n_beyond = int((status == 5).sum())
