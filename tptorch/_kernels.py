@@ -33,6 +33,13 @@ try:  # numba is a dependency; the torch path is the fallback if it cannot be im
 
     _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _jit_parallel = numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+    # Small helpers of the product kernel, inlined into their callers in numba's IR: passing
+    # arrays to a function that is not inlined costs atomic reference counts per call.
+    _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+    # The product kernel's inner functions allocate nothing: compiled without numba's runtime
+    # (NRT), they skip the atomic reference counts on every array argument of every call (most
+    # of a Newton step's time otherwise).
+    _jit_no_nrt = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised only without numba
     numba = None
@@ -41,7 +48,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
     def _jit(f):
         return f
 
-    _jit_parallel = _jit
+    _jit_parallel = _jit_inline = _jit_no_nrt = _jit
 
 
 def chunk_count(n: int) -> int:
@@ -110,7 +117,7 @@ def _rotvec_quat(v0, v1, v2):
     return w, s * v0, s * v1, s * v2
 
 
-@_jit
+@_jit_inline
 def _log_transport(mq, p, muq, sign, out, R):
     """``out[0:3]`` = Log(μ ⊗ m_p⁻¹) for the quaternions ``muq (4,)`` and ``mq[p] (4,)``, a world-frame
     rotation vector, and ``R`` = the rotation matrix of Exp(out / 2) (the transport of a tangent
@@ -159,7 +166,7 @@ def _log_transport(mq, p, muq, sign, out, R):
     return c, math.sqrt(sq) / norm
 
 
-@_jit
+@_jit_inline
 def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
     """Jinv = J_l(r)⁻¹ and Jh = J_l(r / 2), the SO(3) left Jacobians (Taylor-safe near 0), with
     cos θ and sin θ taken from the half angle's (1 + cos θ = 2 cos²(θ/2),
@@ -204,7 +211,7 @@ def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
     Jh[2, 1] = a2 * r0 + b4 * r1 * r2
 
 
-@_jit
+@_jit_no_nrt
 def _solve(H, g, out, D):
     """out = H⁻¹ g by Gaussian elimination with partial pivoting (H and g are overwritten).
     Returns False if H is singular."""
@@ -236,7 +243,7 @@ def _solve(H, g, out, D):
     return True
 
 
-@_jit
+@_jit_no_nrt
 def _flat_cholesky(F, nf, Pl, Lff):
     """Lower Cholesky factor of Σ_p Λ_p[f, f] (the flat block of every step's matrix: it does not
     depend on μ) into ``Lff``; returns False unless positive definite."""
@@ -262,7 +269,7 @@ def _flat_cholesky(F, nf, Pl, Lff):
     return True
 
 
-@_jit
+@_jit_inline
 def _cholesky_solve(L, b, off, nf):
     """b[off:off + nf] ← (L Lᵀ)⁻¹ b[off:off + nf] in place."""
     for i in range(nf):
@@ -277,7 +284,7 @@ def _cholesky_solve(L, b, off, nf):
         b[off + i] = s / L[i, i]
 
 
-@_jit
+@_jit_no_nrt
 def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3, H, G, step):
     """One step at μ = (``muq``, ``muf``) into ``step``, in the entry's permuted tangent order
     (S^3 rotation vector first, then the flat coordinates; ``Pl (F, D, D)`` the precisions in that
@@ -403,7 +410,7 @@ def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3
     return size
 
 
-@_jit
+@_jit_inline
 def _exp_inplace(muq, muf, step, scale, nf):
     """μ ← exp(μ, scale · step): add on flat coordinates, Exp(step) ⊗ q on S^3."""
     for k in range(nf):
@@ -416,7 +423,7 @@ def _exp_inplace(muq, muf, step, scale, nf):
     muq[3] = aw * bz + ax * by - ay * bx + az * bw
 
 
-@_jit
+@_jit_no_nrt
 def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
                  damping, max_iter, steps):
     """Newton's iteration on μ in place. Undamped (``damping`` = 1): at most ``max_iter``
@@ -446,7 +453,7 @@ def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3,
     return False
 
 
-@_jit
+@_jit_inline
 def _start(mq, mf, start, sign, muq, muf, nf):
     for i in range(4):
         muq[i] = sign * mq[start, i]
@@ -454,7 +461,7 @@ def _start(mq, mf, start, sign, muq, muf, nf):
         muf[k] = mf[start, k]
 
 
-@_jit
+@_jit_no_nrt
 def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations, damping_levels,
                    r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf, trial_step, signs):
     """One batch entry of :func:`newton_product` (its data loaded in the permuted order); leaves
@@ -574,6 +581,19 @@ def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_i
     Pl = np.empty((F, D, D))
     Lp = np.empty((D, D))
     Lff = np.empty((max(nf, 1), max(nf, 1)))
+    _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
+                   damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff)
+
+
+@_jit_no_nrt
+def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
+                   damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff):
+    """The loop of :func:`_product_entries` over its entries (allocates nothing)."""
+    F = means.shape[0]
+    D = precisions.shape[-1]
+    nf = D - 3
     for e in range(lo, hi):
         for p in range(F):
             for i in range(4):
