@@ -10,7 +10,11 @@ Baseline: the same algorithm (Newton on the product's fixed-point equation) in a
 code that evaluates scenes one by one), measured on a subset in the same run.
 
 ``products_per_s`` uses the library's default (numba threads: all cores; the product kernel runs
-entries in parallel), ``products_per_s_1_thread`` one numba thread. Prints one JSON line.
+entries in parallel), ``products_per_s_1_thread`` one numba thread, ``products_per_cpu_s_1_thread``
+the same per second of process CPU time (steadier on a shared machine). ``beyond_cut_locus``:
+products whose mean lies beyond a factor's cut locus (solved on the continued branch, see
+``tptorch.gaussian.product``); ``not_converged``: products where nothing converged. Prints one
+JSON line.
 """
 
 from __future__ import annotations
@@ -172,11 +176,12 @@ def main():
         warnings.simplefilter("ignore")
         threads = numba.get_num_threads()
         numba.set_num_threads(1)
-        one = []
+        one, cpu = [], []
         for _ in range(args.repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             batched(local, frames)
             one.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
         numba.set_num_threads(threads)
         for _ in range(args.repeats):
             t = time.perf_counter()
@@ -184,6 +189,9 @@ def main():
             times.append(time.perf_counter() - t)
         best = min(times)
         result[f"{key}products_per_s_1_thread"] = round(args.n / min(one))
+        # Per second of this process's CPU time on one thread: less sensitive to other processes
+        # sharing the cores than the wall-clock rates.
+        result[f"{key}products_per_cpu_s_1_thread"] = round(args.n / min(cpu))
         t = time.perf_counter()
         ref = numpy_loop(local, frames, args.baseline_n)
         loop_s = time.perf_counter() - t
