@@ -523,31 +523,37 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
     if fallback_iterations <= 0:
         _start(mq, mf, 0, 1.0, muq, muf, nf)
         return 2
-    # Continuation across the cut locus: the factors' quaternions keep the signs that put them on
-    # the first factor's hemisphere and each residual is the log of the signed relative
-    # quaternion (angle up to 2π), so it grows continuously past angle π instead of jumping to
-    # the antipodal representative (the product mean of strongly correlated factors may lie
-    # beyond a factor's cut locus, where the equation with the principal logs has no solution).
-    # Newton from each factor's mean, undamped, then damped.
-    for p in range(F):
-        dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
-        signs[p] = -1.0 if dot < 0.0 else 1.0
-    for k in range(damping_levels.shape[0]):
-        for start in range(F):
-            _start(mq, mf, start, signs[start], muq, muf, nf)
-            if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold,
-                            tol, damping_levels[k], max_iter, fallback_iterations):
-                # A fixed point of the principal equation too when no residual passed angle π.
-                beyond = False
-                for p in range(F):
-                    _log_transport(mq, p, muq, signs[p], r, R)
-                    if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
-                        beyond = True
-                if beyond:
-                    return 5
-                for p in range(F):
-                    signs[p] = 0.0
-                return 4
+    # Newton from every factor's mean, undamped and damped (each of damping_levels): first on the
+    # principal equation, then continued across the cut locus: the factors' quaternions keep the
+    # signs that put them on the first factor's hemisphere and each residual is the log of the
+    # signed relative quaternion (angle up to 2π), so it grows continuously past angle π instead
+    # of jumping to the antipodal representative (the product mean of strongly correlated
+    # factors may lie beyond a factor's cut locus, where the principal equation has no solution).
+    for mode in range(2):
+        if mode == 1:
+            for p in range(F):
+                dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
+                signs[p] = -1.0 if dot < 0.0 else 1.0
+        for k in range(damping_levels.shape[0]):
+            for start in range(F):
+                if mode == 0 and k == 0 and start == 0:
+                    continue  # the first attempt above
+                _start(mq, mf, start, 1.0 if mode == 0 else signs[start], muq, muf, nf)
+                if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step,
+                                threshold, tol, damping_levels[k], max_iter, fallback_iterations):
+                    if mode == 0:
+                        return 4
+                    # A fixed point of the principal equation too when no residual passed angle π.
+                    beyond = False
+                    for p in range(F):
+                        _log_transport(mq, p, muq, signs[p], r, R)
+                        if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
+                            beyond = True
+                    if beyond:
+                        return 5
+                    for p in range(F):
+                        signs[p] = 0.0
+                    return 4
     for p in range(F):
         signs[p] = 0.0
     _start(mq, mf, 0, 1.0, muq, muf, nf)  # nothing converged: the first factor's mean
@@ -661,16 +667,17 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     factor's mean with the damped fixed-point iteration (at most ``fallback_iterations`` steps; a
     step is halved while the step at the new point would be more than twice as long, and doubled
     back after each success) until its step is below ``tol``, giving up when the step has not
-    halved within ``max_iter`` tries. Where that fails too, Newton's iteration runs on the
-    residuals continued across the cut locus (see :func:`_product_entry`) with the steps scaled by
-    each of ``damping_levels`` in turn (1 first: undamped), each from every factor's mean.
+    halved within ``max_iter`` tries. Where that fails too, Newton's iteration runs from every
+    factor's mean with the steps scaled by each of ``damping_levels`` in turn (1 first:
+    undamped), first on the principal equation, then on the residuals continued across the cut
+    locus (see :func:`_product_entry`).
 
     Writes the product mean ``mu_out (n, A)``, its precision ``lam_out (n, D, D)`` =
     Σ_p T_p Λ_p T_pᵀ at that mean, the precision's lower Cholesky factor ``tril_out (n, D, D)``
     (NaN where the precision is not positive definite) and ``status_out (n,)``: 0 Newton
     converged, 1 the fallback converged, 2 nothing converged (the mean is the first factor's), 3
-    the Newton system became singular with ``fixed_iterations``, 4 the continuation converged to
-    a fixed point with every residual angle below π (a fixed point of the principal equation), 5
+    the Newton system became singular with ``fixed_iterations``, 4 a later start or damping
+    converged to a fixed point of the principal equation (every residual angle below π), 5
     it converged with some residual beyond π (the mean and the transports T_p of the precision
     are the continued ones). Each entry is copied into local arrays in a permuted tangent order
     (rotation first) so that the inner loops have fixed shapes. Entries run in ``chunks``

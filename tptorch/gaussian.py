@@ -281,12 +281,12 @@ def product(
     orientations strongly correlated, the product's orientation extrapolates (as a Euclidean
     product of correlated Gaussians may lie outside its factors' means) past angle π from a
     factor's mean, its cut locus, where that factor's log jumps to the antipodal rotation vector.
-    Those entries are solved on the double cover S^3 instead: the factors' quaternions keep the
+    Newton's iteration then runs from every factor's mean, undamped and with its steps scaled by
+    each of :data:`CONTINUATION_DAMPING`, first on the principal equation (a fixed point found so
+    is returned as such), then on the double cover S^3: the factors' quaternions keep the
     sign that puts them on the first factor's hemisphere, each S^3 residual is the log of the
     signed relative quaternion ``μ ⊗ m_p⁻¹`` (angle up to 2π, continuous across angle π), and
-    Newton's iteration (undamped, then with steps scaled by each of
-    :data:`CONTINUATION_DAMPING`, each from every factor's mean) solves the same equation with
-    those residuals and transports. A solution with every residual angle below π is a fixed
+    the same equation is solved with those residuals and transports. A solution with every residual angle below π is a fixed
     point of the principal equation (returned as such); otherwise the mean (its quaternion's sign
     being the continued one) and the precision Σ T_p Λ_p T_pᵀ are the continued ones, reported in
     one warning and counted in ``PRODUCT_STATS.beyond_cut_locus``. Entries where nothing
@@ -671,30 +671,34 @@ def _newton_loop(M: Manifold, mu: Tensor, ms, Ps, tol: float, damping: float, ma
 
 
 def _continuation(M: Manifold, ms, Ps, tol: float, max_iter: int, steps: int):
-    """Newton on the residuals continued across the cut locus (:func:`_residuals` with the means
-    :func:`_aligned`), undamped, then damped by each of :data:`CONTINUATION_DAMPING`, each from
-    every factor's mean, for entries ``(F, m, ...)`` where the other iterations failed; as the
-    compiled kernel. Returns (mean (m, A), status (m,): 4 converged with every residual angle
-    below π, 5 beyond it, 2 none; the mean is then the first factor's)."""
+    """For entries ``(F, m, ...)`` where the other iterations failed, as the compiled kernel:
+    Newton from every factor's mean, undamped and damped by each of :data:`CONTINUATION_DAMPING`,
+    first on the principal equation, then on the residuals continued across the cut locus
+    (:func:`_residuals` with the means :func:`_aligned`). Returns (mean (m, A), status (m,): 4 a
+    fixed point of the principal equation (every residual angle below π), 5 of the continued one
+    beyond a cut locus, 2 none; the mean is then the first factor's)."""
     aligned = _aligned(M, ms)
     m = ms.shape[1]
     mu = ms[0].clone()
     status = torch.full((m,), 2, dtype=torch.long, device=ms.device)
-    for damping in CONTINUATION_DAMPING:
-        for start in range(ms.shape[0]):
-            todo = (status == 2).nonzero().flatten()
-            if not todo.numel():
-                break
-            got, ok = _newton_loop(M, aligned[start, todo], aligned[:, todo], Ps[:, todo], tol, damping,
-                                   max_iter, steps, cover=True)
-            mu.index_copy_(0, todo[ok], got[ok])
-            status.index_fill_(0, todo[ok], 4)
-    found = status == 4
+    for cover, means in ((False, ms), (True, aligned)):
+        for k, damping in enumerate(CONTINUATION_DAMPING):
+            for start in range(ms.shape[0]):
+                if not cover and k == 0 and start == 0:
+                    continue  # the first attempt (product's Newton iteration)
+                todo = (status == 2).nonzero().flatten()
+                if not todo.numel():
+                    break
+                got, ok = _newton_loop(M, means[start, todo], means[:, todo], Ps[:, todo], tol, damping,
+                                       max_iter, steps, cover=cover)
+                mu.index_copy_(0, todo[ok], got[ok])
+                status.index_fill_(0, todo[ok], 4 if not cover else 6)
+    found = status == 6
     if bool(found.any()):
         qt = M.kernel_layout[1]
         r = _residuals(M, aligned[:, found], mu[found], cover=True)[..., qt:qt + 3]
         beyond = ((r * r).sum(-1) > math.pi ** 2).any(0)
-        status[found.nonzero().flatten()[beyond]] = 5
+        status[found.nonzero().flatten()] = torch.where(beyond, 5, 4)
     return mu, status
 
 
