@@ -425,12 +425,12 @@ def _exp_inplace(muq, muf, step, scale, nf):
 
 @_jit_no_nrt
 def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
-                 damping, max_iter, steps):
+                 damping, max_iter, steps, patience):
     """Newton's iteration on μ in place. Undamped (``damping`` = 1): at most ``max_iter``
     steps; converged (that step taken) once the step is below ``threshold``; gives up after four
     steps that do not halve the best step. Damped: steps scaled by ``damping``, at most ``steps``;
     converged (the full step taken) once it is below ``tol``; gives up when the step has not
-    halved within 4·``max_iter`` steps. Returns whether it converged."""
+    halved within ``patience`` steps. Returns whether it converged."""
     best = math.inf
     stalled = 0
     n_steps = max_iter if damping == 1.0 else steps
@@ -447,7 +447,7 @@ def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3,
             stalled = 0
         else:
             stalled += 1
-            if stalled >= (4 if damping == 1.0 else 4 * max_iter):  # the step stopped shrinking
+            if stalled >= (4 if damping == 1.0 else patience):  # the step stopped shrinking
                 return False
         _exp_inplace(muq, muf, step, damping, nf)
     return False
@@ -482,7 +482,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
             _exp_inplace(muq, muf, step, 1.0, nf)
         return 0
     if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
-                    1.0, max_iter, 0):
+                    1.0, max_iter, 0, 4):
         return 0
     # Damped fixed-point iteration from the first factor's mean: linear, but it converges where
     # Newton's steps stop shrinking (factors far apart).
@@ -524,7 +524,8 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
         _start(mq, mf, 0, 1.0, muq, muf, nf)
         return 2
     # Newton from every factor's mean, undamped and damped (each of damping_levels): first on the
-    # principal equation, then continued across the cut locus: the factors' quaternions keep the
+    # principal equation (a damped run gives up when its step has not halved in max_iter steps),
+    # then (4·max_iter) continued across the cut locus: the factors' quaternions keep the
     # signs that put them on the first factor's hemisphere and each residual is the log of the
     # signed relative quaternion (angle up to 2π), so it grows continuously past angle π instead
     # of jumping to the antipodal representative (the product mean of strongly correlated
@@ -540,7 +541,8 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
                     continue  # the first attempt above
                 _start(mq, mf, start, 1.0 if mode == 0 else signs[start], muq, muf, nf)
                 if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step,
-                                threshold, tol, damping_levels[k], max_iter, fallback_iterations):
+                                threshold, tol, damping_levels[k], max_iter, fallback_iterations,
+                                max_iter if mode == 0 else 4 * max_iter):
                     if mode == 0:
                         return 4
                     # A fixed point of the principal equation too when no residual passed angle π.

@@ -636,12 +636,12 @@ CONTINUATION_DAMPING = (1.0, 0.5, 0.25)
 
 
 def _newton_loop(M: Manifold, mu: Tensor, ms, Ps, tol: float, damping: float, max_iter: int, steps: int,
-                 cover: bool):
+                 cover: bool, patience: int):
     """Newton's iteration from ``mu (m, A)`` per entry, as the compiled kernel's ``_newton_loop``:
     undamped, at most ``max_iter`` steps, converged (that step taken) below 0.1·√tol, given up
     after four steps that do not halve the best step; damped (steps scaled by ``damping``), at
     most ``steps``, converged (the full step taken) below ``tol``, given up when the step has not
-    halved within 4·``max_iter`` steps. Returns (mean (m, A), converged (m,))."""
+    halved within ``patience`` steps. Returns (mean (m, A), converged (m,))."""
     m = mu.shape[0]
     out = mu.clone()
     converged = torch.zeros(m, dtype=torch.bool, device=mu.device)
@@ -649,7 +649,7 @@ def _newton_loop(M: Manifold, mu: Tensor, ms, Ps, tol: float, damping: float, ma
     stalled = torch.zeros(m, dtype=torch.long, device=mu.device)
     active = torch.arange(m, device=mu.device)
     threshold = 0.1 * math.sqrt(tol) if damping == 1.0 else tol
-    patience = 4 if damping == 1.0 else 4 * max_iter
+    patience = 4 if damping == 1.0 else patience
     mu_a = mu
     for _ in range(max_iter if damping == 1.0 else steps):
         if not active.numel():
@@ -673,8 +673,9 @@ def _newton_loop(M: Manifold, mu: Tensor, ms, Ps, tol: float, damping: float, ma
 def _continuation(M: Manifold, ms, Ps, tol: float, max_iter: int, steps: int):
     """For entries ``(F, m, ...)`` where the other iterations failed, as the compiled kernel:
     Newton from every factor's mean, undamped and damped by each of :data:`CONTINUATION_DAMPING`,
-    first on the principal equation, then on the residuals continued across the cut locus
-    (:func:`_residuals` with the means :func:`_aligned`). Returns (mean (m, A), status (m,): 4 a
+    first on the principal equation (damped runs give up when the step has not halved within
+    ``max_iter`` steps), then on the residuals continued across the cut locus (:func:`_residuals`
+    with the means :func:`_aligned`; within 4·``max_iter``). Returns (mean (m, A), status (m,): 4 a
     fixed point of the principal equation (every residual angle below π), 5 of the continued one
     beyond a cut locus, 2 none; the mean is then the first factor's)."""
     aligned = _aligned(M, ms)
@@ -690,7 +691,7 @@ def _continuation(M: Manifold, ms, Ps, tol: float, max_iter: int, steps: int):
                 if not todo.numel():
                     break
                 got, ok = _newton_loop(M, means[start, todo], means[:, todo], Ps[:, todo], tol, damping,
-                                       max_iter, steps, cover=cover)
+                                       max_iter, steps, cover, 4 * max_iter if cover else max_iter)
                 mu.index_copy_(0, todo[ok], got[ok])
                 status.index_fill_(0, todo[ok], 4 if not cover else 6)
     found = status == 6
