@@ -356,3 +356,40 @@ def test_tp_hsmm_forward_variable_by_enumeration():
                         s0 += d
                     alpha[t - 1, states[-1]] += p
     np.testing.assert_allclose(log_alpha, np.log(alpha), rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("path", ["compiled", "torch"])
+def test_products_where_newton_stalls_are_fixed_points_by_the_oracle(path, monkeypatch):
+    """Strongly position–orientation-correlated factors about 1–3 rad apart (as
+    benchmarks/gaussians.py's random frames): where Newton from the first mean stalls and a
+    fallback (fixed-point iteration, other starts, damping) finds a principal fixed point, the
+    oracle's textbook condition holds there (Σ_p L_p log(μ, m_p) = 0 with L_p = T_p Λ_p T_pᵀ, T_p
+    derived in the ambient R^4) and the precision is Σ_p L_p."""
+    from tptorch import gaussian
+    from tptorch.gaussian import _fixed_point_residual
+    from tptorch.settings import NUMERICS, NumericalWarning
+    from test_product_convergence import _coupled
+
+    monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
+    a, b = _coupled(600, torch.Generator().manual_seed(4))
+    ms, Ps = torch.stack([a.mean, b.mean]), torch.stack([a.precision, b.precision])
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        g = product(a, b)
+        monkeypatch.setattr(gaussian, "FALLBACK_ITERATIONS_PER_ITERATION", 0)
+        newton_only = product(a, b)
+    stalled = _fixed_point_residual(ROBOT, ms, Ps, newton_only.mean) > 1e-8
+    rescued = stalled & (_fixed_point_residual(ROBOT, ms, Ps, g.mean) < 1e-8)
+    assert int(rescued.sum()) >= 3
+    covs = [a.cov.numpy(), b.cov.numpy()]
+    means = [a.mean.numpy(), b.mean.numpy()]
+    for e in rescued.nonzero().flatten().tolist():
+        mu = g.mean[e].numpy()
+        T = [oracle.transport(m[e], mu) for m in means]
+        L = [Tp @ np.linalg.inv(S[e]) @ Tp.T for Tp, S in zip(T, covs)]
+        eta = sum(Lp @ oracle.log(mu, m[e]) for Lp, m in zip(L, means))
+        lam = sum(L)
+        np.testing.assert_allclose(np.linalg.solve(lam, eta), 0.0, atol=1e-8)
+        np.testing.assert_allclose(g.precision[e].numpy(), lam, rtol=1e-8, atol=1e-8 * np.abs(lam).max())

@@ -1,6 +1,8 @@
 """Gaussian products that converge or say why: the damped fixed-point fallback of
 tptorch.gaussian.product where Newton's steps stop shrinking (factors far apart), checked against
-a plain fixed-point iteration written here and run to 1e-13, on both paths (compiled, torch)."""
+a plain fixed-point iteration written here and run to 1e-13, and the continuation across the cut
+locus for correlated factors whose product mean lies beyond one (checked against the continued
+equation written here in numpy), on both paths (compiled, torch)."""
 
 from __future__ import annotations
 

@@ -277,21 +277,23 @@ def product(
     ``max_iter`` (factors far apart, e.g. orientations 2.3–3 rad apart) restart from the first
     mean with the damped fixed-point iteration (the textbook iteration above, its step halved
     while the next step would be more than twice as long), which converges linearly where Newton
-    does not. Where that finds no fixed point either, there usually is none: with positions and
-    orientations strongly correlated, the product's orientation extrapolates (as a Euclidean
-    product of correlated Gaussians may lie outside its factors' means) past angle π from a
-    factor's mean, its cut locus, where that factor's log jumps to the antipodal rotation vector.
-    Newton's iteration then runs from every factor's mean, undamped and with its steps scaled by
-    each of :data:`CONTINUATION_DAMPING`, first on the principal equation (a fixed point found so
-    is returned as such), then on the double cover S^3: the factors' quaternions keep the
-    sign that puts them on the first factor's hemisphere, each S^3 residual is the log of the
-    signed relative quaternion ``μ ⊗ m_p⁻¹`` (angle up to 2π, continuous across angle π), and
-    the same equation is solved with those residuals and transports. A solution with every residual angle below π is a fixed
-    point of the principal equation (returned as such); otherwise the mean (its quaternion's sign
-    being the continued one) and the precision Σ T_p Λ_p T_pᵀ are the continued ones, reported in
-    one warning and counted in ``PRODUCT_STATS.beyond_cut_locus``. Entries where nothing
-    converges (none on the benchmarks' workloads) get the first factor's mean, one warning, and
-    ``PRODUCT_STATS.not_converged``; all fallback entries are counted in :data:`PRODUCT_STATS`. ``iterations=k`` runs exactly k steps on the whole batch (a fixed
+    does not. Where that finds no fixed point either, Newton's iteration runs from every factor's
+    mean, undamped and with its steps scaled by each of :data:`CONTINUATION_DAMPING`, on the same
+    (principal) equation; a fixed point found so is returned as such. Where none is found there
+    usually is none: with positions and orientations strongly correlated, the product's
+    orientation extrapolates (as a Euclidean product of correlated Gaussians may lie outside its
+    factors' means) past angle π from a factor's mean, its cut locus, where that factor's log
+    jumps to the antipodal rotation vector. The same starts and dampings are then tried on the
+    double cover S^3: the factors' quaternions keep the sign that puts them on the first
+    factor's hemisphere, each S^3 residual is the log of the signed relative quaternion
+    ``μ ⊗ m_p⁻¹`` (angle up to 2π, continuous across angle π), and the equation is solved with
+    those residuals and their transports. A solution with every residual angle below π is a
+    principal fixed point (returned as such); otherwise the mean (its quaternion's sign being
+    the continued one) and the precision Σ T_p Λ_p T_pᵀ are the continued ones, reported in one
+    warning and counted in ``PRODUCT_STATS.beyond_cut_locus``. Entries where nothing converges
+    (none on the benchmarks' workloads) get the first factor's mean, one warning, and
+    ``PRODUCT_STATS.not_converged``; all fallback entries are counted in :data:`PRODUCT_STATS`.
+    ``iterations=k`` runs exactly k steps on the whole batch (a fixed
     cost and autograd graph, as planning uses). On flat manifolds one step is exact.
 
     Where no autograd is needed (float64 CPU tensors, no input requiring a gradient) and the
