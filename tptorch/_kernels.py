@@ -13,7 +13,10 @@ This module runs the *same* algorithm one batch entry at a time in compiled code
 stays in registers and cache: the same residuals (log maps), the same derivative (SO(3) Jacobians
 of the log map and of the half-angle transport), the same trust region (rotation steps ≤ π/2) and
 the same stopping rules (step below 0.1·√tol; give up after four steps that do not halve the best
-step). ``tests/test_kernels.py`` checks it against the torch implementation.
+step) and the same fallbacks (damped fixed-point iteration, Newton from every factor's mean with
+damping, then on the logs continued across the cut locus; see :func:`newton_product`).
+``tests/test_kernels.py`` and ``tests/test_product_convergence.py`` check it against the torch
+implementation entry by entry. Large batches run on all numba threads.
 
 The kernels are used only where autograd is not needed (no input requires a gradient, or grad
 mode is off) and for float64 CPU tensors (numba's numpy error model: a division by zero gives
