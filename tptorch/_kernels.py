@@ -36,9 +36,6 @@ try:  # numba is a dependency; the torch path is the fallback if it cannot be im
 
     _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
     _jit_parallel = numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
-    # Small helpers of the product kernel, inlined into their callers in numba's IR: passing
-    # arrays to a function that is not inlined costs atomic reference counts per call.
-    _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     # The product kernel's inner functions allocate nothing: compiled without numba's runtime
     # (NRT), they skip the atomic reference counts on every array argument of every call (most
     # of a Newton step's time otherwise).
@@ -51,7 +48,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
     def _jit(f):
         return f
 
-    _jit_parallel = _jit_inline = _jit_no_nrt = _jit
+    _jit_parallel = _jit_no_nrt = _jit
 
 
 def chunk_count(n: int) -> int:
@@ -120,7 +117,7 @@ def _rotvec_quat(v0, v1, v2):
     return w, s * v0, s * v1, s * v2
 
 
-@_jit_inline
+@_jit_no_nrt
 def _log_transport(mq, p, muq, sign, out, R):
     """``out[0:3]`` = Log(μ ⊗ m_p⁻¹) for the quaternions ``muq (4,)`` and ``mq[p] (4,)``, a world-frame
     rotation vector, and ``R`` = the rotation matrix of Exp(out / 2) (the transport of a tangent
@@ -169,7 +166,7 @@ def _log_transport(mq, p, muq, sign, out, R):
     return c, math.sqrt(sq) / norm
 
 
-@_jit_inline
+@_jit_no_nrt
 def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
     """Jinv = J_l(r)⁻¹ and Jh = J_l(r / 2), the SO(3) left Jacobians (Taylor-safe near 0), with
     cos θ and sin θ taken from the half angle's (1 + cos θ = 2 cos²(θ/2),
@@ -272,7 +269,7 @@ def _flat_cholesky(F, nf, Pl, Lff):
     return True
 
 
-@_jit_inline
+@_jit_no_nrt
 def _cholesky_solve(L, b, off, nf):
     """b[off:off + nf] ← (L Lᵀ)⁻¹ b[off:off + nf] in place."""
     for i in range(nf):
@@ -413,7 +410,7 @@ def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3
     return size
 
 
-@_jit_inline
+@_jit_no_nrt
 def _exp_inplace(muq, muf, step, scale, nf):
     """μ ← exp(μ, scale · step): add on flat coordinates, Exp(step) ⊗ q on S^3."""
     for k in range(nf):
@@ -456,7 +453,7 @@ def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3,
     return False
 
 
-@_jit_inline
+@_jit_no_nrt
 def _start(mq, mf, start, sign, muq, muf, nf):
     for i in range(4):
         muq[i] = sign * mq[start, i]
