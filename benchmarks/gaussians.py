@@ -9,9 +9,9 @@ scenario uses independent, uniformly random frames (world means up to π apart).
 Baseline: the same algorithm (Newton on the product's fixed-point equation) in a plain numpy loop, one configuration at a time (the shape of
 code that evaluates scenes one by one), measured on a subset in the same run.
 
-``products_per_s`` uses the library's default (numba threads: all cores; the product kernel runs
-entries in parallel), ``products_per_s_1_thread`` one numba thread, ``products_per_cpu_s_1_thread``
-the same per second of process CPU time (steadier on a shared machine). ``beyond_cut_locus``:
+``products_per_s``: the library's default (the product kernel on the calling thread;
+``TPTORCH_PARALLEL_PRODUCTS=2`` runs it on two threads), ``products_per_cpu_s`` the same per second
+of process CPU time (steadier on a shared machine). ``beyond_cut_locus``:
 products whose mean lies beyond a factor's cut locus (solved on the continued branch, see
 ``tptorch.gaussian.product``); ``not_converged``: products where nothing converged. Prints one
 JSON line.
@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 
-import numba
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
@@ -156,7 +156,7 @@ def main():
     if args.threads:
         torch.set_num_threads(args.threads)
     result = {"n": args.n, "manifold": str(ROBOT), "torch_threads": torch.get_num_threads(),
-              "numba_threads": numba.get_num_threads()}
+              "product_threads": os.environ.get("TPTORCH_PARALLEL_PRODUCTS", "1") or "1"}
     for scenario in ("disagreeing", "random"):
         local, frames = make_problem(args.n, 0, scenario)
         for g in local:
@@ -174,24 +174,16 @@ def main():
         result[f"{key}beyond_cut_locus"] = PRODUCT_STATS.beyond_cut_locus
         result[f"{key}not_converged"] = PRODUCT_STATS.not_converged
         warnings.simplefilter("ignore")
-        threads = numba.get_num_threads()
-        numba.set_num_threads(1)
-        one, cpu = [], []
+        cpu = []
         for _ in range(args.repeats):
             t, c = time.perf_counter(), time.process_time()
-            batched(local, frames)
-            one.append(time.perf_counter() - t)
-            cpu.append(time.process_time() - c)
-        numba.set_num_threads(threads)
-        for _ in range(args.repeats):
-            t = time.perf_counter()
             p = batched(local, frames)
             times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
         best = min(times)
-        result[f"{key}products_per_s_1_thread"] = round(args.n / min(one))
-        # Per second of this process's CPU time on one thread: less sensitive to other processes
-        # sharing the cores than the wall-clock rates.
-        result[f"{key}products_per_cpu_s_1_thread"] = round(args.n / min(cpu))
+        # Per second of this process's CPU time: less sensitive to other processes sharing the
+        # cores than the wall-clock rate.
+        result[f"{key}products_per_cpu_s"] = round(args.n / min(cpu))
         t = time.perf_counter()
         ref = numpy_loop(local, frames, args.baseline_n)
         loop_s = time.perf_counter() - t

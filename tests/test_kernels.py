@@ -147,3 +147,17 @@ def test_product_log_kernel_equals_torch(manifold, gen, monkeypatch):
         (fast, _), (ref, _) = _both(lambda: manifold.log(a, b), monkeypatch)
         assert fast.shape == ref.shape
         assert torch.allclose(fast, ref, atol=1e-13, rtol=0)
+
+
+def test_parallel_product_kernel_equals_serial(gen, monkeypatch):
+    """TPTORCH_PARALLEL_PRODUCTS=2 runs the product kernel in blocks on numba threads: the same
+    entries, the same results as the serial kernel."""
+    n = 1200
+    gs = [Gaussian(ROBOT, _points(ROBOT, n, gen, 0.3), random_spd(n, 7, gen, 0.05)) for _ in range(2)]
+    assert _kernels.chunk_count(n) == 1
+    serial = product(*gs)
+    monkeypatch.setenv("TPTORCH_PARALLEL_PRODUCTS", "2")
+    assert _kernels.chunk_count(n) > 1 and _kernels.chunk_count(100) == 1
+    parallel = product(*gs)
+    assert torch.equal(serial.mean, parallel.mean)
+    assert torch.equal(serial.precision, parallel.precision)

@@ -16,7 +16,8 @@ the same stopping rules (step below 0.1·√tol; give up after four steps that d
 step) and the same fallbacks (damped fixed-point iteration, Newton from every factor's mean with
 damping, then on the logs continued across the cut locus; see :func:`newton_product`).
 ``tests/test_kernels.py`` and ``tests/test_product_convergence.py`` check it against the torch
-implementation entry by entry. Large batches run on all numba threads.
+implementation entry by entry. Products run on the calling thread unless
+``TPTORCH_PARALLEL_PRODUCTS`` asks for threads (:func:`chunk_count`).
 
 The kernels are used only where autograd is not needed (no input requires a gradient, or grad
 mode is off) and for float64 CPU tensors (numba's numpy error model: a division by zero gives
@@ -52,13 +53,19 @@ except ImportError:  # pragma: no cover - exercised only without numba
 
 
 def chunk_count(n: int) -> int:
-    """Blocks of a batch of ``n`` entries for the parallel kernels: one below 512 entries (thread
-    start-up would dominate), else four per numba thread (``numba.get_num_threads()``: all cores
-    unless ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` says otherwise), so that a few slow
-    entries do not leave a thread idle."""
-    if n < 512:
+    """Blocks of a batch of ``n`` entries for the product kernel: one (the serial kernel, on the
+    calling thread) unless the environment variable ``TPTORCH_PARALLEL_PRODUCTS`` asks for more
+    than one thread and the batch has ≥ 512 entries; then four per thread (at most
+    ``numba.get_num_threads()``), so that a few slow entries do not leave a thread idle. Serial
+    by default: on a shared 2-core machine, merely starting numba's thread pool (its OpenMP
+    workers spin) halved the serial kernel's throughput."""
+    import os
+
+    text = os.environ.get("TPTORCH_PARALLEL_PRODUCTS", "").strip()
+    threads = int(text) if text.isdigit() else 1
+    if n < 512 or threads <= 1:
         return 1
-    return min(n, 4 * numba.get_num_threads())
+    return min(n, 4 * min(threads, numba.get_num_threads()))
 
 
 def usable(*tensors) -> bool:
