@@ -9,13 +9,19 @@ scenario uses independent, uniformly random frames (world means up to π apart).
 Baseline: the same algorithm (Newton on the product's fixed-point equation) in a plain numpy loop, one configuration at a time (the shape of
 code that evaluates scenes one by one), measured on a subset in the same run.
 
-Prints one JSON line.
+``products_per_s``: the library's default (the product kernel on the calling thread;
+``TPTORCH_PARALLEL_PRODUCTS=2`` runs it on two threads), ``products_per_cpu_s`` the same per second
+of process CPU time (steadier on a shared machine). ``beyond_cut_locus``:
+products whose mean lies beyond a factor's cut locus (solved on the continued branch, see
+``tptorch.gaussian.product``); ``not_converged``: products where nothing converged. Prints one
+JSON line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 import warnings
 
@@ -149,7 +155,8 @@ def main():
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    result = {"n": args.n, "manifold": str(ROBOT), "torch_threads": torch.get_num_threads()}
+    result = {"n": args.n, "manifold": str(ROBOT), "torch_threads": torch.get_num_threads(),
+              "product_threads": os.environ.get("TPTORCH_PARALLEL_PRODUCTS", "1") or "1"}
     for scenario in ("disagreeing", "random"):
         local, frames = make_problem(args.n, 0, scenario)
         for g in local:
@@ -161,16 +168,22 @@ def main():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             batched(local, frames)
-        # Entries where Newton stalled and the damped fixed-point iteration took over, and those
-        # where that found no fixed point either.
+        # Entries where Newton stalled and a fallback took over, those solved with a factor's log
+        # continued across its cut locus (no principal fixed point), and those where nothing converged.
         result[f"{key}fallback"] = PRODUCT_STATS.fallback
+        result[f"{key}beyond_cut_locus"] = PRODUCT_STATS.beyond_cut_locus
         result[f"{key}not_converged"] = PRODUCT_STATS.not_converged
         warnings.simplefilter("ignore")
+        cpu = []
         for _ in range(args.repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             p = batched(local, frames)
             times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
         best = min(times)
+        # Per second of this process's CPU time: less sensitive to other processes sharing the
+        # cores than the wall-clock rate.
+        result[f"{key}products_per_cpu_s"] = round(args.n / min(cpu))
         t = time.perf_counter()
         ref = numpy_loop(local, frames, args.baseline_n)
         loop_s = time.perf_counter() - t
