@@ -149,15 +149,38 @@ def test_product_log_kernel_equals_torch(manifold, gen, monkeypatch):
         assert torch.allclose(fast, ref, atol=1e-13, rtol=0)
 
 
-def test_parallel_product_kernel_equals_serial(gen, monkeypatch):
+_PARALLEL_CHECK = """
+import torch
+from tptorch import _kernels
+from tptorch.gaussian import Gaussian, product
+from tptorch.manifolds import ROBOT
+n = 1200
+g = torch.Generator().manual_seed(7)
+def factor():
+    mean = ROBOT.exp(ROBOT.identity((n,), dtype=torch.float64), 0.3 * torch.randn(n, 7, generator=g, dtype=torch.float64))
+    a = torch.randn(n, 7, 7, generator=g, dtype=torch.float64)
+    return Gaussian(ROBOT, mean, 0.05 * (a @ a.transpose(-1, -2) / 7 + torch.eye(7, dtype=torch.float64)))
+gs = [factor(), factor()]
+import os
+os.environ.pop("TPTORCH_PARALLEL_PRODUCTS", None)
+assert _kernels.chunk_count(n) == 1
+serial = product(*gs)
+os.environ["TPTORCH_PARALLEL_PRODUCTS"] = "2"
+assert _kernels.chunk_count(n) > 1 and _kernels.chunk_count(100) == 1
+parallel = product(*gs)
+assert torch.equal(serial.mean, parallel.mean), "means differ"
+assert torch.equal(serial.precision, parallel.precision), "precisions differ"
+print("same")
+"""
+
+
+def test_parallel_product_kernel_equals_serial():
     """TPTORCH_PARALLEL_PRODUCTS=2 runs the product kernel in blocks on numba threads: the same
-    entries, the same results as the serial kernel."""
-    n = 1200
-    gs = [Gaussian(ROBOT, _points(ROBOT, n, gen, 0.3), random_spd(n, 7, gen, 0.05)) for _ in range(2)]
-    assert _kernels.chunk_count(n) == 1
-    serial = product(*gs)
-    monkeypatch.setenv("TPTORCH_PARALLEL_PRODUCTS", "2")
-    assert _kernels.chunk_count(n) > 1 and _kernels.chunk_count(100) == 1
-    parallel = product(*gs)
-    assert torch.equal(serial.mean, parallel.mean)
-    assert torch.equal(serial.precision, parallel.precision)
+    entries, the same results as the serial kernel. In a child process: once numba's thread pool
+    has started it slows every later compiled call of the test process."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _PARALLEL_CHECK], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().endswith("same")
