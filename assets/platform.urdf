@@ -4,7 +4,7 @@
   <link name="platform">
     <contact><lateral_friction value="1"/></contact>
     <inertial><origin xyz="0 0 0"/><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>
-    <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><box size="0.2 0.27 0.05"/></geometry><material name="c"><color rgba="0.55 0.55 0.6 1"/></material></visual>
-    <collision><origin xyz="0 0 0" rpy="0 0 0"/><geometry><box size="0.2 0.27 0.05"/></geometry></collision>
+    <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><box size="0.085 0.085 0.05"/></geometry><material name="c"><color rgba="0.55 0.55 0.6 1"/></material></visual>
+    <collision><origin xyz="0 0 0" rpy="0 0 0"/><geometry><box size="0.085 0.085 0.05"/></geometry></collision>
   </link>
 </robot>

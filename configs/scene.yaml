@@ -45,15 +45,15 @@ objects:                    # by name; shape box | slot | bin | urdf; with `mass
     lateral_friction: 1.0
     pose: [0.5, 0.0, 0.01, 0.0]           # box: its centre
     color: [0.85, 0.35, 0.1, 1.0]
-  platform:                 # static block (a support surface); side grasps are possible at its edge
-    shape: box
-    size: [0.20, 0.27, 0.05]
+  platform:                 # static post (a support surface), narrow enough that a side grasp's hand
+    shape: box              # stays off its top wherever the box lies on it (docs/design.md, "Scene")
+    size: [0.085, 0.085, 0.05]
     lateral_friction: 1.0
-    pose: [0.35, 0.315, 0.025, 0.0]
+    pose: [0.40, -0.30, 0.025, 0.0]
     color: [0.55, 0.55, 0.6, 1.0]
   b1:                       # tight slot for insert: pedestal + U-shaped walls, open towards -x (local)
     shape: slot
-    pose: [0.55, -0.25, 0.05, -0.43]   # centre of the cavity at floor level; yaw = insertion direction
+    pose: [0.55, 0.25, 0.05, 0.43]     # centre of the cavity at floor level; yaw = insertion direction
     inner: [0.045, 0.046]   # depth along the insertion direction, width (3 mm clearance per side)
     wall_height: 0.025
     wall_thickness: 0.01
@@ -62,7 +62,7 @@ objects:                    # by name; shape box | slot | bin | urdf; with `mass
     color: [0.2, 0.45, 0.8, 1.0]
   b2:                       # open bin for drop
     shape: bin
-    pose: [0.30, -0.40, 0.0, 0.0]      # centre of the floor's underside
+    pose: [0.30, 0.40, 0.0, 0.0]       # centre of the floor's underside
     inner: [0.14, 0.14]
     wall_height: 0.05
     wall_thickness: 0.008
@@ -90,8 +90,8 @@ camera:
 demonstrator:
   # Regions the scripted demonstrator draws from: [x_min, x_max], [y_min, y_max].
   table_region: {x: [0.38, 0.60], y: [-0.12, 0.10], yaw: [-0.6, 0.6]}
-  platform_region: {x: [0.32, 0.40], y: [0.25, 0.38], yaw: [-0.6, 0.6]}
-  side_region: {x: [0.30, 0.40], y: [0.209, 0.226], yaw: [1.45, 1.69]}   # at the platform's -y edge, approached along +y
+  platform_region: {x: [0.397, 0.403], y: [-0.31, -0.29], yaw: [-0.2, 0.2]}   # on the post, clear of its rim
+  side_region: {x: [0.397, 0.403], y: [-0.31, -0.29], yaw: [-0.2, 0.2]}       # grasp_side demos: the whole post top
   start_region: {x: [0.30, 0.50], y: [-0.15, 0.15], z: [0.25, 0.40]}
   central_start_region: {x: [0.38, 0.46], y: [-0.06, 0.06], yaw: [-0.6, 0.6]}   # drop starts where grasp_top ends for a box here
   top_grasp_height: 0.006   # top grasp: TCP this far above the box's centre. The fingers' collision

@@ -57,11 +57,11 @@ DEFAULTS: dict[str, Any] = {
     "objects": {
         "o": {"shape": "box", "size": [0.06, 0.04, 0.02], "mass": 0.05, "lateral_friction": 1.0,
               "pose": [0.5, 0.0, 0.01, 0.0], "color": [0.85, 0.35, 0.1, 1.0]},
-        "platform": {"shape": "box", "size": [0.20, 0.27, 0.05], "lateral_friction": 1.0,
-                     "pose": [0.35, 0.315, 0.025, 0.0], "color": [0.55, 0.55, 0.6, 1.0]},
+        "platform": {"shape": "box", "size": [0.085, 0.085, 0.05], "lateral_friction": 1.0,
+                     "pose": [0.40, -0.30, 0.025, 0.0], "color": [0.55, 0.55, 0.6, 1.0]},
         "b1": {
             "shape": "slot",
-            "pose": [0.55, -0.25, 0.05, -0.43],
+            "pose": [0.55, 0.25, 0.05, 0.43],
             "inner": [0.045, 0.046],
             "wall_height": 0.025,
             "wall_thickness": 0.01,
@@ -71,7 +71,7 @@ DEFAULTS: dict[str, Any] = {
         },
         "b2": {
             "shape": "bin",
-            "pose": [0.30, -0.40, 0.0, 0.0],
+            "pose": [0.30, 0.40, 0.0, 0.0],
             "inner": [0.14, 0.14],
             "wall_height": 0.05,
             "wall_thickness": 0.008,
@@ -90,8 +90,8 @@ DEFAULTS: dict[str, Any] = {
     "camera": {"width": 640, "height": 480, "target": [0.4, 0.0, 0.1], "distance": 1.1, "yaw": 50.0, "pitch": -35.0},
     "demonstrator": {
         "table_region": {"x": [0.38, 0.60], "y": [-0.12, 0.10], "yaw": [-0.6, 0.6]},
-        "platform_region": {"x": [0.32, 0.40], "y": [0.25, 0.38], "yaw": [-0.6, 0.6]},
-        "side_region": {"x": [0.30, 0.40], "y": [0.209, 0.226], "yaw": [1.45, 1.69]},
+        "platform_region": {"x": [0.397, 0.403], "y": [-0.31, -0.29], "yaw": [-0.2, 0.2]},
+        "side_region": {"x": [0.397, 0.403], "y": [-0.31, -0.29], "yaw": [-0.2, 0.2]},
         "start_region": {"x": [0.30, 0.50], "y": [-0.15, 0.15], "z": [0.25, 0.40]},
         "central_start_region": {"x": [0.38, 0.46], "y": [-0.06, 0.06], "yaw": [-0.6, 0.6]},
         "top_grasp_height": 0.006,

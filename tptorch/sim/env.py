@@ -64,6 +64,9 @@ OBJECT_NAMES = object_names(DEFAULTS)
 STATIC_NAMES = static_names(DEFAULTS)
 ENVIRONMENT_NAMES = ("table",) + STATIC_NAMES
 SHOULDER = np.array([0.0, 0.0, 0.333])
+#: Height (m) above the table that inverse kinematics wants the elbow's and the wrist's joint
+#: origins (joints 4-6) at when some seed allows it (:meth:`SimEnv.inverse_kinematics`).
+ARM_CLEARANCE = 0.06
 #: Steps between contact queries: 1 = every simulation step (1 ms), so a short impact's peak
 #: (the safety rule of :mod:`tptorch.sim.success` judges peaks) is not missed.
 _CONTACT_EVERY = 1
@@ -406,16 +409,23 @@ class SimEnv:
             )
 
     # ------------------------------------------------------------------------------- IK
-    def inverse_kinematics(self, position, quaternion, seed: np.ndarray | None = None, iterations: int = 300) -> np.ndarray:
-        """Arm joints (7,) placing the TCP at the pose; raises ``ValueError`` if unreachable."""
+    def inverse_kinematics(self, position, quaternion, seed: np.ndarray | None = None, iterations: int = 300,
+                           near: np.ndarray | None = None) -> np.ndarray:
+        """Arm joints (7,) placing the TCP at the pose; raises ``ValueError`` if unreachable.
+
+        The redundant seventh degree of freedom is pulled towards ``near`` (default: the rest
+        posture ``robot.rest_joints``) for the first third of the iterations, then the pose is
+        converged exactly; a solution whose elbow or wrist dips below :data:`ARM_CLEARANCE` is
+        returned only if no seed gives one clear of the table."""
         target_p = np.asarray(position, dtype=np.float64)
         target_q = rot.normalize(np.asarray(quaternion, dtype=np.float64))
         lo, hi = self.kin.lower, self.kin.upper
-        rest = self.gains.rest_joints
+        rest = self.gains.rest_joints if near is None else np.asarray(near, dtype=np.float64)
         seeds = [rest if seed is None else np.asarray(seed, dtype=np.float64)]
         rng = np.random.default_rng(12345)  # fixed: IK must not depend on any caller's randomness
         seeds += [np.clip(rest + rng.normal(0, 0.8, 7), lo, hi) for _ in range(12)]
         best = (np.inf, None)
+        fallback = None
         for q in seeds:
             q = q.copy()
             for it in range(iterations):
@@ -433,9 +443,17 @@ class SimEnv:
             pe = float(np.linalg.norm(target_p - p))
             oe = float(rot.angle_between(quat, target_q))
             if pe < 5e-4 and oe < 5e-3:
-                return q
+                # A branch whose elbow or wrist dips to the table (a low, horizontal hand far from
+                # the rest posture's heading) is kept only if no seed gives one clear of it.
+                if float(self.kin.joint_origins(q)[3:6, 2].min()) >= ARM_CLEARANCE:
+                    return q
+                if fallback is None:
+                    fallback = q
+                continue
             if pe + 0.1 * oe < best[0]:
                 best = (pe + 0.1 * oe, (pe, oe))
+        if fallback is not None:
+            return fallback
         pe, oe = best[1]
         raise ValueError(
             f"robot_state: TCP pose at {np.round(target_p, 4).tolist()} with orientation "
@@ -609,9 +627,9 @@ class SimEnv:
             finite-difference twist.
         check : validate the reference (shape, finite, unit quaternions, within reach).
         posture : the null-space posture (7,) joint angles; ``"auto"`` (default) = the IK
-            solution (nearest the rest posture) of the reference's last pose, which keeps the
-            redundant arm in the branch that suits where the motion ends (for a side grasp, a
-            wrist held above the table); ``"rest"`` = ``robot.rest_joints`` of the config.
+            solution of the reference's last pose nearest the arm's current joints, which keeps
+            the redundant arm on the branch it starts on (for a side grasp from a top-down start,
+            a wrist held above the table); ``"rest"`` = ``robot.rest_joints`` of the config.
 
         Returns
         -------
@@ -682,13 +700,17 @@ class SimEnv:
                 return self.gains
             if posture != "auto":
                 raise ValueError(f"posture: expected 'auto', 'rest' or (7,) joint angles, got {posture!r}")
-            key = tuple(np.round(ref[-1, :7], 9))
+            # The IK solution of the last pose nearest the arm's current joints: the arm stays
+            # on the branch it is on (a side grasp from a top-down start keeps its wrist above
+            # the table instead of swinging over to the branch nearest the rest posture).
+            now = self._current_posture()
+            key = tuple(np.round(ref[-1, :7], 9)) + tuple(np.round(now, 6))
             cache = getattr(self, "_posture_cache", {})
             if key not in cache:
                 try:
-                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7])
+                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7], seed=now, near=now)
                 except ValueError:
-                    cache[key] = self.gains.rest_joints
+                    cache[key] = now
                 self._posture_cache = cache if len(cache) < 256 else {key: cache[key]}
             target = cache[key]
         else:

@@ -167,6 +167,20 @@ class PandaKinematics:
         J[3:] = z
         return p, T[:3, :3], J
 
+    def joint_origins(self, q) -> np.ndarray:
+        """World positions (7, 3) of the seven joints' origins (the elbow is row 3, the wrist rows
+        4-6) for one configuration ``q`` (7,)."""
+        if not hasattr(self, "_pre"):
+            self._compile()
+        q = np.asarray(q, dtype=np.float64)
+        T = np.eye(4)
+        out = np.empty((ARM_DOF, 3))
+        for i, (pre, axis) in enumerate(self._pre):
+            T = T @ pre
+            out[i] = T[:3, 3]
+            T = T @ _axis_rotation(axis, np.array([q[i]]))[0]
+        return out
+
     # -- public --------------------------------------------------------------------------------
     def tcp(self, q, backend: str = "numpy"):
         """TCP pose and Jacobian.
