@@ -76,13 +76,13 @@ def _image_stats(path):
 
 def test_plan_scenes_file_gives_one_line_per_scene(skills_dir, tmp_path, capsys):
     scenes = tmp_path / "scenes.json"
-    scenes.write_text(json.dumps([[0.45, 0.0, 0.01], {"object_pose": [0.36, 0.3, 0.06, 0.4]}]))
+    scenes.write_text(json.dumps([[0.45, 0.0, 0.01], {"object_pose": [0.4, -0.3, 0.06, 0.4]}]))
     rc, lines, err = _plan(capsys, "--task", "configs/tasks/task1.yaml", "--scenes", scenes, "--skills", skills_dir)
     assert rc == 0, err
     assert len(lines) == 2
     # each line is its own scene: the box pose and the state the confidences were computed from
     assert lines[0]["object_pose"][:2] == pytest.approx([0.45, 0.0])
-    assert lines[1]["object_pose"][:2] == pytest.approx([0.36, 0.3])
+    assert lines[1]["object_pose"][:2] == pytest.approx([0.4, -0.3])
     assert lines[1]["object_pose"][3:7] == pytest.approx([math.cos(0.2), 0, 0, math.sin(0.2)], abs=1e-5)
     for line, x in zip(lines, (0.45, 0.36)):
         start = line["candidates"][0]["predicted_states"][0]["objects"]["o"]

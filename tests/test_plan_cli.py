@@ -22,7 +22,7 @@ def _plan(*args):
 
 
 def test_plan_prints_one_json_line_with_the_decision(skills_dir):
-    r = _plan("--task", "configs/tasks/task1.yaml", "--object-pose", "0.36,0.3,0.06", "--skills", str(skills_dir))
+    r = _plan("--task", "configs/tasks/task1.yaml", "--object-pose", "0.4,-0.3,0.06", "--skills", str(skills_dir))
     assert r.returncode == 0, r.stderr
     lines = [l for l in r.stdout.splitlines() if l.strip()]
     assert len(lines) == 1

@@ -23,7 +23,7 @@ def _plan(*args):
 
 
 def test_jsonl_streams_one_line_per_scene_with_the_batched_decisions(skills_dir, tmp_path):
-    poses = [[0.36, 0.3, 0.06], [0.5, 0.0, 0.01, 0.3], [0.45, -0.2, 0.01], [0.4, 0.1, 0.01, -0.5], [0.55, 0.2, 0.01]]
+    poses = [[0.4, -0.3, 0.06], [0.5, 0.0, 0.01, 0.3], [0.45, -0.2, 0.01], [0.4, 0.1, 0.01, -0.5], [0.55, -0.2, 0.01]]
     scenes = tmp_path / "scenes.json"
     scenes.write_text(json.dumps(poses))
     common = ("--task", "configs/tasks/task1.yaml", "--scenes", str(scenes), "--skills", str(skills_dir))

@@ -101,9 +101,9 @@ def test_renamed_paper_scene_has_the_same_geometry():
     ("0.5,0,0.01", None),
     ("0.5,0,0.05", "object 'o' floats 40.0 mm above the table"),
     ("0.5,0,0.0", "object 'o' penetrates the table by 10.0 mm"),
-    ("0.36,0.3,0.06", None),  # on the platform (top at 0.05)
-    ("0.36,0.3,0.03", "object 'o' penetrates 'platform' by 30.0 mm"),  # box z in [0.02, 0.04]: 30 mm to push out on top
-    ("0.36,0.3,0.09", "object 'o' floats 30.0 mm above 'platform'"),
+    ("0.4,-0.3,0.06", None),  # on the platform (top at 0.05)
+    ("0.4,-0.3,0.03", "object 'o' penetrates 'platform' by 30.0 mm"),  # box z in [0.02, 0.04]: 30 mm to push out on top
+    ("0.4,-0.3,0.09", "object 'o' floats 30.0 mm above 'platform'"),
     ("0.3,-0.4,0.015", None),  # on b2's floor (5 mm thick)
     ("0.3,-0.4,0.04", "object 'o' floats 25.0 mm above 'b2'"),
     ("0.5,0,0.0125", None),  # 2.5 mm gap: within the tolerance
@@ -147,10 +147,10 @@ def test_batched_check_names_the_scene():
 
 def test_scenes_file_items():
     cfg = load_scene_config()
-    robot, objects = sc.scenes_from_items(cfg, [[0.5, 0.0, 0.01], {"object_pose": [0.36, 0.3, 0.06, 0.2]},
+    robot, objects = sc.scenes_from_items(cfg, [[0.5, 0.0, 0.01], {"object_pose": [0.4, -0.3, 0.06, 0.2]},
                                                 {"poses": {"o": [0.45, 0.05, 0.01]}, "robot": [0.4, 0, 0.3, 0, 1, 0, 0, 0.04]}])
     assert robot.shape == (3, 8) and objects["o"].shape == (3, 7) and objects["b1"].shape == (3, 7)
-    assert objects["o"][:, 0].tolist() == [0.5, 0.36, 0.45] and robot[2, 7] == 0.04
+    assert objects["o"][:, 0].tolist() == [0.5, 0.4, 0.45] and robot[2, 7] == 0.04
     with pytest.raises(ValueError, match=r"--scenes\[0\]\.poses: unknown object 'cup'"):
         sc.scenes_from_items(cfg, [{"poses": {"cup": [0.5, 0, 0.01]}}])
     with pytest.raises(ValueError, match=r"--scenes\[0\]: unknown key 'pose'"):
@@ -189,7 +189,7 @@ def test_execution_refuses_impossible_scenes_with_the_same_check():
     cfg = load_scene_config()
     demos = data.load(ROOT / "assets" / "demos" / "grasp_top.npz")[:8]
     skill, _ = Skill.fit(SkillSpec("grasp_top", ("o",), (), ("o", "r")), demos, 4)
-    robot, objects = sc.planning_scene(cfg, sc.box_pose(cfg, 0.36, 0.3, z=0.03)[None])
+    robot, objects = sc.planning_scene(cfg, sc.box_pose(cfg, 0.4, -0.3, z=0.03)[None])
     decision = plan_task(Task("t", ("grasp_top",)), {"grasp_top": skill}, robot, objects)  # planning itself does not check
     with pytest.raises(ValueError, match="physically impossible scene: object 'o' penetrates 'platform' by 30.0 mm"):
         execute_plan(decision, 0, {"grasp_top": skill}, cfg)
@@ -204,11 +204,11 @@ def test_simulator_builds_a_renamed_scene_and_checks_by_shape():
 
         env = SimEnv(renamed_config())
     try:
-        robot, objects = env.reset(object_pose=[0.36, 0.3, 0.0])  # x, y, yaw: lying on its support
+        robot, objects = env.reset(object_pose=[0.4, -0.3, 0.0])  # x, y, yaw: lying on its support
         assert set(objects) == set(RENAME.values()) and env.main_object == "parcel"
         assert objects["parcel"][2] == pytest.approx(0.06, abs=2e-3)  # on the shelf (top at 0.05)
         with pytest.raises(ValueError, match="box parcel .* penetrates shelf"):
-            env.reset(object_pose=[0.36, 0.3, 0.03, 0.0])
+            env.reset(object_pose=[0.4, -0.3, 0.03, 0.0])
         from tptorch.sim.success import inside_slot, inside_bin
 
         dock = env.object_pose("dock")

@@ -209,7 +209,7 @@ def test_unreachable_pose_raises(env):
 
 def test_objects_inside_each_other_raise(env):
     with pytest.raises(ValueError, match="object_pose: box o .* penetrates platform"):
-        env.reset(object_pose=[0.35, 0.3, 0.03, 0.0])
+        env.reset(object_pose=[0.40, -0.30, 0.03, 0.0])
     with pytest.raises(ValueError, match="penetrates table"):
         env.reset(object_pose=[0.5, 0.0, -0.005, 0.0])
     with pytest.raises(ValueError, match="penetrates b1"):
@@ -243,7 +243,7 @@ def test_cli_errors_exit_nonzero(tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1].startswith("python -m tptorch.sim.demonstrate: error: skill: unknown skill 'juggle'")
-    cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "grasp_top", "--num", "1", "--out", str(tmp_path), "--object-pose", "0.35,0.3,0.03"]
+    cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "grasp_top", "--num", "1", "--out", str(tmp_path), "--object-pose", "0.40,-0.30,0.03"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2 and "penetrates platform" in r.stderr
     assert not list(tmp_path.glob("*.npz"))

@@ -28,7 +28,36 @@ def test_top_grasp_lifts_the_box(env):
     assert result.rms_position_error < 0.005  # tracking ~2 mm RMS
 
 
-SIDE_BOX = [0.35, 0.215, 0.06, math.pi / 2]  # at the platform's -y edge, approached along +y
+SIDE_BOX = [0.40, -0.30, 0.06, 0.0]  # the centre of the platform post, heading 0 (approached along +x)
+
+
+def _post_corners(env, yaw):
+    """Box positions at the extremes of the platform post's top where a box at ``yaw`` still rests
+    on it (its footprint 5 mm inside the rim, as the sweeps draw them)."""
+    import torch
+
+    from tptorch.experiments.scenes import rests_on_one_surface
+
+    p = env.config["objects"]["platform"]
+    (px, py), (sx, sy) = p["pose"][:2], p["size"][:2]
+    X, Y = np.meshgrid(np.linspace(px - sx / 2, px + sx / 2, 171), np.linspace(py - sy / 2, py + sy / 2, 171), indexing="ij")
+    X, Y = X.ravel(), Y.ravel()
+    ok = rests_on_one_surface(env.config, torch.tensor(X), torch.tensor(Y), yaw).numpy()
+    X, Y = X[ok], Y[ok]
+    return [(X.min(), Y.min()), (X.max(), Y.max())] if yaw >= 0 else [(X.max(), Y.min()), (X.min(), Y.max())]
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.2, -0.2])
+def test_side_grasp_succeeds_safely_anywhere_on_the_platform(env, yaw):
+    # Two opposite extremes of the post's top per heading (the demonstrated range's ends and 0):
+    # the hand body stays off the post, nothing but the fingers touches anything.
+    dm = Demonstrator(env)
+    top = env.support_height(*SIDE_BOX[:2])
+    for x, y in _post_corners(env, yaw):
+        box = [float(x), float(y), top + env.box_size[2] / 2, yaw]
+        _, ok, res = dm.attempt("grasp_side", seed=0, index=1, object_pose=box)
+        assert ok.success and not ok.collision, (box, ok.reason)
+        assert not res.environment_contacts(), (box, res.environment_contacts())
 
 
 def test_side_grasp_on_platform_succeeds_and_on_table_fails_by_contact(env):
@@ -148,7 +177,7 @@ def test_poses_left_out_of_the_sweep_do_not_rest_in_physics(env):
     from tptorch.experiments.scenes import load_config, rests_on_one_surface
 
     config = load_config(ROOT / "configs" / "scene.yaml")
-    for x, y, expect in [(0.40, 0.217, True), (0.55, 0.0, True), (0.45, 0.217, False), (0.46, 0.217, False)]:
+    for x, y, expect in [(0.40, -0.30, True), (0.55, 0.0, True), (0.4425, -0.30, False), (0.4525, -0.30, False)]:
         assert bool(rests_on_one_surface(config, x, y)) == expect, (x, y)
         start = env.box_pose_on_support(x, y)
         env.reset(object_pose=[x, y, 0.0], settle_s=1.5, check_overlap=False)

@@ -25,11 +25,13 @@ from ..validation import atomic_write, write_json
 from .scenes import box_pose, planning_scene, resting_projection, static_names, support_footprints
 
 #: The paper's five initial box positions (Table 1); z is replaced by the support height here.
-PAPER_POSES = [(0.5, 0.0), (0.6, 0.1), (0.3, -0.08), (0.4, 0.3), (0.3, 0.4)]
+#: Our scene is the paper's mirrored about the x-z plane (the platform at -y, docs/design.md,
+#: "Scene"), so are its poses: (0.4, -0.3) lies on the platform post.
+PAPER_POSES = [(0.5, 0.0), (0.6, -0.1), (0.3, 0.08), (0.4, -0.3), (0.3, -0.4)]
 TASK_FILES = {"task1": "configs/tasks/task1.yaml", "task2": "configs/tasks/task2.yaml"}
 #: Heatmap area (m): covers the table in front of the robot and the platform.
 HEATMAP_X = (0.25, 0.70)
-HEATMAP_Y = (-0.25, 0.45)
+HEATMAP_Y = (-0.40, 0.25)
 
 
 def _tasks() -> dict[str, Task]:
@@ -128,6 +130,13 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
     out_dir = Path(out_dir) / "figures"
     out_dir.mkdir(parents=True, exist_ok=True)
     result = {"grid": grid, "cells": grid * grid, "coarse_cells": int(coarse_idx.numel())}
+    from .scenes import rests_on_one_surface, support_height
+
+    px, py = poses[:, 0], poses[:, 1]
+    rests = rests_on_one_surface(config, px, py)
+    raised = support_height(config, px, py) > 0
+    on_support = {"platform": rests & raised, "table": rests & ~raised}
+    result.update({f"{k}_cells": int(v.sum()) for k, v in on_support.items()})
     maps = {}
     t_all = time.perf_counter()
     for key, task in tasks.items():
@@ -149,6 +158,8 @@ def heatmaps(skills: Mapping, config: Mapping, *, grid: int = 50, out_dir="outpu
         maps[key] = {"ri": ri.reshape(grid, grid).numpy(), "c_a": c_a.reshape(grid, grid).numpy(),
                      "c_alt": c_alt.reshape(grid, grid).numpy(), "d": d.reshape(grid, grid, 4).numpy()}
         result[f"{key}_fraction_alternative_chosen"] = float((ri > 1).double().mean())
+        for where, cells in on_support.items():  # cells where the box rests on the platform / table
+            result[f"{key}_fraction_alternative_chosen_{where}"] = float((ri > 1)[cells].double().mean()) if bool(cells.any()) else None
     result["total_s"] = time.perf_counter() - t_all
     npz = out_dir / "fig3_heatmaps.npz"
     atomic_write(npz, lambda tmp: np.savez_compressed(tmp, x=xs.numpy(), y=ys.numpy(),

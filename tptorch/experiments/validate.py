@@ -10,8 +10,9 @@ a JSON file. Episodes run in parallel worker processes with a progress bar.
     python -m tptorch.experiments.validate --skills outputs/skills --grid 5x4 --workers 2
     python -m tptorch.experiments.validate --poses random --n 100 --seed 1 --calibrate   # held-out sweep
 
-``--poses random`` draws box poses uniformly over the sweep area (table and platform) with
-headings uniform over the demonstrated range of the box's support (:func:`random_poses`).
+``--poses random`` draws box poses uniformly over the table part of the sweep area and, for a
+fixed share of them, the platform's top, with headings uniform over the demonstrated range of the
+box's support (:func:`random_poses`).
 ``--calibrate`` fits the confidence → success-probability map on the sweep's episodes and stores
 it with the library (``<skills>/calibration.json``, :mod:`tptorch.calibration`); without it, a
 stored map is scored on the sweep (Brier score against the base-rate predictor) and drawn in a
@@ -21,6 +22,7 @@ reliability diagram. ``--compare-robust`` also executes a' at the largest-margin
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -35,9 +37,17 @@ from ..validation import atomic_write, json_text, write_json
 from ..planning.free_parameters import vector_from_pose
 
 TASK_FILES = {"task1": "configs/tasks/task1.yaml", "task2": "configs/tasks/task2.yaml"}
-#: Sweep area (m): the table in front of the robot and the platform.
+#: Table part of the sweep area (m): in front of the robot, around the demonstrated table region.
+#: Poses on a support (the platform post) are drawn on its top (:func:`random_poses`, :func:`grid_poses`).
 SWEEP_X = (0.30, 0.60)
-SWEEP_Y = (-0.15, 0.40)
+SWEEP_Y = (-0.15, 0.15)
+#: Share of random poses drawn on the supports' tops. The platform is a post barely larger than
+#: the box (docs/design.md, "Scene"), so an area-uniform draw over table and platform would
+#: almost never land on it.
+PLATFORM_SHARE = 0.3
+#: Clearance (m) the open fingers of a top grasp keep from every object but the box's support
+#: for a random table pose (:func:`fingers_clear`).
+FINGER_CLEARANCE = 0.005
 
 _worker: dict = {}
 
@@ -99,41 +109,99 @@ def roc_auc(scores, labels) -> Optional[float]:
 
 
 def grid_poses(config, nx: int, ny: int) -> tuple[torch.Tensor, list]:
-    """Box poses (N, 7) on an ``nx × ny`` grid over the sweep area, and the grid points left out
-    because the box would straddle the platform's rim (:func:`~.scenes.rests_on_one_surface`)."""
-    from .scenes import box_pose, rests_on_one_surface
+    """Box poses (N, 7), heading 0: an ``nx × ny`` grid over the table part of the sweep area
+    (:data:`SWEEP_X` × :data:`SWEEP_Y`) and the centre of every support's top (the platform), and
+    the grid points left out because the box would straddle a support's rim
+    (:func:`~.scenes.rests_on_one_surface`)."""
+    from .scenes import box_pose, rests_on_one_surface, supports
 
     xs = torch.linspace(*SWEEP_X, nx, dtype=torch.float64)
     ys = torch.linspace(*SWEEP_Y, ny, dtype=torch.float64)
     X, Y = (t.reshape(-1) for t in torch.meshgrid(xs, ys, indexing="ij"))
+    centres = torch.tensor([[cx, cy] for _n, cx, cy, *_ in supports(config)], dtype=torch.float64).reshape(-1, 2)
+    X, Y = torch.cat([X, centres[:, 0]]), torch.cat([Y, centres[:, 1]])
     ok = rests_on_one_surface(config, X, Y)
     skipped = [[round(float(a), 3), round(float(b), 3)] for a, b in zip(X[~ok], Y[~ok])]
     return box_pose(config, X[ok], Y[ok]), skipped
 
 
+def _rectangles_overlap(a, b) -> bool:
+    """Whether two convex quadrilaterals (4, 2) overlap (separating-axis test on their edges)."""
+    for poly in (a, b):
+        for k in range(4):
+            e = poly[(k + 1) % 4] - poly[k]
+            n = np.array([-e[1], e[0]])
+            pa, pb = a @ n, b @ n
+            if pa.max() < pb.min() or pb.max() < pa.min():
+                return False
+    return True
+
+
+def fingers_clear(config, x, y, yaw, clearance: float = FINGER_CLEARANCE) -> torch.Tensor:
+    """Whether the open fingers of a top grasp of the box at (x, y, yaw) stay ``clearance`` clear
+    of every static object other than the box's support, in plan view (elementwise → bool).
+
+    The fingers straddle the box across its heading: a rectangle ``max_opening / 2 +
+    FINGER_WIDTH`` either side of the box's centre line and ``FINGER_HALF_THICKNESS`` along it.
+    Where it overlaps another object (b1's walls, the platform post next to a table pose), the
+    hand lands on that object; no skill's frames include it, so no confidence can see it."""
+    from ..sim.assets import FINGER_HALF_THICKNESS, FINGER_WIDTH
+    from .scenes import footprints, support_height, supports
+
+    x, y, yaw = (torch.as_tensor(v, dtype=torch.float64) for v in (x, y, yaw))
+    x, y, yaw = torch.broadcast_tensors(x, y, yaw)
+    across = float(config["gripper"]["max_opening"]) / 2 + FINGER_WIDTH + clearance
+    along = FINGER_HALF_THICKNESS + clearance
+    others = footprints(config)
+    tops = {name: top for name, _cx, _cy, top, *_ in supports(config)}
+    under = support_height(config, x, y)
+    out = torch.ones_like(x, dtype=torch.bool)
+    local = np.array([[-along, -across], [along, -across], [along, across], [-along, across]])
+    for i in range(x.numel()):
+        c, s = math.cos(float(yaw.reshape(-1)[i])), math.sin(float(yaw.reshape(-1)[i]))
+        fingers = local @ np.array([[c, s], [-s, c]]) + np.array([float(x.reshape(-1)[i]), float(y.reshape(-1)[i])])
+        for name, poly in others.items():
+            if name in tops and abs(tops[name] - float(under.reshape(-1)[i])) < 1e-9:
+                continue  # the support the box lies on
+            if _rectangles_overlap(fingers, poly):
+                out.view(-1)[i] = False
+                break
+    return out
+
+
 def random_poses(config, n: int, seed: int) -> torch.Tensor:
-    """``n`` box poses (n, 7) drawn uniformly over the sweep area (x in :data:`SWEEP_X`, y up to
-    the platform's far rim), each with a heading uniform over the demonstrator's range for the
-    support it lands on (``table_region`` / ``platform_region`` yaw), kept only where the box rests
-    on one surface (rejection sampling, so area-uniform over table and platform)."""
+    """``n`` box poses (n, 7): a share :data:`PLATFORM_SHARE` (in expectation) uniform over the
+    supports' tops (the platform post), the rest uniform over the table part of the sweep area
+    (:data:`SWEEP_X` × :data:`SWEEP_Y`), each with a heading uniform over the demonstrator's range
+    for its support (``platform_region`` / ``table_region`` yaw). Kept only where the box rests on
+    one surface and, for table poses, where a top grasp's open fingers stay clear of every other
+    object (:func:`fingers_clear`): rejection sampling, so area-uniform within each support."""
     from .scenes import box_pose, rests_on_one_surface, support_footprints, support_height
 
     if n < 1:
         raise ValueError(f"--n: expected a positive number of poses, got {n}")
     g = torch.Generator().manual_seed(int(seed))
     demo = config["demonstrator"]
-    rims = [float(fp[:, 1].max()) for fp in support_footprints(config).values()]
-    y_hi = max([SWEEP_Y[1], *rims])  # up to the far rim of the supports (the platform)
+    tops = list(support_footprints(config).values())
     xs, ys, yaws = [], [], []
     while len(xs) < n:
-        u = torch.rand(4 * n, 3, generator=g, dtype=torch.float64)
+        u = torch.rand(4 * n, 4, generator=g, dtype=torch.float64)
         x = SWEEP_X[0] + u[:, 0] * (SWEEP_X[1] - SWEEP_X[0])
-        y = SWEEP_Y[0] + u[:, 1] * (y_hi - SWEEP_Y[0])
+        y = SWEEP_Y[0] + u[:, 1] * (SWEEP_Y[1] - SWEEP_Y[0])
+        if tops:  # a support's bounding box (the first support's, when there are several)
+            fp = torch.as_tensor(np.asarray(tops[0]), dtype=torch.float64)
+            lo, hi = fp.min(0).values, fp.max(0).values
+            on = u[:, 3] < PLATFORM_SHARE
+            x = torch.where(on, lo[0] + u[:, 0] * (hi[0] - lo[0]), x)
+            y = torch.where(on, lo[1] + u[:, 1] * (hi[1] - lo[1]), y)
+        else:
+            on = torch.zeros_like(x, dtype=torch.bool)
         on_platform = support_height(config, x, y) > 0
-        lo = torch.where(on_platform, float(demo["platform_region"]["yaw"][0]), float(demo["table_region"]["yaw"][0]))
-        hi = torch.where(on_platform, float(demo["platform_region"]["yaw"][1]), float(demo["table_region"]["yaw"][1]))
-        yaw = lo + u[:, 2] * (hi - lo)
-        ok = rests_on_one_surface(config, x, y, yaw)
+        lo_yaw = torch.where(on_platform, float(demo["platform_region"]["yaw"][0]), float(demo["table_region"]["yaw"][0]))
+        hi_yaw = torch.where(on_platform, float(demo["platform_region"]["yaw"][1]), float(demo["table_region"]["yaw"][1]))
+        yaw = lo_yaw + u[:, 2] * (hi_yaw - lo_yaw)
+        ok = rests_on_one_surface(config, x, y, yaw) & (on == on_platform)
+        ok &= on_platform | fingers_clear(config, x, y, yaw)
         xs += x[ok].tolist()
         ys += y[ok].tolist()
         yaws += yaw[ok].tolist()
@@ -347,8 +415,8 @@ def _plot(table, config, path) -> None:
             ax.set_xlabel("box x (m)")
             ax.set_ylabel("box y (m)")
             ax.set_aspect("equal")
-            ax.set_xlim(SWEEP_X[0] - 0.05, SWEEP_X[1] + 0.05)
-            ax.set_ylim(SWEEP_Y[0] - 0.05, SWEEP_Y[1] + 0.05)
+            ax.set_xlim(min(SWEEP_X[0], xy[:, 0].min()) - 0.05, max(SWEEP_X[1], xy[:, 0].max()) + 0.05)
+            ax.set_ylim(min(SWEEP_Y[0], xy[:, 1].min()) - 0.05, max(SWEEP_Y[1], xy[:, 1].max()) + 0.05)
     # One legend for all panels, below them (inside a panel it hides the poses near its rim).
     from matplotlib.lines import Line2D
 

@@ -15,6 +15,11 @@ from typing import Any
 from .config import load_scene_config
 
 
+#: Panda finger geometry (m), measured on PyBullet's collision meshes: a finger's extent beyond its
+#: inner pad along the direction the fingers move, and its half thickness along the hand's x axis.
+FINGER_WIDTH = 0.012
+FINGER_HALF_THICKNESS = 0.0105
+
 def _box_xml(lo, hi, color: str) -> str:
     size = " ".join(f"{h - l:.6g}" for l, h in zip(lo, hi))
     centre = " ".join(f"{(h + l) / 2:.6g}" for l, h in zip(lo, hi))

@@ -51,7 +51,7 @@ def _import_pybullet():
 pb, pybullet_data, bullet_client = _import_pybullet()
 
 from . import rotations as rot
-from .assets import write_scene_urdfs
+from .assets import FINGER_HALF_THICKNESS, FINGER_WIDTH, write_scene_urdfs
 from .config import DEFAULTS, load_scene_config, main_object, movable_names, object_names, static_names
 from .controller import ImpedanceGains, densify, impedance_torques, impedance_torques_single
 from .kinematics import PandaKinematics
@@ -927,12 +927,9 @@ TIP_OFFSET = 0.007
 #: Distance from the TCP to the lowest point of the fingers' collision meshes along the hand's z
 #: axis (m), measured in PyBullet (closest points of a top-down hand to the table).
 FINGER_REACH = 0.00825
-#: Extent of a finger's collision mesh beyond its inner pad along the direction the fingers move
-#: (m), and from the TCP back towards the hand (m): bounds for :meth:`SimEnv.finger_low_offset`.
-FINGER_WIDTH = 0.012
+#: From the TCP back towards the hand (m): with FINGER_WIDTH and FINGER_HALF_THICKNESS
+#: (:mod:`tptorch.sim.assets`, PyBullet-free for planning), bounds for :meth:`SimEnv.finger_low_offset`.
 FINGER_LENGTH = 0.055
-#: Half thickness of a finger along the hand's x axis (m).
-FINGER_HALF_THICKNESS = 0.0105
 
 
 def side_tcp_height(pitch: float, clearance: float = 0.002) -> float:
