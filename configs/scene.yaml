@@ -98,7 +98,7 @@ demonstrator:
                             # meshes reach 8.25 mm past the TCP, so a box lying on a surface is
                             # gripped with its fingertips 7.75 mm clear of that surface
   side_pitch: 0.07          # side grasp: approach pitched down by this angle
-  side_grip_depth: 0.015    # side grasp: fingertips this far past the box's rear face
+  side_grip_depth: 0.010    # side grasp: fingertips this far past the box's rear face (in b1 they stop 8 mm short of its mouth)
   noise: 0.002              # amplitude of smooth path noise (m)
   dwell: [0.4, 0.6]         # s: pause after the gripper closed (grasps) / opened (translate, insert, drop)
   max_attempts_factor: 4    # give up after num x this many attempts

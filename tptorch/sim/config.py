@@ -96,7 +96,7 @@ DEFAULTS: dict[str, Any] = {
         "central_start_region": {"x": [0.38, 0.46], "y": [-0.06, 0.06], "yaw": [-0.6, 0.6]},
         "top_grasp_height": 0.006,
         "side_pitch": 0.07,
-        "side_grip_depth": 0.015,
+        "side_grip_depth": 0.010,
         "noise": 0.002,
         "dwell": [0.4, 0.6],
         "max_attempts_factor": 4,

@@ -277,8 +277,12 @@ class Demonstrator:
             pre = grasp - a * (0.08 + 0.01 * off[0])
             above = pre + np.array([0.0, 0.0, 0.07 + 0.02 * off[1]]) + 0.01 * off[2] * np.array([-a[1], a[0], 0])
             lift = grasp + np.array([0.0, 0.0, 0.08 + 0.02 * off[3]])
+            # The hand is turned sideways up high first (at least 25 cm above the table), where
+            # the wrist has room to roll; turning it on the way down swings the wrist into the table.
+            turn = np.array([robot[0], robot[1], max(float(robot[2]), 0.25 + 0.02 * off[4])])
             return [
-                Waypoint(above, q, OPEN, reach(0, 2.0, above)),
+                Waypoint(turn, q, OPEN, dur(5, 1.4)),
+                Waypoint(above, q, OPEN, reach(0, 1.6, above)),
                 Waypoint(pre, q, OPEN, dur(1, 1.0), precise=True),
                 Waypoint(grasp, q, OPEN, dur(2, 1.2), precise=True),
                 Waypoint(grasp, q, 0.0, dur(3, 0.5), precise=True),

@@ -67,6 +67,10 @@ SHOULDER = np.array([0.0, 0.0, 0.333])
 #: Height (m) above the table that inverse kinematics wants the elbow's and the wrist's joint
 #: origins (joints 4-6) at when some seed allows it (:meth:`SimEnv.inverse_kinematics`).
 ARM_CLEARANCE = 0.06
+#: Null-space posture family for a sideways hand (side grasps, insert): the arm as for a top-down
+#: grasp with the wrist rolled (joints 5 and 7 about ±2 rad), so the wrist stays above the hand;
+#: joint 1 is added the target's bearing from the base (:meth:`SimEnv.track`, ``posture="auto"``).
+SIDE_POSTURE = (-0.1, 0.4, -0.3, -2.6, 2.1, 1.6, -2.1)
 #: Steps between contact queries: 1 = every simulation step (1 ms), so a short impact's peak
 #: (the safety rule of :mod:`tptorch.sim.success` judges peaks) is not missed.
 _CONTACT_EVERY = 1
@@ -416,7 +420,9 @@ class SimEnv:
         The redundant seventh degree of freedom is pulled towards ``near`` (default: the rest
         posture ``robot.rest_joints``) for the first third of the iterations, then the pose is
         converged exactly; a solution whose elbow or wrist dips below :data:`ARM_CLEARANCE` is
-        returned only if no seed gives one clear of the table."""
+        returned only if no seed gives one clear of the table. Without ``near`` the first clear
+        solution is returned; with it, every seed is tried and the clear solution whose elbow and
+        wrist (joint origins 3-7) move least from their places at ``near`` wins."""
         target_p = np.asarray(position, dtype=np.float64)
         target_q = rot.normalize(np.asarray(quaternion, dtype=np.float64))
         lo, hi = self.kin.lower, self.kin.upper
@@ -425,7 +431,8 @@ class SimEnv:
         rng = np.random.default_rng(12345)  # fixed: IK must not depend on any caller's randomness
         seeds += [np.clip(rest + rng.normal(0, 0.8, 7), lo, hi) for _ in range(12)]
         best = (np.inf, None)
-        fallback = None
+        fallback, fallback_rank = None, None
+        near_origins = None if near is None else self.kin.joint_origins(rest)[2:]
         for q in seeds:
             q = q.copy()
             for it in range(iterations):
@@ -445,10 +452,22 @@ class SimEnv:
             if pe < 5e-4 and oe < 5e-3:
                 # A branch whose elbow or wrist dips to the table (a low, horizontal hand far from
                 # the rest posture's heading) is kept only if no seed gives one clear of it.
-                if float(self.kin.joint_origins(q)[3:6, 2].min()) >= ARM_CLEARANCE:
-                    return q
-                if fallback is None:
-                    fallback = q
+                # clear: elbow and wrist above ARM_CLEARANCE, and the wrist not below the TCP
+                # (for a sideways hand: the wrist held above it, not hanging towards the table)
+                z = self.kin.joint_origins(q)[:, 2]
+                clear = float(z[3:6].min()) >= ARM_CLEARANCE and float(z[4:6].min()) >= float(target_p[2])
+                if near is None:
+                    if clear:
+                        return q
+                    if fallback is None:
+                        fallback = q
+                    continue
+                # near given: of all seeds' solutions, the clear one whose elbow and wrist move
+                # least from where they are at ``near`` (a wrist roll rather than an arm swing)
+                moved = np.linalg.norm(self.kin.joint_origins(q)[2:] - near_origins, axis=1).max()
+                rank = (not clear, float(moved))
+                if fallback is None or rank < fallback_rank:
+                    fallback, fallback_rank = q, rank
                 continue
             if pe + 0.1 * oe < best[0]:
                 best = (pe + 0.1 * oe, (pe, oe))
@@ -704,11 +723,16 @@ class SimEnv:
             # on the branch it is on (a side grasp from a top-down start keeps its wrist above
             # the table instead of swinging over to the branch nearest the rest posture).
             now = self._current_posture()
-            key = tuple(np.round(ref[-1, :7], 9)) + tuple(np.round(now, 6))
+            near = now
+            if abs(float(rot.rotate(ref[-1, 3:7], [0.0, 0.0, 1.0])[2])) < 0.5:
+                # a sideways hand: the wrist-roll family (wrist above the hand), turned to the target
+                near = np.array(SIDE_POSTURE, dtype=np.float64)
+                near[0] += math.atan2(float(ref[-1, 1]), float(ref[-1, 0]))
+            key = tuple(np.round(ref[-1, :7], 9)) + tuple(np.round(near, 6))
             cache = getattr(self, "_posture_cache", {})
             if key not in cache:
                 try:
-                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7], seed=now, near=now)
+                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7], seed=near, near=near)
                 except ValueError:
                     cache[key] = now
                 self._posture_cache = cache if len(cache) < 256 else {key: cache[key]}
