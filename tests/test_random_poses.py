@@ -1,4 +1,4 @@
-"""Held-out sweep poses: uniform over table and platform, headings over the demonstrated range."""
+"""Held-out sweep poses: uniform over the table and the platform post, headings over the demonstrated range."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from tptorch.experiments.scenes import load_config, rests_on_one_surface, support_height
-from tptorch.experiments.validate import SWEEP_X, SWEEP_Y, random_poses
+from tptorch.experiments.validate import PLATFORM_SHARE, SWEEP_X, SWEEP_Y, fingers_clear, random_poses
 from tptorch.planning import vector_from_pose
 
 
@@ -16,33 +16,49 @@ def config():
 
 
 def test_random_poses_cover_table_and_platform_uniformly(config):
-    poses = random_poses(config, 3000, seed=3)
-    assert poses.shape == (3000, 7)
+    n = 1500
+    poses = random_poses(config, n, seed=3)
+    assert poses.shape == (n, 7)
     torch.testing.assert_close(random_poses(config, 50, seed=3), poses[:50])  # seeded, prefix-stable
     assert not torch.equal(random_poses(config, 50, seed=4), poses[:50])
     v = vector_from_pose(poses)
     x, y, z, yaw = v.unbind(-1)
-    assert bool(((x >= SWEEP_X[0]) & (x <= SWEEP_X[1]) & (y >= SWEEP_Y[0])).all())
     assert bool(rests_on_one_surface(config, x, y, yaw).all())
     top = support_height(config, x, y)
     half = config["objects"]["o"]["size"][2] / 2
     torch.testing.assert_close(z, top + half)
-    demo = config["demonstrator"]
     on = top > 0
+    # table poses in the sweep area, a top grasp's fingers clear of b1 and the post
+    assert bool(((x[~on] >= SWEEP_X[0]) & (x[~on] <= SWEEP_X[1]) & (y[~on] >= SWEEP_Y[0]) & (y[~on] <= SWEEP_Y[1])).all())
+    assert bool(fingers_clear(config, x[~on], y[~on], yaw[~on]).all())
+    # the platform's share: PLATFORM_SHARE up to binomial noise (4 standard deviations)
+    sd = (PLATFORM_SHARE * (1 - PLATFORM_SHARE) / n) ** 0.5
+    assert float(on.double().mean()) == pytest.approx(PLATFORM_SHARE, abs=4 * sd)
+    demo = config["demonstrator"]
     for mask, region in ((on, "platform_region"), (~on, "table_region")):
         lo, hi = demo[region]["yaw"]
         assert bool(((yaw[mask] >= lo - 1e-9) & (yaw[mask] <= hi + 1e-9)).all())
         # uniform heading: mean in the middle of the range, std (hi − lo)/√12
-        assert float(yaw[mask].mean()) == pytest.approx((lo + hi) / 2, abs=0.05)
+        assert float(yaw[mask].mean()) == pytest.approx((lo + hi) / 2, abs=0.05 * (hi - lo) / 1.2)
         assert float(yaw[mask].std()) == pytest.approx((hi - lo) / 12**0.5, rel=0.08)
-    # area-uniform: the platform's share matches the share of admissible cells of a fine grid
+    # uniform over the table: the mean position over the admissible cells of a fine grid
     # (heading 0; the admissible area changes little with heading at this box size)
-    y_hi = float(y.max())
-    gx, gy = torch.meshgrid(torch.linspace(*SWEEP_X, 200, dtype=torch.float64),
-                            torch.linspace(SWEEP_Y[0], y_hi, 200, dtype=torch.float64), indexing="ij")
+    gx, gy = torch.meshgrid(torch.linspace(*SWEEP_X, 120, dtype=torch.float64),
+                            torch.linspace(*SWEEP_Y, 120, dtype=torch.float64), indexing="ij")
     gx, gy = gx.reshape(-1), gy.reshape(-1)
-    ok = rests_on_one_surface(config, gx, gy)
-    share = float((support_height(config, gx, gy)[ok] > 0).double().mean())
-    assert float(on.double().mean()) == pytest.approx(share, abs=0.04)
+    ok = rests_on_one_surface(config, gx, gy) & (support_height(config, gx, gy) == 0)
+    ok &= fingers_clear(config, gx, gy, torch.zeros_like(gx))
+    assert float(x[~on].mean()) == pytest.approx(float(gx[ok].mean()), abs=0.01)
+    assert float(y[~on].mean()) == pytest.approx(float(gy[ok].mean()), abs=0.01)
     with pytest.raises(ValueError, match="--n"):
         random_poses(config, 0, seed=0)
+
+
+def test_fingers_clear_of_b1_and_the_post(config):
+    # Next to b1 (at (0.55, 0.25), turned 0.43) a top grasp's open fingers, which straddle the
+    # box across its heading, reach its wall; a few cm further away they do not.
+    assert not bool(fingers_clear(config, 0.53, 0.16, 0.0))
+    assert bool(fingers_clear(config, 0.45, 0.05, 0.0))
+    # On the table right beside the post: fingers on the post's side; on the post itself: clear.
+    assert not bool(fingers_clear(config, 0.40, -0.215, 0.0))
+    assert bool(fingers_clear(config, 0.40, -0.30, 0.0))

@@ -170,43 +170,47 @@ def fingers_clear(config, x, y, yaw, clearance: float = FINGER_CLEARANCE) -> tor
 
 
 def random_poses(config, n: int, seed: int) -> torch.Tensor:
-    """``n`` box poses (n, 7): a share :data:`PLATFORM_SHARE` (in expectation) uniform over the
-    supports' tops (the platform post), the rest uniform over the table part of the sweep area
-    (:data:`SWEEP_X` × :data:`SWEEP_Y`), each with a heading uniform over the demonstrator's range
-    for its support (``platform_region`` / ``table_region`` yaw). Kept only where the box rests on
-    one surface and, for table poses, where a top grasp's open fingers stay clear of every other
-    object (:func:`fingers_clear`): rejection sampling, so area-uniform within each support."""
+    """``n`` box poses (n, 7). Each pose lies on a support's top (the platform post) with
+    probability :data:`PLATFORM_SHARE`, else on the table part of the sweep area
+    (:data:`SWEEP_X` × :data:`SWEEP_Y`), with a heading uniform over the demonstrator's range for
+    its support (``platform_region`` / ``table_region`` yaw) and then a position uniform over where
+    the box at that heading rests on that one surface (rejection sampling,
+    :func:`~.scenes.rests_on_one_surface`). A table
+    pose is also kept only where a top grasp's open fingers stay clear of every other object
+    (:func:`fingers_clear`). Seeded and prefix-stable (the first k of n poses are the k poses)."""
     from .scenes import box_pose, rests_on_one_surface, support_footprints, support_height
 
     if n < 1:
         raise ValueError(f"--n: expected a positive number of poses, got {n}")
     g = torch.Generator().manual_seed(int(seed))
     demo = config["demonstrator"]
-    tops = list(support_footprints(config).values())
-    xs, ys, yaws = [], [], []
-    while len(xs) < n:
-        u = torch.rand(4 * n, 4, generator=g, dtype=torch.float64)
-        x = SWEEP_X[0] + u[:, 0] * (SWEEP_X[1] - SWEEP_X[0])
-        y = SWEEP_Y[0] + u[:, 1] * (SWEEP_Y[1] - SWEEP_Y[0])
-        if tops:  # a support's bounding box (the first support's, when there are several)
-            fp = torch.as_tensor(np.asarray(tops[0]), dtype=torch.float64)
-            lo, hi = fp.min(0).values, fp.max(0).values
-            on = u[:, 3] < PLATFORM_SHARE
-            x = torch.where(on, lo[0] + u[:, 0] * (hi[0] - lo[0]), x)
-            y = torch.where(on, lo[1] + u[:, 1] * (hi[1] - lo[1]), y)
+    tops = [np.asarray(fp) for fp in support_footprints(config).values()]
+    boxes = {False: (SWEEP_X, SWEEP_Y)}
+    if tops:  # the first support's bounding box
+        boxes[True] = ((float(tops[0][:, 0].min()), float(tops[0][:, 0].max())),
+                       (float(tops[0][:, 1].min()), float(tops[0][:, 1].max())))
+    out = []
+    while len(out) < n:
+        on = bool(tops) and float(torch.rand(1, generator=g, dtype=torch.float64)) < PLATFORM_SHARE
+        (x0, x1), (y0, y1) = boxes[on]
+        lo, hi = demo["platform_region" if on else "table_region"]["yaw"]
+        # the heading first (uniform over the range), then a position where the box fits with it
+        yaw = torch.full((64,), float(lo) + float(torch.rand(1, generator=g, dtype=torch.float64)) * (float(hi) - float(lo)),
+                         dtype=torch.float64)
+        for _ in range(1000):
+            u = torch.rand(64, 2, generator=g, dtype=torch.float64)
+            x, y = x0 + u[:, 0] * (x1 - x0), y0 + u[:, 1] * (y1 - y0)
+            ok = rests_on_one_surface(config, x, y, yaw) & ((support_height(config, x, y) > 0) == on)
+            pick = next((k for k in torch.nonzero(ok).reshape(-1).tolist()
+                         if on or bool(fingers_clear(config, x[k], y[k], yaw[k]))), None)
+            if pick is not None:
+                out.append((float(x[pick]), float(y[pick]), float(yaw[pick])))
+                break
         else:
-            on = torch.zeros_like(x, dtype=torch.bool)
-        on_platform = support_height(config, x, y) > 0
-        lo_yaw = torch.where(on_platform, float(demo["platform_region"]["yaw"][0]), float(demo["table_region"]["yaw"][0]))
-        hi_yaw = torch.where(on_platform, float(demo["platform_region"]["yaw"][1]), float(demo["table_region"]["yaw"][1]))
-        yaw = lo_yaw + u[:, 2] * (hi_yaw - lo_yaw)
-        ok = rests_on_one_surface(config, x, y, yaw) & (on == on_platform)
-        ok &= on_platform | fingers_clear(config, x, y, yaw)
-        xs += x[ok].tolist()
-        ys += y[ok].tolist()
-        yaws += yaw[ok].tolist()
-    t = torch.tensor
-    return box_pose(config, t(xs[:n]), t(ys[:n]), t(yaws[:n]))
+            raise ValueError(f"random poses: no pose found {'on a support' if on else 'on the table'} "
+                             "where the box rests on one surface; check the scene's supports and the sweep area")
+    t = torch.tensor(out, dtype=torch.float64)
+    return box_pose(config, t[:, 0], t[:, 1], t[:, 2])
 
 
 def _jobs(key, d, poses, candidates, first_index=0):
