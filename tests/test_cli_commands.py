@@ -84,7 +84,7 @@ def test_plan_scenes_file_gives_one_line_per_scene(skills_dir, tmp_path, capsys)
     assert lines[0]["object_pose"][:2] == pytest.approx([0.45, 0.0])
     assert lines[1]["object_pose"][:2] == pytest.approx([0.4, -0.3])
     assert lines[1]["object_pose"][3:7] == pytest.approx([math.cos(0.2), 0, 0, math.sin(0.2)], abs=1e-5)
-    for line, x in zip(lines, (0.45, 0.36)):
+    for line, x in zip(lines, (0.45, 0.4)):
         start = line["candidates"][0]["predicted_states"][0]["objects"]["o"]
         assert start[0] == pytest.approx(x, abs=1e-4)
         assert line["chosen"] in ([c["sequence"] for c in line["candidates"]])

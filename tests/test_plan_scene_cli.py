@@ -59,17 +59,17 @@ def test_pose_and_robot_override_the_scene(skills_dir, task):
     # grasp_top's demonstrations started near home: a far start lowers the first skill's confidence
     assert c["candidates"][0]["per_skill"][0]["trajectory_term"] < b["candidates"][0]["per_skill"][0]["trajectory_term"]
     # moving the bin changes drop's precondition on it
-    (d,) = _json(_plan("--task", task, "--object-pose", "0.45,0.05,0.01,0.3", "--pose", "b2=0.3,0.4,0.0",
+    (d,) = _json(_plan("--task", task, "--object-pose", "0.45,0.05,0.01,0.3", "--pose", "b2=0.2,0.45,0.0",
                        "--skills", skills_dir))
     assert d["candidates"][0]["per_skill"][1]["precondition_terms"]["b2"] < b["candidates"][0]["per_skill"][1]["precondition_terms"]["b2"]
 
 
 def test_scenes_file_with_per_object_poses(skills_dir, task, tmp_path):
     f = tmp_path / "scenes.json"
-    f.write_text(json.dumps([[0.45, 0.05, 0.01, 0.3], {"poses": {"o": [0.45, 0.05, 0.01, 0.3], "b2": [0.3, 0.4, 0.0]}}]))
+    f.write_text(json.dumps([[0.45, 0.05, 0.01, 0.3], {"poses": {"o": [0.45, 0.05, 0.01, 0.3], "b2": [0.2, 0.45, 0.0]}}]))
     rows = _json(_plan("--task", task, "--scenes", f, "--skills", skills_dir))
     assert len(rows) == 2
-    assert rows[1]["candidates"][0]["predicted_states"][0]["objects"]["b2"][:3] == [0.3, 0.4, 0.0]
+    assert rows[1]["candidates"][0]["predicted_states"][0]["objects"]["b2"][:3] == [0.2, 0.45, 0.0]
     assert rows[0]["candidates"][0]["confidence"] != rows[1]["candidates"][0]["confidence"]
 
 
@@ -86,7 +86,7 @@ def test_object_pose_needs_a_single_movable_object(skills_dir, task, tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (("--object-pose", "0.5,0,0.05"), "object 'o' floats 40.0 mm above the table"),
-    (("--pose", "o=0.3,-0.4,0.01"), "object 'o' penetrates 'b2' by 5.0 mm"),
+    (("--pose", "o=0.3,0.4,0.01"), "object 'o' penetrates 'b2' by 5.0 mm"),
 ])
 def test_impossible_scene_exits_2_with_one_line(skills_dir, task, args, message):
     r = _plan("--task", task, *args, "--skills", skills_dir)

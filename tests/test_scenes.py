@@ -104,8 +104,8 @@ def test_renamed_paper_scene_has_the_same_geometry():
     ("0.4,-0.3,0.06", None),  # on the platform (top at 0.05)
     ("0.4,-0.3,0.03", "object 'o' penetrates 'platform' by 30.0 mm"),  # box z in [0.02, 0.04]: 30 mm to push out on top
     ("0.4,-0.3,0.09", "object 'o' floats 30.0 mm above 'platform'"),
-    ("0.3,-0.4,0.015", None),  # on b2's floor (5 mm thick)
-    ("0.3,-0.4,0.04", "object 'o' floats 25.0 mm above 'b2'"),
+    ("0.3,0.4,0.015", None),  # on b2's floor (5 mm thick)
+    ("0.3,0.4,0.04", "object 'o' floats 25.0 mm above 'b2'"),
     ("0.5,0,0.0125", None),  # 2.5 mm gap: within the tolerance
 ])
 def test_physically_impossible_scenes_named_with_mm(pose, expect):
