@@ -45,8 +45,8 @@ objects:                    # by name; shape box | slot | bin | urdf; with `mass
     lateral_friction: 1.0
     pose: [0.5, 0.0, 0.01, 0.0]           # box: its centre
     color: [0.85, 0.35, 0.1, 1.0]
-  platform:                 # static post (a support surface), narrow enough that a side grasp's hand
-    shape: box              # stays off its top wherever the box lies on it (docs/design.md, "Scene")
+  platform:                 # static post (a support surface), small enough that a side grasp's hand
+    shape: box              # stays off its top wherever the box lies on it (docs/design.md, "The default scene's geometry")
     size: [0.085, 0.085, 0.05]
     lateral_friction: 1.0
     pose: [0.40, -0.30, 0.025, 0.0]
