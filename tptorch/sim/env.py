@@ -51,7 +51,7 @@ def _import_pybullet():
 pb, pybullet_data, bullet_client = _import_pybullet()
 
 from . import rotations as rot
-from .assets import write_scene_urdfs
+from .assets import FINGER_HALF_THICKNESS, FINGER_WIDTH, write_scene_urdfs
 from .config import DEFAULTS, load_scene_config, main_object, movable_names, object_names, static_names
 from .controller import ImpedanceGains, densify, impedance_torques, impedance_torques_single
 from .kinematics import PandaKinematics
@@ -64,6 +64,13 @@ OBJECT_NAMES = object_names(DEFAULTS)
 STATIC_NAMES = static_names(DEFAULTS)
 ENVIRONMENT_NAMES = ("table",) + STATIC_NAMES
 SHOULDER = np.array([0.0, 0.0, 0.333])
+#: Height (m) above the table that inverse kinematics wants the elbow's and the wrist's joint
+#: origins (joints 4-6) at when some seed allows it (:meth:`SimEnv.inverse_kinematics`).
+ARM_CLEARANCE = 0.06
+#: Null-space posture family for a sideways hand (side grasps, insert): the arm as for a top-down
+#: grasp with the wrist rolled (joints 5 and 7 about ±2 rad), so the wrist stays above the hand;
+#: joint 1 is added the target's bearing from the base (:meth:`SimEnv.track`, ``posture="auto"``).
+SIDE_POSTURE = (-0.1, 0.4, -0.3, -2.6, 2.1, 1.6, -2.1)
 #: Steps between contact queries: 1 = every simulation step (1 ms), so a short impact's peak
 #: (the safety rule of :mod:`tptorch.sim.success` judges peaks) is not missed.
 _CONTACT_EVERY = 1
@@ -406,16 +413,26 @@ class SimEnv:
             )
 
     # ------------------------------------------------------------------------------- IK
-    def inverse_kinematics(self, position, quaternion, seed: np.ndarray | None = None, iterations: int = 300) -> np.ndarray:
-        """Arm joints (7,) placing the TCP at the pose; raises ``ValueError`` if unreachable."""
+    def inverse_kinematics(self, position, quaternion, seed: np.ndarray | None = None, iterations: int = 300,
+                           near: np.ndarray | None = None) -> np.ndarray:
+        """Arm joints (7,) placing the TCP at the pose; raises ``ValueError`` if unreachable.
+
+        The redundant seventh degree of freedom is pulled towards ``near`` (default: the rest
+        posture ``robot.rest_joints``) for the first third of the iterations, then the pose is
+        converged exactly; a solution whose elbow or wrist dips below :data:`ARM_CLEARANCE` is
+        returned only if no seed gives one clear of the table. Without ``near`` the first clear
+        solution is returned; with it, every seed is tried and the clear solution whose elbow and
+        wrist (joint origins 3-7) move least from their places at ``near`` wins."""
         target_p = np.asarray(position, dtype=np.float64)
         target_q = rot.normalize(np.asarray(quaternion, dtype=np.float64))
         lo, hi = self.kin.lower, self.kin.upper
-        rest = self.gains.rest_joints
+        rest = self.gains.rest_joints if near is None else np.asarray(near, dtype=np.float64)
         seeds = [rest if seed is None else np.asarray(seed, dtype=np.float64)]
         rng = np.random.default_rng(12345)  # fixed: IK must not depend on any caller's randomness
         seeds += [np.clip(rest + rng.normal(0, 0.8, 7), lo, hi) for _ in range(12)]
         best = (np.inf, None)
+        fallback, fallback_rank = None, None
+        near_origins = None if near is None else self.kin.joint_origins(rest)[2:]
         for q in seeds:
             q = q.copy()
             for it in range(iterations):
@@ -433,9 +450,29 @@ class SimEnv:
             pe = float(np.linalg.norm(target_p - p))
             oe = float(rot.angle_between(quat, target_q))
             if pe < 5e-4 and oe < 5e-3:
-                return q
+                # A branch whose elbow or wrist dips to the table (a low, horizontal hand far from
+                # the rest posture's heading) is kept only if no seed gives one clear of it.
+                # clear: elbow and wrist above ARM_CLEARANCE, and the wrist not below the TCP
+                # (for a sideways hand: the wrist held above it, not hanging towards the table)
+                z = self.kin.joint_origins(q)[:, 2]
+                clear = float(z[3:6].min()) >= ARM_CLEARANCE and float(z[4:6].min()) >= float(target_p[2])
+                if near is None:
+                    if clear:
+                        return q
+                    if fallback is None:
+                        fallback = q
+                    continue
+                # near given: of all seeds' solutions, the clear one whose elbow and wrist move
+                # least from where they are at ``near`` (a wrist roll rather than an arm swing)
+                moved = np.linalg.norm(self.kin.joint_origins(q)[2:] - near_origins, axis=1).max()
+                rank = (not clear, float(moved))
+                if fallback is None or rank < fallback_rank:
+                    fallback, fallback_rank = q, rank
+                continue
             if pe + 0.1 * oe < best[0]:
                 best = (pe + 0.1 * oe, (pe, oe))
+        if fallback is not None:
+            return fallback
         pe, oe = best[1]
         raise ValueError(
             f"robot_state: TCP pose at {np.round(target_p, 4).tolist()} with orientation "
@@ -609,9 +646,9 @@ class SimEnv:
             finite-difference twist.
         check : validate the reference (shape, finite, unit quaternions, within reach).
         posture : the null-space posture (7,) joint angles; ``"auto"`` (default) = the IK
-            solution (nearest the rest posture) of the reference's last pose, which keeps the
-            redundant arm in the branch that suits where the motion ends (for a side grasp, a
-            wrist held above the table); ``"rest"`` = ``robot.rest_joints`` of the config.
+            solution of the reference's last pose nearest the arm's current joints, which keeps
+            the redundant arm on the branch it starts on (for a side grasp from a top-down start,
+            a wrist held above the table); ``"rest"`` = ``robot.rest_joints`` of the config.
 
         Returns
         -------
@@ -682,13 +719,22 @@ class SimEnv:
                 return self.gains
             if posture != "auto":
                 raise ValueError(f"posture: expected 'auto', 'rest' or (7,) joint angles, got {posture!r}")
-            key = tuple(np.round(ref[-1, :7], 9))
+            # The IK solution of the last pose nearest the arm's current joints: the arm stays
+            # on the branch it is on (a side grasp from a top-down start keeps its wrist above
+            # the table instead of swinging over to the branch nearest the rest posture).
+            now = self._current_posture()
+            near = now
+            if abs(float(rot.rotate(ref[-1, 3:7], [0.0, 0.0, 1.0])[2])) < 0.5:
+                # a sideways hand: the wrist-roll family (wrist above the hand), turned to the target
+                near = np.array(SIDE_POSTURE, dtype=np.float64)
+                near[0] += math.atan2(float(ref[-1, 1]), float(ref[-1, 0]))
+            key = tuple(np.round(ref[-1, :7], 9)) + tuple(np.round(near, 6))
             cache = getattr(self, "_posture_cache", {})
             if key not in cache:
                 try:
-                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7])
+                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7], seed=near, near=near)
                 except ValueError:
-                    cache[key] = self.gains.rest_joints
+                    cache[key] = now
                 self._posture_cache = cache if len(cache) < 256 else {key: cache[key]}
             target = cache[key]
         else:
@@ -905,12 +951,9 @@ TIP_OFFSET = 0.007
 #: Distance from the TCP to the lowest point of the fingers' collision meshes along the hand's z
 #: axis (m), measured in PyBullet (closest points of a top-down hand to the table).
 FINGER_REACH = 0.00825
-#: Extent of a finger's collision mesh beyond its inner pad along the direction the fingers move
-#: (m), and from the TCP back towards the hand (m): bounds for :meth:`SimEnv.finger_low_offset`.
-FINGER_WIDTH = 0.012
+#: From the TCP back towards the hand (m): with FINGER_WIDTH and FINGER_HALF_THICKNESS
+#: (:mod:`tptorch.sim.assets`, PyBullet-free for planning), bounds for :meth:`SimEnv.finger_low_offset`.
 FINGER_LENGTH = 0.055
-#: Half thickness of a finger along the hand's x axis (m).
-FINGER_HALF_THICKNESS = 0.0105
 
 
 def side_tcp_height(pitch: float, clearance: float = 0.002) -> float:
