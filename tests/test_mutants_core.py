@@ -511,9 +511,10 @@ def test_product_stats_count_the_entries_of_iterative_products():
     A = torch.randn(2, 5, 7, 7, generator=g, dtype=torch.float64)
     gs = Gaussian(ROBOT, mu, A @ A.transpose(-1, -2) + 0.5 * torch.eye(7, dtype=torch.float64))
     PRODUCT_STATS.reset()
-    assert PRODUCT_STATS.as_dict() == {"entries": 0, "fallback": 0, "not_converged": 0}
+    zero = {"entries": 0, "fallback": 0, "not_converged": 0, "beyond_cut_locus": 0}
+    assert PRODUCT_STATS.as_dict() == zero
     product(gs[0], gs[1])
-    assert PRODUCT_STATS.as_dict() == {"entries": 5, "fallback": 0, "not_converged": 0}
+    assert PRODUCT_STATS.as_dict() == {**zero, "entries": 5}
     product(gs[0, :3], gs[1, :3])
     assert PRODUCT_STATS.as_dict()["entries"] == 8
     PRODUCT_STATS.reset()
