@@ -174,6 +174,7 @@ print("same")
 """
 
 
+@pytest.mark.slow  # runs a command in a fresh interpreter
 def test_parallel_product_kernel_equals_serial():
     """TPTORCH_PARALLEL_PRODUCTS=2 runs the product kernel in blocks on numba threads: the same
     entries, the same results as the serial kernel. In a child process: once numba's thread pool

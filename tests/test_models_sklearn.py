@@ -253,6 +253,7 @@ def test_reproduce_any_tp_hsmm_on_poses():
     assert float(err.mean()) < 0.03 and float(err[:30].max()) < 0.05
 
 
+@pytest.mark.slow  # runs a command in a fresh interpreter
 def test_library_reads_tptorch_num_threads():
     code = "import torch; import tptorch.gaussian; print(torch.get_num_threads())"
     env = dict(os.environ, TPTORCH_NUM_THREADS="1", PYTHONPATH=os.getcwd())

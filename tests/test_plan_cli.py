@@ -7,6 +7,9 @@ from pathlib import Path
 
 import pytest
 
+# plan.py run as a command (an interpreter start and the kernels' load per call): seconds each.
+pytestmark = pytest.mark.slow
+
 
 ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("grasp_top", "translate", "drop")  # the skills of task 1

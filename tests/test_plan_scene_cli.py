@@ -11,6 +11,9 @@ import pytest
 from tptorch import data
 from tptorch.skill import Skill, SkillSpec
 
+# plan.py run as a command (an interpreter start and the kernels' load per call): seconds each.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parent.parent
 
 

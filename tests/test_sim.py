@@ -238,6 +238,7 @@ def test_unknown_skill_raises(env):
         env.reset_in_hand("pinch", [0.4, 0, 0.3, 0, 1, 0, 0])
 
 
+@pytest.mark.slow  # runs a command in a fresh interpreter
 def test_cli_errors_exit_nonzero(tmp_path):
     cmd = [sys.executable, "-m", "tptorch.sim.demonstrate", "--skill", "juggle", "--num", "1", "--out", str(tmp_path)]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)

@@ -233,6 +233,7 @@ def test_data_module_raises(demo_file):
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # runs a command in a fresh interpreter
 def test_cli_library_writes_skills_and_table(tmp_path):
     demos = tmp_path / "demos"
     tdata.save(demos / "grasp_top.npz", make_demos("grasp_top", 5, seed=1))
@@ -256,6 +257,7 @@ def test_cli_library_writes_skills_and_table(tmp_path):
     assert not list(out.glob("*.tmp"))
 
 
+@pytest.mark.slow  # runs a command in a fresh interpreter
 def test_cli_unknown_frame_exits_nonzero(tmp_path, demo_file):
     cfg = _skill_config(tmp_path, "grasp_top", demo_file, ["o"], frames=["o", "x"])
     r = _run("library", "--skills", cfg, "--out", tmp_path / "out", "--no-figures", "--no-progress")
@@ -264,6 +266,7 @@ def test_cli_unknown_frame_exits_nonzero(tmp_path, demo_file):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow  # runs a command in a fresh interpreter
 def test_cli_fit_missing_demo_file_exits_nonzero(tmp_path):
     cfg = _skill_config(tmp_path, "grasp_top", tmp_path / "missing.npz", ["o"])
     r = _run("fit", "--config", cfg)
