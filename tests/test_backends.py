@@ -31,7 +31,8 @@ def test_pool_and_ray_give_the_same_outcomes(library, tmp_path):
                             backend=backend)
         episodes = json.loads((tmp_path / backend / "validation.json").read_text())["episodes"]
         out[backend] = (summary, episodes)
-    assert out["pool"][0]["episodes"] == out["ray"][0]["episodes"] == 4
+    # the 1 x 1 grid point and the post's centre (every grid has the supports' centres), 2 tasks, a and a'
+    assert out["pool"][0]["episodes"] == out["ray"][0]["episodes"] == 8
     for a, b in zip(out["pool"][1], out["ray"][1]):
         assert (a["task"], a["pose_index"], a["candidate"]) == (b["task"], b["pose_index"], b["candidate"])
         assert a["success"] == b["success"] and a.get("failed_skill") == b.get("failed_skill")

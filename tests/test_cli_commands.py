@@ -237,14 +237,16 @@ def test_validate_sweep_on_a_one_point_grid(skills_dir, tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
-    assert summary["poses"] == 1 and summary["episodes"] == 4  # 1 pose × 2 tasks × (a, a')
+    # the grid point and the post's centre (a grid always has the supports' centres) × 2 tasks × (a, a')
+    assert summary["poses"] == 2 and summary["episodes"] == 8
     report = json.loads((tmp_path / "validation.json").read_text())
     episodes = report["episodes"]
-    assert len(episodes) == 4
+    assert len(episodes) == 8
     for key in ("task1", "task2"):
         rows = [e for e in episodes if e["task"] == key]
-        assert sorted(e["candidate"] for e in rows) == [0, 1]
-        assert summary[f"{key}_success_a"] == float(rows[0]["success"] if rows[0]["candidate"] == 0 else rows[1]["success"])
+        assert sorted(e["candidate"] for e in rows) == [0, 0, 1, 1]
+        a = [e["success"] for e in rows if e["candidate"] == 0]
+        assert summary[f"{key}_success_a"] == pytest.approx(sum(a) / len(a))
     from tptorch.experiments.validate import roc_auc
 
     assert summary["roc_auc_all"] == roc_auc([e["confidence"] for e in episodes], [e["success"] for e in episodes])
