@@ -12,7 +12,7 @@ from tptorch.sim import SimEnv, top_hand_orientation
 pytestmark = pytest.mark.slow
 
 
-def _press(env, depth: float, seconds: float = 1.5, xy=(0.45, 0.0)):
+def _press(env, depth: float, seconds: float = 1.5, xy=(0.45, 0.0), width: float = 0.08):
     """Lower a top-down open hand from 5 cm onto the bare surface at ``xy`` (table or platform)
     until its reference is ``depth`` below the fingertips' touching height (fast to 3 mm above
     it, then slowly at (3 mm + depth) per second), then hold; the box lies well away."""
@@ -20,7 +20,7 @@ def _press(env, depth: float, seconds: float = 1.5, xy=(0.45, 0.0)):
 
     q = top_hand_orientation(0.0)
     touch = env.support_height(*xy) + FINGER_REACH  # TCP height at which the fingers reach the surface
-    start = np.concatenate([[xy[0], xy[1], touch + 0.05], q, [0.08]])
+    start = np.concatenate([[xy[0], xy[1], touch + 0.05], q, [width]])
     env.reset(object_pose=[0.55, -0.12, 0.01, 0.0], robot_state=start)
     start_objects = env.object_poses()
     n_hold = int(seconds * 50)
@@ -36,12 +36,13 @@ def _press(env, depth: float, seconds: float = 1.5, xy=(0.45, 0.0)):
 
 
 def test_pressed_table_force_is_the_summed_normal_force_of_static_equilibrium(env):
-    # Held still with the reference 4 cm inside the platform, the platform carries what the
+    # Held still with the reference 4 cm inside the platform post, the platform carries what the
     # impedance spring pushes with: K_p times the gap between the achieved and the reference TCP
     # height (gravity is compensated, the hand is at rest), 60 N shared by the two fingers. The
     # rule's forces at the last step, summed over each finger's contact points, must add up to
     # that, and each finger's peak over the run is at least its share.
-    result, outcome, ref = _press(env, 0.04, xy=(0.35, 0.30))  # on the platform (top at 5 cm)
+    # on the platform post (8.5 cm square, top at 5 cm), fingers 2 cm apart so both land on its top
+    result, outcome, ref = _press(env, 0.04, xy=(0.40, -0.30), width=0.02)
     K = env.gains.position_stiffness
     gap = float(result.achieved[-1, 2] - ref[-1, 2])
     assert 0.035 < gap < 0.045
