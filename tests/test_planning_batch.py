@@ -111,7 +111,7 @@ def test_bounded_search_stops_only_at_the_bound(library, config):
     unreachable bound the bounded search is the plain search, draw for draw."""
     import math
 
-    from tptorch.planning.optimize import _Objective, _batched_search, _bounded_search, optimize_free_parameters
+    from tptorch.planning.optimize import _Objective, _batched_search, optimize_free_parameters
     from tptorch.planning.sequence import soft_minimum
 
     task = load_task("configs/tasks/task2.yaml")
@@ -137,7 +137,7 @@ def test_bounded_search_stops_only_at_the_bound(library, config):
     low, high = torch.tensor([0.15, -0.6, 0.0, -math.pi]), torch.tensor([0.8, 0.6, 0.2, math.pi])
     args = (objective, init, scale, low, high, 8, 2, 3, None, 4096)
     v1, n1 = _batched_search(*args, torch.Generator().manual_seed(7), 1.0)
-    v2, n2 = _bounded_search(*args, torch.Generator().manual_seed(7), 1.0,
+    v2, n2 = _batched_search(*args, torch.Generator().manual_seed(7), 1.0,
                              torch.full((12,), math.inf), torch.zeros(12, dtype=torch.bool))
     assert torch.equal(v1, v2) and n1 == n2
     with pytest.raises(ValueError, match="bound_tolerance"):

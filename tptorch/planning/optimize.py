@@ -406,9 +406,6 @@ def _batched_search(objective, init, scale, low, high, population, generations, 
     its best reaches it; ``settled (B,)`` marks scenes that start there (they keep ``init``).
     Generations then sample only the scenes still searching.
     """
-    if ceiling is not None:
-        return _bounded_search(objective, init, scale, low, high, population, generations, elites,
-                               product_iterations, chunk_size, generator, spread, ceiling, settled)
     B, S, _ = init.shape
     if generator is None:
         generator = torch.Generator().manual_seed(0)
@@ -416,47 +413,8 @@ def _batched_search(objective, init, scale, low, high, population, generations, 
     std = (spread * scale).expand(B, S, 4).clone()
     best_v = init.clone()
     best_c = torch.full((B,), -math.inf, dtype=init.dtype)
-    per_chunk = max(1, chunk_size // population)
-    evals = 0
-    with torch.no_grad():
-        for _ in range(generations):
-            z = torch.randn(B, population, S, 4, generator=generator, dtype=init.dtype)
-            z[:, 0] = 0.0  # the current mean is always a candidate
-            cand = constrain(mean.unsqueeze(1) + z * std.unsqueeze(1), low, high)
-            c = torch.empty(B, population, dtype=init.dtype)
-            for b0 in range(0, B, per_chunk):
-                b1 = min(B, b0 + per_chunk)
-                sub = objective.select(torch.arange(b0, b1).repeat_interleave(population))
-                c[b0:b1] = sub(cand[b0:b1].reshape(-1, S, 4), product_iterations=product_iterations).view(b1 - b0, population)
-            evals += B * population
-            c = torch.where(torch.isfinite(c), c, torch.full_like(c, -math.inf))
-            top = c.topk(elites, dim=1)
-            idx = top.indices[..., None, None].expand(B, elites, S, 4)
-            elite = cand.gather(1, idx)
-            improved = top.values[:, 0] > best_c
-            best_c = torch.where(improved, top.values[:, 0], best_c)
-            best_v = torch.where(improved[:, None, None], elite[:, 0], best_v)
-            # Candidates are wrapped into a turn (constrain): bring the elites' headings next to
-            # the current mean before averaging, so that +3.1 and -3.1 rad average to ±π, not 0.
-            yaw = wrap_angle(elite[..., YAW], mean[:, None, :, YAW])
-            elite = torch.cat([elite[..., :YAW], yaw[..., None], elite[..., YAW + 1 :]], -1)
-            mean = elite.mean(1)
-            # Smoothed update: the spread shrinks at most by half per generation (premature
-            # collapse is the usual failure of the cross-entropy method).
-            std = torch.maximum(0.5 * std + 0.5 * elite.std(1), 0.02 * scale)
-    return best_v, evals
-
-
-def _bounded_search(objective, init, scale, low, high, population, generations, elites, product_iterations,
-                    chunk_size, generator, spread, ceiling, settled):
-    """:func:`_batched_search` on the scenes whose best is still below ``ceiling``."""
-    B, S, _ = init.shape
-    if generator is None:
-        generator = torch.Generator().manual_seed(0)
-    mean = init.clone()
-    std = (spread * scale).expand(B, S, 4).clone()
-    best_v = init.clone()
-    best_c = torch.full((B,), -math.inf, dtype=init.dtype)
+    # Without a ceiling every scene searches every generation (the same draws as with a ceiling
+    # that none reaches).
     searching = torch.ones(B, dtype=torch.bool) if settled is None else ~settled
     per_chunk = max(1, chunk_size // population)
     evals = 0
@@ -482,11 +440,16 @@ def _bounded_search(objective, init, scale, low, high, population, generations, 
             improved = top.values[:, 0] > best_c[idx]
             best_c[idx] = torch.where(improved, top.values[:, 0], best_c[idx])
             best_v[idx] = torch.where(improved[:, None, None], elite[:, 0], best_v[idx])
+            # Candidates are wrapped into a turn (constrain): bring the elites' headings next to
+            # the current mean before averaging, so that +3.1 and -3.1 rad average to ±π, not 0.
             yaw = wrap_angle(elite[..., YAW], m[:, None, :, YAW])
             elite = torch.cat([elite[..., :YAW], yaw[..., None], elite[..., YAW + 1 :]], -1)
             mean[idx] = elite.mean(1)
+            # Smoothed update: the spread shrinks at most by half per generation (premature
+            # collapse is the usual failure of the cross-entropy method).
             std[idx] = torch.maximum(0.5 * sd + 0.5 * elite.std(1), 0.02 * scale)
-            searching[idx] = best_c[idx] < ceiling[idx]
+            if ceiling is not None:
+                searching[idx] = best_c[idx] < ceiling[idx]
     return best_v, evals
 
 
