@@ -1,17 +1,14 @@
 """plan.py end to end on skills trained from the shipped demonstrations: JSON output, errors."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from commands import run_plan
 
 # plan.py run as a command (an interpreter start and the kernels' load per call): seconds each.
 pytestmark = pytest.mark.slow
 
 
-ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("grasp_top", "translate", "drop")  # the skills of task 1
 
 
@@ -20,12 +17,8 @@ def skills_dir(task1_skills_dir):
     return task1_skills_dir
 
 
-def _plan(*args):
-    return subprocess.run([sys.executable, "plan.py", *args], cwd=ROOT, capture_output=True, text=True, timeout=300)
-
-
 def test_plan_prints_one_json_line_with_the_decision(skills_dir):
-    r = _plan("--task", "configs/tasks/task1.yaml", "--object-pose", "0.4,-0.3,0.06", "--skills", str(skills_dir))
+    r = run_plan("--task", "configs/tasks/task1.yaml", "--object-pose", "0.4,-0.3,0.06", "--skills", str(skills_dir))
     assert r.returncode == 0, r.stderr
     lines = [l for l in r.stdout.splitlines() if l.strip()]
     assert len(lines) == 1
@@ -43,17 +36,17 @@ def test_plan_prints_one_json_line_with_the_decision(skills_dir):
 
 @pytest.mark.parametrize("pose, message", [("0.5,0.0", "3 or 4"), ("a,b,c", "numbers"), ("2.0,0,0.01", "outside the workspace")])
 def test_bad_object_pose_exits_nonzero(skills_dir, pose, message):
-    r = _plan("--task", "configs/tasks/task1.yaml", "--object-pose", pose, "--skills", str(skills_dir))
+    r = run_plan("--task", "configs/tasks/task1.yaml", "--object-pose", pose, "--skills", str(skills_dir))
     assert r.returncode == 2 and message in r.stderr and r.stdout == ""
 
 
 def test_unknown_skill_exits_nonzero(skills_dir, tmp_path):
     task = tmp_path / "t.yaml"
     task.write_text("name: t\nsequence: [grasp_top, fly]\n")
-    r = _plan("--task", str(task), "--object-pose", "0.5,0,0.01", "--skills", str(skills_dir))
+    r = run_plan("--task", str(task), "--object-pose", "0.5,0,0.01", "--skills", str(skills_dir))
     assert r.returncode == 2 and "unknown skill" in r.stderr and "fly" in r.stderr
 
 
 def test_missing_skills_dir_says_how_to_train(tmp_path):
-    r = _plan("--task", "configs/tasks/task1.yaml", "--object-pose", "0.5,0,0.01", "--skills", str(tmp_path / "none"))
+    r = run_plan("--task", "configs/tasks/task1.yaml", "--object-pose", "0.5,0,0.01", "--skills", str(tmp_path / "none"))
     assert r.returncode == 2 and "train.py library" in r.stderr

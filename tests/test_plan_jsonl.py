@@ -2,17 +2,14 @@
 batched (non-streaming) call, product convergence counted, progress on stderr."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from commands import run_plan
 
 # plan.py run as a command (an interpreter start and the kernels' load per call): seconds each.
 pytestmark = pytest.mark.slow
 
 
-ROOT = Path(__file__).resolve().parent.parent
 NAMES = ("grasp_top", "translate", "drop")  # the skills of task 1
 
 
@@ -21,23 +18,19 @@ def skills_dir(task1_skills_dir):
     return task1_skills_dir
 
 
-def _plan(*args):
-    return subprocess.run([sys.executable, "plan.py", *args], cwd=ROOT, capture_output=True, text=True, timeout=600)
-
-
 def test_jsonl_streams_one_line_per_scene_with_the_batched_decisions(skills_dir, tmp_path):
     poses = [[0.4, -0.3, 0.06], [0.5, 0.0, 0.01, 0.3], [0.45, -0.2, 0.01], [0.4, 0.1, 0.01, -0.5], [0.55, -0.2, 0.01]]
     scenes = tmp_path / "scenes.json"
     scenes.write_text(json.dumps(poses))
     common = ("--task", "configs/tasks/task1.yaml", "--scenes", str(scenes), "--skills", str(skills_dir))
-    streamed = _plan(*common, "--jsonl", "--chunk", "5")
+    streamed = run_plan(*common, "--jsonl", "--chunk", "5")
     assert streamed.returncode == 0, streamed.stderr
     lines = [json.loads(line) for line in streamed.stdout.splitlines() if line.strip()]
     assert [js["scene"] for js in lines] == list(range(5))
     assert all(next(iter(js)) == "scene" for js in lines)  # the index comes first
     assert all(isinstance(js["products_not_converged"], int) for js in lines)
     assert "scene" in streamed.stderr  # the tqdm bar
-    batched = _plan(*common)
+    batched = run_plan(*common)
     assert batched.returncode == 0, batched.stderr
     reference = [json.loads(line) for line in batched.stdout.splitlines() if line.strip()]
     # One chunk: both count the same non-converged products (for the call as a whole).
@@ -47,5 +40,5 @@ def test_jsonl_streams_one_line_per_scene_with_the_batched_decisions(skills_dir,
         assert js["object_pose"] == ref["object_pose"]
         assert [c["confidence"] for c in js["candidates"]] == pytest.approx([c["confidence"] for c in ref["candidates"]])
     # Smaller chunks still give every scene, in order.
-    chunked = _plan(*common, "--jsonl", "--chunk", "2")
+    chunked = run_plan(*common, "--jsonl", "--chunk", "2")
     assert [json.loads(line)["scene"] for line in chunked.stdout.splitlines() if line.strip()] == list(range(5))
