@@ -279,6 +279,8 @@ def test_pipeline_quick_run_end_to_end(tmp_path):
     assert [s["exit"] for s in summary["steps"]] == [0] * 5
     assert summary["heatmap"]["grid"] == 8
     assert summary["validation"]["episodes"] == 2 * 2 * summary["validation"]["poses"]
+    auc = summary["validation"]["roc_auc_all"]  # printed rounded, or why there is none
+    assert f"over all episodes: {'n/a' if auc is None else f'{auc:.2f}'}" in r.stdout, r.stdout[-2000:]
     for f in ("table1.md", "figures/fig3_heatmaps.png", "validation.json", "skills/insert.skill"):
         assert (out / f).exists(), f
     for png in ("figures/fig3_heatmaps.png", "figures/validation_success_map.png"):

@@ -53,6 +53,11 @@ def _last_json(text: str) -> dict:
     return {}
 
 
+def _auc(value) -> str:
+    """A ROC AUC for the summary: two decimals, or why there is none (one outcome only)."""
+    return "n/a (all episodes had the same outcome)" if value is None else f"{value:.2f}"
+
+
 @command("python -m tptorch.pipeline")
 def main(argv=None) -> int:
     ap = ArgumentParser(prog="python -m tptorch.pipeline", description=__doc__.splitlines()[0])
@@ -103,7 +108,8 @@ def main(argv=None) -> int:
             print(f"  {key}: success a {va.get(f'{key}_success_a', float('nan')):.0%}, a' "
                   f"{va.get(f'{key}_success_alt', float('nan')):.0%}, planner's choice "
                   f"{va.get(f'{key}_success_choice', float('nan')):.0%}; ROC AUC of confidence "
-                  f"{va.get(f'{key}_roc_auc')}")
+                  f"{_auc(va.get(f'{key}_roc_auc'))}")
+        print(f"  ROC AUC of confidence over all episodes: {_auc(va.get('roc_auc_all'))}")
         sf = va.get("safety") or {}
         if sf:  # successes are safe successes: a skill pressing above the contact limit failed
             print(f"  contact safety: {sf['collisions']} of {sf['skill_outcomes']} skill outcomes pressed above the "
