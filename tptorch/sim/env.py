@@ -480,6 +480,60 @@ class SimEnv:
             f"(best IK residual {pe * 1000:.1f} mm, {math.degrees(oe):.1f} deg)"
         )
 
+    def widen_limit_margins(self, q, position, quaternion, goal: float | None = None, iterations: int = 400) -> np.ndarray:
+        """Joints (7,) holding the TCP at the pose of ``q`` (``position``, ``quaternion``), moved along
+        the arm's self-motion (the Jacobian's null space) until every joint is ``goal`` rad inside its
+        limits (default: twice the controller's joint-limit-avoidance band, ``limit_margin``), or as
+        far as the self-motion allows; ``q`` itself when it is already clear or when no clear
+        solution keeps the elbow and wrist above the table.
+
+        Why: this is the null-space posture the controller pulls towards (:meth:`track`,
+        ``posture="auto"``). A posture inside the avoidance band (a sideways hand turned towards b1
+        puts joint 5 within 0.07 rad of its limit) leaves the limit spring, which is not projected
+        into the null space, pushing against the Cartesian law: a steady-state TCP error of about
+        3 mm and 2 degrees, as large as b1's clearance. The self-motion is a continuous move, so
+        the arm stays on its branch."""
+        q = np.array(q, dtype=np.float64)
+        target_p = np.asarray(position, dtype=np.float64)
+        target_q = rot.normalize(np.asarray(quaternion, dtype=np.float64))
+        lo, hi = self.kin.lower, self.kin.upper
+        goal = 2.0 * float(self.gains.limit_margin) if goal is None else float(goal)
+
+        def margins(x):
+            return np.minimum(x - lo, hi - x)
+
+        if margins(q).min() >= goal:
+            return q
+        x = q.copy()
+        best, best_min = q, float(margins(q).min())
+        for _ in range(iterations):
+            p, quat, J = self.kin.tcp(x)
+            e = np.concatenate([target_p - p, rot.relative_rotation_vector(quat, target_q)])
+            JJt = J @ J.T + 1e-6 * np.eye(6)
+            dq = J.T @ np.linalg.solve(JJt, e)  # stay on the pose
+            m = margins(x)
+            # ascend the soft minimum of the margins (the joints nearest a limit weigh most)
+            w = np.exp(-(m - m.min()) / 0.05) * np.where(x - lo < hi - x, 1.0, -1.0)
+            step = w - J.T @ np.linalg.solve(JJt, J @ w)
+            n = float(np.linalg.norm(step))
+            if n > 1e-9:
+                dq = dq + 0.005 * step / n
+            x = np.clip(x + dq, lo + 1e-3, hi - 1e-3)
+            p, quat, _ = self.kin.tcp(x)
+            on_pose = np.linalg.norm(target_p - p) < 2e-4 and rot.angle_between(quat, target_q) < 2e-3
+            if on_pose and margins(x).min() > best_min + 1e-4:
+                best, best_min = x.copy(), float(margins(x).min())
+                if best_min >= goal:
+                    break
+        if best is q:
+            return q
+        z = self.kin.joint_origins(best)[:, 2]
+        if float(z[3:6].min()) < ARM_CLEARANCE or float(z[4:6].min()) < float(target_p[2]) - 1e-9:
+            z0 = self.kin.joint_origins(q)[:, 2]
+            if float(z0[3:6].min()) >= ARM_CLEARANCE and float(z0[4:6].min()) >= float(target_p[2]):
+                return q  # widening would bring the elbow or wrist down to the table
+        return best
+
     # ------------------------------------------------------------------------------- reset
     def reset(
         self,
@@ -732,7 +786,9 @@ class SimEnv:
             cache = getattr(self, "_posture_cache", {})
             if key not in cache:
                 try:
-                    cache[key] = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7], seed=near, near=near)
+                    q_end = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7], seed=near, near=near)
+                    # the same pose, moved along the arm's self-motion off its joint limits
+                    cache[key] = self.widen_limit_margins(q_end, ref[-1, :3], ref[-1, 3:7])
                 except ValueError:
                     cache[key] = now
                 self._posture_cache = cache if len(cache) < 256 else {key: cache[key]}
