@@ -45,9 +45,9 @@ SWEEP_Y = (-0.15, 0.15)
 #: the box (docs/design.md, "Scene"), so an area-uniform draw over table and platform would
 #: almost never land on it.
 PLATFORM_SHARE = 0.3
-#: Clearance (m) the open fingers of a top grasp keep from every object but the box's support
-#: for a random table pose (:func:`fingers_clear`).
-FINGER_CLEARANCE = 0.005
+#: Clearance (m) a top grasp's hand (body and open fingers) keeps from every object but the box's
+#: support for a random table pose (:func:`hand_clear`).
+HAND_CLEARANCE = 0.005
 
 _worker: dict = {}
 
@@ -137,21 +137,24 @@ def _rectangles_overlap(a, b) -> bool:
     return True
 
 
-def fingers_clear(config, x, y, yaw, clearance: float = FINGER_CLEARANCE) -> torch.Tensor:
-    """Whether the open fingers of a top grasp of the box at (x, y, yaw) stay ``clearance`` clear
-    of every static object other than the box's support, in plan view (elementwise → bool).
+def hand_clear(config, x, y, yaw, clearance: float = HAND_CLEARANCE) -> torch.Tensor:
+    """Whether a top grasp's hand over the box at (x, y, yaw) stays ``clearance`` clear of every
+    static object other than the box's support, in plan view (elementwise → bool).
 
-    The fingers straddle the box across its heading: a rectangle ``max_opening / 2 +
-    FINGER_WIDTH`` either side of the box's centre line and ``FINGER_HALF_THICKNESS`` along it.
-    Where it overlaps another object (b1's walls, the platform post next to a table pose), the
-    hand lands on that object; no skill's frames include it, so no confidence can see it."""
-    from ..sim.assets import FINGER_HALF_THICKNESS, FINGER_WIDTH
+    The footprint is the hand's whole plan outline (:data:`~tptorch.sim.assets.HAND_HALF_WIDTH`
+    either side of the box's centre line across its heading, where the fingers open, and
+    :data:`~tptorch.sim.assets.HAND_HALF_THICKNESS` along it), which contains the open fingers'
+    outline: the hand body is 20 cm wide and, with the fingers at a box on the table, hangs about
+    5.5 cm above the table, below b1's walls (7.5 cm). Where the footprint overlaps another object
+    (b1's walls, the platform post next to a table pose), the hand lands on that object; no
+    skill's frames include it, so no confidence can see it."""
+    from ..sim.assets import FINGER_WIDTH, FINGER_HALF_THICKNESS, HAND_HALF_THICKNESS, HAND_HALF_WIDTH
     from .scenes import footprints, support_height, supports
 
     x, y, yaw = (torch.as_tensor(v, dtype=torch.float64) for v in (x, y, yaw))
     x, y, yaw = torch.broadcast_tensors(x, y, yaw)
-    across = float(config["gripper"]["max_opening"]) / 2 + FINGER_WIDTH + clearance
-    along = FINGER_HALF_THICKNESS + clearance
+    across = max(HAND_HALF_WIDTH, float(config["gripper"]["max_opening"]) / 2 + FINGER_WIDTH) + clearance
+    along = max(HAND_HALF_THICKNESS, FINGER_HALF_THICKNESS) + clearance
     others = footprints(config)
     tops = {name: top for name, _cx, _cy, top, *_ in supports(config)}
     under = support_height(config, x, y)
@@ -159,11 +162,11 @@ def fingers_clear(config, x, y, yaw, clearance: float = FINGER_CLEARANCE) -> tor
     local = np.array([[-along, -across], [along, -across], [along, across], [-along, across]])
     for i in range(x.numel()):
         c, s = math.cos(float(yaw.reshape(-1)[i])), math.sin(float(yaw.reshape(-1)[i]))
-        fingers = local @ np.array([[c, s], [-s, c]]) + np.array([float(x.reshape(-1)[i]), float(y.reshape(-1)[i])])
+        hand = local @ np.array([[c, s], [-s, c]]) + np.array([float(x.reshape(-1)[i]), float(y.reshape(-1)[i])])
         for name, poly in others.items():
             if name in tops and abs(tops[name] - float(under.reshape(-1)[i])) < 1e-9:
                 continue  # the support the box lies on
-            if _rectangles_overlap(fingers, poly):
+            if _rectangles_overlap(hand, poly):
                 out.view(-1)[i] = False
                 break
     return out
@@ -176,8 +179,8 @@ def random_poses(config, n: int, seed: int) -> torch.Tensor:
     its support (``platform_region`` / ``table_region`` yaw) and then a position uniform over where
     the box at that heading rests on that one surface (rejection sampling,
     :func:`~.scenes.rests_on_one_surface`). A table
-    pose is also kept only where a top grasp's open fingers stay clear of every other object
-    (:func:`fingers_clear`). Seeded and prefix-stable (the first k of n poses are the k poses)."""
+    pose is also kept only where a top grasp's hand stays clear of every other object
+    (:func:`hand_clear`). Seeded and prefix-stable (the first k of n poses are the k poses)."""
     from .scenes import box_pose, rests_on_one_surface, support_footprints, support_height
 
     if n < 1:
@@ -202,7 +205,7 @@ def random_poses(config, n: int, seed: int) -> torch.Tensor:
             x, y = x0 + u[:, 0] * (x1 - x0), y0 + u[:, 1] * (y1 - y0)
             ok = rests_on_one_surface(config, x, y, yaw) & ((support_height(config, x, y) > 0) == on)
             pick = next((k for k in torch.nonzero(ok).reshape(-1).tolist()
-                         if on or bool(fingers_clear(config, x[k], y[k], yaw[k]))), None)
+                         if on or bool(hand_clear(config, x[k], y[k], yaw[k]))), None)
             if pick is not None:
                 out.append((float(x[pick]), float(y[pick]), float(yaw[pick])))
                 break

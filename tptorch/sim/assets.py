@@ -19,6 +19,11 @@ from .config import load_scene_config
 #: inner pad along the direction the fingers move, and its half thickness along the hand's x axis.
 FINGER_WIDTH = 0.012
 FINGER_HALF_THICKNESS = 0.0105
+#: Panda hand body (``panda_hand``'s collision mesh, m): half its extent along the direction the
+#: fingers move (it is 20 cm wide, far wider than the open fingers), and half its thickness along
+#: the hand's x axis. Its lowest point is 3.9 cm from the TCP along the hand's z axis.
+HAND_HALF_WIDTH = 0.104
+HAND_HALF_THICKNESS = 0.0316
 
 def _box_xml(lo, hi, color: str) -> str:
     size = " ".join(f"{h - l:.6g}" for l, h in zip(lo, hi))
