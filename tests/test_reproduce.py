@@ -23,19 +23,12 @@ def test_every_learned_skill_reproduces_on_new_scenes(library):
 
     result = reproduce(library, TRIALS, seed=100)
     json.dumps(result)  # JSON-ready
-    known_misses = {}
     for name in SKILLS:
         r = result["skills"][name]
         assert r["trials"] == TRIALS
-        # README: 10/10 with --trials 10 for every skill but insert, so every one of these trials
-        # succeeds. insert (9/10 there) is the open failure of the post scene: after a side grasp
-        # of an off-centre box it can stop 10 cm in front of b1's slot (no collision); it must
-        # then fail that way and nothing else, and the test reports it as an expected failure.
-        if name == "insert" and r["successes"] < TRIALS:
-            assert all("not inside b1" in f["reason"] and "pressed" not in f["reason"] for f in r["failures"]), r["failures"]
-            known_misses[name] = r["failures"]
-        else:
-            assert r["successes"] == TRIALS, (name, r["failures"])
+        # README: 10/10 with --trials 10 for every skill, insert included (its slot miss of issue
+        # 11 was the controller's posture at a joint limit, fixed), so every one of these succeeds.
+        assert r["successes"] == TRIALS, (name, r["failures"])
         # Tracking: the README's ~2 mm (benchmarks/sim.py) is free motion; in contact (a box pushed
         # into a 3 mm-clearance slot, fingers closing on it) the hand stays off the reference, and
         # the scripted demonstrations themselves track at up to ~1.4 cm RMS. Bound: no worse than
@@ -43,8 +36,6 @@ def test_every_learned_skill_reproduces_on_new_scenes(library):
         demos = data.load(ROOT / "assets" / "demos" / f"{name}.npz")
         worst_demo = max(d.meta["tracking_rms_position_m"] for d in demos)
         assert r["tracking_rms_position_m"]["mean"] < worst_demo + 0.005, (name, r["tracking_rms_position_m"], worst_demo)
-    if known_misses:
-        pytest.xfail(f"open (issue 11): insert after a side grasp from the post missed b1's slot: {known_misses}")
 
 
 def test_cli_errors(tmp_path, capsys):

@@ -327,3 +327,24 @@ def test_demonstrated_starts_are_where_the_previous_skills_end(env):
         assert np.linalg.norm(s[:2] - grasp[:2]) < 0.006 and 0.055 < s[2] - grasp[2] < 0.105
         assert env.support_height(*p["grasped_at"][:2]) > 0  # on the platform
     assert starts == {"grasp_top": {"home", "translate"}, "grasp_side": {"home", "translate"}}
+
+
+def test_widened_posture_keeps_the_pose_and_moves_off_the_joint_limits(env):
+    # The posture insert's end pose got before the fix (joint 5 0.07 rad from its limit, inside
+    # the controller's 0.15 rad avoidance band): the same TCP pose, every margin larger.
+    q0 = np.array([-0.082, 0.631, 0.358, -2.564, 2.894, 1.65, -2.56])
+    p, quat, _ = env.kin.tcp(q0)
+    qw = env.widen_limit_margins(q0, p, quat)
+    p2, quat2, _ = env.kin.tcp(qw)
+    assert np.linalg.norm(p2 - p) < 2e-4 and rot.angle_between(quat2, quat) < 2e-3
+    lo, hi = env.kin.lower, env.kin.upper
+    margin = lambda q: np.minimum(q - lo, hi - q)  # noqa: E731
+    band = env.gains.limit_margin
+    assert margin(q0).min() < band < margin(qw).min()
+    # elbow and wrist still above the table and the wrist above the TCP
+    z = env.kin.joint_origins(qw)[:, 2]
+    assert z[3:6].min() > 0.06 and z[4:6].min() > p[2]
+    # a posture already clear of its limits is returned as it is
+    rest = np.asarray(env.config["robot"]["rest_joints"], dtype=np.float64)
+    pr, qr, _ = env.kin.tcp(rest)
+    assert np.array_equal(env.widen_limit_margins(rest, pr, qr), rest)

@@ -183,3 +183,21 @@ def test_poses_left_out_of_the_sweep_do_not_rest_in_physics(env):
         env.reset(object_pose=[x, y, 0.0], settle_s=1.5, check_overlap=False)
         moved = float(np.linalg.norm(env.object_pose("o")[:3] - start[:3]))
         assert (moved < 0.002) if expect else (moved > 0.01), (x, y, moved)
+
+
+def test_posture_inside_the_joint_limit_band_costs_tracking_and_the_widened_one_does_not(env):
+    # Issue 11's insert miss: held at insert's end pose with the null-space posture that had
+    # joint 5 inside the limit-avoidance band, the TCP settles about 2 mm and 1 degree off the
+    # reference (the unprojected limit spring pushes against the Cartesian law: as much as b1's
+    # 3 mm clearance); with the widened posture (SimEnv.widen_limit_margins) it settles on it.
+    q0 = np.array([-0.082, 0.631, 0.358, -2.564, 2.894, 1.65, -2.56])
+    p, quat, _ = env.kin.tcp(q0)
+    state = np.concatenate([p, quat, [0.08]])
+    errors = []
+    for posture in (q0, env.widen_limit_margins(q0, p, quat)):
+        env.reset(object_pose=[0.30, 0.05, 0.01, 0.0], robot_state=state, ik_seed=q0)
+        res = env.track(np.repeat(state[None], 201, axis=0), posture=posture)  # 4 s
+        errors.append((float(res.position_error[-1]), float(res.orientation_error[-1])))
+    (p_band, o_band), (p_wide, o_wide) = errors
+    assert p_band > 1.5e-3 and o_band > math.radians(0.7), errors
+    assert p_wide < 2e-4 and o_wide < math.radians(0.05), errors
