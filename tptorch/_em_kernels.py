@@ -29,8 +29,11 @@ from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _jit, numba, usable  # noqa: F4
 
 # Sums over samples in any order (vectorised; changes rounding only), as tptorch._kernels._dot.
 _jit_sum = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"}) if AVAILABLE else _jit
+# Products summed in the written order, each multiply–add fused (FMA; changes rounding only).
+_jit_fma = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}) if AVAILABLE else _jit
 
-__all__ = ["AVAILABLE", "usable", "flat_e_weights", "flat_m_step", "tangent_logs", "tangent_log_density",
+__all__ = ["AVAILABLE", "usable", "flat_features", "flat_e_weights", "flat_logits", "flat_responsibilities",
+           "flat_e_step", "flat_m_step", "weighted_feature_sums", "tangent_logs", "tangent_log_density",
            "weighted_moments", "keep_blocks"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -77,7 +80,7 @@ def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
     """Weights of the expanded quadratic form of :func:`tptorch.models.tp_gmm.component_log_prob`.
 
     mu (C, P, D) means, cov (C, P, D, D), centre (P, D) the data centre, log_w (C,), active (C,)
-    bool; C = R·K flattened components. Writes W (P·F, C) with F = D(D+1)/2 + D: per frame the
+    bool; C = R·K flattened components. Writes W (C, P·F) with F = D(D+1)/2 + D: per frame the
     upper triangle of −½Λ (off-diagonal entries doubled, −Λ_ij) then Λ(μ − centre); and const (C):
     Σ_p (−½ (μ−c)ᵀΛ(μ−c) − ½ log det Σ) − ½ P D log 2π (+ log_w when ``with_weights``), −inf for
     inactive components. Returns the index of the first covariance that is not positive
@@ -94,7 +97,7 @@ def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
     for c in range(C):
         if not active[c]:
             for r in range(P * F):
-                W[r, c] = 0.0
+                W[c, r] = 0.0
             const[c] = -np.inf
             continue
         total = 0.0
@@ -125,10 +128,10 @@ def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
             t = 0
             for i in range(D):
                 for j in range(i, D):
-                    W[base + t, c] = prec[i, j] * (-0.5 if i == j else -1.0)
+                    W[c, base + t] = prec[i, j] * (-0.5 if i == j else -1.0)
                     t += 1
             for i in range(D):
-                W[base + T + i, c] = pm[i]
+                W[c, base + T + i] = pm[i]
             total += -0.5 * quad - half_logdet
         total -= 0.5 * P * D * _LOG_2PI
         if with_weights:
@@ -138,16 +141,17 @@ def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
 
 
 @_jit
-def flat_m_step(S, s0, centre, ridge, n_samples, mu_old, cov_old, active, log_w, mu, cov):
+def _flat_moments(S, centre, ridge, n_samples, mu_old, cov_old, active, log_w, mu, cov):
     """M-step on R^n from the weighted sums of the features (see :func:`flat_e_weights`).
 
-    S (C, P, F): Σ_n r_nc [upper triangle of x̃x̃ᵀ, x̃] per frame (x̃ the data centred at
-    ``centre``), s0 (C,) Σ_n r_nc; ridge (D,). Writes log_w (C,), mu (C, P, D), cov (C, P, D, D)
+    S (C, P·F + 1): Σ_n r_nc [upper triangle of x̃x̃ᵀ, x̃] per frame (x̃ the data centred at
+    ``centre``), then Σ_n r_nc; ridge (D,). Writes log_w (C,), mu (C, P, D), cov (C, P, D, D)
     as :func:`tptorch.models.tp_gmm.m_step` (inactive components keep their old parameters).
     """
-    C, P, F = S.shape
-    D = centre.shape[1]
+    C = S.shape[0]
+    P, D = centre.shape
     T = D * (D + 1) // 2
+    F = T + D
     mc = np.empty(D)
     for c in range(C):
         if not active[c]:
@@ -158,23 +162,321 @@ def flat_m_step(S, s0, centre, ridge, n_samples, mu_old, cov_old, active, log_w,
                     for j in range(D):
                         cov[c, p, i, j] = cov_old[c, p, i, j]
             continue
-        nk = s0[c] + _EPS10
+        s0 = S[c, P * F]
+        nk = s0 + _EPS10
         log_w[c] = math.log(nk / n_samples)
-        wsum = s0[c] / nk
+        wsum = s0 / nk
         for p in range(P):
+            base = p * F
             for i in range(D):
-                mc[i] = (S[c, p, T + i] / nk) / wsum
+                mc[i] = (S[c, base + T + i] / nk) / wsum
                 mu[c, p, i] = mc[i] + centre[p, i]
             t = 0
             for i in range(D):
                 for j in range(i, D):
-                    v = S[c, p, t] / nk - wsum * mc[i] * mc[j]
+                    v = S[c, base + t] / nk - wsum * mc[i] * mc[j]
                     if i == j:
                         v += ridge[i]
                     cov[c, p, i, j] = v
                     cov[c, p, j, i] = v
                     t += 1
     return 0
+
+
+@_jit
+def flat_m_step(RT, FT, centre, ridge, n_samples, mu_old, cov_old, active, log_w, mu, cov):
+    """M-step on R^n from the responsibilities RT (C, N) (component-major) and the features FT
+    (P·F + 1, N) of :func:`flat_features` (the last row ones): the weighted sums S = RT FTᵀ
+    (:func:`weighted_feature_sums`), then the moments, ridge and weights as
+    :func:`tptorch.models.tp_gmm.m_step`; writes log_w (C,), mu (C, P, D), cov (C, P, D, D)."""
+    S = np.empty((RT.shape[0], FT.shape[0]))
+    weighted_feature_sums(RT, FT, S)
+    return _flat_moments(S, centre, ridge, n_samples, mu_old, cov_old, active, log_w, mu, cov)
+
+
+@_jit
+def flat_features(x, centre, FT):
+    """FT (P·F + 1, N) for flat data x (N, P, D): per frame the upper triangle of x̃x̃ᵀ then x̃
+    (x̃ = x − centre, centre (P, D)), and a last row of ones (sample index last)."""
+    N, P, D = x.shape
+    T = D * (D + 1) // 2
+    F = T + D
+    for n in range(N):
+        for p in range(P):
+            base = p * F
+            t = 0
+            for i in range(D):
+                a = x[n, p, i] - centre[p, i]
+                FT[base + T + i, n] = a
+                for j in range(i, D):
+                    FT[base + t, n] = a * (x[n, p, j] - centre[p, j])
+                    t += 1
+        FT[P * F, n] = 1.0
+    return 0
+
+
+# The two products over samples (N × (P·F) by C, C = R·K) with the operands' sample index last,
+# register-blocked (tiles of components × features, one loop over samples per tile): on the
+# shapes of EM (C ~ 10–100, P·F ~ 10–100) they run near the FMA throughput of the core, where a
+# BLAS call for these thin shapes reaches half of it. Blocks of _SAMPLE_BLOCK samples keep a
+# tile's rows in cache for large N.
+_SAMPLE_BLOCK = 4096
+
+
+@_jit_fma
+def _logit_tile_row(o, w0, w1, w2, w3, f0, f1, f2, f3):
+    for n in range(o.shape[0]):
+        o[n] += w0 * f0[n] + w1 * f1[n] + w2 * f2[n] + w3 * f3[n]
+    return 0
+
+
+@_jit_fma
+def _logit_tile(o0, o1, o2, o3, W, c, f, f0, f1, f2, f3):
+    """o_i[n] += Σ_j W[c + i, f + j] f_j[n] for i, j < 4."""
+    w00, w01, w02, w03 = W[c, f], W[c, f + 1], W[c, f + 2], W[c, f + 3]
+    w10, w11, w12, w13 = W[c + 1, f], W[c + 1, f + 1], W[c + 1, f + 2], W[c + 1, f + 3]
+    w20, w21, w22, w23 = W[c + 2, f], W[c + 2, f + 1], W[c + 2, f + 2], W[c + 2, f + 3]
+    w30, w31, w32, w33 = W[c + 3, f], W[c + 3, f + 1], W[c + 3, f + 2], W[c + 3, f + 3]
+    for n in range(o0.shape[0]):
+        x0, x1, x2, x3 = f0[n], f1[n], f2[n], f3[n]
+        o0[n] += w00 * x0 + w01 * x1 + w02 * x2 + w03 * x3
+        o1[n] += w10 * x0 + w11 * x1 + w12 * x2 + w13 * x3
+        o2[n] += w20 * x0 + w21 * x1 + w22 * x2 + w23 * x3
+        o3[n] += w30 * x0 + w31 * x1 + w32 * x2 + w33 * x3
+    return 0
+
+
+@_jit_fma
+def _axpy_row_plain(o, w, f):
+    for n in range(o.shape[0]):
+        o[n] += w * f[n]
+    return 0
+
+
+@_jit
+def _fill_row(o, v):
+    for n in range(o.shape[0]):
+        o[n] = v
+    return 0
+
+
+@_jit
+def flat_logits(W, FT, const, L):
+    """L[c, n] = const[c] + Σ_f W[c, f] FT[f, n] for W (C, G), FT (≥ G, N) (rows past G unused),
+    const (C,) → L (C, N): the quadratic form of :func:`flat_e_weights` for every sample and
+    component (−inf rows for inactive components)."""
+    C, G = W.shape
+    N = L.shape[1]
+    for n0 in range(0, N, _SAMPLE_BLOCK):
+        n1 = min(N, n0 + _SAMPLE_BLOCK)
+        for c in range(C):
+            _fill_row(L[c, n0:n1], const[c])
+        c = 0
+        while c < C:
+            if c + 4 <= C:
+                f = 0
+                while f + 4 <= G:
+                    _logit_tile(L[c, n0:n1], L[c + 1, n0:n1], L[c + 2, n0:n1], L[c + 3, n0:n1], W, c, f,
+                                FT[f, n0:n1], FT[f + 1, n0:n1], FT[f + 2, n0:n1], FT[f + 3, n0:n1])
+                    f += 4
+                for g in range(f, G):
+                    for i in range(4):
+                        _axpy_row_plain(L[c + i, n0:n1], W[c + i, g], FT[g, n0:n1])
+                c += 4
+            else:
+                f = 0
+                while f + 4 <= G:
+                    _logit_tile_row(L[c, n0:n1], W[c, f], W[c, f + 1], W[c, f + 2], W[c, f + 3],
+                                    FT[f, n0:n1], FT[f + 1, n0:n1], FT[f + 2, n0:n1], FT[f + 3, n0:n1])
+                    f += 4
+                for g in range(f, G):
+                    _axpy_row_plain(L[c, n0:n1], W[c, g], FT[g, n0:n1])
+                c += 1
+    return 0
+
+
+@_jit_sum
+def _sums_tile(r0, r1, r2, f0, f1, f2, f3):
+    """The 3 × 4 dot products of r_i and f_j (one pass over samples, 12 vector accumulators)."""
+    a00 = a01 = a02 = a03 = a10 = a11 = a12 = a13 = a20 = a21 = a22 = a23 = 0.0
+    for n in range(r0.shape[0]):
+        x0, x1, x2, x3 = f0[n], f1[n], f2[n], f3[n]
+        y = r0[n]
+        a00 += y * x0
+        a01 += y * x1
+        a02 += y * x2
+        a03 += y * x3
+        y = r1[n]
+        a10 += y * x0
+        a11 += y * x1
+        a12 += y * x2
+        a13 += y * x3
+        y = r2[n]
+        a20 += y * x0
+        a21 += y * x1
+        a22 += y * x2
+        a23 += y * x3
+    return a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23
+
+
+@_jit_sum
+def weighted_feature_sums(RT, FT, S):
+    """S[c, f] = Σ_n RT[c, n] FT[f, n] for RT (C, N), FT (G, N) → S (C, G)."""
+    C, N = RT.shape
+    G = FT.shape[0]
+    for c in range(C):
+        for g in range(G):
+            S[c, g] = 0.0
+    for n0 in range(0, N, _SAMPLE_BLOCK):
+        n1 = min(N, n0 + _SAMPLE_BLOCK)
+        c = 0
+        while c + 3 <= C:
+            r0, r1, r2 = RT[c, n0:n1], RT[c + 1, n0:n1], RT[c + 2, n0:n1]
+            f = 0
+            while f + 4 <= G:
+                o = _sums_tile(r0, r1, r2, FT[f, n0:n1], FT[f + 1, n0:n1], FT[f + 2, n0:n1], FT[f + 3, n0:n1])
+                for i in range(3):
+                    for j in range(4):
+                        S[c + i, f + j] += o[4 * i + j]
+                f += 4
+            for g in range(f, G):
+                fg = FT[g, n0:n1]
+                S[c, g] += _dot_row(r0, fg)
+                S[c + 1, g] += _dot_row(r1, fg)
+                S[c + 2, g] += _dot_row(r2, fg)
+            c += 3
+        for cc in range(c, C):
+            rc = RT[cc, n0:n1]
+            for g in range(G):
+                S[cc, g] += _dot_row(rc, FT[g, n0:n1])
+    return 0
+
+
+# exp on (−∞, 0] for the responsibilities, vectorisable (no library call; numba has no vector
+# math library here): Cephes' exp.c (Cody–Waite reduction to |r| ≤ ½ log 2, a Padé form, within
+# ~1 ulp of math.exp), 2^k by the exponent bits. Below −708 (where exp leaves the normal
+# range) it gives 0; NaN stays NaN.
+_LOG2E = 1.4426950408889634073599
+_EXP_C1 = 6.93145751953125e-1
+_EXP_C2 = 1.42860682030941723212e-6
+_EXP_P0, _EXP_P1, _EXP_P2 = 1.26177193074810590878e-4, 3.02994407707441961300e-2, 9.99999999999999999910e-1
+_EXP_Q0, _EXP_Q1, _EXP_Q2, _EXP_Q3 = (3.00198505138664455042e-6, 2.52448340349684104192e-3,
+                                      2.27265548208155028766e-1, 2.00000000000000000009e0)
+_EXP_MIN = -708.0
+
+if AVAILABLE:
+    from llvmlite import ir as _ir
+    from numba.core import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _float_from_bits(typingctx, bits):
+        """The float64 whose IEEE bits are the int64 ``bits`` (a bit cast)."""
+        sig = _types.float64(_types.int64)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.DoubleType())
+
+        return sig, codegen
+else:  # pragma: no cover - without numba the kernels are not used
+    def _float_from_bits(bits):
+        return float(np.array(bits, dtype=np.int64).view(np.float64))
+
+
+@_jit
+def _exp_nonpositive(d):
+    """exp(d) for d ≤ 0 (0 below −708), without a library call (see the constants above)."""
+    low = d < _EXP_MIN
+    x = _EXP_MIN if low else d
+    k = math.floor(_LOG2E * x + 0.5)
+    x = x - k * _EXP_C1
+    x = x - k * _EXP_C2
+    xx = x * x
+    px = x * ((_EXP_P0 * xx + _EXP_P1) * xx + _EXP_P2)
+    e = px / ((((_EXP_Q0 * xx + _EXP_Q1) * xx + _EXP_Q2) * xx + _EXP_Q3) - px)
+    e = 1.0 + 2.0 * e
+    scale = _float_from_bits((np.int64(k) + 1023) << 52)
+    return 0.0 if low else e * scale
+
+
+@_jit
+def _shifted_max_init_row(l, c, top):
+    for n in range(l.shape[0]):
+        top[n] = l[n] + c
+    return 0
+
+
+@_jit
+def _shifted_max_row(l, c, top):
+    for n in range(l.shape[0]):
+        v = l[n] + c
+        t = top[n]
+        top[n] = v if v > t else t
+    return 0
+
+
+@_jit
+def _exp_row(l, c, top, total):
+    """l[n] = exp(l[n] + c − top[n]); total[n] += l[n]."""
+    for n in range(l.shape[0]):
+        p = _exp_nonpositive(l[n] + c - top[n])
+        l[n] = p
+        total[n] += p
+    return 0
+
+
+@_jit
+def _normalise_row(l, total, threshold):
+    """l[n] = l[n] / total[n], 0 where that is ≤ threshold."""
+    for n in range(l.shape[0]):
+        v = l[n] / total[n]
+        l[n] = v if v > threshold else 0.0
+    return 0
+
+
+@_jit
+def flat_responsibilities(L, K, threshold, resp, loglik):
+    """The E-step from the logits L (R·K, N) (log-densities plus log-weights, sample index last):
+    per batch entry r (rows r·K … r·K+K−1) the per-sample maximum top, p = exp(logit − top),
+    total = Σ_k p, loglik[r, n] = top + log total and the responsibilities p / total, 0 where
+    ≤ ``threshold`` (exp(NUMERICS.log_zero)), as ``tptorch.models.tp_gmm._compiled_e_step``.
+    Writes the responsibilities into L (in place, component-major: the M-step's operand) and
+    into resp (R, N, K). Returns the first r whose log-likelihood is not finite for some sample
+    (a sample impossible under every component, or NaN), else −1; resp is then incomplete."""
+    C, N = L.shape
+    R = C // K
+    top = np.empty(N)
+    total = np.empty(N)
+    for r in range(R):
+        c0 = r * K
+        _shifted_max_init_row(L[c0], 0.0, top)
+        for c in range(c0 + 1, c0 + K):
+            _shifted_max_row(L[c], 0.0, top)
+        for n in range(N):
+            total[n] = 0.0
+        for c in range(c0, c0 + K):
+            _exp_row(L[c], 0.0, top, total)
+        s = 0.0
+        for n in range(N):
+            v = top[n] + math.log(total[n])
+            loglik[r, n] = v
+            s += v
+        if not (abs(s) < np.inf):
+            return r
+        for c in range(c0, c0 + K):
+            _normalise_row(L[c], total, threshold)
+        out = resp[r]
+        for n in range(N):
+            for k in range(K):
+                out[n, k] = L[c0 + k, n]
+    return -1
+
+
+@_jit
+def flat_e_step(W, FT, const, K, threshold, L, resp, loglik):
+    """:func:`flat_logits` then :func:`flat_responsibilities` (one call)."""
+    flat_logits(W, FT, const, L)
+    return flat_responsibilities(L, K, threshold, resp, loglik)
 
 
 # --------------------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ import time
 from dataclasses import dataclass
 from typing import NamedTuple, Optional, Sequence, Union
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -603,7 +604,7 @@ def component_log_prob(model: TPGMM, x: Tensor) -> Tensor:
     R, K, P, A, D, _, mu, cov, active = _flat(model)
     fast = _compiled_logits(model, x, with_weights=False)
     if fast is not None:
-        return fast.transpose(0, 1).reshape(*model.batch_shape, x.shape[0], K)
+        return fast.transpose(0, 1).reshape(*model.batch_shape, x.shape[0], K).contiguous()
     L = torch.linalg.cholesky(cov)  # (R, K, P, D, D)
     half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (R, K, P)
     N = x.shape[0]
@@ -710,27 +711,98 @@ def _flat_features(x: Tensor):
     return out
 
 
-def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
-    """The flat manifolds' log-densities (plus log-weights when ``with_weights``) as
-    ``(N, R, K)`` from the compiled weights of the quadratic form (:func:`tptorch._em_kernels.flat_e_weights`)
-    and ONE matrix product; None where the compiled kernels cannot stand in (autograd, dtype,
-    disabled) or a covariance is not positive definite (the torch path then raises)."""
+def _flat_features_t(x: Tensor):
+    """The compiled kernels' features of flat data ``x (N, P, D)``: the centre (P, D) and FT
+    (P·F + 1, N), per frame the upper triangle of x̃x̃ᵀ then x̃ (x̃ = x − centre), then a row of
+    ones (:func:`tptorch._em_kernels.flat_features`), as numpy arrays; cached for the last tensor
+    seen (EM reuses it every step)."""
+    key = (id(x), x._version, x.data_ptr(), tuple(x.shape), x.dtype)
+    hit = _feature_t_cache.get("entry")
+    if hit is not None and hit[0] == key and hit[1]() is x:
+        return hit[2]
+    import weakref
+
+    from .. import _em_kernels
+
+    N, P, D = x.shape
+    xn = x.detach().contiguous().numpy()
+    centre = xn.mean(0)
+    FT = np.empty((P * (D * (D + 1) // 2 + D) + 1, N))
+    _em_kernels.flat_features(xn, centre, FT)
+    out = (centre, FT)
+    _feature_t_cache["entry"] = (key, weakref.ref(x), out)
+    return out
+
+
+_feature_t_cache: dict = {}
+
+
+def _flat_weights(model: TPGMM, x: Tensor, *, with_weights: bool):
+    """(W (R·K, P·F), const (R·K,), FT) of :func:`tptorch._em_kernels.flat_e_weights` for the
+    compiled flat paths, or None where the kernels cannot stand in (autograd, dtype, disabled) or
+    a covariance is not positive definite (the torch path then raises)."""
     from .. import _em_kernels
 
     if not _em_kernels.usable(x, model.means, model.covs, model.log_weights):
         return None
     R, K, P, A, D, log_w, mu, cov, active = _flat(model)
-    F = D * (D + 1) // 2 + D
-    centre, _, _, feats = _flat_features(x)
-    W = torch.empty(P * F, R * K, dtype=x.dtype)
-    const = torch.empty(R * K, dtype=x.dtype)
+    centre, FT = _flat_features_t(x)
+    W = np.empty((R * K, FT.shape[0] - 1))
+    const = np.empty(R * K)
     bad = _em_kernels.flat_e_weights(mu.reshape(R * K, P, D).contiguous().numpy(),
-                                     cov.reshape(R * K, P, D, D).contiguous().numpy(),
-                                     centre.contiguous().numpy(), log_w.reshape(-1).contiguous().numpy(),
-                                     active.reshape(-1).contiguous().numpy(), with_weights, W.numpy(), const.numpy())
+                                     cov.reshape(R * K, P, D, D).contiguous().numpy(), centre,
+                                     log_w.reshape(-1).contiguous().numpy(), active.reshape(-1).contiguous().numpy(),
+                                     with_weights, W, const)
+    return None if bad >= 0 else (W, const, FT)
+
+
+def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
+    """The flat manifolds' log-densities (plus log-weights when ``with_weights``) as
+    ``(N, R, K)`` from the compiled weights of the quadratic form (:func:`tptorch._em_kernels.flat_e_weights`)
+    and ONE product over the samples' features (:func:`tptorch._em_kernels.flat_logits`); None
+    where the compiled kernels cannot stand in (see :func:`_flat_weights`)."""
+    from .. import _em_kernels
+
+    w = _flat_weights(model, x, with_weights=with_weights)
+    if w is None:
+        return None
+    W, const, FT = w
+    L = np.empty((W.shape[0], x.shape[0]))
+    _em_kernels.flat_logits(W, FT, const, L)
+    R, K = W.shape[0] // model.n_components, model.n_components
+    return torch.from_numpy(L).T.view(x.shape[0], R, K)
+
+
+#: The component-major responsibilities (R·K, N) of the last compiled flat E-step, for the
+#: M-step on the same tensor (its operand; else a transpose).
+_resp_cache: dict = {}
+
+
+def _flat_e_step(model: TPGMM, x: Tensor):
+    """:func:`e_step` on flat manifolds in two compiled calls (the quadratic form's weights, then
+    the product over the features, the log-sum-exp and the responsibilities:
+    :func:`tptorch._em_kernels.flat_e_step`), or None where the kernels cannot stand in or a
+    sample is impossible under every component (the torch path then handles it)."""
+    from .. import _em_kernels
+
+    w = _flat_weights(model, x, with_weights=True)
+    if w is None:
+        return None
+    W, const, FT = w
+    K, N = model.n_components, x.shape[0]
+    R = W.shape[0] // K
+    L = np.empty((R * K, N))
+    resp = torch.empty(R, N, K, dtype=x.dtype)
+    loglik = torch.empty(R, N, dtype=x.dtype)
+    bad = _em_kernels.flat_e_step(W, FT, const, K, math.exp(NUMERICS.log_zero), L, resp.numpy(), loglik.numpy())
     if bad >= 0:
         return None
-    return torch.addmm(const, feats, W).view(x.shape[0], R, K)
+    b = model.batch_shape
+    resp = resp.view(*b, N, K)
+    import weakref
+
+    _resp_cache["entry"] = (weakref.ref(resp), resp._version, L)
+    return resp, loglik.view(*b, N)
 
 
 def _curved_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
@@ -763,6 +835,8 @@ def _compiled_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional
 def _compiled_e_step(model: TPGMM, x: Tensor):
     """:func:`e_step` with the compiled kernels: the same responsibilities in probability space
     (one exponential per entry; the floors give the same zeros), or None."""
+    if model.manifold.is_flat:
+        return _flat_e_step(model, x)
     logits = _compiled_logits(model, x, with_weights=True)
     if logits is None:
         return None
@@ -917,25 +991,25 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
 
 def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Optional[TPGMMParameters]:
     """:func:`m_step` on flat manifolds with the compiled kernels: the weighted sums of the
-    features in ONE matrix product, the moments, ridge and weights in
-    :func:`tptorch._em_kernels.flat_m_step`; None where the kernels cannot stand in."""
+    features in ONE product over the samples, then the moments, ridge and weights
+    (:func:`tptorch._em_kernels.flat_m_step`); None where the kernels cannot stand in."""
     from .. import _em_kernels
 
     if not _em_kernels.usable(x, resp, model.means, model.covs):
         return None
     R, K, P, A, D, _, mu_old, cov_old, active = _flat(model)
     N = x.shape[0]
-    F = D * (D + 1) // 2 + D
-    centre, _, _, feats = _flat_features(x)
-    r3 = resp.reshape(R, N, K)
-    S = r3[0].T @ feats if R == 1 else torch.matmul(r3.transpose(1, 2), feats)  # (R, K, P F)
-    s0 = r3.sum(1)  # (R, K)
+    centre, FT = _flat_features_t(x)
+    hit = _resp_cache.get("entry")
+    if hit is not None and hit[0]() is resp and hit[1] == resp._version:
+        RT = hit[2]  # the E-step's own component-major copy of resp
+    else:
+        RT = resp.detach().reshape(R, N, K).transpose(1, 2).contiguous().numpy().reshape(R * K, N)
     ridge_t = _resolve_ridge(ridge, model.manifold, x).contiguous()
     log_w = torch.empty(R * K, dtype=x.dtype)
     mu = torch.empty(R * K, P, D, dtype=x.dtype)
     cov = torch.empty(R * K, P, D, D, dtype=x.dtype)
-    _em_kernels.flat_m_step(S.reshape(R * K, P, F).numpy(), s0.reshape(-1).contiguous().numpy(),
-                            centre.contiguous().numpy(), ridge_t.numpy(), float(N),
+    _em_kernels.flat_m_step(RT, FT, centre, ridge_t.numpy(), float(N),
                             mu_old.reshape(R * K, P, D).contiguous().numpy(),
                             cov_old.reshape(R * K, P, D, D).contiguous().numpy(),
                             active.reshape(-1).contiguous().numpy(), log_w.numpy(), mu.numpy(), cov.numpy())
