@@ -76,17 +76,19 @@ def _lower_inverse(L, Li, D):
 
 
 @_jit
-def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
+def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W):
     """Weights of the expanded quadratic form of :func:`tptorch.models.tp_gmm.component_log_prob`.
 
     mu (C, P, D) means, cov (C, P, D, D), centre (P, D) the data centre, log_w (C,), active (C,)
-    bool; C = R·K flattened components. Writes W (C, P·F) with F = D(D+1)/2 + D: per frame the
-    upper triangle of −½Λ (off-diagonal entries doubled, −Λ_ij) then Λ(μ − centre); and const (C):
-    Σ_p (−½ (μ−c)ᵀΛ(μ−c) − ½ log det Σ) − ½ P D log 2π (+ log_w when ``with_weights``), −inf for
-    inactive components. Returns the index of the first covariance that is not positive
-    definite, or −1.
+    bool; C = R·K flattened components. Writes W (C, G ≥ P·F + 1) with F = D(D+1)/2 + D: per
+    frame the upper triangle of −½Λ (off-diagonal entries doubled, −Λ_ij) then Λ(μ − centre);
+    in column P·F the constant Σ_p (−½ (μ−c)ᵀΛ(μ−c) − ½ log det Σ) − ½ P D log 2π (+ log_w when
+    ``with_weights``; −inf for inactive components, whose other weights are 0), the weight of
+    the features' row of ones (:func:`flat_features`); zeros after it. Returns the index of the
+    first covariance that is not positive definite, or −1.
     """
     C, P, D = mu.shape
+    G = W.shape[1]
     T = D * (D + 1) // 2
     F = T + D
     L = np.empty((D, D))
@@ -96,9 +98,9 @@ def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
     pm = np.empty(D)
     for c in range(C):
         if not active[c]:
-            for r in range(P * F):
+            for r in range(G):
                 W[c, r] = 0.0
-            const[c] = -np.inf
+            W[c, P * F] = -np.inf
             continue
         total = 0.0
         for p in range(P):
@@ -136,7 +138,9 @@ def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
         total -= 0.5 * P * D * _LOG_2PI
         if with_weights:
             total += log_w[c]
-        const[c] = total
+        W[c, P * F] = total
+        for r in range(P * F + 1, G):
+            W[c, r] = 0.0
     return -1
 
 
@@ -144,8 +148,8 @@ def flat_e_weights(mu, cov, centre, log_w, active, with_weights, W, const):
 def _flat_moments(S, centre, ridge, n_samples, mu_old, cov_old, active, log_w, mu, cov):
     """M-step on R^n from the weighted sums of the features (see :func:`flat_e_weights`).
 
-    S (C, P·F + 1): Σ_n r_nc [upper triangle of x̃x̃ᵀ, x̃] per frame (x̃ the data centred at
-    ``centre``), then Σ_n r_nc; ridge (D,). Writes log_w (C,), mu (C, P, D), cov (C, P, D, D)
+    S (C, ≥ P·F + 1): Σ_n r_nc [upper triangle of x̃x̃ᵀ, x̃] per frame (x̃ the data centred at
+    ``centre``), then Σ_n r_nc (the features' row of ones); ridge (D,). Writes log_w (C,), mu (C, P, D), cov (C, P, D, D)
     as :func:`tptorch.models.tp_gmm.m_step` (inactive components keep their old parameters).
     """
     C = S.shape[0]
@@ -186,7 +190,7 @@ def _flat_moments(S, centre, ridge, n_samples, mu_old, cov_old, active, log_w, m
 @_jit
 def flat_m_step(RT, FT, centre, ridge, n_samples, mu_old, cov_old, active, log_w, mu, cov):
     """M-step on R^n from the responsibilities RT (C, N) (component-major) and the features FT
-    (P·F + 1, N) of :func:`flat_features` (the last row ones): the weighted sums S = RT FTᵀ
+    (G, N) of :func:`flat_features`: the weighted sums S = RT FTᵀ
     (:func:`weighted_feature_sums`), then the moments, ridge and weights as
     :func:`tptorch.models.tp_gmm.m_step`; writes log_w (C,), mu (C, P, D), cov (C, P, D, D)."""
     S = np.empty((RT.shape[0], FT.shape[0]))
@@ -196,9 +200,11 @@ def flat_m_step(RT, FT, centre, ridge, n_samples, mu_old, cov_old, active, log_w
 
 @_jit
 def flat_features(x, centre, FT):
-    """FT (P·F + 1, N) for flat data x (N, P, D): per frame the upper triangle of x̃x̃ᵀ then x̃
-    (x̃ = x − centre, centre (P, D)), and a last row of ones (sample index last)."""
+    """FT (G, N), G ≥ P·F + 1, for flat data x (N, P, D): per frame the upper triangle of x̃x̃ᵀ
+    then x̃ (x̃ = x − centre, centre (P, D)), a row of ones, then rows of zeros (G a multiple of
+    the products' tile; sample index last)."""
     N, P, D = x.shape
+    G = FT.shape[0]
     T = D * (D + 1) // 2
     F = T + D
     for n in range(N):
@@ -212,6 +218,8 @@ def flat_features(x, centre, FT):
                     FT[base + t, n] = a * (x[n, p, j] - centre[p, j])
                     t += 1
         FT[P * F, n] = 1.0
+        for r in range(P * F + 1, G):
+            FT[r, n] = 0.0
     return 0
 
 
@@ -231,18 +239,16 @@ def _logit_tile_row(o, w0, w1, w2, w3, f0, f1, f2, f3):
 
 
 @_jit_fma
-def _logit_tile(o0, o1, o2, o3, W, c, f, f0, f1, f2, f3):
-    """o_i[n] += Σ_j W[c + i, f + j] f_j[n] for i, j < 4."""
+def _logit_tile(o0, o1, o2, W, c, f, f0, f1, f2, f3):
+    """o_i[n] += Σ_j W[c + i, f + j] f_j[n] for i < 3, j < 4."""
     w00, w01, w02, w03 = W[c, f], W[c, f + 1], W[c, f + 2], W[c, f + 3]
     w10, w11, w12, w13 = W[c + 1, f], W[c + 1, f + 1], W[c + 1, f + 2], W[c + 1, f + 3]
     w20, w21, w22, w23 = W[c + 2, f], W[c + 2, f + 1], W[c + 2, f + 2], W[c + 2, f + 3]
-    w30, w31, w32, w33 = W[c + 3, f], W[c + 3, f + 1], W[c + 3, f + 2], W[c + 3, f + 3]
     for n in range(o0.shape[0]):
         x0, x1, x2, x3 = f0[n], f1[n], f2[n], f3[n]
         o0[n] += w00 * x0 + w01 * x1 + w02 * x2 + w03 * x3
         o1[n] += w10 * x0 + w11 * x1 + w12 * x2 + w13 * x3
         o2[n] += w20 * x0 + w21 * x1 + w22 * x2 + w23 * x3
-        o3[n] += w30 * x0 + w31 * x1 + w32 * x2 + w33 * x3
     return 0
 
 
@@ -254,35 +260,29 @@ def _axpy_row_plain(o, w, f):
 
 
 @_jit
-def _fill_row(o, v):
-    for n in range(o.shape[0]):
-        o[n] = v
-    return 0
-
-
-@_jit
-def flat_logits(W, FT, const, L):
-    """L[c, n] = const[c] + Σ_f W[c, f] FT[f, n] for W (C, G), FT (≥ G, N) (rows past G unused),
-    const (C,) → L (C, N): the quadratic form of :func:`flat_e_weights` for every sample and
-    component (−inf rows for inactive components)."""
+def flat_logits(W, FT, L):
+    """L[c, n] = Σ_f W[c, f] FT[f, n] for W (C, G), FT (G, N) → L (C, N): with the weights of
+    :func:`flat_e_weights` and the features of :func:`flat_features`, the log-densities (plus
+    log-weights) of every sample under every component (−inf rows for inactive components)."""
     C, G = W.shape
     N = L.shape[1]
+    for c in range(C):
+        for n in range(N):
+            L[c, n] = 0.0
     for n0 in range(0, N, _SAMPLE_BLOCK):
         n1 = min(N, n0 + _SAMPLE_BLOCK)
-        for c in range(C):
-            _fill_row(L[c, n0:n1], const[c])
         c = 0
         while c < C:
-            if c + 4 <= C:
+            if c + 3 <= C:
                 f = 0
                 while f + 4 <= G:
-                    _logit_tile(L[c, n0:n1], L[c + 1, n0:n1], L[c + 2, n0:n1], L[c + 3, n0:n1], W, c, f,
+                    _logit_tile(L[c, n0:n1], L[c + 1, n0:n1], L[c + 2, n0:n1], W, c, f,
                                 FT[f, n0:n1], FT[f + 1, n0:n1], FT[f + 2, n0:n1], FT[f + 3, n0:n1])
                     f += 4
                 for g in range(f, G):
-                    for i in range(4):
+                    for i in range(3):
                         _axpy_row_plain(L[c + i, n0:n1], W[c + i, g], FT[g, n0:n1])
-                c += 4
+                c += 3
             else:
                 f = 0
                 while f + 4 <= G:
@@ -426,23 +426,24 @@ def _exp_row(l, c, top, total):
 
 
 @_jit
-def _normalise_row(l, total, threshold):
-    """l[n] = l[n] / total[n], 0 where that is ≤ threshold."""
+def _normalise_row(l, inv_total, threshold):
+    """l[n] = l[n] · inv_total[n], 0 where that is ≤ threshold."""
     for n in range(l.shape[0]):
-        v = l[n] / total[n]
+        v = l[n] * inv_total[n]
         l[n] = v if v > threshold else 0.0
     return 0
 
 
 @_jit
-def flat_responsibilities(L, K, threshold, resp, loglik):
+def flat_responsibilities(L, K, threshold, loglik):
     """The E-step from the logits L (R·K, N) (log-densities plus log-weights, sample index last):
     per batch entry r (rows r·K … r·K+K−1) the per-sample maximum top, p = exp(logit − top),
     total = Σ_k p, loglik[r, n] = top + log total and the responsibilities p / total, 0 where
     ≤ ``threshold`` (exp(NUMERICS.log_zero)), as ``tptorch.models.tp_gmm._compiled_e_step``.
-    Writes the responsibilities into L (in place, component-major: the M-step's operand) and
-    into resp (R, N, K). Returns the first r whose log-likelihood is not finite for some sample
-    (a sample impossible under every component, or NaN), else −1; resp is then incomplete."""
+    Writes the responsibilities into L (in place: component-major, the M-step's operand; p
+    times 1/total, within an ulp of the torch path's quotient).
+    Returns the first r whose log-likelihood is not finite for some sample (a sample impossible
+    under every component, or NaN), else −1; L is then incomplete."""
     C, N = L.shape
     R = C // K
     top = np.empty(N)
@@ -463,20 +464,18 @@ def flat_responsibilities(L, K, threshold, resp, loglik):
             s += v
         if not (abs(s) < np.inf):
             return r
+        for n in range(N):
+            total[n] = 1.0 / total[n]
         for c in range(c0, c0 + K):
             _normalise_row(L[c], total, threshold)
-        out = resp[r]
-        for n in range(N):
-            for k in range(K):
-                out[n, k] = L[c0 + k, n]
     return -1
 
 
 @_jit
-def flat_e_step(W, FT, const, K, threshold, L, resp, loglik):
+def flat_e_step(W, FT, K, threshold, L, loglik):
     """:func:`flat_logits` then :func:`flat_responsibilities` (one call)."""
-    flat_logits(W, FT, const, L)
-    return flat_responsibilities(L, K, threshold, resp, loglik)
+    flat_logits(W, FT, L)
+    return flat_responsibilities(L, K, threshold, loglik)
 
 
 # --------------------------------------------------------------------------------------------

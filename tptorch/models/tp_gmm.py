@@ -713,9 +713,9 @@ def _flat_features(x: Tensor):
 
 def _flat_features_t(x: Tensor):
     """The compiled kernels' features of flat data ``x (N, P, D)``: the centre (P, D) and FT
-    (P·F + 1, N), per frame the upper triangle of x̃x̃ᵀ then x̃ (x̃ = x − centre), then a row of
-    ones (:func:`tptorch._em_kernels.flat_features`), as numpy arrays; cached for the last tensor
-    seen (EM reuses it every step)."""
+    (G, N), per frame the upper triangle of x̃x̃ᵀ then x̃ (x̃ = x − centre), a row of ones, zero
+    rows up to G, the next multiple of 4 (:func:`tptorch._em_kernels.flat_features`), as numpy
+    arrays; cached for the last tensor seen (EM reuses it every step)."""
     key = (id(x), x._version, x.data_ptr(), tuple(x.shape), x.dtype)
     hit = _feature_t_cache.get("entry")
     if hit is not None and hit[0] == key and hit[1]() is x:
@@ -727,7 +727,8 @@ def _flat_features_t(x: Tensor):
     N, P, D = x.shape
     xn = x.detach().contiguous().numpy()
     centre = xn.mean(0)
-    FT = np.empty((P * (D * (D + 1) // 2 + D) + 1, N))
+    G = P * (D * (D + 1) // 2 + D) + 1
+    FT = np.empty((G + (-G) % 4, N))
     _em_kernels.flat_features(xn, centre, FT)
     out = (centre, FT)
     _feature_t_cache["entry"] = (key, weakref.ref(x), out)
@@ -737,23 +738,31 @@ def _flat_features_t(x: Tensor):
 _feature_t_cache: dict = {}
 
 
+def _flat_numpy(model: TPGMM):
+    """(R, K, P, D, log_w (R·K,), mu (R·K, P, D), cov (R·K, P, D, D), active (R·K,)) of a model on
+    a flat manifold as numpy arrays (views where the buffers are contiguous), for the kernels."""
+    b = model._buffers  # the buffers directly: this runs twice per EM iteration
+    lw, mu, cov, act = b["log_weights"], b["means"], b["covs"], b["active"]
+    K, P, D = lw.shape[-1], mu.shape[-2], cov.shape[-1]
+    C = lw.numel()
+    return (C // K, K, P, D, lw.detach().numpy().reshape(C), mu.detach().numpy().reshape(C, P, D),
+            cov.detach().numpy().reshape(C, P, D, D), act.numpy().reshape(C))
+
+
 def _flat_weights(model: TPGMM, x: Tensor, *, with_weights: bool):
-    """(W (R·K, P·F), const (R·K,), FT) of :func:`tptorch._em_kernels.flat_e_weights` for the
-    compiled flat paths, or None where the kernels cannot stand in (autograd, dtype, disabled) or
+    """(W (R·K, G), FT (G, N)) of :func:`tptorch._em_kernels.flat_e_weights` and
+    :func:`_flat_features_t` for the compiled flat paths, or None where the kernels cannot stand in (autograd, dtype, disabled) or
     a covariance is not positive definite (the torch path then raises)."""
     from .. import _em_kernels
 
-    if not _em_kernels.usable(x, model.means, model.covs, model.log_weights):
+    b = model._buffers
+    if not _em_kernels.usable(x, b["means"], b["covs"], b["log_weights"]):
         return None
-    R, K, P, A, D, log_w, mu, cov, active = _flat(model)
+    R, K, P, D, log_w, mu, cov, active = _flat_numpy(model)
     centre, FT = _flat_features_t(x)
-    W = np.empty((R * K, FT.shape[0] - 1))
-    const = np.empty(R * K)
-    bad = _em_kernels.flat_e_weights(mu.reshape(R * K, P, D).contiguous().numpy(),
-                                     cov.reshape(R * K, P, D, D).contiguous().numpy(), centre,
-                                     log_w.reshape(-1).contiguous().numpy(), active.reshape(-1).contiguous().numpy(),
-                                     with_weights, W, const)
-    return None if bad >= 0 else (W, const, FT)
+    W = np.empty((R * K, FT.shape[0]))
+    bad = _em_kernels.flat_e_weights(mu, cov, centre, log_w, active, with_weights, W)
+    return None if bad >= 0 else (W, FT)
 
 
 def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
@@ -766,43 +775,38 @@ def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Ten
     w = _flat_weights(model, x, with_weights=with_weights)
     if w is None:
         return None
-    W, const, FT = w
+    W, FT = w
     L = np.empty((W.shape[0], x.shape[0]))
-    _em_kernels.flat_logits(W, FT, const, L)
+    _em_kernels.flat_logits(W, FT, L)
     R, K = W.shape[0] // model.n_components, model.n_components
     return torch.from_numpy(L).T.view(x.shape[0], R, K)
-
-
-#: The component-major responsibilities (R·K, N) of the last compiled flat E-step, for the
-#: M-step on the same tensor (its operand; else a transpose).
-_resp_cache: dict = {}
 
 
 def _flat_e_step(model: TPGMM, x: Tensor):
     """:func:`e_step` on flat manifolds in two compiled calls (the quadratic form's weights, then
     the product over the features, the log-sum-exp and the responsibilities:
     :func:`tptorch._em_kernels.flat_e_step`), or None where the kernels cannot stand in or a
-    sample is impossible under every component (the torch path then handles it)."""
+    sample is impossible under every component (the torch path then handles it).
+
+    The responsibilities are computed component-major (``(R·K, N)``, the sample index last: the
+    layout of the products over samples) and returned as a transposed view of that buffer,
+    ``(*b, N, K)`` with strides ``(…, 1, N)``: the M-step reads them without a copy."""
     from .. import _em_kernels
 
     w = _flat_weights(model, x, with_weights=True)
     if w is None:
         return None
-    W, const, FT = w
+    W, FT = w
     K, N = model.n_components, x.shape[0]
     R = W.shape[0] // K
-    L = np.empty((R * K, N))
-    resp = torch.empty(R, N, K, dtype=x.dtype)
+    L = torch.empty(R, K, N, dtype=x.dtype)
     loglik = torch.empty(R, N, dtype=x.dtype)
-    bad = _em_kernels.flat_e_step(W, FT, const, K, math.exp(NUMERICS.log_zero), L, resp.numpy(), loglik.numpy())
+    bad = _em_kernels.flat_e_step(W, FT, K, math.exp(NUMERICS.log_zero), L.numpy().reshape(R * K, N),
+                                  loglik.numpy())
     if bad >= 0:
         return None
     b = model.batch_shape
-    resp = resp.view(*b, N, K)
-    import weakref
-
-    _resp_cache["entry"] = (weakref.ref(resp), resp._version, L)
-    return resp, loglik.view(*b, N)
+    return L.transpose(1, 2).view(*b, N, K), loglik.view(*b, N)
 
 
 def _curved_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
@@ -995,26 +999,25 @@ def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Opt
     (:func:`tptorch._em_kernels.flat_m_step`); None where the kernels cannot stand in."""
     from .. import _em_kernels
 
-    if not _em_kernels.usable(x, resp, model.means, model.covs):
+    bufs = model._buffers
+    if not _em_kernels.usable(x, resp, bufs["means"], bufs["covs"]):
         return None
-    R, K, P, A, D, _, mu_old, cov_old, active = _flat(model)
+    R, K, P, D, _, mu_old, cov_old, active = _flat_numpy(model)
     N = x.shape[0]
     centre, FT = _flat_features_t(x)
-    hit = _resp_cache.get("entry")
-    if hit is not None and hit[0]() is resp and hit[1] == resp._version:
-        RT = hit[2]  # the E-step's own component-major copy of resp
+    # Component-major (R·K, N): a view of the compiled E-step's responsibilities, else a copy.
+    RT = resp.detach().reshape(R, N, K).transpose(1, 2).contiguous().numpy().reshape(R * K, N)
+    if isinstance(ridge, float) and ridge >= 0.0:  # the common case without torch's checks
+        ridge_n = np.full(D, ridge)
     else:
-        RT = resp.detach().reshape(R, N, K).transpose(1, 2).contiguous().numpy().reshape(R * K, N)
-    ridge_t = _resolve_ridge(ridge, model.manifold, x).contiguous()
-    log_w = torch.empty(R * K, dtype=x.dtype)
-    mu = torch.empty(R * K, P, D, dtype=x.dtype)
-    cov = torch.empty(R * K, P, D, D, dtype=x.dtype)
-    _em_kernels.flat_m_step(RT, FT, centre, ridge_t.numpy(), float(N),
-                            mu_old.reshape(R * K, P, D).contiguous().numpy(),
-                            cov_old.reshape(R * K, P, D, D).contiguous().numpy(),
-                            active.reshape(-1).contiguous().numpy(), log_w.numpy(), mu.numpy(), cov.numpy())
+        ridge_n = _resolve_ridge(ridge, model.manifold, x).contiguous().numpy()
+    log_w = np.empty(R * K)
+    mu = np.empty((R * K, P, D))
+    cov = np.empty((R * K, P, D, D))
+    _em_kernels.flat_m_step(RT, FT, centre, ridge_n, float(N), mu_old, cov_old, active, log_w, mu, cov)
     b = model.batch_shape
-    return TPGMMParameters(log_w.view(*b, K), mu.view(*b, K, P, A), cov.view(*b, K, P, D, D))
+    return TPGMMParameters(torch.from_numpy(log_w).view(*b, K), torch.from_numpy(mu).view(*b, K, P, D),
+                           torch.from_numpy(cov).view(*b, K, P, D, D))
 
 
 def _torch_moments(w: Tensor, v: Tensor):
