@@ -11,14 +11,19 @@ Prints ONE JSON line:
   scikit-learn's GaussianMixture on the same 3000 samples flattened to R^16 as an anchor in the
   same run (``sklearn_gmm_fit_same_samples_s``);
 - ``em_iter_ms``: one EM iteration (E-step + M-step) of the Euclidean special case, N = 3000,
-  D = 7, K = 18, full covariances (median over repeats), and ``sklearn_em_iter_ms``: one iteration
-  of ``sklearn.mixture.GaussianMixture`` on the same data and size, measured in the same run
-  (its ``_e_step`` + ``_m_step``, the body of its EM loop).
+  D = 7, K = 18, full covariances, and ``sklearn_em_iter_ms``: one iteration of
+  ``sklearn.mixture.GaussianMixture`` on the same data, size and starting parameters (its
+  ``_e_step`` + ``_m_step``, the body of its EM loop), timed in alternation in the same run
+  (minima of the wall time over ``--repeats`` iterations each); ``em_speedup_vs_sklearn`` is the
+  ratio of the minima of their thread CPU times (robust to load, see :func:`time_em`), with the
+  wall-time ratios, medians, the load average and the BLAS thread counts alongside.
 
-Both libraries run single-threaded (``torch.set_num_threads(1)``, ``OMP_NUM_THREADS=1`` for
-NumPy's BLAS): on the 2 shared cores of the dev machine extra threads only add contention.
+Both libraries run single-threaded (``torch.set_num_threads(1)``; ``OMP_NUM_THREADS``,
+``OPENBLAS_NUM_THREADS``, ``MKL_NUM_THREADS`` = 1 for NumPy's BLAS, reported as
+``em_blas_threads``; our compiled kernels are serial): on the 2 shared cores of the dev machine
+extra threads only add contention.
 
-Usage: ``python benchmarks/train.py [--demos assets/demos] [--repeats 50]``
+Usage: ``python benchmarks/train.py [--demos assets/demos] [--repeats 200] [--parts library,em,tphsmm]``
 """
 
 from __future__ import annotations
@@ -142,6 +147,19 @@ def time_library(demos_dir: Path):
 
 
 def time_em(repeats: int):
+    """One EM iteration (E-step + M-step) of ours and of scikit-learn's GaussianMixture on the
+    same data, size, dtype and starting parameters, both single-threaded.
+
+    Fair and robust under load: the two are timed in alternation, one iteration each (which one
+    goes first alternates too), ``repeats`` times after 5 untimed iterations each, with Python's
+    garbage collector off during the timing (as ``timeit``); each iteration's wall time and its
+    thread CPU time are recorded. The ratio reported as ``em_speedup_vs_sklearn`` is that of the
+    two minima of the CPU time: on a shared machine a 5 ms scikit-learn iteration is preempted
+    far more often than a 0.3 ms one, which inflates its wall time (and the wall-time ratio) but
+    not its CPU time. Wall-time minima, medians and the load average (before, after) are reported
+    alongside."""
+    import gc
+
     from sklearn.mixture import GaussianMixture
 
     N, D, K = 3000, 7, 18
@@ -162,29 +180,56 @@ def time_em(repeats: int):
         resp, _ = e_step(model, x)
         model.set_parameters(m_step(model, x, resp, ridge=1e-6), validate=False)
 
-    def sklearn_iter():
+    def sklearn_iter():  # the body of GaussianMixture's EM loop
         _, log_resp = gm._e_step(X)
         gm._m_step(X, log_resp)
 
-    def median_ms(f):
-        for _ in range(3):
-            f()
-        ts = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            f()
-            ts.append(time.perf_counter() - t)
-        return 1e3 * statistics.median(ts)
+    def one(f):
+        w, c = time.perf_counter(), time.thread_time()
+        f()
+        return time.perf_counter() - w, time.thread_time() - c
 
-    # Interleave to share any drift in machine load fairly.
-    torch_ms, sk_ms = [], []
-    for _ in range(3):
-        torch_ms.append(median_ms(torch_iter))
-        sk_ms.append(median_ms(sklearn_iter))
+    for _ in range(5):
+        torch_iter()
+        sklearn_iter()
+    load_before = os.getloadavg()[0]
+    ours, theirs = [], []
+    gc_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for i in range(repeats):
+            if i % 2:
+                ours.append(one(torch_iter))
+                theirs.append(one(sklearn_iter))
+            else:
+                theirs.append(one(sklearn_iter))
+                ours.append(one(torch_iter))
+    finally:
+        if gc_enabled:
+            gc.enable()
+    load_after = os.getloadavg()[0]
     agreement = abs(float(model.log_prob(x).mean()) - float(gm.score(X)))
-    return {"em_iter_ms": round(min(torch_ms), 4), "sklearn_em_iter_ms": round(min(sk_ms), 4),
-            "em_speedup_vs_sklearn": round(min(sk_ms) / min(torch_ms), 2),
+    wall, cpu = (lambda t: 1e3 * min(a for a, _ in t)), (lambda t: 1e3 * min(b for _, b in t))
+    med = lambda t: 1e3 * statistics.median(a for a, _ in t)
+    return {"em_iter_ms": round(wall(ours), 4), "sklearn_em_iter_ms": round(wall(theirs), 4),
+            "em_speedup_vs_sklearn": round(cpu(theirs) / cpu(ours), 2),
+            "em_iter_cpu_ms": round(cpu(ours), 4), "sklearn_em_iter_cpu_ms": round(cpu(theirs), 4),
+            "em_speedup_vs_sklearn_wall": round(wall(theirs) / wall(ours), 2),
+            "em_iter_median_ms": round(med(ours), 4), "sklearn_em_iter_median_ms": round(med(theirs), 4),
+            "em_speedup_vs_sklearn_median_wall": round(med(theirs) / med(ours), 2),
+            "em_repeats": repeats, "em_load_avg_1min": [round(load_before, 2), round(load_after, 2)],
+            "em_blas_threads": _blas_threads(),
             "em_loglik_abs_diff_after_iterations": agreement}
+
+
+def _blas_threads():
+    """Threads of the BLAS/OpenMP libraries loaded (NumPy's, for scikit-learn; torch's), by
+    threadpoolctl (a scikit-learn dependency): all 1 in a fair single-threaded run."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:  # pragma: no cover
+        return None
+    return sorted({(i.get("internal_api"), i.get("num_threads")) for i in threadpool_info()})
 
 
 def time_tphsmm(repeats: int = 3):
@@ -240,14 +285,23 @@ def time_tphsmm(repeats: int = 3):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--demos", type=Path, default=ROOT / "assets" / "demos")
-    ap.add_argument("--repeats", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=200, help="timed EM iterations of each library")
+    ap.add_argument("--parts", default="library,em,tphsmm",
+                    help="comma-separated parts to run: library, em, tphsmm (default: all)")
     args = ap.parse_args(argv)
+    parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    unknown = sorted(set(parts) - {"library", "em", "tphsmm"})
+    if unknown:
+        ap.error(f"--parts: unknown {unknown}; choose from library, em, tphsmm")
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
     out = {"benchmark": "train", "torch_threads": torch.get_num_threads()}
-    out.update(time_library(args.demos))
-    out.update(time_em(args.repeats))
-    out.update(time_tphsmm())
+    if "library" in parts:
+        out.update(time_library(args.demos))
+    if "em" in parts:
+        out.update(time_em(args.repeats))
+    if "tphsmm" in parts:
+        out.update(time_tphsmm())
     print(json.dumps(out))
 
 

@@ -3,6 +3,8 @@ entry by entry: E-step, M-step and whole fits, flat and curved, batched with pad
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -162,3 +164,87 @@ def test_tangent_fit_select_equals_torch_path_and_never_decreases(monkeypatch, g
     assert bool((r1["history"].diff(dim=0) >= -1e-12).all())  # generalised EM: monotone
     for a, b in zip(m1.parameters_, m0.parameters_):
         torch.testing.assert_close(a, b, atol=1e-9, rtol=0)
+
+
+def test_compiled_exp_within_two_ulps_of_math_exp():
+    """The vectorisable exp of the flat E-step against numpy's, over its whole range, with the
+    special values: 0 below −708 (and at −inf), NaN stays NaN, exp(0) = 1 exactly."""
+    import numba
+
+    from tptorch import _em_kernels
+
+    @numba.njit
+    def apply(d, out):
+        for i in range(d.shape[0]):
+            out[i] = _em_kernels._exp_nonpositive(d[i])
+
+    g = np.random.default_rng(0)
+    d = -np.concatenate([np.linspace(0.0, 708.0, 200_001), g.exponential(2.0, 50_000), [1e-300, 5e-324, 0.0]])
+    out = np.empty_like(d)
+    apply(d, out)
+    ref = np.exp(d)
+    assert np.all(np.abs(out - ref) <= 2 * np.spacing(ref))
+    assert out[-1] == 1.0
+    special = np.array([-708.5, -745.0, -1e300, -np.inf, np.nan])
+    out = np.empty_like(special)
+    apply(special, out)
+    assert list(out[:4]) == [0.0, 0.0, 0.0, 0.0] and np.isnan(out[4])
+
+
+@pytest.mark.parametrize("C, G, N", [(1, 4, 7), (2, 3, 5), (5, 10, 33), (7, 36, 4100), (18, 36, 3000)])
+def test_flat_products_equal_numpy(C, G, N):
+    """The register-blocked products (tiles of 3 × 4, remainders, blocks of samples) against
+    numpy's matrix products: logits W FT and weighted sums RT FTᵀ."""
+    from tptorch import _em_kernels
+
+    g = np.random.default_rng(C * 1000 + G)
+    W, FT, RT = g.normal(size=(C, G)), g.normal(size=(G, N)), g.random((C, N))
+    L = np.full((C, N), np.nan)
+    _em_kernels.flat_logits(W, FT, L)
+    assert np.all(np.abs(L - W @ FT) <= 1e-13 * (np.abs(W) @ np.abs(FT)))
+    S = np.full((C, G), np.nan)
+    _em_kernels.weighted_feature_sums(RT, FT, S)
+    assert np.all(np.abs(S - RT @ FT.T) <= 1e-13 * (RT @ np.abs(FT.T)))
+
+
+def test_flat_responsibilities_equal_softmax():
+    """Per batch entry: responsibilities = softmax over its K rows (floored at exp(log_zero)),
+    loglik = logsumexp; −inf rows (padded components) get 0; a sample impossible under every
+    component of an entry, or a NaN, is reported (the caller falls back to the torch path)."""
+    from tptorch import _em_kernels
+
+    g = np.random.default_rng(3)
+    R, K, N = 2, 5, 301
+    logits = g.normal(scale=40.0, size=(R * K, N))
+    logits[3] = -np.inf  # a padded component of entry 0
+    logits[5:, 7] += 600.0  # far from the origin: exp would overflow without the shift
+    L = logits.copy()
+    loglik = np.empty((R, N))
+    threshold = math.exp(NUMERICS.log_zero)
+    assert _em_kernels.flat_responsibilities(L, K, threshold, loglik) == -1
+    t = torch.from_numpy(logits).view(R, K, N)
+    ref_ll = torch.logsumexp(t, 1)
+    ref = torch.softmax(t, 1)
+    ref = torch.where(ref > threshold, ref, torch.zeros_like(ref))
+    torch.testing.assert_close(torch.from_numpy(loglik), ref_ll, atol=1e-12, rtol=0)
+    torch.testing.assert_close(torch.from_numpy(L).view(R, K, N), ref, atol=1e-15, rtol=0)
+    assert bool((torch.from_numpy(L)[3] == 0).all())
+    bad = logits.copy()
+    bad[K:, 11] = -np.inf  # sample 11 impossible in entry 1
+    assert _em_kernels.flat_responsibilities(bad, K, threshold, np.empty((R, N))) == 1
+    bad = logits.copy()
+    bad[1, 4] = np.nan
+    assert _em_kernels.flat_responsibilities(bad, K, threshold, np.empty((R, N))) == 0
+
+
+def test_flat_e_step_view_and_copies_give_the_same_m_step(gen):
+    """The compiled E-step returns its component-major buffer transposed (a view); the M-step
+    gives the same parameters from that view and from a contiguous copy (its copy path)."""
+    x = _flat_data(seed=2)
+    model = _padded_flat_model(x, gen)
+    resp, _ = e_step(model, x)
+    assert resp.shape == (2, 2, 400, 4) and resp.stride()[-2:] == (1, 400)
+    a = m_step(model, x, resp, ridge=1e-6)
+    b = m_step(model, x, resp.contiguous(), ridge=1e-6)
+    for u, v in zip(a, b):
+        assert torch.equal(u, v)
