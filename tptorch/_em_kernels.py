@@ -25,7 +25,10 @@ import math
 
 import numpy as np
 
-from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _jit, numba, usable  # noqa: F401
+import torch
+
+from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _jit, numba  # noqa: F401
+from .settings import NUMERICS
 
 # Sums over samples in any order (vectorised; changes rounding only), as tptorch._kernels._dot.
 _jit_sum = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"}) if AVAILABLE else _jit
@@ -35,6 +38,24 @@ _jit_fma = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"co
 __all__ = ["AVAILABLE", "usable", "flat_features", "flat_e_weights", "flat_logits", "flat_responsibilities",
            "flat_e_step", "flat_m_step", "weighted_feature_sums", "tangent_logs", "tangent_log_density",
            "weighted_moments", "keep_blocks"]
+
+_FLOAT64 = torch.float64
+
+
+def usable(*tensors) -> bool:
+    """:func:`tptorch._kernels.usable` (enabled, numba importable, float64 CPU tensors, no
+    autograd needed), in fewer Python operations: EM asks twice per iteration."""
+    if not (NUMERICS.compiled_kernels and AVAILABLE):
+        return False
+    for t in tensors:
+        if t.dtype is not _FLOAT64 or not t.is_cpu:
+            return False
+    if torch.is_grad_enabled():
+        for t in tensors:
+            if t.requires_grad:
+                return False
+    return True
+
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _EPS10 = 10.0 * np.finfo(np.float64).eps
@@ -472,10 +493,17 @@ def flat_responsibilities(L, K, threshold, loglik):
 
 
 @_jit
-def flat_e_step(W, FT, K, threshold, L, loglik):
-    """:func:`flat_logits` then :func:`flat_responsibilities` (one call)."""
+def flat_e_step(mu, cov, centre, log_w, active, FT, K, threshold, L, loglik):
+    """The E-step on R^n in one call: :func:`flat_e_weights` (with the log-weights),
+    :func:`flat_logits`, then :func:`flat_responsibilities` into L (R·K, N) and loglik (R, N).
+    Returns (the first covariance that is not positive definite, the first batch entry with an
+    impossible sample), each −1 if none (then L and loglik are complete)."""
+    W = np.empty((mu.shape[0], FT.shape[0]))
+    bad = flat_e_weights(mu, cov, centre, log_w, active, True, W)
+    if bad >= 0:
+        return bad, -1
     flat_logits(W, FT, L)
-    return flat_responsibilities(L, K, threshold, loglik)
+    return -1, flat_responsibilities(L, K, threshold, loglik)
 
 
 # --------------------------------------------------------------------------------------------

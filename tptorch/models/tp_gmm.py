@@ -246,9 +246,9 @@ class TPGMM(torch.nn.Module):
         # The registered buffers replaced directly (what Module.__setattr__ does for a buffer
         # name, without its per-call checks: this runs once per EM iteration).
         buffers = self._buffers
-        buffers["log_weights"] = lw.to(self.log_weights)
-        buffers["means"] = mu.to(self.means)
-        buffers["covs"] = cov.to(self.covs)
+        for name, t in (("log_weights", lw), ("means", mu), ("covs", cov)):
+            old = buffers[name]
+            buffers[name] = t if (t.dtype == old.dtype and t.device == old.device) else t.to(old)
         return self
 
     def component_gaussians(self) -> Gaussian:
@@ -745,8 +745,9 @@ def _flat_numpy(model: TPGMM):
     lw, mu, cov, act = b["log_weights"], b["means"], b["covs"], b["active"]
     K, P, D = lw.shape[-1], mu.shape[-2], cov.shape[-1]
     C = lw.numel()
-    return (C // K, K, P, D, lw.detach().numpy().reshape(C), mu.detach().numpy().reshape(C, P, D),
-            cov.detach().numpy().reshape(C, P, D, D), act.numpy().reshape(C))
+    lw, mu, cov = (t.detach() if t.requires_grad else t for t in (lw, mu, cov))
+    return (C // K, K, P, D, lw.numpy().reshape(C), mu.numpy().reshape(C, P, D), cov.numpy().reshape(C, P, D, D),
+            act.numpy().reshape(C))
 
 
 def _flat_weights(model: TPGMM, x: Tensor, *, with_weights: bool):
@@ -782,31 +783,42 @@ def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Ten
     return torch.from_numpy(L).T.view(x.shape[0], R, K)
 
 
+#: (weakref to the last compiled flat E-step's responsibilities, their version, their
+#: component-major buffer (R·K, N)): the M-step's operand when it gets that tensor unchanged.
+_resp_cache: dict = {}
+
+
 def _flat_e_step(model: TPGMM, x: Tensor):
-    """:func:`e_step` on flat manifolds in two compiled calls (the quadratic form's weights, then
-    the product over the features, the log-sum-exp and the responsibilities:
-    :func:`tptorch._em_kernels.flat_e_step`), or None where the kernels cannot stand in or a
-    sample is impossible under every component (the torch path then handles it).
+    """:func:`e_step` on flat manifolds in one compiled call (the quadratic form's weights, the
+    product over the features, the log-sum-exp and the responsibilities:
+    :func:`tptorch._em_kernels.flat_e_step`), or None where the kernels cannot stand in, a
+    covariance is not positive definite or a sample is impossible under every component (the
+    torch path then raises or handles it).
 
     The responsibilities are computed component-major (``(R·K, N)``, the sample index last: the
     layout of the products over samples) and returned as a transposed view of that buffer,
     ``(*b, N, K)`` with strides ``(…, 1, N)``: the M-step reads them without a copy."""
+    import weakref
+
     from .. import _em_kernels
 
-    w = _flat_weights(model, x, with_weights=True)
-    if w is None:
+    bufs = model._buffers
+    lw = bufs["log_weights"]
+    if not _em_kernels.usable(x, bufs["means"], bufs["covs"], lw):
         return None
-    W, FT = w
-    K, N = model.n_components, x.shape[0]
-    R = W.shape[0] // K
-    L = torch.empty(R, K, N, dtype=x.dtype)
-    loglik = torch.empty(R, N, dtype=x.dtype)
-    bad = _em_kernels.flat_e_step(W, FT, K, math.exp(NUMERICS.log_zero), L.numpy().reshape(R * K, N),
-                                  loglik.numpy())
-    if bad >= 0:
+    R, K, P, D, log_w, mu, cov, active = _flat_numpy(model)
+    centre, FT = _flat_features_t(x)
+    N = x.shape[0]
+    L = np.empty((R * K, N))
+    loglik = np.empty((R, N))
+    bad_cov, bad_sample = _em_kernels.flat_e_step(mu, cov, centre, log_w, active, FT, K,
+                                                  math.exp(NUMERICS.log_zero), L, loglik)
+    if bad_cov >= 0 or bad_sample >= 0:
         return None
-    b = model.batch_shape
-    return L.transpose(1, 2).view(*b, N, K), loglik.view(*b, N)
+    b = lw.shape[:-1]
+    resp = torch.from_numpy(L).view(R, K, N).transpose(1, 2).view(*b, N, K)
+    _resp_cache["entry"] = (weakref.ref(resp), resp._version, L)
+    return resp, torch.from_numpy(loglik).view(*b, N)
 
 
 def _curved_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
@@ -1005,8 +1017,11 @@ def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Opt
     R, K, P, D, _, mu_old, cov_old, active = _flat_numpy(model)
     N = x.shape[0]
     centre, FT = _flat_features_t(x)
-    # Component-major (R·K, N): a view of the compiled E-step's responsibilities, else a copy.
-    RT = resp.detach().reshape(R, N, K).transpose(1, 2).contiguous().numpy().reshape(R * K, N)
+    hit = _resp_cache.get("entry")
+    if hit is not None and hit[0]() is resp and hit[1] == resp._version:
+        RT = hit[2]  # the compiled E-step's own buffer
+    else:  # component-major (R·K, N): a view for the E-step's layout, else a copy
+        RT = resp.detach().reshape(R, N, K).transpose(1, 2).contiguous().numpy().reshape(R * K, N)
     if isinstance(ridge, float) and ridge >= 0.0:  # the common case without torch's checks
         ridge_n = np.full(D, ridge)
     else:
@@ -1015,7 +1030,7 @@ def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Opt
     mu = np.empty((R * K, P, D))
     cov = np.empty((R * K, P, D, D))
     _em_kernels.flat_m_step(RT, FT, centre, ridge_n, float(N), mu_old, cov_old, active, log_w, mu, cov)
-    b = model.batch_shape
+    b = bufs["log_weights"].shape[:-1]
     return TPGMMParameters(torch.from_numpy(log_w).view(*b, K), torch.from_numpy(mu).view(*b, K, P, D),
                            torch.from_numpy(cov).view(*b, K, P, D, D))
 
