@@ -1,14 +1,20 @@
 """Compiled (numba) kernels for EM of :mod:`tptorch.models.tp_gmm`, used where autograd is not.
 
-One EM iteration on R^n is two matrix products over the samples (the quadratic-form features
-times the per-component weights in the E-step, responsibilities times the features in the
-M-step) and, around them, a few dozen torch operations on tiny tensors: Cholesky factors of
-the K·P covariances, their inverses, log-determinants, the weights of the expanded quadratic
-form, the moments' division, the ridge. For D = 7 and K = 18 those small operations cost more
-than the products (each one a dispatch and a pass over a few hundred numbers). The kernels here
-do all the small work of one step in one compiled call, per component and frame, with the same
-formulas as the torch code of :mod:`tptorch.models.tp_gmm` (the tests compare both paths entry
-by entry); the products over samples stay in torch (BLAS).
+Flat manifolds (R^n). One EM iteration is two products over the samples around a little work
+per component. The log-density is a quadratic form: with per-sample features FT (G, N) — the
+upper triangle of x̃x̃ᵀ, x̃ (the data centred at their mean) per frame, a row of ones
+(:func:`flat_features`, cached for the data) — and per-component weights W (C, G) (−½Λ, Λ(μ −
+centre) and the constant, from a Cholesky factor per component: :func:`flat_e_weights`), the
+logits are W·FT (:func:`flat_logits`); the M-step's weighted sums are RT·FTᵀ with RT the
+responsibilities (:func:`weighted_feature_sums`; the ones row gives N_k), then the moments
+(:func:`flat_m_step`). Both products are register-blocked loops over samples (tiles of 3
+components × 4 features): on EM's thin shapes they run near the core's FMA throughput, faster
+than a BLAS call (MKL through torch, OpenBLAS through numpy) on this machine, and without a BLAS
+thread pool. :func:`flat_e_step` does the whole E-step in one call: weights, logits, the
+per-sample maximum, exp (a vectorisable one, :func:`_exp_nonpositive`: numba has no vector math
+library here), the log-sum-exp and the responsibilities, component-major (sample index last),
+as the M-step reads them. The formulas are those of the torch code of
+:mod:`tptorch.models.tp_gmm`; the tests compare both paths entry by entry.
 
 Curved manifolds (R^n × S^3 × R^m with one S^3 factor): :func:`tangent_logs` computes the log
 maps of every (component, frame, sample) in one loop, :func:`tangent_log_density` whitens them
@@ -24,7 +30,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 import torch
 
 from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _jit, numba  # noqa: F401
