@@ -809,16 +809,17 @@ def _flat_e_step(model: TPGMM, x: Tensor):
     R, K, P, D, log_w, mu, cov, active = _flat_numpy(model)
     centre, FT = _flat_features_t(x)
     N = x.shape[0]
-    L = np.empty((R * K, N))
-    loglik = np.empty((R, N))
+    b = tuple(lw.shape[:-1])
+    L = np.empty((*b, K, N))  # allocated in the returned shapes: no torch view ops
+    loglik = np.empty((*b, N))
+    LC = L.reshape(R * K, N)
     bad_cov, bad_sample = _em_kernels.flat_e_step(mu, cov, centre, log_w, active, FT, K,
-                                                  math.exp(NUMERICS.log_zero), L, loglik)
+                                                  math.exp(NUMERICS.log_zero), LC, loglik.reshape(R, N))
     if bad_cov >= 0 or bad_sample >= 0:
         return None
-    b = lw.shape[:-1]
-    resp = torch.from_numpy(L).view(R, K, N).transpose(1, 2).view(*b, N, K)
-    _resp_cache["entry"] = (weakref.ref(resp), resp._version, L)
-    return resp, torch.from_numpy(loglik).view(*b, N)
+    resp = torch.from_numpy(L).transpose(-1, -2)
+    _resp_cache["entry"] = (weakref.ref(resp), resp._version, LC)
+    return resp, torch.from_numpy(loglik)
 
 
 def _curved_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
@@ -1026,13 +1027,13 @@ def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Opt
         ridge_n = np.full(D, ridge)
     else:
         ridge_n = _resolve_ridge(ridge, model.manifold, x).contiguous().numpy()
-    log_w = np.empty(R * K)
-    mu = np.empty((R * K, P, D))
-    cov = np.empty((R * K, P, D, D))
-    _em_kernels.flat_m_step(RT, FT, centre, ridge_n, float(N), mu_old, cov_old, active, log_w, mu, cov)
-    b = bufs["log_weights"].shape[:-1]
-    return TPGMMParameters(torch.from_numpy(log_w).view(*b, K), torch.from_numpy(mu).view(*b, K, P, D),
-                           torch.from_numpy(cov).view(*b, K, P, D, D))
+    b = tuple(bufs["log_weights"].shape[:-1])
+    log_w = np.empty((*b, K))  # allocated in the returned shapes: no torch view ops
+    mu = np.empty((*b, K, P, D))
+    cov = np.empty((*b, K, P, D, D))
+    _em_kernels.flat_m_step(RT, FT, centre, ridge_n, float(N), mu_old, cov_old, active, log_w.reshape(R * K),
+                            mu.reshape(R * K, P, D), cov.reshape(R * K, P, D, D))
+    return TPGMMParameters(torch.from_numpy(log_w), torch.from_numpy(mu), torch.from_numpy(cov))
 
 
 def _torch_moments(w: Tensor, v: Tensor):
