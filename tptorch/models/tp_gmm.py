@@ -35,6 +35,7 @@ import time
 from dataclasses import dataclass
 from typing import NamedTuple, Optional, Sequence, Union
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -245,9 +246,9 @@ class TPGMM(torch.nn.Module):
         # The registered buffers replaced directly (what Module.__setattr__ does for a buffer
         # name, without its per-call checks: this runs once per EM iteration).
         buffers = self._buffers
-        buffers["log_weights"] = lw.to(self.log_weights)
-        buffers["means"] = mu.to(self.means)
-        buffers["covs"] = cov.to(self.covs)
+        for name, t in (("log_weights", lw), ("means", mu), ("covs", cov)):
+            old = buffers[name]
+            buffers[name] = t if (t.dtype == old.dtype and t.device == old.device) else t.to(old)
         return self
 
     def component_gaussians(self) -> Gaussian:
@@ -603,7 +604,7 @@ def component_log_prob(model: TPGMM, x: Tensor) -> Tensor:
     R, K, P, A, D, _, mu, cov, active = _flat(model)
     fast = _compiled_logits(model, x, with_weights=False)
     if fast is not None:
-        return fast.transpose(0, 1).reshape(*model.batch_shape, x.shape[0], K)
+        return fast.transpose(0, 1).reshape(*model.batch_shape, x.shape[0], K).contiguous()
     L = torch.linalg.cholesky(cov)  # (R, K, P, D, D)
     half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)  # (R, K, P)
     N = x.shape[0]
@@ -710,27 +711,115 @@ def _flat_features(x: Tensor):
     return out
 
 
+def _flat_features_t(x: Tensor):
+    """The compiled kernels' features of flat data ``x (N, P, D)``: the centre (P, D) and FT
+    (G, N), per frame the upper triangle of x̃x̃ᵀ then x̃ (x̃ = x − centre), a row of ones, zero
+    rows up to G, the next multiple of 4 (:func:`tptorch._em_kernels.flat_features`), as numpy
+    arrays; cached for the last tensor seen (EM reuses it every step)."""
+    key = (id(x), x._version, x.data_ptr(), tuple(x.shape), x.dtype)
+    hit = _feature_t_cache.get("entry")
+    if hit is not None and hit[0] == key and hit[1]() is x:
+        return hit[2]
+    import weakref
+
+    from .. import _em_kernels
+
+    N, P, D = x.shape
+    xn = x.detach().contiguous().numpy()
+    centre = xn.mean(0)
+    G = P * (D * (D + 1) // 2 + D) + 1
+    FT = np.empty((G + (-G) % 4, N))
+    _em_kernels.flat_features(xn, centre, FT)
+    out = (centre, FT)
+    _feature_t_cache["entry"] = (key, weakref.ref(x), out)
+    return out
+
+
+_feature_t_cache: dict = {}
+
+
+def _flat_numpy(model: TPGMM):
+    """(R, K, P, D, log_w (R·K,), mu (R·K, P, D), cov (R·K, P, D, D), active (R·K,)) of a model on
+    a flat manifold as numpy arrays (views where the buffers are contiguous), for the kernels."""
+    b = model._buffers  # the buffers directly: this runs twice per EM iteration
+    lw, mu, cov, act = b["log_weights"], b["means"], b["covs"], b["active"]
+    K, P, D = lw.shape[-1], mu.shape[-2], cov.shape[-1]
+    C = lw.numel()
+    lw, mu, cov = (t.detach() if t.requires_grad else t for t in (lw, mu, cov))
+    return (C // K, K, P, D, lw.numpy().reshape(C), mu.numpy().reshape(C, P, D), cov.numpy().reshape(C, P, D, D),
+            act.numpy().reshape(C))
+
+
+def _flat_weights(model: TPGMM, x: Tensor, *, with_weights: bool):
+    """(W (R·K, G), FT (G, N)) of :func:`tptorch._em_kernels.flat_e_weights` and
+    :func:`_flat_features_t` for the compiled flat paths, or None where the kernels cannot stand in (autograd, dtype, disabled) or
+    a covariance is not positive definite (the torch path then raises)."""
+    from .. import _em_kernels
+
+    b = model._buffers
+    if not _em_kernels.usable(x, b["means"], b["covs"], b["log_weights"]):
+        return None
+    R, K, P, D, log_w, mu, cov, active = _flat_numpy(model)
+    centre, FT = _flat_features_t(x)
+    W = np.empty((R * K, FT.shape[0]))
+    bad = _em_kernels.flat_e_weights(mu, cov, centre, log_w, active, with_weights, W)
+    return None if bad >= 0 else (W, FT)
+
+
 def _flat_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
     """The flat manifolds' log-densities (plus log-weights when ``with_weights``) as
     ``(N, R, K)`` from the compiled weights of the quadratic form (:func:`tptorch._em_kernels.flat_e_weights`)
-    and ONE matrix product; None where the compiled kernels cannot stand in (autograd, dtype,
-    disabled) or a covariance is not positive definite (the torch path then raises)."""
+    and ONE product over the samples' features (:func:`tptorch._em_kernels.flat_logits`); None
+    where the compiled kernels cannot stand in (see :func:`_flat_weights`)."""
     from .. import _em_kernels
 
-    if not _em_kernels.usable(x, model.means, model.covs, model.log_weights):
+    w = _flat_weights(model, x, with_weights=with_weights)
+    if w is None:
         return None
-    R, K, P, A, D, log_w, mu, cov, active = _flat(model)
-    F = D * (D + 1) // 2 + D
-    centre, _, _, feats = _flat_features(x)
-    W = torch.empty(P * F, R * K, dtype=x.dtype)
-    const = torch.empty(R * K, dtype=x.dtype)
-    bad = _em_kernels.flat_e_weights(mu.reshape(R * K, P, D).contiguous().numpy(),
-                                     cov.reshape(R * K, P, D, D).contiguous().numpy(),
-                                     centre.contiguous().numpy(), log_w.reshape(-1).contiguous().numpy(),
-                                     active.reshape(-1).contiguous().numpy(), with_weights, W.numpy(), const.numpy())
-    if bad >= 0:
+    W, FT = w
+    L = np.empty((W.shape[0], x.shape[0]))
+    _em_kernels.flat_logits(W, FT, L)
+    R, K = W.shape[0] // model.n_components, model.n_components
+    return torch.from_numpy(L).T.view(x.shape[0], R, K)
+
+
+#: (weakref to the last compiled flat E-step's responsibilities, their version, their
+#: component-major buffer (R·K, N)): the M-step's operand when it gets that tensor unchanged.
+_resp_cache: dict = {}
+
+
+def _flat_e_step(model: TPGMM, x: Tensor):
+    """:func:`e_step` on flat manifolds in one compiled call (the quadratic form's weights, the
+    product over the features, the log-sum-exp and the responsibilities:
+    :func:`tptorch._em_kernels.flat_e_step`), or None where the kernels cannot stand in, a
+    covariance is not positive definite or a sample is impossible under every component (the
+    torch path then raises or handles it).
+
+    The responsibilities are computed component-major (``(R·K, N)``, the sample index last: the
+    layout of the products over samples) and returned as a transposed view of that buffer,
+    ``(*b, N, K)`` with strides ``(…, 1, N)``: the M-step reads them without a copy."""
+    import weakref
+
+    from .. import _em_kernels
+
+    bufs = model._buffers
+    lw = bufs["log_weights"]
+    if not _em_kernels.usable(x, bufs["means"], bufs["covs"], lw):
         return None
-    return torch.addmm(const, feats, W).view(x.shape[0], R, K)
+    R, K, P, D, log_w, mu, cov, active = _flat_numpy(model)
+    centre, FT = _flat_features_t(x)
+    N = x.shape[0]
+    b = tuple(lw.shape[:-1])
+    L = np.empty((*b, K, N))  # allocated in the returned shapes: no torch view ops
+    loglik = np.empty((*b, N))
+    LC = L.reshape(R * K, N)
+    bad_cov, bad_sample = _em_kernels.flat_e_step(mu, cov, centre, log_w, active, FT, K,
+                                                  math.exp(NUMERICS.log_zero), LC, loglik.reshape(R, N))
+    if bad_cov >= 0 or bad_sample >= 0:
+        return None
+    resp = torch.from_numpy(L).transpose(-1, -2)
+    _resp_cache["entry"] = (weakref.ref(resp), resp._version, LC)
+    return resp, torch.from_numpy(loglik)
 
 
 def _curved_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional[Tensor]:
@@ -763,6 +852,8 @@ def _compiled_logits(model: TPGMM, x: Tensor, *, with_weights: bool) -> Optional
 def _compiled_e_step(model: TPGMM, x: Tensor):
     """:func:`e_step` with the compiled kernels: the same responsibilities in probability space
     (one exponential per entry; the floors give the same zeros), or None."""
+    if model.manifold.is_flat:
+        return _flat_e_step(model, x)
     logits = _compiled_logits(model, x, with_weights=True)
     if logits is None:
         return None
@@ -917,30 +1008,32 @@ def m_step(model: TPGMM, x: Tensor, resp: Tensor, *, ridge: RidgeLike = None, wa
 
 def _flat_m_step(model: TPGMM, x: Tensor, resp: Tensor, ridge: RidgeLike) -> Optional[TPGMMParameters]:
     """:func:`m_step` on flat manifolds with the compiled kernels: the weighted sums of the
-    features in ONE matrix product, the moments, ridge and weights in
-    :func:`tptorch._em_kernels.flat_m_step`; None where the kernels cannot stand in."""
+    features in ONE product over the samples, then the moments, ridge and weights
+    (:func:`tptorch._em_kernels.flat_m_step`); None where the kernels cannot stand in."""
     from .. import _em_kernels
 
-    if not _em_kernels.usable(x, resp, model.means, model.covs):
+    bufs = model._buffers
+    if not _em_kernels.usable(x, resp, bufs["means"], bufs["covs"]):
         return None
-    R, K, P, A, D, _, mu_old, cov_old, active = _flat(model)
+    R, K, P, D, _, mu_old, cov_old, active = _flat_numpy(model)
     N = x.shape[0]
-    F = D * (D + 1) // 2 + D
-    centre, _, _, feats = _flat_features(x)
-    r3 = resp.reshape(R, N, K)
-    S = r3[0].T @ feats if R == 1 else torch.matmul(r3.transpose(1, 2), feats)  # (R, K, P F)
-    s0 = r3.sum(1)  # (R, K)
-    ridge_t = _resolve_ridge(ridge, model.manifold, x).contiguous()
-    log_w = torch.empty(R * K, dtype=x.dtype)
-    mu = torch.empty(R * K, P, D, dtype=x.dtype)
-    cov = torch.empty(R * K, P, D, D, dtype=x.dtype)
-    _em_kernels.flat_m_step(S.reshape(R * K, P, F).numpy(), s0.reshape(-1).contiguous().numpy(),
-                            centre.contiguous().numpy(), ridge_t.numpy(), float(N),
-                            mu_old.reshape(R * K, P, D).contiguous().numpy(),
-                            cov_old.reshape(R * K, P, D, D).contiguous().numpy(),
-                            active.reshape(-1).contiguous().numpy(), log_w.numpy(), mu.numpy(), cov.numpy())
-    b = model.batch_shape
-    return TPGMMParameters(log_w.view(*b, K), mu.view(*b, K, P, A), cov.view(*b, K, P, D, D))
+    centre, FT = _flat_features_t(x)
+    hit = _resp_cache.get("entry")
+    if hit is not None and hit[0]() is resp and hit[1] == resp._version:
+        RT = hit[2]  # the compiled E-step's own buffer
+    else:  # component-major (R·K, N): a view for the E-step's layout, else a copy
+        RT = resp.detach().reshape(R, N, K).transpose(1, 2).contiguous().numpy().reshape(R * K, N)
+    if isinstance(ridge, float) and ridge >= 0.0:  # the common case without torch's checks
+        ridge_n = np.full(D, ridge)
+    else:
+        ridge_n = _resolve_ridge(ridge, model.manifold, x).contiguous().numpy()
+    b = tuple(bufs["log_weights"].shape[:-1])
+    log_w = np.empty((*b, K))  # allocated in the returned shapes: no torch view ops
+    mu = np.empty((*b, K, P, D))
+    cov = np.empty((*b, K, P, D, D))
+    _em_kernels.flat_m_step(RT, FT, centre, ridge_n, float(N), mu_old, cov_old, active, log_w.reshape(R * K),
+                            mu.reshape(R * K, P, D), cov.reshape(R * K, P, D, D))
+    return TPGMMParameters(torch.from_numpy(log_w), torch.from_numpy(mu), torch.from_numpy(cov))
 
 
 def _torch_moments(w: Tensor, v: Tensor):
