@@ -461,6 +461,17 @@ def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3,
 
 
 @_jit_no_nrt
+def _near_first(F, mq, cos_half_angle):
+    """Whether every factor's orientation is within the angle 2·acos(``cos_half_angle``) of the
+    first factor's (|⟨q_p, q_0⟩| ≥ ``cos_half_angle``)."""
+    for p in range(1, F):
+        dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
+        if abs(dot) < cos_half_angle:
+            return False
+    return True
+
+
+@_jit_no_nrt
 def _start(mq, mf, start, sign, muq, muf, nf):
     for i in range(4):
         muq[i] = sign * mq[start, i]
@@ -470,7 +481,7 @@ def _start(mq, mf, start, sign, muq, muf, nf):
 
 @_jit_no_nrt
 def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations, damping_levels,
-                   r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf, trial_step, signs):
+                   r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf, trial_step, signs, start_cos):
     """One batch entry of :func:`newton_product` (its data loaded in the permuted order); leaves
     the mean in ``muq``, ``muf`` and the logs to use for the precision in ``signs``; returns its
     status."""
@@ -488,6 +499,16 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
                 return 3
             _exp_inplace(muq, muf, step, 1.0, nf)
         return 0
+    if start_cos > -1.0 and _near_first(F, mq, start_cos):
+        # Factors' orientations close: Newton from the tangent-space product at the first mean
+        # (one plain fixed-point step: from the first mean itself, Newton's first step
+        # overshoots; this saves about two steps). Where it fails, Newton from the first mean.
+        if math.isfinite(_step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)):
+            _exp_inplace(muq, muf, step, 1.0, nf)
+            if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold,
+                            tol, 1.0, max_iter, 0, 4):
+                return 0
+        _start(mq, mf, 0, 1.0, muq, muf, nf)
     if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
                     1.0, max_iter, 0, 4):
         return 0
@@ -571,7 +592,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
 
 @_jit
 def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
-                     damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out):
+                     damping_levels, start_cos, lo, hi, mu_out, lam_out, tril_out, status_out):
     """Entries ``lo:hi`` of :func:`newton_product` (one thread's block; scratch arrays of its own)."""
     F = means.shape[0]
     D = precisions.shape[-1]
@@ -598,13 +619,13 @@ def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_i
     Lff = np.empty((max(nf, 1), max(nf, 1)))
     _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
                    damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
-                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff)
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff, start_cos)
 
 
 @_jit_no_nrt
 def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
                    damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
-                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff):
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff, start_cos):
     """The loop of :func:`_product_entries` over its entries (allocates nothing)."""
     F = means.shape[0]
     D = precisions.shape[-1]
@@ -620,7 +641,7 @@ def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_ite
                     Pl[p, i, j] = precisions[p, e, perm[i], perm[j]]
         status_out[e] = _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations,
                                        damping_levels, r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf,
-                                       trial_step, signs)
+                                       trial_step, signs, start_cos)
         for i in range(4):
             mu_out[e, qa + i] = muq[i]
         for k in range(nf):
@@ -666,7 +687,7 @@ def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_ite
 
 @_jit_parallel
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   fallback_iterations, damping_levels, chunks, mu_out, lam_out, tril_out, status_out):
+                   fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out, status_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
@@ -679,7 +700,10 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     halved within ``max_iter`` tries. Where that fails too, Newton's iteration runs from every
     factor's mean with the steps scaled by each of ``damping_levels`` in turn (1 first:
     undamped), first on the principal equation, then on the residuals continued across the cut
-    locus (see :func:`_product_entry`).
+    locus (see :func:`_product_entry`). Where every factor's orientation is within the angle
+    2·acos(``start_cos``) of the first factor's (−1: never), Newton starts instead from the plain
+    fixed-point step at the first factor's mean (the tangent-space product there), falling back
+    to the first mean itself where that does not converge.
 
     Writes the product mean ``mu_out (n, A)``, its precision ``lam_out (n, D, D)`` =
     Σ_p T_p Λ_p T_pᵀ at that mean, the precision's lower Cholesky factor ``tril_out (n, D, D)``
@@ -698,18 +722,19 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     chunks = min(n, max(chunks, 1))
     for c in numba.prange(chunks):
         _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
-                         damping_levels, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out, tril_out,
-                         status_out)
+                         damping_levels, start_cos, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out,
+                         tril_out, status_out)
     return _count_failed(status_out)
 
 
 @_jit
 def newton_product_serial(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                          fallback_iterations, damping_levels, chunks, mu_out, lam_out, tril_out, status_out):
+                          fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out, status_out):
     """:func:`newton_product` on the calling thread (small batches: no thread start-up)."""
     D = precisions.shape[-1]
     _product_entries(means, precisions, qa, _permutation(qt, flat_t, D), flat_a, tol, max_iter, fixed_iterations,
-                     fallback_iterations, damping_levels, 0, means.shape[1], mu_out, lam_out, tril_out, status_out)
+                     fallback_iterations, damping_levels, start_cos, 0, means.shape[1], mu_out, lam_out, tril_out,
+                     status_out)
     return _count_failed(status_out)
 
 

@@ -353,8 +353,25 @@ def product(
     stalled = torch.zeros(n, dtype=torch.long, device=mu.device)
     failed = torch.zeros(n, dtype=torch.bool, device=mu.device)
     active = torch.arange(n, device=mu.device)
-    mu_a = mu
+    near = _near_first(M, ms)
+    if near is not None and bool(near.any()):
+        # As the compiled kernel: factors' orientations close, Newton from the plain fixed-point
+        # step at the first mean; where that fails, from the first mean (the loop below).
+        idx = near.nonzero().flatten()
+        start = ms[0, idx]
+        start = M.exp(start, _fixed_point_step(M, start, ms[:, idx], Ps[:, idx]))
+        finite = torch.isfinite(start).all(-1)
+        idx, start = idx[finite], start[finite]
+        got, ok = _newton_loop(M, start, ms[:, idx], Ps[:, idx], tol, 1.0, max_iter, 0, False, 4)
+        mu.index_copy_(0, idx[ok], got[ok])
+        first = torch.zeros(n, dtype=torch.bool, device=mu.device)
+        first[idx[ok]] = True
+        active = (~first).nonzero().flatten()
+    mu_a = mu[active]
+    ms, Ps = ms[:, active], Ps[:, active]
     for _ in range(max_iter):
+        if not active.numel():
+            break
         step = _newton_step(M, mu_a, ms, Ps)
         size = step.detach().abs().amax(-1)
         size = torch.where(torch.isfinite(size), size, torch.full_like(size, float("inf")))
@@ -414,6 +431,25 @@ def product(
     return g
 
 
+#: Where every factor's orientation is within this angle (rad) of the first factor's, Newton's
+#: iteration starts from the plain fixed-point step at the first factor's mean, the tangent-space
+#: product there (about two Newton steps fewer; from the first mean itself Newton's first step
+#: overshoots), and from the first mean where that does not converge. Beyond it (factors up to π
+#: apart: several fixed points), from the first mean only, whose fixed point it finds.
+TANGENT_START_ANGLE = 2.0
+
+
+def _near_first(M: Manifold, means: Tensor) -> Optional[Tensor]:
+    """Per entry of ``means (F, n, A)``, whether every factor's orientation is within
+    :data:`TANGENT_START_ANGLE` of the first factor's; None on manifolds without the kernel layout."""
+    if M.kernel_layout is None:
+        return None
+    qa = M.kernel_layout[0]
+    q = means[..., qa:qa + 4]
+    dot = (q[1:] * q[:1]).sum(-1).abs()
+    return (dot >= math.cos(0.5 * TANGENT_START_ANGLE)).all(0)
+
+
 def _kernel_layout(M: Manifold, means: Tensor, precisions: Tensor):
     """(S^3 ambient offset, S^3 tangent offset, flat ambient indices, flat tangent indices) when
     the compiled kernel can take this product (see :mod:`tptorch._kernels`), else None."""
@@ -446,7 +482,7 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     failed = kernel(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
                                      FALLBACK_ITERATIONS_PER_ITERATION * max_iter,
                                      np.asarray(CONTINUATION_DAMPING, dtype=np.float64),
-                                     chunks, mu.numpy(), lam.numpy(), tril.numpy(), status)
+                                     math.cos(0.5 * TANGENT_START_ANGLE), chunks, mu.numpy(), lam.numpy(), tril.numpy(), status)
     if iterations is None:
         fallback = int((status >= 1).sum())
         n_beyond = int((status == 5).sum())
