@@ -41,6 +41,7 @@ try:  # numba is a dependency; the torch path is the fallback if it cannot be im
     # (NRT), they skip the atomic reference counts on every array argument of every call (most
     # of a Newton step's time otherwise).
     _jit_no_nrt = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+    _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised only without numba
     numba = None
@@ -49,7 +50,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
     def _jit(f):
         return f
 
-    _jit_parallel = _jit_no_nrt = _jit
+    _jit_parallel = _jit_no_nrt = _jit_inline = _jit
 
 
 def chunk_count(n: int) -> int:
@@ -110,7 +111,7 @@ def _relative_rotvec(m, a0, mu, b0, out):
     out[2] = f * z
 
 
-@_jit
+@_jit_inline
 def _rotvec_quat(v0, v1, v2):
     """Exp at the identity: rotation vector → unit quaternion (w, x, y, z)."""
     sq = v0 * v0 + v1 * v1 + v2 * v2
@@ -124,7 +125,7 @@ def _rotvec_quat(v0, v1, v2):
     return w, s * v0, s * v1, s * v2
 
 
-@_jit_no_nrt
+@_jit_inline
 def _log_transport(mq, p, muq, sign, out, R):
     """``out[0:3]`` = Log(μ ⊗ m_p⁻¹) for the quaternions ``muq (4,)`` and ``mq[p] (4,)``, a world-frame
     rotation vector, and ``R`` = the rotation matrix of Exp(out / 2) (the transport of a tangent
@@ -173,7 +174,7 @@ def _log_transport(mq, p, muq, sign, out, R):
     return c, math.sqrt(sq) / norm
 
 
-@_jit_no_nrt
+@_jit_inline
 def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
     """Jinv = J_l(r)⁻¹ and Jh = J_l(r / 2), the SO(3) left Jacobians (Taylor-safe near 0), with
     cos θ and sin θ taken from the half angle's (1 + cos θ = 2 cos²(θ/2),
@@ -276,7 +277,7 @@ def _flat_cholesky(F, nf, Pl, Lff):
     return True
 
 
-@_jit_no_nrt
+@_jit_inline
 def _cholesky_solve(L, b, off, nf):
     """b[off:off + nf] ← (L Lᵀ)⁻¹ b[off:off + nf] in place."""
     for i in range(nf):
@@ -417,7 +418,7 @@ def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3
     return size
 
 
-@_jit_no_nrt
+@_jit_inline
 def _exp_inplace(muq, muf, step, scale, nf):
     """μ ← exp(μ, scale · step): add on flat coordinates, Exp(step) ⊗ q on S^3."""
     for k in range(nf):
@@ -472,6 +473,25 @@ def _near_first(F, mq, cos_half_angle):
 
 
 @_jit_no_nrt
+def _aligned_signs(F, mq, signs):
+    """signs[p] = ±1: the sign that puts factor p's quaternion on the first factor's hemisphere."""
+    for p in range(F):
+        dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
+        signs[p] = -1.0 if dot < 0.0 else 1.0
+
+
+@_jit_no_nrt
+def _beyond(F, mq, muq, signs, r, R):
+    """Whether some continued residual at μ has an angle beyond π (past that factor's cut locus)."""
+    beyond = False
+    for p in range(F):
+        _log_transport(mq, p, muq, signs[p], r, R)
+        if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
+            beyond = True
+    return beyond
+
+
+@_jit_inline
 def _start(mq, mf, start, sign, muq, muf, nf):
     for i in range(4):
         muq[i] = sign * mq[start, i]
@@ -560,9 +580,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
     # factors may lie beyond a factor's cut locus, where the principal equation has no solution).
     for mode in range(2):
         if mode == 1:
-            for p in range(F):
-                dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
-                signs[p] = -1.0 if dot < 0.0 else 1.0
+            _aligned_signs(F, mq, signs)
         for k in range(damping_levels.shape[0]):
             for start in range(F):
                 if mode == 0 and k == 0 and start == 0:
@@ -574,12 +592,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
                     if mode == 0:
                         return 4
                     # A fixed point of the principal equation too when no residual passed angle π.
-                    beyond = False
-                    for p in range(F):
-                        _log_transport(mq, p, muq, signs[p], r, R)
-                        if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
-                            beyond = True
-                    if beyond:
+                    if _beyond(F, mq, muq, signs, r, R):
                         return 5
                     for p in range(F):
                         signs[p] = 0.0
