@@ -251,7 +251,7 @@ def _solve(H, g, out, D):
     return True
 
 
-@_jit_no_nrt
+@_jit_inline
 def _flat_cholesky(F, nf, Pl, Lff):
     """Lower Cholesky factor of Σ_p Λ_p[f, f] (the flat block of every step's matrix: it does not
     depend on μ) into ``Lff``; returns False unless positive definite."""
@@ -461,7 +461,7 @@ def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3,
     return False
 
 
-@_jit_no_nrt
+@_jit_inline
 def _near_first(F, mq, cos_half_angle):
     """Whether every factor's orientation is within the angle 2·acos(``cos_half_angle``) of the
     first factor's (|⟨q_p, q_0⟩| ≥ ``cos_half_angle``)."""
@@ -472,7 +472,7 @@ def _near_first(F, mq, cos_half_angle):
     return True
 
 
-@_jit_no_nrt
+@_jit_inline
 def _aligned_signs(F, mq, signs):
     """signs[p] = ±1: the sign that puts factor p's quaternion on the first factor's hemisphere."""
     for p in range(F):
@@ -480,7 +480,7 @@ def _aligned_signs(F, mq, signs):
         signs[p] = -1.0 if dot < 0.0 else 1.0
 
 
-@_jit_no_nrt
+@_jit_inline
 def _beyond(F, mq, muq, signs, r, R):
     """Whether some continued residual at μ has an angle beyond π (past that factor's cut locus)."""
     beyond = False
