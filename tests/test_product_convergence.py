@@ -199,3 +199,24 @@ def test_without_the_fallbacks_stalled_entries_are_reported_not_converged(monkey
         assert int(bad.sum()) == stats["not_converged"]
         assert torch.equal(p.mean[bad], a.mean[bad])
         assert any("not converged" in str(w.message) for w in caught)
+
+
+@pytest.mark.parametrize("path", ["compiled", "torch"])
+def test_tangent_space_start_finds_newtons_fixed_point(path, monkeypatch):
+    """Factors 0.2–1.9 rad apart (within TANGENT_START_ANGLE): Newton from the plain fixed-point
+    step at the first mean converges to the same fixed point as Newton from the first mean itself
+    (the start with the angle set to 0), entry by entry, on both paths."""
+    monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
+    a, b = _far_apart(300, torch.Generator().manual_seed(2), low=0.2, high=1.9)
+    ms, Ps = torch.stack([a.mean, b.mean]), torch.stack([a.precision, b.precision])
+    assert bool(gaussian._near_first(M, ms).all())
+    out = {}
+    for angle in (gaussian.TANGENT_START_ANGLE, 0.0):
+        monkeypatch.setattr(gaussian, "TANGENT_START_ANGLE", angle)
+        PRODUCT_STATS.reset()
+        out[angle] = (product(a, b), PRODUCT_STATS.as_dict())
+    (new, new_stats), (old, old_stats) = out.values()
+    assert new_stats["not_converged"] == old_stats["not_converged"] == 0
+    assert float(_fixed_point_residual(M, ms, Ps, new.mean).max()) < 1e-9
+    assert float(M.dist(new.mean, old.mean).max()) < 1e-10
+    torch.testing.assert_close(new.precision, old.precision, rtol=1e-9, atol=1e-9)
