@@ -23,7 +23,9 @@ Batch queries (task 2, random box poses on the table and the platform):
   ``--confidence-scenes`` scenes; baseline ``confidence_only_baseline_scenes_per_s``: the same
   confidences scene by scene (:func:`tptorch.planning.evaluate_sequence` on one scene per call) on
   the first ``--confidence-baseline-scenes`` of them, with ``confidence_only_speedup`` and the
-  largest difference between both (``confidence_only_max_abs_diff``).
+  largest difference between both (``confidence_only_max_abs_diff``);
+  ``confidence_only_scenes_per_cpu_s``: the same per second of process CPU time (steadier on a
+  shared machine).
 
 ``--scenes 0`` skips the optimiser comparison, ``--grid 0`` the heatmaps.
 
@@ -155,9 +157,9 @@ def _confidence_only(args, config, skills) -> dict:
     cposes = _random_poses(config, args.confidence_scenes, args.seed + 1)
     robot, objects = planning_scene(config, cposes)
     fixed_confidences(task, skills, robot[:64], {k: v[:64] for k, v in objects.items()})  # warm-up
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     sequences, ours = fixed_confidences(task, skills, robot, objects)
-    ours_s = time.perf_counter() - t
+    ours_s, ours_cpu_s = time.perf_counter() - t, time.process_time() - c
     m = min(args.confidence_baseline_scenes, args.confidence_scenes)
     base = torch.empty(m, len(sequences))
     t = time.perf_counter()
@@ -177,6 +179,8 @@ def _confidence_only(args, config, skills) -> dict:
     base_s = time.perf_counter() - t
     rate, base_rate = args.confidence_scenes / ours_s, m / base_s
     return {"confidence_only_scenes": args.confidence_scenes, "confidence_only_scenes_per_s": round(rate),
+            # per second of this process's CPU time: steadier than the wall clock on a shared machine
+            "confidence_only_scenes_per_cpu_s": round(args.confidence_scenes / ours_cpu_s),
             "confidence_only_baseline_scenes": m, "confidence_only_baseline_scenes_per_s": round(base_rate, 1),
             "confidence_only_speedup": round(rate / base_rate, 1),
             "confidence_only_max_abs_diff": float((ours[:m] - base).abs().max())}
