@@ -185,3 +185,28 @@ def test_parallel_product_kernel_equals_serial():
     out = subprocess.run([sys.executable, "-c", _PARALLEL_CHECK], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().endswith("same")
+
+
+def test_products_constant_across_the_first_batch_dimension(gen):
+    """Factors that are the same in every scene (first batch dimension): computed once, the
+    result and the counts as if computed scene by scene; a batch that differs in one scene is
+    computed entry by entry, its other scenes equal to those."""
+    from tptorch.gaussian import PRODUCT_STATS
+
+    B, K = 6, 3
+    gs = [Gaussian(ROBOT, _points(ROBOT, K, gen, 0.2), random_spd(K, 7, gen, 0.05)) for _ in range(2)]
+    one = product(*gs)
+    scenes = [Gaussian(ROBOT, g.mean.expand(B, K, 8), None, precision=g.precision.expand(B, K, 7, 7), validate=False)
+              for g in gs]
+    PRODUCT_STATS.reset()
+    p = product(*scenes)
+    assert PRODUCT_STATS.entries == B * K
+    assert p.mean.shape == (B, K, 8) and p.precision.shape == (B, K, 7, 7) and p.precision_tril.shape == (B, K, 7, 7)
+    torch.testing.assert_close(p.mean, one.mean.expand(B, K, 8), rtol=0, atol=1e-14)
+    torch.testing.assert_close(p.precision, one.precision.expand(B, K, 7, 7), rtol=1e-14, atol=1e-14)
+    torch.testing.assert_close(p.cov, one.cov.expand(B, K, 7, 7), rtol=1e-12, atol=1e-14)
+    moved = scenes[0].mean.clone()
+    moved[-1, :, :3] += 0.05
+    q = product(Gaussian(ROBOT, moved, None, precision=scenes[0].precision, validate=False), scenes[1])
+    assert torch.equal(q.mean[:-1], p.mean[:-1]) and torch.equal(q.precision[:-1], p.precision[:-1])
+    assert float(ROBOT.dist(q.mean[-1], p.mean[-1]).min()) > 1e-3

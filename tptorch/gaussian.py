@@ -460,10 +460,27 @@ def _kernel_layout(M: Manifold, means: Tensor, precisions: Tensor):
     return M.kernel_layout[:4]
 
 
-def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter, tol) -> Gaussian:
-    """:func:`product` by the compiled kernel (same algorithm, no autograd)."""
+def _constant_along_first(x: Tensor) -> bool:
+    """Whether stacked factors ``x (F, B, ...)`` are the same for every index of the first batch
+    dimension (e.g. scenes in which the frames of a product do not move)."""
+    first = x[:, :1]
+    return torch.equal(x[:, -1:], first) and bool((x == first).all())
+
+
+def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter, tol, repeat: int = 1) -> Gaussian:
+    """:func:`product` by the compiled kernel (same algorithm, no autograd). A batch whose factors
+    do not change along its first dimension is computed once and repeated (the same numbers:
+    every entry is computed independently); ``repeat`` scales the counts in :data:`PRODUCT_STATS`
+    and the warnings accordingly."""
     from . import _kernels
 
+    if len(batch) >= 1 and batch[0] > 1 and _constant_along_first(means) and _constant_along_first(precisions):
+        one = _compiled_product(M, layout, means[:, :1], precisions[:, :1], torch.Size((1, *batch[1:])), iterations,
+                                max_iter, tol, repeat * batch[0])
+        g = Gaussian(M, one.mean.expand(*batch, M.ambient_dim).clone(), None,
+                     precision=one._precision.expand(*batch, M.dim, M.dim).clone(), validate=False)
+        g._precision_tril = one._precision_tril.expand(*batch, M.dim, M.dim).clone()
+        return g
     A, D = M.ambient_dim, M.dim
     n = math.prod(batch)
     F = means.shape[0]
@@ -486,14 +503,15 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     if iterations is None:
         fallback = int((status >= 1).sum())
         n_beyond = int((status == 5).sum())
-        _record(n, fallback, int(failed), n_beyond)
+        _record(repeat * n, repeat * fallback, repeat * int(failed), repeat * n_beyond)
+        level = 5 if repeat == 1 else 6
         if failed:
             bad = torch.from_numpy(status == 2)
             residual = _fixed_point_residual(M, ms[:, bad], Ps[:, bad], mu[bad])
-            _warn_not_converged(M, int(failed), n, fallback, tol, max_iter,
-                                float(residual.max()), stacklevel=5)
+            _warn_not_converged(M, repeat * int(failed), repeat * n, repeat * fallback, tol, max_iter,
+                                float(residual.max()), stacklevel=level)
         if n_beyond:
-            _warn_beyond_cut_locus(M, n_beyond, n, stacklevel=5)
+            _warn_beyond_cut_locus(M, repeat * n_beyond, repeat * n, stacklevel=level)
     g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
     if bool(torch.isnan(tril).any()):  # not positive definite: torch's error names it
         tril = torch.linalg.cholesky(lam)
