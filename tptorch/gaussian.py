@@ -272,7 +272,10 @@ def product(
     ``exp``, repeat) converges linearly and slowly when factors disagree by a large rotation; we
     solve the same equation by Newton's method with its exact derivative (SO(3) Jacobians of the
     log map and of the half-angle transport), which converges quadratically from the first
-    factor's mean. Iteration stops per batch entry when the step is below ``tol`` (default
+    factor's mean. Where every factor's orientation is within :data:`TANGENT_START_ANGLE` of the
+    first factor's, Newton starts instead from one plain fixed-point step at the first mean (the
+    tangent-space product there; about two Newton steps fewer) and, where that does not converge,
+    from the first mean itself; the same fixed point on the benchmarks' and tests' workloads. Iteration stops per batch entry when the step is below ``tol`` (default
     ``NUMERICS.iteration_tolerance``). Entries whose Newton step stops shrinking or that reach
     ``max_iter`` (factors far apart, e.g. orientations 2.3–3 rad apart) restart from the first
     mean with the damped fixed-point iteration (the textbook iteration above, its step halved
