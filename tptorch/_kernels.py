@@ -41,6 +41,7 @@ try:  # numba is a dependency; the torch path is the fallback if it cannot be im
     # (NRT), they skip the atomic reference counts on every array argument of every call (most
     # of a Newton step's time otherwise).
     _jit_no_nrt = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False)
+    _jit_inline = numba.njit(cache=True, nogil=True, error_model="numpy", _nrt=False, inline="always")
     AVAILABLE = True
 except ImportError:  # pragma: no cover - exercised only without numba
     numba = None
@@ -49,7 +50,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
     def _jit(f):
         return f
 
-    _jit_parallel = _jit_no_nrt = _jit
+    _jit_parallel = _jit_no_nrt = _jit_inline = _jit
 
 
 def chunk_count(n: int) -> int:
@@ -110,7 +111,7 @@ def _relative_rotvec(m, a0, mu, b0, out):
     out[2] = f * z
 
 
-@_jit
+@_jit_inline
 def _rotvec_quat(v0, v1, v2):
     """Exp at the identity: rotation vector → unit quaternion (w, x, y, z)."""
     sq = v0 * v0 + v1 * v1 + v2 * v2
@@ -124,7 +125,7 @@ def _rotvec_quat(v0, v1, v2):
     return w, s * v0, s * v1, s * v2
 
 
-@_jit_no_nrt
+@_jit_inline
 def _log_transport(mq, p, muq, sign, out, R):
     """``out[0:3]`` = Log(μ ⊗ m_p⁻¹) for the quaternions ``muq (4,)`` and ``mq[p] (4,)``, a world-frame
     rotation vector, and ``R`` = the rotation matrix of Exp(out / 2) (the transport of a tangent
@@ -173,7 +174,7 @@ def _log_transport(mq, p, muq, sign, out, R):
     return c, math.sqrt(sq) / norm
 
 
-@_jit_no_nrt
+@_jit_inline
 def _jacobians_from_half_angle(r, cos_half, sin_half, Jinv, Jh):
     """Jinv = J_l(r)⁻¹ and Jh = J_l(r / 2), the SO(3) left Jacobians (Taylor-safe near 0), with
     cos θ and sin θ taken from the half angle's (1 + cos θ = 2 cos²(θ/2),
@@ -250,7 +251,7 @@ def _solve(H, g, out, D):
     return True
 
 
-@_jit_no_nrt
+@_jit_inline
 def _flat_cholesky(F, nf, Pl, Lff):
     """Lower Cholesky factor of Σ_p Λ_p[f, f] (the flat block of every step's matrix: it does not
     depend on μ) into ``Lff``; returns False unless positive definite."""
@@ -276,7 +277,7 @@ def _flat_cholesky(F, nf, Pl, Lff):
     return True
 
 
-@_jit_no_nrt
+@_jit_inline
 def _cholesky_solve(L, b, off, nf):
     """b[off:off + nf] ← (L Lᵀ)⁻¹ b[off:off + nf] in place."""
     for i in range(nf):
@@ -417,7 +418,7 @@ def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3
     return size
 
 
-@_jit_no_nrt
+@_jit_inline
 def _exp_inplace(muq, muf, step, scale, nf):
     """μ ← exp(μ, scale · step): add on flat coordinates, Exp(step) ⊗ q on S^3."""
     for k in range(nf):
@@ -460,7 +461,37 @@ def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3,
     return False
 
 
-@_jit_no_nrt
+@_jit_inline
+def _near_first(F, mq, cos_half_angle):
+    """Whether every factor's orientation is within the angle 2·acos(``cos_half_angle``) of the
+    first factor's (|⟨q_p, q_0⟩| ≥ ``cos_half_angle``)."""
+    for p in range(1, F):
+        dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
+        if abs(dot) < cos_half_angle:
+            return False
+    return True
+
+
+@_jit_inline
+def _aligned_signs(F, mq, signs):
+    """signs[p] = ±1: the sign that puts factor p's quaternion on the first factor's hemisphere."""
+    for p in range(F):
+        dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
+        signs[p] = -1.0 if dot < 0.0 else 1.0
+
+
+@_jit_inline
+def _beyond(F, mq, muq, signs, r, R):
+    """Whether some continued residual at μ has an angle beyond π (past that factor's cut locus)."""
+    beyond = False
+    for p in range(F):
+        _log_transport(mq, p, muq, signs[p], r, R)
+        if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
+            beyond = True
+    return beyond
+
+
+@_jit_inline
 def _start(mq, mf, start, sign, muq, muf, nf):
     for i in range(4):
         muq[i] = sign * mq[start, i]
@@ -470,7 +501,7 @@ def _start(mq, mf, start, sign, muq, muf, nf):
 
 @_jit_no_nrt
 def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations, damping_levels,
-                   r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf, trial_step, signs):
+                   r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf, trial_step, signs, start_cos):
     """One batch entry of :func:`newton_product` (its data loaded in the permuted order); leaves
     the mean in ``muq``, ``muf`` and the logs to use for the precision in ``signs``; returns its
     status."""
@@ -488,6 +519,16 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
                 return 3
             _exp_inplace(muq, muf, step, 1.0, nf)
         return 0
+    if start_cos > -1.0 and _near_first(F, mq, start_cos):
+        # Factors' orientations close: Newton from the tangent-space product at the first mean
+        # (one plain fixed-point step: from the first mean itself, Newton's first step
+        # overshoots; this saves about two steps). Where it fails, Newton from the first mean.
+        if math.isfinite(_step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)):
+            _exp_inplace(muq, muf, step, 1.0, nf)
+            if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold,
+                            tol, 1.0, max_iter, 0, 4):
+                return 0
+        _start(mq, mf, 0, 1.0, muq, muf, nf)
     if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
                     1.0, max_iter, 0, 4):
         return 0
@@ -539,9 +580,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
     # factors may lie beyond a factor's cut locus, where the principal equation has no solution).
     for mode in range(2):
         if mode == 1:
-            for p in range(F):
-                dot = mq[p, 0] * mq[0, 0] + mq[p, 1] * mq[0, 1] + mq[p, 2] * mq[0, 2] + mq[p, 3] * mq[0, 3]
-                signs[p] = -1.0 if dot < 0.0 else 1.0
+            _aligned_signs(F, mq, signs)
         for k in range(damping_levels.shape[0]):
             for start in range(F):
                 if mode == 0 and k == 0 and start == 0:
@@ -553,12 +592,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
                     if mode == 0:
                         return 4
                     # A fixed point of the principal equation too when no residual passed angle π.
-                    beyond = False
-                    for p in range(F):
-                        _log_transport(mq, p, muq, signs[p], r, R)
-                        if r[0] * r[0] + r[1] * r[1] + r[2] * r[2] > math.pi * math.pi:
-                            beyond = True
-                    if beyond:
+                    if _beyond(F, mq, muq, signs, r, R):
                         return 5
                     for p in range(F):
                         signs[p] = 0.0
@@ -571,7 +605,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
 
 @_jit
 def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
-                     damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out):
+                     damping_levels, start_cos, lo, hi, mu_out, lam_out, tril_out, status_out):
     """Entries ``lo:hi`` of :func:`newton_product` (one thread's block; scratch arrays of its own)."""
     F = means.shape[0]
     D = precisions.shape[-1]
@@ -598,13 +632,13 @@ def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_i
     Lff = np.empty((max(nf, 1), max(nf, 1)))
     _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
                    damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
-                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff)
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff, start_cos)
 
 
 @_jit_no_nrt
 def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
                    damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
-                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff):
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff, start_cos):
     """The loop of :func:`_product_entries` over its entries (allocates nothing)."""
     F = means.shape[0]
     D = precisions.shape[-1]
@@ -620,7 +654,7 @@ def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_ite
                     Pl[p, i, j] = precisions[p, e, perm[i], perm[j]]
         status_out[e] = _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations,
                                        damping_levels, r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf,
-                                       trial_step, signs)
+                                       trial_step, signs, start_cos)
         for i in range(4):
             mu_out[e, qa + i] = muq[i]
         for k in range(nf):
@@ -666,7 +700,7 @@ def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_ite
 
 @_jit_parallel
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                   fallback_iterations, damping_levels, chunks, mu_out, lam_out, tril_out, status_out):
+                   fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out, status_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
@@ -679,7 +713,10 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     halved within ``max_iter`` tries. Where that fails too, Newton's iteration runs from every
     factor's mean with the steps scaled by each of ``damping_levels`` in turn (1 first:
     undamped), first on the principal equation, then on the residuals continued across the cut
-    locus (see :func:`_product_entry`).
+    locus (see :func:`_product_entry`). Where every factor's orientation is within the angle
+    2·acos(``start_cos``) of the first factor's (−1: never), Newton starts instead from the plain
+    fixed-point step at the first factor's mean (the tangent-space product there), falling back
+    to the first mean itself where that does not converge.
 
     Writes the product mean ``mu_out (n, A)``, its precision ``lam_out (n, D, D)`` =
     Σ_p T_p Λ_p T_pᵀ at that mean, the precision's lower Cholesky factor ``tril_out (n, D, D)``
@@ -698,18 +735,19 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     chunks = min(n, max(chunks, 1))
     for c in numba.prange(chunks):
         _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
-                         damping_levels, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out, tril_out,
-                         status_out)
+                         damping_levels, start_cos, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out,
+                         tril_out, status_out)
     return _count_failed(status_out)
 
 
 @_jit
 def newton_product_serial(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                          fallback_iterations, damping_levels, chunks, mu_out, lam_out, tril_out, status_out):
+                          fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out, status_out):
     """:func:`newton_product` on the calling thread (small batches: no thread start-up)."""
     D = precisions.shape[-1]
     _product_entries(means, precisions, qa, _permutation(qt, flat_t, D), flat_a, tol, max_iter, fixed_iterations,
-                     fallback_iterations, damping_levels, 0, means.shape[1], mu_out, lam_out, tril_out, status_out)
+                     fallback_iterations, damping_levels, start_cos, 0, means.shape[1], mu_out, lam_out, tril_out,
+                     status_out)
     return _count_failed(status_out)
 
 
