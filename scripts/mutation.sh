@@ -51,7 +51,6 @@ if [ "$KEEP" = 1 ]; then
     # checkout's current tests (new test files must be in the selection of the first run).
     cd "$DIR/work"
     (cd "$ROOT" && git ls-files -co --exclude-standard -z tests | tar --null -T - -cf -) | tar -xf -
-    export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
     [ "$#" -gt 0 ] && printf '%s\n' "$@" > rerun.txt
     SCOPE=($(sed -n '/^only_mutate =/,/^do_not_mutate =/p' setup.cfg | sed '1d;$d'))
     TESTS=$(sed -n '/^pytest_add_cli_args_test_selection =/,/^process_isolation/p' setup.cfg | sed '1d;$d' | tr -s ' \n' ' ')
@@ -67,6 +66,9 @@ else
     mkdir -p "$DIR/work"
     # The working tree as it is (tracked and untracked, not ignored files), without build outputs.
     git ls-files -co --exclude-standard -z | tar --null -T - -cf - | tar -xf - -C "$DIR/work"
+    # numba's on-disk cache of the compiled kernels (cache=True), with the sources' mtimes kept: the
+    # mutated copy then loads them instead of compiling every kernel once (about 90 s of CPU)
+    find tptorch -path '*/__pycache__/*' \( -name '*.nbi' -o -name '*.nbc' \) -print0 | tar --null -T - -cf - | tar -xf - -C "$DIR/work"
     cd "$DIR/work"
     {
         echo "[mutmut]"
@@ -100,31 +102,204 @@ else
         echo "timeout_multiplier = 3.0"
         echo "timeout_constant = 20.0"
     } > setup.cfg
-    mkdir -p "$DIR/site"
-    # An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
-    # drop its import finder there, so that `import tptorch` finds mutants/tptorch.
-    cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
+fi
+mkdir -p "$DIR/site"
+# An editable install of tptorch (pip install -e) shadows the mutated copy in mutmut's processes:
+# drop its import finder there, so that `import tptorch` finds mutants/tptorch.
+cat > "$DIR/site/sitecustomize.py" <<'PYEOF'
 import sys
 sys.meta_path[:] = [f for f in sys.meta_path if "Editable" not in getattr(f, "__name__", type(f).__name__)]
 PYEOF
-    # Fastest tests first, so that with -x a mutant is usually killed by its cheapest test.
-    cat > "$DIR/site/mutation_order.py" <<'PYEOF'
+# Fastest tests first, so that with -x a mutant is usually killed by its cheapest test.
+cat > "$DIR/site/mutation_order.py" <<'PYEOF'
+"""Written by scripts/mutation.sh into its work folder (loaded with -p); never part of the tests.
+
+1. Fixture cache. In mutmut's fork server (its warm-up collection, unmutated code) every
+   expensive module- or session-scoped fixture without arguments (training skills: seconds) is
+   computed once, and the mutmut functions it reaches are recorded (a profile hook sees their
+   `..__mutmut_orig` code). A forked test run for mutant M then takes the fixture's value from
+   the fork server, unless M's function is one the fixture reached: the fixture's code never
+   runs M's mutation, so it would compute the very same value. A mutant in training code gets
+   the fixture trained afresh, with the mutation.
+2. Cheapest test first: each mutant's tests sorted by their recorded duration plus the recorded
+   cost of the fixtures the run would have to compute (with -x a mutant is usually killed by
+   its cheapest test).
+3. CPU seconds of each forked test run's phases (fork + pytest start, collection, fixture
+   setup, test calls, total) appended to mutants/mutant-cpu.jsonl (docs/testing.md)."""
+import gc
+import inspect
 import json
 import os
+import sys
+import time
+
+import pytest
+
+CACHE = {}  # (fixture baseid, name) -> (value, mutmut functions reached while computing it)
+COST_FILE = "fixture-costs.json"  # written by the stats and clean runs (cwd: mutants/)
+MODULES_FILE = "preload-modules.txt"  # every module those runs imported
+MIN_COST = 0.05  # CPU seconds: cheaper fixtures are computed in each run as usual
+_t = {}
+_cost = {}
+
+
+def _mutant():
+    return os.environ.get("MUTANT_UNDER_TEST", "")
+
+
+def _function(mutant):
+    return mutant.rsplit("__mutmut_", 1)[0]
+
+
+def _load(name):
+    try:
+        with open(os.path.join("mutants", name) if os.path.isdir("mutants") else name) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
+def pytest_configure(config):
+    _t.clear()
+    _t.update(start=time.process_time(), setup=0.0, call=0.0, teardown=0.0, tests=0, cached=0)
+
+
+def _cached_for_this_run(fixturedef):
+    hit = CACHE.get((fixturedef.baseid, fixturedef.argname))
+    m = _mutant()
+    if hit is None or not m or m in ("stats", "fail", "mutant_generation") or _function(m) in hit[1]:
+        return None
+    return hit
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_fixture_setup(fixturedef, request):
+    hit = _cached_for_this_run(fixturedef)
+    if hit is None:
+        return None
+    _t["cached"] = _t.get("cached", 0) + 1
+    fixturedef.cached_result = (hit[0], fixturedef.cache_key(request), None)
+    return hit[0]
+
+
+@pytest.hookimpl(hookwrapper=True, specname="pytest_fixture_setup")
+def pytest_fixture_setup_timing(fixturedef, request):  # (pytest registers only pytest_* names)
+    t = time.process_time()
+    yield
+    if _mutant() in ("stats", ""):  # mutmut's stats run and its clean run (unmutated code)
+        key = f"{fixturedef.baseid}::{fixturedef.argname}"
+        _cost[key] = max(_cost.get(key, 0.0), time.process_time() - t)
+
+
+def _fixture_cost(item, costs):
+    total = 0.0
+    for name, defs in item._fixtureinfo.name2fixturedefs.items():
+        if defs and _cached_for_this_run(defs[-1]) is None:
+            total += costs.get(f"{defs[-1].baseid}::{name}", 0.0)
+    return total
 
 
 def pytest_collection_modifyitems(session, config, items):
-    try:
-        with open(os.path.join("mutants", "mutmut-stats.json") if os.path.isdir("mutants")
-                  else "mutmut-stats.json") as f:
-            duration = json.load(f)["duration_by_test"]
-    except (OSError, ValueError, KeyError):
+    stats = _load("mutmut-stats.json")
+    if not stats or "duration_by_test" not in stats:
         return
-    items.sort(key=lambda item: duration.get(item.nodeid, duration.get("mutants/" + item.nodeid, 1e9)))
+    duration, costs = stats["duration_by_test"], _load(COST_FILE) or {}
+    items.sort(key=lambda item: duration.get(item.nodeid, duration.get("mutants/" + item.nodeid, 1e9))
+               + _fixture_cost(item, costs))
+
+
+def _fill_cache(session):
+    costs = _load(COST_FILE) or {}
+    seen = set()
+    for item in session.items:
+        for name, defs in item._fixtureinfo.name2fixturedefs.items():
+            fd = defs[-1] if defs else None
+            if fd is None or (fd.baseid, name) in seen:
+                continue
+            seen.add((fd.baseid, name))
+            if (fd.scope not in ("module", "session") or fd.argnames or fd.params is not None
+                    or inspect.isgeneratorfunction(fd.func) or inspect.iscoroutinefunction(fd.func)
+                    or costs.get(f"{fd.baseid}::{name}", 0.0) < MIN_COST):
+                continue
+            reached = set()
+
+            def profile(frame, event, arg):
+                if event == "call" and frame.f_code.co_name.endswith("__mutmut_orig"):
+                    reached.add(f"{frame.f_globals.get('__name__', '')}.{frame.f_code.co_name[:-len('__mutmut_orig')]}")
+
+            sys.setprofile(profile)
+            try:
+                value = fd.func()
+            except Exception:
+                continue
+            finally:
+                sys.setprofile(None)
+            CACHE[(fd.baseid, name)] = (value, frozenset(reached))
+
+
+def pytest_collection_finish(session):
+    _t["collected"] = time.process_time()
+    _t["items"] = len(session.items)
+    # mutmut's fork-server warm-up is the only run with `--collect-only -qqq` and no mutant
+    if session.config.option.collectonly and session.config.option.verbose <= -3 and _mutant() == "":
+        _preload()
+        _fill_cache(session)
+        gc.freeze()  # the forked runs' garbage collections skip everything loaded so far
+
+
+def _preload():
+    """Imports, in the fork server, every module the stats and clean runs imported: tests import
+    much lazily (scipy, scikit-learn; torch.testing.assert_close imports torch.distributed.tensor
+    and sympy on its first call: about 1.5 s), and every forked run would repeat it."""
+    import importlib
+
+    try:
+        names = open(MODULES_FILE).read().split()
+    except OSError:
+        return
+    for name in names:
+        if name not in sys.modules:
+            try:
+                importlib.import_module(name)
+            except BaseException:  # best effort: a module that fails here is imported as before
+                pass
+
+
+def pytest_runtest_logreport(report):
+    _t[report.when] = _t.get(report.when, 0.0) + report.duration
+    if report.when == "call":
+        _t["tests"] += 1
+
+
+def pytest_unconfigure(config):
+    name = _mutant()
+    if name in ("stats", ""):
+        try:
+            old = set(open(MODULES_FILE).read().split())
+        except OSError:
+            old = set()
+        mods = old | {m for m in list(sys.modules) if not m.startswith(("tests.", "test_", "__main__"))
+                      and " " not in m}
+        with open(MODULES_FILE, "w") as f:
+            f.write("\n".join(sorted(mods)) + "\n")
+    if name in ("stats", "") and _cost:
+        costs = _load(COST_FILE) or {}
+        for k, v in _cost.items():
+            costs[k] = max(costs.get(k, 0.0), v)
+        with open(COST_FILE, "w") as f:
+            json.dump(costs, f, indent=0, sort_keys=True)
+    if not name or name in ("stats", "fail", "mutant_generation") or "start" not in _t:
+        return
+    _t["end"] = time.process_time()
+    try:
+        with open("mutant-cpu.jsonl", "a") as f:
+            f.write(json.dumps(dict(_t, mutant=name)) + "\n")
+    except OSError:
+        pass
 PYEOF
-    # The compiled kernels (numba, cache=True) take seconds to load in a fresh process: load them
-    # once in mutmut's fork server (it imports tests/conftest.py), not in every forked test run.
-    cat > "$DIR/site/mutation_warm.py" <<'PYEOF'
+# The compiled kernels (numba, cache=True) take seconds to load in a fresh process: load them
+# once in mutmut's fork server (it imports tests/conftest.py), not in every forked test run.
+cat > "$DIR/site/mutation_warm.py" <<'PYEOF'
 """Loads tptorch's compiled (numba, cache=True) kernels once in mutmut's fork server, so that the
 forked test processes do not each load them from the cache (seconds per mutant). Written by
 scripts/mutation.sh into its work folder; never part of the tests."""
@@ -158,8 +333,10 @@ if os.environ.get("MUTANT_UNDER_TEST", "") != "stats":
     except Exception:  # best effort: a failure here only costs speed
         pass
 PYEOF
-    export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
-fi
+export PYTHONPATH=$DIR/site TPTORCH_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
+# pytest plugins the selected tests do not use, off in every run (fewer hooks per test; in the
+# environment, not in setup.cfg, so that changing them does not invalidate mutmut's stats)
+export PYTEST_ADDOPTS="${MUTATION_PYTEST_ADDOPTS--p no:hypothesispytest -p no:platformdirs -p no:doctest -p no:junitxml -p no:pastebin -p no:legacypath -p no:faulthandler -p no:stepwise -p no:logging -p no:setuponly -p no:setupplan}"
 # (the work copy's conftest only; the checkout's tests are untouched)
 grep -q mutation_warm tests/conftest.py || printf '\nimport mutation_warm  # noqa: F401,E402 (scripts/mutation.sh)\n' >> tests/conftest.py
 start=$(date +%s)

@@ -773,3 +773,151 @@ def test_load_library_reads_the_saved_skills(tmp_path):
     assert list(lib) == ["translate"]
     r, o, f = robot[None], {k: v[None] for k, v in objects.items()}, {k: v[None] for k, v in free.items()}
     torch.testing.assert_close(lib["translate"].confidence(r, o, f), skill.confidence(r, o, f), rtol=0, atol=0)
+
+
+# -- planning/batch.py: the shared search's starts, through plan_scenes' calls of plan_task -----
+
+
+def _box_scenes(config, n, seed):
+    from tptorch.experiments.scenes import box_pose
+
+    g = torch.Generator().manual_seed(seed)
+    return box_pose(config, 0.35 + 0.25 * torch.rand(n, generator=g), -0.15 + 0.3 * torch.rand(n, generator=g),
+                    torch.rand(n, generator=g) - 0.5)
+
+
+def _plan_scenes_calls(task, library, robot, objects, **kw):
+    """plan_scenes' output and every plan_task call it made: (robot, kwargs, decision)."""
+    from unittest import mock
+
+    import tptorch.planning as planning
+    from tptorch.planning.batch import plan_scenes
+
+    real, calls = planning.plan_task, []
+
+    def spy(task, skills, robot, objects, **options):
+        d = real(task, skills, robot, objects, **options)
+        calls.append((robot.clone(), options, d))
+        return d
+
+    with mock.patch.object(planning, "plan_task", spy):
+        out = list(plan_scenes(task, library, robot, objects, progress=False, **kw))
+    return out, calls
+
+
+def _greedy_distinct(vectors, position_tol, yaw_tol):
+    """numpy: keep a (S, 4) vector unless some kept one is within both tolerances on every slot
+    (headings compared modulo a turn)."""
+    kept = []
+    for v in vectors:
+        close = [all(np.linalg.norm(v[s, :3] - k[s, :3]) < position_tol
+                     and abs((v[s, 3] - k[s, 3] + np.pi) % (2 * np.pi) - np.pi) < yaw_tol for s in range(len(v)))
+                 for k in kept]
+        if not any(close):
+            kept.append(v)
+    return np.stack(kept)
+
+
+def test_shared_plan_scenes_start_every_chunk_from_the_distinct_coarse_optima(library, config):
+    """12 scenes that are 3 scenes repeated 4 times (duplicates by construction, so the coarse
+    search finds each optimum several times). With share=True, plan_scenes makes one full
+    search on the scenes (all of them: fewer than SHARE_COARSE_SCENES), then one plan_task per
+    chunk whose `candidates` are that search's optima over every candidate sequence, greedily
+    de-duplicated at SHARE_TOLERANCE (recomputed here in numpy), in order, at most
+    SHARE_MAX_CANDIDATES; with the refinement (REFINE) and the bound. Without sharing (share=False,
+    and the default for so few scenes) every call is a plain per-chunk plan_task."""
+    from tptorch.experiments.scenes import planning_scene, resting_projection
+    from tptorch.planning import load_task
+    from tptorch.planning import batch
+
+    task = load_task("configs/tasks/task2.yaml")
+    poses = _box_scenes(config, 3, seed=6).repeat(4, 1)
+    robot, objects = planning_scene(config, poses)
+    project = resting_projection(config)
+    out, calls = _plan_scenes_calls(task, library, robot, objects, chunk=6, share=True, seed=2,
+                                    project=project, search=False)
+    assert len(out) == 12 and len(calls) == 3
+    coarse_robot, coarse_options, coarse = calls[0]
+    assert "candidates" not in coarse_options and torch.equal(coarse_robot, robot)
+    found = np.concatenate([c.free_vectors.numpy() for c in coarse.candidates if c.free_vectors is not None])
+    assert len(found) == 12 * 2  # task 2 without the insertion search: the sequence and its alternative
+    expected = _greedy_distinct(found, *batch.SHARE_TOLERANCE)[: batch.SHARE_MAX_CANDIDATES]
+    assert 1 <= len(expected) < len(found)  # duplicates were merged
+    for k, (r, options, _) in enumerate(calls[1:]):
+        assert torch.equal(r, robot[6 * k : 6 * k + 6])
+        np.testing.assert_array_equal(options["candidates"].numpy(), expected)
+        assert options["bound_tolerance"] == batch.BOUND_TOLERANCE
+        assert {key: options[key] for key in batch.REFINE} == batch.REFINE
+    for share in (False, None):  # None: sharing only from SHARE_MIN_SCENES scenes on
+        _, plain = _plan_scenes_calls(task, library, robot[:4], {k: v[:4] for k, v in objects.items()},
+                                      chunk=2, share=share, seed=2, project=project, search=False)
+        assert len(plain) == 2 and all("candidates" not in o and "bound_tolerance" not in o for _, o, _ in plain)
+
+
+def test_shared_plan_scenes_coarse_search_spreads_over_many_scenes(library, config):
+    """With more scenes than SHARE_COARSE_SCENES the full search runs on SHARE_COARSE_SCENES of
+    them, evenly spread from the first to the last scene (rows round(i (N - 1) / (n - 1)))."""
+    from tptorch.experiments.scenes import planning_scene, resting_projection
+    from tptorch.planning import load_task
+    from tptorch.planning import batch
+
+    task = load_task("configs/tasks/task1.yaml")
+    N, n = 41, batch.SHARE_COARSE_SCENES
+    poses = _box_scenes(config, N, seed=3)
+    robot, objects = planning_scene(config, poses)
+    _, calls = _plan_scenes_calls(task, library, robot, objects, chunk=64, share=True, seed=1,
+                                  project=resting_projection(config), method="estimate")
+    assert len(calls) == 1 and "candidates" not in calls[0][1]  # the shared search is for method="search" only
+    out, calls = _plan_scenes_calls(task, library, robot, objects, chunk=64, share=True, seed=1,
+                                    project=resting_projection(config), search=False,
+                                    generations=1, population=4, elites=1)
+    rows = [int(np.floor(i * (N - 1) / (n - 1) + 0.5)) for i in range(n)]
+    assert len(set(rows)) == n and rows[0] == 0 and rows[-1] == N - 1
+    torch.testing.assert_close(calls[0][0], robot[rows], rtol=0, atol=0)
+    assert len(out) == N and len(calls) == 2
+
+
+def test_batch_planning_rejects_malformed_scenes_with_the_shape_named(library, config):
+    from tptorch.planning import load_task
+    from tptorch.planning.batch import fixed_confidences, plan_scenes
+
+    task = load_task("configs/tasks/task1.yaml")
+    robot = torch.zeros(3, 8)
+    for bad_robot, got in (([[0.0] * 8], "got list"), (torch.zeros(3, 7), r"got \(3, 7\)"),
+                           (torch.zeros(0, 8), r"got \(0, 8\)"), (torch.zeros(8), r"got \(8,\)")):
+        with pytest.raises(ValueError, match=rf"robot: expected a tensor of shape \(N, 8\) with N >= 1, {got}"):
+            list(plan_scenes(task, library, bad_robot, {}, progress=False))
+    for bad, got in ((np.zeros((3, 7)), "got ndarray"), (torch.zeros(2, 7), r"got \(2, 7\)"),
+                     (torch.zeros(3, 6), r"got \(3, 6\)")):
+        with pytest.raises(ValueError, match=rf"objects\['o'\]: expected a tensor of shape \(3, 7\) .*{got}"):
+            fixed_confidences(task, library, robot, {"o": bad})
+
+
+def test_fixed_confidences_per_scene_equal_the_batch(library, config):
+    """Each scene's row of fixed_confidences is evaluate_sequence on that scene alone at the
+    rough estimate (a batch of one), whatever the chunk."""
+    from tptorch.experiments.scenes import planning_scene
+    from tptorch.planning import load_task
+    from tptorch.planning.batch import fixed_confidences
+    from tptorch.planning.decision import _slots, rough_estimate
+    from tptorch.planning.free_parameters import pose_from_vector
+    from tptorch.planning.sequence import evaluate_sequence
+
+    task = load_task("configs/tasks/task2.yaml")
+    robot, objects = planning_scene(config, _box_scenes(config, 5, seed=9))
+    seqs, c = fixed_confidences(task, library, robot, objects, chunk=2)
+    seqs1, c1 = fixed_confidences(task, library, robot, objects)
+    assert seqs == seqs1 and seqs[0] == tuple(task.sequence) and seqs[1:] == [tuple(a) for a in task.alternatives]
+    torch.testing.assert_close(c, c1, rtol=1e-12, atol=1e-12)
+    for i in range(5):
+        r, o = robot[i : i + 1], {k: v[i : i + 1] for k, v in objects.items()}
+        for k, seq in enumerate(seqs):
+            sks = [library[n] for n in seq]
+            slots, free = _slots(sks), None
+            if slots:
+                init, _ = rough_estimate(sks, slots, r, o)
+                free = [{} for _ in sks]
+                for s, slot in enumerate(slots):
+                    free[slot.step][slot.name] = pose_from_vector(init)[:, s]
+            expected = evaluate_sequence(sks, r, o, free).confidence
+            torch.testing.assert_close(c[i, k : k + 1], expected, rtol=1e-9, atol=1e-9)
