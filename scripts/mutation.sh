@@ -22,7 +22,7 @@
 # Results: the score and every surviving mutant are printed and written to
 # $MUTATION_DIR/work/mutation-report.txt (survivors with their diffs).
 set -euo pipefail
-cd "$(dirname "$0")/.."
+cd "${MUTATION_ROOT:-$(dirname "$0")/..}"  # (MUTATION_ROOT: when running a copy of this script)
 ROOT=$PWD
 PY=${PYTHON:-$ROOT/.venv/bin/python}
 [ -x "$PY" ] || PY=python

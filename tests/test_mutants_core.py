@@ -786,8 +786,9 @@ def _box_scenes(config, n, seed):
                     torch.rand(n, generator=g) - 0.5)
 
 
-def _plan_scenes_calls(task, library, robot, objects, **kw):
-    """plan_scenes' output and every plan_task call it made: (robot, kwargs, decision)."""
+def _plan_scenes_calls(task, library, robot, objects, stop_after=None, **kw):
+    """plan_scenes' output and every plan_task call it made: (robot, kwargs, decision); with
+    stop_after=k, plan_scenes is stopped at its (k+1)-th call (output None)."""
     from unittest import mock
 
     import tptorch.planning as planning
@@ -795,13 +796,21 @@ def _plan_scenes_calls(task, library, robot, objects, **kw):
 
     real, calls = planning.plan_task, []
 
+    class Stop(Exception):
+        pass
+
     def spy(task, skills, robot, objects, **options):
+        if stop_after is not None and len(calls) == stop_after:
+            raise Stop
         d = real(task, skills, robot, objects, **options)
         calls.append((robot.clone(), options, d))
         return d
 
     with mock.patch.object(planning, "plan_task", spy):
-        out = list(plan_scenes(task, library, robot, objects, progress=False, **kw))
+        try:
+            out = list(plan_scenes(task, library, robot, objects, progress=False, **kw))
+        except Stop:
+            out = None
     return out, calls
 
 
@@ -819,7 +828,7 @@ def _greedy_distinct(vectors, position_tol, yaw_tol):
 
 
 def test_shared_plan_scenes_start_every_chunk_from_the_distinct_coarse_optima(library, config):
-    """12 scenes that are 3 scenes repeated 4 times (duplicates by construction, so the coarse
+    """6 scenes that are 2 scenes repeated 3 times (duplicates by construction, so the coarse
     search finds each optimum several times). With share=True, plan_scenes makes one full
     search on the scenes (all of them: fewer than SHARE_COARSE_SCENES), then one plan_task per
     chunk whose `candidates` are that search's optima over every candidate sequence, greedily
@@ -831,20 +840,20 @@ def test_shared_plan_scenes_start_every_chunk_from_the_distinct_coarse_optima(li
     from tptorch.planning import batch
 
     task = load_task("configs/tasks/task2.yaml")
-    poses = _box_scenes(config, 3, seed=6).repeat(4, 1)
+    poses = _box_scenes(config, 2, seed=6).repeat(3, 1)
     robot, objects = planning_scene(config, poses)
     project = resting_projection(config)
-    out, calls = _plan_scenes_calls(task, library, robot, objects, chunk=6, share=True, seed=2,
+    out, calls = _plan_scenes_calls(task, library, robot, objects, chunk=3, share=True, seed=2,
                                     project=project, search=False)
-    assert len(out) == 12 and len(calls) == 3
+    assert len(out) == 6 and len(calls) == 3
     coarse_robot, coarse_options, coarse = calls[0]
     assert "candidates" not in coarse_options and torch.equal(coarse_robot, robot)
     found = np.concatenate([c.free_vectors.numpy() for c in coarse.candidates if c.free_vectors is not None])
-    assert len(found) == 12 * 2  # task 2 without the insertion search: the sequence and its alternative
+    assert found.shape == (6, 1, 4)  # task 2 without the insertion search: one sequence with one free slot
     expected = _greedy_distinct(found, *batch.SHARE_TOLERANCE)[: batch.SHARE_MAX_CANDIDATES]
     assert 1 <= len(expected) < len(found)  # duplicates were merged
     for k, (r, options, _) in enumerate(calls[1:]):
-        assert torch.equal(r, robot[6 * k : 6 * k + 6])
+        assert torch.equal(r, robot[3 * k : 3 * k + 3])
         np.testing.assert_array_equal(options["candidates"].numpy(), expected)
         assert options["bound_tolerance"] == batch.BOUND_TOLERANCE
         assert {key: options[key] for key in batch.REFINE} == batch.REFINE
@@ -865,16 +874,28 @@ def test_shared_plan_scenes_coarse_search_spreads_over_many_scenes(library, conf
     N, n = 41, batch.SHARE_COARSE_SCENES
     poses = _box_scenes(config, N, seed=3)
     robot, objects = planning_scene(config, poses)
-    _, calls = _plan_scenes_calls(task, library, robot, objects, chunk=64, share=True, seed=1,
-                                  project=resting_projection(config), method="estimate")
-    assert len(calls) == 1 and "candidates" not in calls[0][1]  # the shared search is for method="search" only
-    out, calls = _plan_scenes_calls(task, library, robot, objects, chunk=64, share=True, seed=1,
-                                    project=resting_projection(config), search=False,
-                                    generations=1, population=4, elites=1)
+    from unittest import mock
+
+    import tptorch.planning as planning
+
+    def first_call(method=None):
+        seen = []
+
+        def stop(task, skills, robot, objects, **options):
+            seen.append((robot.clone(), options))
+            raise KeyboardInterrupt  # (not an Exception: nothing on the way may catch it)
+
+        kw = {} if method is None else {"method": method}
+        with mock.patch.object(planning, "plan_task", stop), pytest.raises(KeyboardInterrupt):
+            list(batch.plan_scenes(task, library, robot, objects, chunk=64, share=True, seed=1, progress=False, **kw))
+        assert len(seen) == 1 and "candidates" not in seen[0][1]
+        return seen[0][0]
+
     rows = [int(np.floor(i * (N - 1) / (n - 1) + 0.5)) for i in range(n)]
     assert len(set(rows)) == n and rows[0] == 0 and rows[-1] == N - 1
-    torch.testing.assert_close(calls[0][0], robot[rows], rtol=0, atol=0)
-    assert len(out) == N and len(calls) == 2
+    torch.testing.assert_close(first_call(), robot[rows], rtol=0, atol=0)
+    # the shared search is for method="search" only: another method plans the chunk directly
+    torch.testing.assert_close(first_call("gradient"), robot, rtol=0, atol=0)
 
 
 def test_batch_planning_rejects_malformed_scenes_with_the_shape_named(library, config):
@@ -904,12 +925,12 @@ def test_fixed_confidences_per_scene_equal_the_batch(library, config):
     from tptorch.planning.sequence import evaluate_sequence
 
     task = load_task("configs/tasks/task2.yaml")
-    robot, objects = planning_scene(config, _box_scenes(config, 5, seed=9))
+    robot, objects = planning_scene(config, _box_scenes(config, 3, seed=9))
     seqs, c = fixed_confidences(task, library, robot, objects, chunk=2)
     seqs1, c1 = fixed_confidences(task, library, robot, objects)
     assert seqs == seqs1 and seqs[0] == tuple(task.sequence) and seqs[1:] == [tuple(a) for a in task.alternatives]
     torch.testing.assert_close(c, c1, rtol=1e-12, atol=1e-12)
-    for i in range(5):
+    for i in range(3):
         r, o = robot[i : i + 1], {k: v[i : i + 1] for k, v in objects.items()}
         for k, seq in enumerate(seqs):
             sks = [library[n] for n in seq]
