@@ -209,6 +209,8 @@ def pytest_collection_modifyitems(session, config, items):
 
 
 def _fill_cache(session):
+    if os.environ.get("MUTATION_FIXTURE_CACHE", "1") == "0":  # off: every run computes its fixtures
+        return
     costs = _load(COST_FILE) or {}
     seen = set()
     for item in session.items:

@@ -942,3 +942,29 @@ def test_fixed_confidences_per_scene_equal_the_batch(library, config):
                     free[slot.step][slot.name] = pose_from_vector(init)[:, s]
             expected = evaluate_sequence(sks, r, o, free).confidence
             torch.testing.assert_close(c[i, k : k + 1], expected, rtol=1e-9, atol=1e-9)
+
+
+# -- models/hsmm.py: sampled segments last their duration ---------------------------------------
+
+
+def test_sampled_state_sequences_have_segments_of_the_duration():
+    """With (nearly) deterministic durations, a cycle 0 → 1 → 0 with durations 2 and 3 is sampled
+    as 0 0 1 1 1 0 0 1 1 1 …; a left-to-right chain stays in its terminal state."""
+    from tptorch.models.hsmm import HSMMDynamics, sample_states
+
+    g = torch.Generator().manual_seed(0)
+    cyc = HSMMDynamics.from_probabilities(torch.tensor([1.0, 0.0]), torch.tensor([[0.0, 1.0], [1.0, 0.0]]),
+                                          torch.tensor([2.0, 3.0]), torch.tensor([1e-3, 1e-3]), min_duration_std=1e-3)
+    expected = torch.tensor([0, 0, 1, 1, 1] * 3)
+    assert torch.equal(sample_states(cyc, 15, g), expected)
+    assert torch.equal(sample_states(cyc, 15, g, num_sequences=4), expected.expand(4, 15))
+    chain = HSMMDynamics.left_to_right(3, torch.tensor([1.0, 4.0, 2.0]), 1e-3, min_duration_std=1e-3)
+    assert sample_states(chain, 9, g).tolist() == [0, 1, 1, 1, 1, 2, 2, 2, 2]
+
+
+def test_linear_frame_identity_defaults_to_three_dimensions():
+    from tptorch.frames import LinearFrame
+
+    f = LinearFrame.identity()
+    assert f.A.shape == (3, 3) and f.b.shape == (3,)
+    torch.testing.assert_close(f.A, torch.eye(3, dtype=torch.float64), rtol=0, atol=0)
