@@ -288,11 +288,14 @@ def test_search_starts_from_the_best_of_the_estimate_and_the_shared_candidates()
     want = all_v[np.arange(3), closed_form(all_v).argmax(1)]
     assert want[0].tolist() == init[0, 0].tolist() and want[1].tolist() == cands[1, 0].tolist()
     robot, objects = _scene(3, torch.Generator().manual_seed(0))
-    for chunk in (4096, 2):
-        res = optimize_free_parameters([Place(a.tolist(), y0)], robot.double(), {k: v.double() for k, v in objects.items()},
-                                       [FreeSlot(0, "d")], init, candidates=cands, generations=0, chunk_size=chunk)
-        np.testing.assert_allclose(res.vectors[:, 0].numpy(), want, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(res.confidence.numpy(), closed_form(want), rtol=1e-12)
+    # also with the first scene one whose best is a shared candidate (every chunk evaluated)
+    for order in ([0, 1, 2], [1, 0, 2]):
+        for chunk in (4096, 2):
+            res = optimize_free_parameters([Place(a.tolist(), y0)], robot.double(),
+                                           {k: v.double() for k, v in objects.items()}, [FreeSlot(0, "d")],
+                                           init[order], candidates=cands, generations=0, chunk_size=chunk)
+            np.testing.assert_allclose(res.vectors[:, 0].numpy(), want[order], rtol=0, atol=1e-15)
+            np.testing.assert_allclose(res.confidence.numpy(), closed_form(want[order]), rtol=1e-12)
 
 
 # -- control/lqt.py: observation-free HSMM state marginals by enumeration ---------------------
