@@ -310,8 +310,8 @@ def _segmentations(T, K, D):
                     yield states, durs
 
 
-@pytest.mark.parametrize("final_state", [None, 2])
-def test_state_marginals_by_enumeration(final_state):
+@pytest.mark.parametrize("final_state, max_duration", [(None, None), (2, None), (None, 4), (1, 3)])
+def test_state_marginals_by_enumeration(final_state, max_duration):
     from tptorch.control.lqt import state_marginals
     from tptorch.models.hsmm import HSMMDynamics
 
@@ -320,6 +320,8 @@ def test_state_marginals_by_enumeration(final_state):
     dmean, dstd = np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3])
     dyn = HSMMDynamics.from_probabilities(initial, trans, dmean, dstd)
     T, K, D = 6, 3, 9  # D: the documented default support ceil(max_k(mean_k + 4 std_k))
+    if max_duration is not None:  # durations 1 … max_duration, the pmf renormalised on them
+        D = max_duration
     pmf = np.exp(-0.5 * ((np.arange(1, D + 1)[None] - dmean[:, None]) / dstd[:, None]) ** 2)
     pmf /= pmf.sum(1, keepdims=True)
     gamma = np.zeros((T, K))
@@ -334,7 +336,7 @@ def test_state_marginals_by_enumeration(final_state):
             cover += [s] * d
         gamma[np.arange(T), cover] += p
     gamma /= gamma.sum(1, keepdims=True)
-    got = state_marginals(dyn, T, final_state=final_state)
+    got = state_marginals(dyn, T, final_state=final_state, max_duration=max_duration)
     assert got.dtype == torch.float64
     np.testing.assert_allclose(got.numpy(), gamma, rtol=1e-12, atol=1e-14)
     for bad in (True, 2.5, 0, -3):
@@ -963,6 +965,38 @@ def test_sampled_state_sequences_have_segments_of_the_duration():
     assert torch.equal(sample_states(cyc, 15, g, num_sequences=4), expected.expand(4, 15))
     chain = HSMMDynamics.left_to_right(3, torch.tensor([1.0, 4.0, 2.0]), 1e-3, min_duration_std=1e-3)
     assert sample_states(chain, 9, g).tolist() == [0, 1, 1, 1, 1, 2, 2, 2, 2]
+
+
+def test_gmm_rejects_bad_tol_and_reg_covar_by_name():
+    from tptorch.models.gmm import GMM
+
+    for bad in (True, -1e-3, "1e-3"):
+        with pytest.raises(ValueError, match="tol"):
+            GMM(2, tol=bad)
+    for bad in (-1e-6, "0.1", None):
+        with pytest.raises(ValueError, match="reg_covar"):
+            GMM(2, reg_covar=bad)
+
+
+def test_lqt_rejects_state_sequences_outside_the_states_and_names_x0():
+    from tptorch.control.lqt import track_gaussians, track_state_gaussians
+    from tptorch.manifolds import Euclidean
+
+    K, d = 3, 2
+    means, prec = torch.zeros(K, 2 * d, dtype=torch.float64), torch.eye(2 * d, dtype=torch.float64).expand(K, -1, -1)
+    x0 = torch.zeros(d, dtype=torch.float64)
+    for seq in ([0, -1, 1], [0, 3, 1], [K, 0]):
+        with pytest.raises(ValueError, match="state_sequence"):
+            track_state_gaussians(means, prec, torch.tensor(seq), x0)
+        with pytest.raises(ValueError, match="state_sequence"):
+            track_gaussians(Euclidean(d), means[:, :d], prec[:, :d, :d], torch.tensor(seq), x0)
+    track_state_gaussians(means, prec, torch.tensor([0, K - 1]), x0)  # the last state is allowed
+    from tptorch.manifolds import UnitQuaternion
+
+    q = torch.tensor([[1.0, 0, 0, 0]] * K, dtype=torch.float64)
+    with pytest.raises(ValueError, match="x0"):
+        track_gaussians(UnitQuaternion(), q, torch.eye(3, dtype=torch.float64).expand(K, -1, -1),
+                        torch.tensor([0, 1, 2]), torch.tensor([2.0, 0, 0, 0], dtype=torch.float64))
 
 
 def test_linear_frame_identity_defaults_to_three_dimensions():
