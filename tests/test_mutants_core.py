@@ -288,11 +288,14 @@ def test_search_starts_from_the_best_of_the_estimate_and_the_shared_candidates()
     want = all_v[np.arange(3), closed_form(all_v).argmax(1)]
     assert want[0].tolist() == init[0, 0].tolist() and want[1].tolist() == cands[1, 0].tolist()
     robot, objects = _scene(3, torch.Generator().manual_seed(0))
-    for chunk in (4096, 2):
-        res = optimize_free_parameters([Place(a.tolist(), y0)], robot.double(), {k: v.double() for k, v in objects.items()},
-                                       [FreeSlot(0, "d")], init, candidates=cands, generations=0, chunk_size=chunk)
-        np.testing.assert_allclose(res.vectors[:, 0].numpy(), want, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(res.confidence.numpy(), closed_form(want), rtol=1e-12)
+    # also with the first scene one whose best is a shared candidate (every chunk evaluated)
+    for order in ([0, 1, 2], [1, 0, 2]):
+        for chunk in (4096, 2):
+            res = optimize_free_parameters([Place(a.tolist(), y0)], robot.double(),
+                                           {k: v.double() for k, v in objects.items()}, [FreeSlot(0, "d")],
+                                           init[order], candidates=cands, generations=0, chunk_size=chunk)
+            np.testing.assert_allclose(res.vectors[:, 0].numpy(), want[order], rtol=0, atol=1e-15)
+            np.testing.assert_allclose(res.confidence.numpy(), closed_form(want[order]), rtol=1e-12)
 
 
 # -- control/lqt.py: observation-free HSMM state marginals by enumeration ---------------------
@@ -307,8 +310,8 @@ def _segmentations(T, K, D):
                     yield states, durs
 
 
-@pytest.mark.parametrize("final_state", [None, 2])
-def test_state_marginals_by_enumeration(final_state):
+@pytest.mark.parametrize("final_state, max_duration", [(None, None), (2, None), (None, 4), (1, 3)])
+def test_state_marginals_by_enumeration(final_state, max_duration):
     from tptorch.control.lqt import state_marginals
     from tptorch.models.hsmm import HSMMDynamics
 
@@ -317,6 +320,8 @@ def test_state_marginals_by_enumeration(final_state):
     dmean, dstd = np.array([1.5, 2.2, 1.0]), np.array([1.1, 1.6, 1.3])
     dyn = HSMMDynamics.from_probabilities(initial, trans, dmean, dstd)
     T, K, D = 6, 3, 9  # D: the documented default support ceil(max_k(mean_k + 4 std_k))
+    if max_duration is not None:  # durations 1 … max_duration, the pmf renormalised on them
+        D = max_duration
     pmf = np.exp(-0.5 * ((np.arange(1, D + 1)[None] - dmean[:, None]) / dstd[:, None]) ** 2)
     pmf /= pmf.sum(1, keepdims=True)
     gamma = np.zeros((T, K))
@@ -331,7 +336,7 @@ def test_state_marginals_by_enumeration(final_state):
             cover += [s] * d
         gamma[np.arange(T), cover] += p
     gamma /= gamma.sum(1, keepdims=True)
-    got = state_marginals(dyn, T, final_state=final_state)
+    got = state_marginals(dyn, T, final_state=final_state, max_duration=max_duration)
     assert got.dtype == torch.float64
     np.testing.assert_allclose(got.numpy(), gamma, rtol=1e-12, atol=1e-14)
     for bad in (True, 2.5, 0, -3):
@@ -773,3 +778,230 @@ def test_load_library_reads_the_saved_skills(tmp_path):
     assert list(lib) == ["translate"]
     r, o, f = robot[None], {k: v[None] for k, v in objects.items()}, {k: v[None] for k, v in free.items()}
     torch.testing.assert_close(lib["translate"].confidence(r, o, f), skill.confidence(r, o, f), rtol=0, atol=0)
+
+
+# -- planning/batch.py: the shared search's starts, through plan_scenes' calls of plan_task -----
+
+
+def _box_scenes(config, n, seed):
+    from tptorch.experiments.scenes import box_pose
+
+    g = torch.Generator().manual_seed(seed)
+    return box_pose(config, 0.35 + 0.25 * torch.rand(n, generator=g), -0.15 + 0.3 * torch.rand(n, generator=g),
+                    torch.rand(n, generator=g) - 0.5)
+
+
+def _plan_scenes_calls(task, library, robot, objects, stop_after=None, **kw):
+    """plan_scenes' output and every plan_task call it made: (robot, kwargs, decision); with
+    stop_after=k, plan_scenes is stopped at its (k+1)-th call (output None)."""
+    from unittest import mock
+
+    import tptorch.planning as planning
+    from tptorch.planning.batch import plan_scenes
+
+    real, calls = planning.plan_task, []
+
+    class Stop(Exception):
+        pass
+
+    def spy(task, skills, robot, objects, **options):
+        if stop_after is not None and len(calls) == stop_after:
+            raise Stop
+        d = real(task, skills, robot, objects, **options)
+        calls.append((robot.clone(), options, d))
+        return d
+
+    with mock.patch.object(planning, "plan_task", spy):
+        try:
+            out = list(plan_scenes(task, library, robot, objects, progress=False, **kw))
+        except Stop:
+            out = None
+    return out, calls
+
+
+def _greedy_distinct(vectors, position_tol, yaw_tol):
+    """numpy: keep a (S, 4) vector unless some kept one is within both tolerances on every slot
+    (headings compared modulo a turn)."""
+    kept = []
+    for v in vectors:
+        close = [all(np.linalg.norm(v[s, :3] - k[s, :3]) < position_tol
+                     and abs((v[s, 3] - k[s, 3] + np.pi) % (2 * np.pi) - np.pi) < yaw_tol for s in range(len(v)))
+                 for k in kept]
+        if not any(close):
+            kept.append(v)
+    return np.stack(kept)
+
+
+def test_shared_plan_scenes_start_every_chunk_from_the_distinct_coarse_optima(library, config):
+    """6 scenes that are 2 scenes repeated 3 times (duplicates by construction, so the coarse
+    search finds each optimum several times). With share=True, plan_scenes makes one full
+    search on the scenes (all of them: fewer than SHARE_COARSE_SCENES), then one plan_task per
+    chunk whose `candidates` are that search's optima over every candidate sequence, greedily
+    de-duplicated at SHARE_TOLERANCE (recomputed here in numpy), in order, at most
+    SHARE_MAX_CANDIDATES; with the refinement (REFINE) and the bound. Without sharing (share=False,
+    and the default for so few scenes) every call is a plain per-chunk plan_task."""
+    from tptorch.experiments.scenes import planning_scene, resting_projection
+    from tptorch.planning import load_task
+    from tptorch.planning import batch
+
+    task = load_task("configs/tasks/task2.yaml")
+    poses = _box_scenes(config, 2, seed=6).repeat(3, 1)
+    robot, objects = planning_scene(config, poses)
+    project = resting_projection(config)
+    out, calls = _plan_scenes_calls(task, library, robot, objects, chunk=3, share=True, seed=2,
+                                    project=project, search=False)
+    assert len(out) == 6 and len(calls) == 3
+    coarse_robot, coarse_options, coarse = calls[0]
+    assert "candidates" not in coarse_options and torch.equal(coarse_robot, robot)
+    found = np.concatenate([c.free_vectors.numpy() for c in coarse.candidates if c.free_vectors is not None])
+    assert found.shape == (6, 1, 4)  # task 2 without the insertion search: one sequence with one free slot
+    expected = _greedy_distinct(found, *batch.SHARE_TOLERANCE)[: batch.SHARE_MAX_CANDIDATES]
+    assert 1 <= len(expected) < len(found)  # duplicates were merged
+    for k, (r, options, _) in enumerate(calls[1:]):
+        assert torch.equal(r, robot[3 * k : 3 * k + 3])
+        np.testing.assert_array_equal(options["candidates"].numpy(), expected)
+        assert options["bound_tolerance"] == batch.BOUND_TOLERANCE
+        assert {key: options[key] for key in batch.REFINE} == batch.REFINE
+    for share in (False, None):  # None: sharing only from SHARE_MIN_SCENES scenes on
+        _, plain = _plan_scenes_calls(task, library, robot[:4], {k: v[:4] for k, v in objects.items()},
+                                      chunk=2, share=share, seed=2, project=project, search=False)
+        assert len(plain) == 2 and all("candidates" not in o and "bound_tolerance" not in o for _, o, _ in plain)
+
+
+def test_shared_plan_scenes_coarse_search_spreads_over_many_scenes(library, config):
+    """With more scenes than SHARE_COARSE_SCENES the full search runs on SHARE_COARSE_SCENES of
+    them, evenly spread from the first to the last scene (rows round(i (N - 1) / (n - 1)))."""
+    from tptorch.experiments.scenes import planning_scene, resting_projection
+    from tptorch.planning import load_task
+    from tptorch.planning import batch
+
+    task = load_task("configs/tasks/task1.yaml")
+    N, n = 41, batch.SHARE_COARSE_SCENES
+    poses = _box_scenes(config, N, seed=3)
+    robot, objects = planning_scene(config, poses)
+    from unittest import mock
+
+    import tptorch.planning as planning
+
+    def first_call(method=None):
+        seen = []
+
+        def stop(task, skills, robot, objects, **options):
+            seen.append((robot.clone(), options))
+            raise KeyboardInterrupt  # (not an Exception: nothing on the way may catch it)
+
+        kw = {} if method is None else {"method": method}
+        with mock.patch.object(planning, "plan_task", stop), pytest.raises(KeyboardInterrupt):
+            list(batch.plan_scenes(task, library, robot, objects, chunk=64, share=True, seed=1, progress=False, **kw))
+        assert len(seen) == 1 and "candidates" not in seen[0][1]
+        return seen[0][0]
+
+    rows = [int(np.floor(i * (N - 1) / (n - 1) + 0.5)) for i in range(n)]
+    assert len(set(rows)) == n and rows[0] == 0 and rows[-1] == N - 1
+    torch.testing.assert_close(first_call(), robot[rows], rtol=0, atol=0)
+    # the shared search is for method="search" only: another method plans the chunk directly
+    torch.testing.assert_close(first_call("gradient"), robot, rtol=0, atol=0)
+
+
+def test_batch_planning_rejects_malformed_scenes_with_the_shape_named(library, config):
+    from tptorch.planning import load_task
+    from tptorch.planning.batch import fixed_confidences, plan_scenes
+
+    task = load_task("configs/tasks/task1.yaml")
+    robot = torch.zeros(3, 8)
+    for bad_robot, got in (([[0.0] * 8], "got list"), (torch.zeros(3, 7), r"got \(3, 7\)"),
+                           (torch.zeros(0, 8), r"got \(0, 8\)"), (torch.zeros(8), r"got \(8,\)")):
+        with pytest.raises(ValueError, match=rf"robot: expected a tensor of shape \(N, 8\) with N >= 1, {got}"):
+            list(plan_scenes(task, library, bad_robot, {}, progress=False))
+    for bad, got in ((np.zeros((3, 7)), "got ndarray"), (torch.zeros(2, 7), r"got \(2, 7\)"),
+                     (torch.zeros(3, 6), r"got \(3, 6\)")):
+        with pytest.raises(ValueError, match=rf"objects\['o'\]: expected a tensor of shape \(3, 7\) .*{got}"):
+            fixed_confidences(task, library, robot, {"o": bad})
+
+
+def test_fixed_confidences_per_scene_equal_the_batch(library, config):
+    """Each scene's row of fixed_confidences is evaluate_sequence on that scene alone at the
+    rough estimate (a batch of one), whatever the chunk."""
+    from tptorch.experiments.scenes import planning_scene
+    from tptorch.planning import load_task
+    from tptorch.planning.batch import fixed_confidences
+    from tptorch.planning.decision import _slots, rough_estimate
+    from tptorch.planning.free_parameters import pose_from_vector
+    from tptorch.planning.sequence import evaluate_sequence
+
+    task = load_task("configs/tasks/task2.yaml")
+    robot, objects = planning_scene(config, _box_scenes(config, 3, seed=9))
+    seqs, c = fixed_confidences(task, library, robot, objects, chunk=2)
+    seqs1, c1 = fixed_confidences(task, library, robot, objects)
+    assert seqs == seqs1 and seqs[0] == tuple(task.sequence) and seqs[1:] == [tuple(a) for a in task.alternatives]
+    torch.testing.assert_close(c, c1, rtol=1e-12, atol=1e-12)
+    for i in range(3):
+        r, o = robot[i : i + 1], {k: v[i : i + 1] for k, v in objects.items()}
+        for k, seq in enumerate(seqs):
+            sks = [library[n] for n in seq]
+            slots, free = _slots(sks), None
+            if slots:
+                init, _ = rough_estimate(sks, slots, r, o)
+                free = [{} for _ in sks]
+                for s, slot in enumerate(slots):
+                    free[slot.step][slot.name] = pose_from_vector(init)[:, s]
+            expected = evaluate_sequence(sks, r, o, free).confidence
+            torch.testing.assert_close(c[i, k : k + 1], expected, rtol=1e-9, atol=1e-9)
+
+
+# -- models/hsmm.py: sampled segments last their duration ---------------------------------------
+
+
+def test_sampled_state_sequences_have_segments_of_the_duration():
+    """With (nearly) deterministic durations, a cycle 0 → 1 → 0 with durations 2 and 3 is sampled
+    as 0 0 1 1 1 0 0 1 1 1 …; a left-to-right chain stays in its terminal state."""
+    from tptorch.models.hsmm import HSMMDynamics, sample_states
+
+    g = torch.Generator().manual_seed(0)
+    cyc = HSMMDynamics.from_probabilities(torch.tensor([1.0, 0.0]), torch.tensor([[0.0, 1.0], [1.0, 0.0]]),
+                                          torch.tensor([2.0, 3.0]), torch.tensor([1e-3, 1e-3]), min_duration_std=1e-3)
+    expected = torch.tensor([0, 0, 1, 1, 1] * 3)
+    assert torch.equal(sample_states(cyc, 15, g), expected)
+    assert torch.equal(sample_states(cyc, 15, g, num_sequences=4), expected.expand(4, 15))
+    chain = HSMMDynamics.left_to_right(3, torch.tensor([1.0, 4.0, 2.0]), 1e-3, min_duration_std=1e-3)
+    assert sample_states(chain, 9, g).tolist() == [0, 1, 1, 1, 1, 2, 2, 2, 2]
+
+
+def test_gmm_rejects_bad_tol_and_reg_covar_by_name():
+    from tptorch.models.gmm import GMM
+
+    for bad in (True, -1e-3, "1e-3"):
+        with pytest.raises(ValueError, match="tol"):
+            GMM(2, tol=bad)
+    for bad in (-1e-6, "0.1", None):
+        with pytest.raises(ValueError, match="reg_covar"):
+            GMM(2, reg_covar=bad)
+
+
+def test_lqt_rejects_state_sequences_outside_the_states_and_names_x0():
+    from tptorch.control.lqt import track_gaussians, track_state_gaussians
+    from tptorch.manifolds import Euclidean
+
+    K, d = 3, 2
+    means, prec = torch.zeros(K, 2 * d, dtype=torch.float64), torch.eye(2 * d, dtype=torch.float64).expand(K, -1, -1)
+    x0 = torch.zeros(d, dtype=torch.float64)
+    for seq in ([0, -1, 1], [0, 3, 1], [K, 0]):
+        with pytest.raises(ValueError, match="state_sequence"):
+            track_state_gaussians(means, prec, torch.tensor(seq), x0)
+        with pytest.raises(ValueError, match="state_sequence"):
+            track_gaussians(Euclidean(d), means[:, :d], prec[:, :d, :d], torch.tensor(seq), x0)
+    track_state_gaussians(means, prec, torch.tensor([0, K - 1]), x0)  # the last state is allowed
+    from tptorch.manifolds import UnitQuaternion
+
+    q = torch.tensor([[1.0, 0, 0, 0]] * K, dtype=torch.float64)
+    with pytest.raises(ValueError, match="x0"):
+        track_gaussians(UnitQuaternion(), q, torch.eye(3, dtype=torch.float64).expand(K, -1, -1),
+                        torch.tensor([0, 1, 2]), torch.tensor([2.0, 0, 0, 0], dtype=torch.float64))
+
+
+def test_linear_frame_identity_defaults_to_three_dimensions():
+    from tptorch.frames import LinearFrame
+
+    f = LinearFrame.identity()
+    assert f.A.shape == (3, 3) and f.b.shape == (3,)
+    torch.testing.assert_close(f.A, torch.eye(3, dtype=torch.float64), rtol=0, atol=0)
