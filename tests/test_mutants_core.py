@@ -748,7 +748,18 @@ def _dtype_sensitive_results():
                             torch.zeros(2, dtype=torch.float64), dt=0.1, control_cost=1e-3)
     X = torch.rand(200, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 1.000001
     g = GMM(3, max_iter=3, random_state=0).fit(X)
-    return gamma, track.states, g.means_
+    # inputs as Python lists (their dtype is the default one unless the code asks for float64)
+    from tptorch.control.lqt import track_state_gaussians
+
+    seq = [0, 0, 1, 1, 1, 2, 2]
+    means4 = [[0.0, 0.0, 0.1, 0.0], [1.0, 0.5, 0.0, 0.1], [2.0, -0.3, 0.0, 0.0]]
+    prec4 = (torch.tensor([1e4, 3e3, 1e4], dtype=torch.float64)[:, None, None] * torch.eye(4, dtype=torch.float64)).tolist()
+    st = track_state_gaussians(means4, prec4, seq, [0.1, 0.0], dt=0.1, control_cost=0.3, v0=[0.1, -0.2])
+    stw = track_state_gaussians(means4, prec4, seq, [0.1, 0.0], dt=0.1, control_cost=0.3,
+                                weights=[[0.7, 0.2, 0.1]] * 7)
+    track2 = track_gaussians(Euclidean(2), means, prec.tolist(), torch.tensor(seq), torch.zeros(2, dtype=torch.float64),
+                             dt=0.1, control_cost=1e-3)
+    return gamma, track.states, g.means_, st.states, st.velocities, stw.states, track2.states
 
 
 def test_results_do_not_depend_on_the_default_dtype(float32_default):
