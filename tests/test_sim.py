@@ -14,6 +14,7 @@ import pybullet  # noqa: F401,E402  (a required dependency: a broken install fai
 
 from tptorch import data  # noqa: E402
 from tptorch.sim import load_scene_config  # noqa: E402
+from tptorch.experiments.scenes import home_state  # noqa: E402
 from tptorch.sim import rotations as rot  # noqa: E402
 from tptorch.sim.assets import scene_urdfs  # noqa: E402
 from tptorch.sim.config import DEFAULTS  # noqa: E402
@@ -348,3 +349,24 @@ def test_widened_posture_keeps_the_pose_and_moves_off_the_joint_limits(env):
     rest = np.asarray(env.config["robot"]["rest_joints"], dtype=np.float64)
     pr, qr, _ = env.kin.tcp(rest)
     assert np.array_equal(env.widen_limit_margins(rest, pr, qr), rest)
+
+
+def test_auto_posture_widens_only_for_a_sideways_hand(env):
+    # A top-down hand close to the base: the IK solution's elbow lies inside the avoidance band,
+    # and the auto posture keeps it (widening it would swing joints by ~1 rad); a sideways hand
+    # (insert's end) gets the widened posture.
+    lo, hi = env.kin.lower, env.kin.upper
+    margin = lambda q: np.minimum(q - lo, hi - q)  # noqa: E731
+    band = env.gains.limit_margin
+    env.reset(object_pose=[0.45, 0.0, 0.0], robot_state=home_state(env.config).numpy())
+    top = np.tile(np.array([0.3, 0.05, 0.12, 0.0, 1.0, 0.0, 0.0, 0.04]), (3, 1))
+    q_top = env._posture_gains(top, "auto").rest_joints
+    p, quat, _ = env.kin.tcp(q_top)
+    assert np.linalg.norm(p - top[-1, :3]) < 1e-3 and rot.angle_between(quat, top[-1, 3:7]) < 1e-2
+    assert margin(q_top).min() < band  # not moved off the band
+    q0 = np.array([-0.082, 0.631, 0.358, -2.564, 2.894, 1.65, -2.56])
+    ps, qs, _ = env.kin.tcp(q0)
+    side = np.tile(np.concatenate([ps, qs, [0.0]]), (3, 1))
+    assert abs(rot.rotate(qs, [0.0, 0.0, 1.0])[2]) < 0.5  # the hand is sideways
+    q_side = env._posture_gains(side, "auto").rest_joints
+    assert margin(q_side).min() > band

@@ -778,7 +778,8 @@ class SimEnv:
             # the table instead of swinging over to the branch nearest the rest posture).
             now = self._current_posture()
             near = now
-            if abs(float(rot.rotate(ref[-1, 3:7], [0.0, 0.0, 1.0])[2])) < 0.5:
+            sideways = abs(float(rot.rotate(ref[-1, 3:7], [0.0, 0.0, 1.0])[2])) < 0.5
+            if sideways:
                 # a sideways hand: the wrist-roll family (wrist above the hand), turned to the target
                 near = np.array(SIDE_POSTURE, dtype=np.float64)
                 near[0] += math.atan2(float(ref[-1, 1]), float(ref[-1, 0]))
@@ -787,8 +788,12 @@ class SimEnv:
             if key not in cache:
                 try:
                     q_end = self.inverse_kinematics(ref[-1, :3], ref[-1, 3:7], seed=near, near=near)
-                    # the same pose, moved along the arm's self-motion off its joint limits
-                    cache[key] = self.widen_limit_margins(q_end, ref[-1, :3], ref[-1, 3:7])
+                    # A sideways hand: the same pose, moved along the arm's self-motion off its
+                    # joint limits (b1's slot needs the accuracy). Not for a top-down hand: close
+                    # to the base (x = 0.3) the elbow sits inside the band and clearing it takes
+                    # a self-motion of about 1 rad per joint, whose null-space pull during the
+                    # descent drove a finger into the table (109 N); without it the grasp is clean.
+                    cache[key] = self.widen_limit_margins(q_end, ref[-1, :3], ref[-1, 3:7]) if sideways else q_end
                 except ValueError:
                     cache[key] = now
                 self._posture_cache = cache if len(cache) < 256 else {key: cache[key]}
