@@ -57,3 +57,51 @@ def test_reference_of_trained_skill_tracks_its_components(gen):
     settle = int((ref.state_sequence == K).sum())
     assert settle == 25  # 0.5 s at 50 Hz
     assert abs(T - settle - d.length) < 0.35 * d.length
+
+
+def _trained_grasp():
+    from test_skill import SPEC, make_grasp_demos
+    from tptorch.skill import Skill
+
+    demos = make_grasp_demos(9, torch.Generator().manual_seed(0))
+    skill, _ = Skill.fit(SPEC, demos, candidates=(5,))
+    d = demos[2]
+    return skill, d.robot[0], {k: v[0] for k, v in d.objects.items()}
+
+
+class _WithoutEffect:
+    """A skill seen without its robot-effect model (as a skill trained without one)."""
+
+    def __init__(self, skill):
+        self._skill = skill
+
+    def __getattr__(self, name):
+        if name == "robot_effect":
+            raise AttributeError(name)
+        return getattr(self._skill, name)
+
+
+def test_reference_horizon_settling_and_final_gripper():
+    import copy
+
+    from tptorch.control.reference import expected_horizon
+
+    skill, robot0, objects = _trained_grasp()
+    K = skill.n_components
+    T0 = expected_horizon(skill, 50.0)
+    # an explicit horizon is the HSMM part's length; 0.5 s of settling (25 steps) follows
+    for H in (T0 + 17, max(K, T0 - 9)):
+        ref = reference_trajectory(skill, robot0, objects, horizon=H)
+        assert ref.states.shape[0] == H + 25
+        assert int((ref.state_sequence == K).sum()) == 25 and int(ref.state_sequence[H - 1]) == K - 1
+    # no settling without the effect model, or with settle_s = 0
+    for s, kw in ((_WithoutEffect(skill), {}), (skill, {"settle_s": 0.0})):
+        ref = reference_trajectory(s, robot0, objects, **kw)
+        assert ref.states.shape[0] == T0 and int(ref.state_sequence.max()) == K - 1
+    # the settling pulls the gripper to the skill's final opening with the last component's
+    # gripper precision: move that opening and the reference's end follows it
+    moved = copy.deepcopy(skill)
+    moved.final_gripper = skill.final_gripper + 0.02
+    a = reference_trajectory(skill, robot0, objects).states[-1, 7]
+    b = reference_trajectory(moved, robot0, objects).states[-1, 7]
+    assert abs(float(b - a) - 0.02) < 2e-3, (float(a), float(b))
