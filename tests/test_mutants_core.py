@@ -1016,3 +1016,32 @@ def test_linear_frame_identity_defaults_to_three_dimensions():
     f = LinearFrame.identity()
     assert f.A.shape == (3, 3) and f.b.shape == (3,)
     torch.testing.assert_close(f.A, torch.eye(3, dtype=torch.float64), rtol=0, atol=0)
+
+
+def test_product_layout_of_a_product_built_at_test_time():
+    # Products built here, not at import (the library's ROBOT and POSE are built once at import):
+    # ambient and tangent slices, and the compiled kernels' layout, written out by hand.
+    from tptorch.manifolds import Euclidean, Product, UnitQuaternion
+
+    M = Product(Euclidean(2), UnitQuaternion(), Euclidean(3))
+    assert (M.ambient_dim, M.dim) == (9, 8)
+    assert M.ambient_slices == [slice(0, 2), slice(2, 6), slice(6, 9)]
+    assert M.tangent_slices == [slice(0, 2), slice(2, 5), slice(5, 8)]
+    qa, qt, flat_a, flat_t, D = M.kernel_layout
+    assert (qa, qt, D) == (2, 2, 8)
+    assert flat_a.tolist() == [0, 1, 6, 7, 8] and flat_t.tolist() == [0, 1, 5, 6, 7]
+    assert flat_a.dtype == np.int64 and flat_t.dtype == np.int64
+    q_first = Product(UnitQuaternion(), Euclidean(1))
+    assert q_first.kernel_layout[:2] == (0, 0) and q_first.kernel_layout[2].tolist() == [4]
+    assert q_first.kernel_layout[3].tolist() == [3] and q_first.kernel_layout[4] == 4
+    assert Product(Euclidean(2), Euclidean(1)).kernel_layout is None  # no S^3
+    assert Product(UnitQuaternion(), UnitQuaternion()).kernel_layout is None  # two S^3
+    # the compiled log with that layout equals the factor-by-factor log
+    g = torch.Generator().manual_seed(3)
+    x = M.exp(M.identity((5,)), 0.3 * torch.randn(5, 8, generator=g, dtype=torch.float64))
+    y = M.exp(x, 0.3 * torch.randn(5, 8, generator=g, dtype=torch.float64))
+    expected = torch.cat([y[:, :2] - x[:, :2], UnitQuaternion().log(x[:, 2:6], y[:, 2:6]), y[:, 6:] - x[:, 6:]], -1)
+    from tptorch import _kernels
+
+    assert _kernels.AVAILABLE  # numba is a required dependency
+    torch.testing.assert_close(_kernels.log(M.kernel_layout, x, y), expected, rtol=0, atol=1e-12)
