@@ -1045,3 +1045,33 @@ def test_product_layout_of_a_product_built_at_test_time():
 
     assert _kernels.AVAILABLE  # numba is a required dependency
     torch.testing.assert_close(_kernels.log(M.kernel_layout, x, y), expected, rtol=0, atol=1e-12)
+
+
+def test_demonstrated_initial_pose_statistics_of_tilted_boxes():
+    # The initial (x, y, z) std and the yaw spread (RMS of each yaw's wrapped difference from the
+    # circular mean) of a skill's target, recomputed with numpy and scipy's ZYX Euler yaw from
+    # demonstrations whose boxes start tilted (roll and pitch 0.2-0.4 rad: x·y ≠ 0 in the quaternion).
+    import dataclasses
+
+    from test_skill import SPEC, make_grasp_demos
+    from tptorch.skill import Skill
+
+    demos = make_grasp_demos(6, torch.Generator().manual_seed(4))
+    skill, _ = Skill.fit(SPEC, demos, candidates=(4,))
+    rng = np.random.default_rng(7)
+    tilted = []
+    for d in demos:
+        o = d.objects["o"].clone()
+        r0 = Rotation.from_quat(o[0, [4, 5, 6, 3]].numpy())
+        tilt = Rotation.from_euler("XY", rng.uniform(0.2, 0.4, 2) * rng.choice([-1, 1], 2))
+        q = (r0 * tilt).as_quat()  # x, y, z, w
+        o[0, 3:7] = torch.as_tensor(q[[3, 0, 1, 2]], dtype=o.dtype)
+        tilted.append(dataclasses.replace(d, objects={**d.objects, "o": o}))
+    s = Skill.from_trajectory(SPEC, tilted, skill.trajectory)
+    _, std = s.demonstrated_initial_pose("o")
+    starts = torch.stack([d.objects["o"][0] for d in tilted]).numpy()
+    yaw = Rotation.from_quat(starts[:, [4, 5, 6, 3]]).as_euler("ZYX")[:, 0]
+    mean = np.arctan2(np.sin(yaw).mean(), np.cos(yaw).mean())
+    dyaw = (yaw - mean + np.pi) % (2 * np.pi) - np.pi
+    expected = np.concatenate([starts[:, :3].std(0), [np.sqrt((dyaw**2).mean())]])
+    np.testing.assert_allclose(std.numpy(), expected, rtol=1e-9, atol=1e-12)
