@@ -1075,3 +1075,19 @@ def test_demonstrated_initial_pose_statistics_of_tilted_boxes():
     dyaw = (yaw - mean + np.pi) % (2 * np.pi) - np.pi
     expected = np.concatenate([starts[:, :3].std(0), [np.sqrt((dyaw**2).mean())]])
     np.testing.assert_allclose(std.numpy(), expected, rtol=1e-9, atol=1e-12)
+
+
+def test_decision_rule_boundaries_and_its_own_alpha():
+    from tptorch.planning.decision import DecisionRule
+
+    floor = DecisionRule(c_min=-10.0, alpha=10.0)
+    # a below c_min, a' better by exactly alpha: "more than alpha" is not met; a little more is
+    got = floor.prefer_alternative(torch.tensor([-20.0, -19.0, -20.0]), torch.tensor([-30.0, -30.0, -5.0]))
+    assert got.tolist() == [False, True, False]  # the last: RI = (-20 + 5) / 10 < 1, a above c_min
+    # the rule's own alpha (not the function's default 10): RI = (5 - 0) / 4 > 1
+    small = DecisionRule(c_min=-10.0, alpha=4.0, mode="paper")
+    assert small.prefer_alternative(torch.tensor([5.0]), torch.tensor([0.0])).tolist() == [True]
+    assert float(small.relative_improvement(torch.tensor(5.0), torch.tensor(0.0))) == 1.25
+    assert DecisionRule(alpha=0.5).alpha == 0.5  # any positive alpha is allowed
+    with pytest.raises(ValueError, match="alpha"):
+        DecisionRule(alpha=0.0)
