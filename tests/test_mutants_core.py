@@ -8,6 +8,7 @@ numpy, closed forms.
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -1091,3 +1092,20 @@ def test_decision_rule_boundaries_and_its_own_alpha():
     assert DecisionRule(alpha=0.5).alpha == 0.5  # any positive alpha is allowed
     with pytest.raises(ValueError, match="alpha"):
         DecisionRule(alpha=0.0)
+
+
+def test_gmm_from_parameters_checks_the_weights_and_reads_like_sklearn():
+    from scipy.stats import multivariate_normal
+
+    from tptorch.models.gmm import GMM
+
+    means = np.array([[0.0, 0.0], [1.0, 2.0]])
+    covs = np.array([[[1.0, 0.3], [0.3, 0.5]], [[0.4, 0.0], [0.0, 0.2]]])
+    for bad in ([1.2, -0.2], [0.5, 0.4], [0.6, 0.6]):  # a negative weight; sums 0.9 and 1.2
+        with pytest.raises(ValueError, match="weights"):
+            GMM.from_parameters(bad, means, covs)
+    g = GMM.from_parameters([0.3, 0.7], means, covs)
+    assert g.converged_ is True and g.n_iter_ == 0 and math.isnan(g.lower_bound_)
+    x = np.array([[0.2, -0.1], [1.1, 1.8], [3.0, 0.0]])
+    dens = 0.3 * multivariate_normal(means[0], covs[0]).pdf(x) + 0.7 * multivariate_normal(means[1], covs[1]).pdf(x)
+    np.testing.assert_allclose(g.score_samples(torch.as_tensor(x)).numpy(), np.log(dens), rtol=1e-12)
