@@ -123,17 +123,29 @@ def test_replaying_recorded_reference_reproduces_outcome(env, skill):
     assert np.allclose(result.objects["o"][-1, :3], demo.objects["o"][-1, :3].numpy(), atol=1e-4)
 
 
-def test_seed_reproduces_demonstration_bit_for_bit():
+def test_seed_reproduces_demonstration():
     committed = data.load(DEMOS / "grasp_top.npz")[1]
     k = committed.meta["attempt"]
-    with SimEnv() as e:
-        dm = Demonstrator(e)
-        dm.attempt("drop", seed=3, index=0)  # a different history must not matter
-        again, _, _ = dm.attempt("grasp_top", seed=committed.meta["seed"], index=k)
-    assert again is not None
-    assert np.array_equal(again.robot.numpy(), committed.robot.numpy())
+    runs = []
+    for history in (False, True):
+        with SimEnv() as e:
+            dm = Demonstrator(e)
+            if history:
+                dm.attempt("drop", seed=3, index=0)  # a different history must not matter
+            again, _, _ = dm.attempt("grasp_top", seed=committed.meta["seed"], index=k)
+        assert again is not None
+        runs.append(again)
+    # on one machine, bit for bit whatever ran before
+    assert np.array_equal(runs[0].robot.numpy(), runs[1].robot.numpy())
     for n in committed.objects:
-        assert np.array_equal(again.objects[n].numpy(), committed.objects[n].numpy())
+        assert np.array_equal(runs[0].objects[n].numpy(), runs[1].objects[n].numpy())
+    # against the recording (made on another machine): equal to floating-point rounding. The
+    # shipped grasp_top demonstration differs from a re-run here by 4e-13 from step 46 on (the
+    # arithmetic of the kinematics and BLAS calls is not bitwise the same across CPUs); a seed
+    # or history effect would differ by millimetres.
+    np.testing.assert_allclose(runs[0].robot.numpy(), committed.robot.numpy(), rtol=0, atol=1e-9)
+    for n in committed.objects:
+        np.testing.assert_allclose(runs[0].objects[n].numpy(), committed.objects[n].numpy(), rtol=0, atol=1e-9)
 
 
 def test_batched_tracking_matches_single(env):
