@@ -669,3 +669,28 @@ def test_sigint_during_library_training_keeps_the_previous_library(tmp_path, del
         assert proc.returncode in (0, -signal.SIGINT), stderr[-2000:]
         assert "Traceback" not in stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["skills"]
+
+
+def test_error_raised_by_an_interrupted_import_exits_130():
+    # Ctrl-C inside numpy's C-extension import surfaces as ImportError, not KeyboardInterrupt.
+    import os as _os
+    import signal as _signal
+
+    from tptorch.cli import command
+
+    @command("demo")
+    def interrupted(argv=None):
+        try:
+            _os.kill(_os.getpid(), _signal.SIGINT)
+            time.sleep(1.0)
+        except KeyboardInterrupt:
+            raise ImportError("cannot load module more than once per process") from None
+        return 0
+
+    @command("demo")
+    def broken(argv=None):
+        raise ImportError("no module named nothing")
+
+    assert interrupted([]) == 130
+    with pytest.raises(ImportError):
+        broken([])

@@ -86,9 +86,15 @@ def command(prog: str) -> Callable:
                     return code
                 print(f"{prog}: error: {code}", file=sys.stderr)
                 return EXIT_USAGE
-            except USER_ERRORS as exc:
-                print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
-                return EXIT_USAGE
+            except Exception as exc:
+                # Ctrl-C that lands inside an import (numpy's C extension half loaded) surfaces
+                # as an ImportError, not as KeyboardInterrupt: after a SIGINT it is an interruption.
+                if interrupted:
+                    return _interrupted(prog)
+                if isinstance(exc, USER_ERRORS):
+                    print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+                    return EXIT_USAGE
+                raise
             finally:
                 if in_main_thread:
                     signal.signal(signal.SIGINT, previous)
