@@ -364,11 +364,6 @@ def test_auto_posture_widens_only_for_a_sideways_hand(env):
     p, quat, _ = env.kin.tcp(q_top)
     assert np.linalg.norm(p - top[-1, :3]) < 1e-3 and rot.angle_between(quat, top[-1, 3:7]) < 1e-2
     assert margin(q_top).min() < band  # not moved off the band
-    # the scripted teacher's rule (the shipped demonstrations were recorded with it) widens it
-    q_teacher = env._posture_gains(top, "auto_widened").rest_joints
-    assert margin(q_teacher).min() > margin(q_top).min()
-    p2, quat2, _ = env.kin.tcp(q_teacher)
-    assert np.linalg.norm(p2 - p) < 2e-4 and rot.angle_between(quat2, quat) < 2e-3
     with pytest.raises(ValueError, match="posture"):
         env._posture_gains(top, "widened")
     q0 = np.array([-0.082, 0.631, 0.358, -2.564, 2.894, 1.65, -2.56])

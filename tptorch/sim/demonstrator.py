@@ -406,9 +406,7 @@ class Demonstrator:
         start_joints = self.env.joint_positions()
         wps = self.waypoints(skill, params)
         ref = build_reference(start_robot, wps, self.env.reference_rate_hz, rng, float(self.dcfg["noise"]))
-        # The teacher's posture rule, with which assets/demos were recorded (reproducible from
-        # their seeds bit for bit): every hand's posture moved off the joint limits.
-        result = self.env.track(ref, posture="auto_widened")
+        result = self.env.track(ref)
         destination = params.get("d")
         outcome = self.env.check_success(skill, result=result, start_objects=start_objects, destination=destination)
         if not outcome.success:
@@ -453,7 +451,7 @@ def replay(env: SimEnv, demo: Demonstration):
     """Re-run a demonstration's recorded reference from its recorded start; returns (result, outcome)."""
     run_setup(env, demo.meta["setup"])
     start_objects = env.object_poses()
-    result = env.track(np.asarray(demo.meta["reference"]), posture="auto_widened")  # as recorded
+    result = env.track(np.asarray(demo.meta["reference"]), )
     d = demo.free_parameters.get("d")
     outcome = env.check_success(demo.skill, result=result, start_objects=start_objects, destination=None if d is None else d.numpy())
     return result, outcome

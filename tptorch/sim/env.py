@@ -703,9 +703,7 @@ class SimEnv:
             solution of the reference's last pose nearest the arm's current joints, which keeps
             the redundant arm on the branch it starts on (for a side grasp from a top-down start,
             a wrist held above the table), moved off the joint limits for a sideways hand
-            (:meth:`widen_limit_margins`); ``"auto_widened"``: the same, moved off the limits
-            for every hand (the scripted teacher's rule, with which the shipped demonstrations
-            were recorded); ``"rest"`` = ``robot.rest_joints`` of the config.
+            (:meth:`widen_limit_margins`); ``"rest"`` = ``robot.rest_joints`` of the config.
 
         Returns
         -------
@@ -774,9 +772,8 @@ class SimEnv:
         if isinstance(posture, str):
             if posture == "rest":
                 return self.gains
-            if posture not in ("auto", "auto_widened"):
-                raise ValueError(f"posture: expected 'auto', 'auto_widened', 'rest' or (7,) joint angles, "
-                                 f"got {posture!r}")
+            if posture != "auto":
+                raise ValueError(f"posture: expected 'auto', 'rest' or (7,) joint angles, got {posture!r}")
             # The IK solution of the last pose nearest the arm's current joints: the arm stays
             # on the branch it is on (a side grasp from a top-down start keeps its wrist above
             # the table instead of swinging over to the branch nearest the rest posture).
@@ -787,8 +784,7 @@ class SimEnv:
                 # a sideways hand: the wrist-roll family (wrist above the hand), turned to the target
                 near = np.array(SIDE_POSTURE, dtype=np.float64)
                 near[0] += math.atan2(float(ref[-1, 1]), float(ref[-1, 0]))
-            widen = sideways or posture == "auto_widened"
-            key = tuple(np.round(ref[-1, :7], 9)) + tuple(np.round(near, 6)) + (widen,)
+            key = tuple(np.round(ref[-1, :7], 9)) + tuple(np.round(near, 6))
             cache = getattr(self, "_posture_cache", {})
             if key not in cache:
                 try:
@@ -798,8 +794,7 @@ class SimEnv:
                     # to the base (x = 0.3) the elbow sits inside the band and clearing it takes
                     # a self-motion of about 1 rad per joint, whose null-space pull during the
                     # descent drove a finger into the table (109 N); without it the grasp is clean.
-                    # (The scripted teacher's references stay safe with it: "auto_widened".)
-                    cache[key] = self.widen_limit_margins(q_end, ref[-1, :3], ref[-1, 3:7]) if widen else q_end
+                    cache[key] = self.widen_limit_margins(q_end, ref[-1, :3], ref[-1, 3:7]) if sideways else q_end
                 except ValueError:
                     cache[key] = now
                 self._posture_cache = cache if len(cache) < 256 else {key: cache[key]}
