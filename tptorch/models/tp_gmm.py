@@ -318,7 +318,9 @@ class TPGMM(torch.nn.Module):
             if phase is None:
                 phase = torch.arange(N, dtype=x.dtype, device=x.device) / N
             if tuple(phase.shape) != (N,) or bool(((phase < 0) | (phase >= 1)).any()):
-                raise ValueError(f"phase: expected shape ({N},) with values in [0, 1), got shape {tuple(phase.shape)}")
+                got = f"values in [{float(phase.min()):.3g}, {float(phase.max()):.3g}]" if phase.numel() else "no values"
+                raise ValueError(f"phase: expected shape ({N},) with values in [0, 1), got shape {tuple(phase.shape)} "
+                                 f"with {got}")
             labels = (phase[None, :] * n_active[:, None]).floor().long().clamp(max=(n_active - 1)[:, None])
             # Active components may be any subset: map rank -> component index.
             rank_to_index = torch.sort(torch.where(active, torch.arange(K), K + torch.arange(K)), -1).indices
