@@ -398,8 +398,8 @@ cpu=$(tail -1 times.txt | awk '{for (i = 1; i <= 2; i++) {split($i, a, /[ms]/); 
     echo "wall time: $((end - start)) s"
     # Per-mutant results from mutmut's own records (mutants/**/*.meta): counts per file, then
     # every survivor and every mutant no selected test reaches, with its diff.
-    "$PY" - <<'PYEOF'
-import collections, glob, json
+    EQUIVALENT_FILE="$ROOT/scripts/mutation-equivalent.txt" "$PY" - <<'PYEOF'
+import collections, glob, json, os
 names = {0: "survived", 1: "killed", 3: "killed", 33: "no tests", 5: "no tests", None: "not checked",
          36: "timeout", 24: "timeout", -24: "timeout", 152: "timeout", 255: "timeout"}
 result, per_file = {}, collections.defaultdict(collections.Counter)
@@ -413,10 +413,31 @@ count = collections.Counter(result.values())
 print("all: " + ", ".join(f"{k} {count[k]}" for k in sorted(count)))
 tested = len(result) - count["not checked"]
 print(f"score (killed + timeout) / checked: {(count['killed'] + count['timeout']) / max(tested, 1):.1%}")
-open("mutants-to-show.txt", "w").write("\n".join(k for k, v in result.items() if v in ("survived", "no tests")))
+# Survivors explained as equivalent (scripts/mutation-equivalent.txt: '# class: ...' headings, one
+# mutant name per line) leave the denominator; a listed mutant that a test kills is reported.
+equivalent, cls = {}, "unclassified"
+try:
+    for line in open(os.environ["EQUIVALENT_FILE"]):
+        line = line.strip()
+        if line.startswith("# class:"):
+            cls = line[len("# class:"):].split("—")[0].strip()
+        elif line and not line.startswith("#"):
+            equivalent[line.split()[0]] = cls
+except OSError:
+    pass
+eq = {k: c for k, c in equivalent.items() if result.get(k) == "survived"}
+stale = sorted(k for k in equivalent if result.get(k) in ("killed", "timeout"))
+if eq:
+    print(f"equivalent survivors (scripts/mutation-equivalent.txt): {len(eq)}: "
+          + ", ".join(f"{c} {n}" for c, n in sorted(collections.Counter(eq.values()).items())))
+    print(f"score over non-equivalent mutants: {(count['killed'] + count['timeout']) / max(tested - len(eq), 1):.1%}"
+          f" ({count['survived'] - len(eq)} non-equivalent survivors, {count['no tests']} without tests)")
+if stale:
+    print(f"listed as equivalent but killed (remove from the list): {' '.join(stale)}")
+open("mutants-to-show.txt", "w").write("\n".join(k for k, v in result.items() if v in ("survived", "no tests") and k not in eq))
 PYEOF
     echo
-    echo "== surviving mutants and mutants without tests (with diffs) =="
+    echo "== surviving mutants (not listed as equivalent) and mutants without tests (with diffs) =="
     while read -r m; do
         [ -n "$m" ] || continue
         echo "--- $m"

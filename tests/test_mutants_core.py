@@ -1109,3 +1109,121 @@ def test_gmm_from_parameters_checks_the_weights_and_reads_like_sklearn():
     x = np.array([[0.2, -0.1], [1.1, 1.8], [3.0, 0.0]])
     dens = 0.3 * multivariate_normal(means[0], covs[0]).pdf(x) + 0.7 * multivariate_normal(means[1], covs[1]).pdf(x)
     np.testing.assert_allclose(g.score_samples(torch.as_tensor(x)).numpy(), np.log(dens), rtol=1e-12)
+
+
+# --- control.lqt (mutation survivors of the fifth session) --------------------------------------
+
+
+def _tracking_problem(K=3, seed=0):
+    from tptorch.manifolds import ROBOT
+
+    g = torch.Generator().manual_seed(seed)
+    means = ROBOT.exp(ROBOT.identity((K,)), 0.2 * torch.randn(K, 7, generator=g))
+    A = torch.randn(K, 7, 7, generator=g)
+    prec = A @ A.transpose(-1, -2) + torch.eye(7)
+    seq = torch.arange(K).repeat_interleave(4)
+    return ROBOT, means, prec, seq
+
+
+def test_state_marginals_of_a_one_step_horizon_in_closed_form():
+    """horizon 1: γ_0(i) ∝ π_i p_i(1) (every sequence is one segment of length 1)."""
+    from tptorch.control.lqt import state_marginals
+    from tptorch.models.hsmm import HSMMDynamics
+
+    dyn = HSMMDynamics.from_probabilities(np.array([0.3, 0.7]), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                                          np.array([1.5, 2.5]), np.array([1.0, 1.0]))
+    p1 = dyn.log_duration_probabilities()[:, 0].exp()
+    want = torch.tensor([0.3, 0.7]) * p1
+    torch.testing.assert_close(state_marginals(dyn, 1), (want / want.sum())[None], rtol=0, atol=1e-15)
+    torch.testing.assert_close(state_marginals(dyn, 1, final_state=1), torch.tensor([[0.0, 1.0]]), rtol=0, atol=0)
+
+
+def test_tracking_checks_its_arguments_and_returns_its_sequence():
+    from tptorch.control.lqt import track_gaussians, track_state_gaussians
+
+    M, means, prec, seq = _tracking_problem()
+    out = track_gaussians(M, means, prec, seq, means[0], dt=0.1)
+    assert torch.equal(out.state_sequence, seq)
+    for bad in (seq.reshape(2, 6), seq[:1]):  # not 1-D (with 12 entries), too short
+        with pytest.raises(ValueError, match="state_sequence"):
+            track_gaussians(M, means, prec, bad, means[0], dt=0.1)
+    with pytest.raises(ValueError, match="control_cost"):
+        track_gaussians(M, means, prec, seq, means[0], dt=0.1, control_cost=0.0)
+    sm = torch.randn(3, 4, generator=torch.Generator().manual_seed(1))
+    sp = torch.eye(4).expand(3, 4, 4) * 2.0
+    st = track_state_gaussians(sm, sp, seq, sm[0, :2], dt=0.1)
+    assert torch.equal(st.state_sequence, seq)
+    with pytest.raises(ValueError, match="state_sequence"):
+        track_state_gaussians(sm, sp, seq.reshape(2, 6), sm[0, :2], dt=0.1)
+    with pytest.raises(ValueError, match="dt"):
+        track_state_gaussians(sm, sp, seq, sm[0, :2], dt=0.0)
+    w = torch.full((12, 3), 1 / 3)
+    w[0] = torch.tensor([1.5, -0.5, 0.0])  # rows sum to 1, one weight negative
+    with pytest.raises(ValueError, match="weights"):
+        track_state_gaussians(sm, sp, seq, sm[0, :2], dt=0.1, weights=w)
+    # only the symmetric part of a precision counts: an asymmetric one gives the same tracking
+    skew = torch.zeros(4, 4)
+    skew[0, 1], skew[1, 0] = 0.3, -0.3
+    a = track_state_gaussians(sm, sp + skew, seq, sm[0, :2], dt=0.1)
+    torch.testing.assert_close(a.states, st.states, rtol=0, atol=1e-12)
+
+
+def test_reproduce_defaults_and_start_velocity():
+    """reproduce's default dt is 1 (model time steps) and its default horizon the sum of the mean
+    durations (each at least 1 step); v0 is the start velocity of the (position, velocity) model."""
+    from tptorch.control.lqt import reproduce
+    from tptorch.frames import LinearFrame
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    demos = []
+    for m in range(4):
+        t = torch.linspace(0, 1, 12)[:, None]
+        pv = torch.cat([t * torch.tensor([0.3, 0.1 * m]), torch.tensor([0.3, 0.1 * m]).expand(12, 2)], -1)
+        demos.append(pv[:, None, :] + 1e-3 * torch.randn(12, 1, 4, generator=torch.Generator().manual_seed(m)))
+    model = TPHSMM(Euclidean(4), 4, 1).fit(demos, generator=torch.Generator().manual_seed(0))
+    frames = [LinearFrame.identity(4)]
+    x0 = torch.zeros(2)
+    a = reproduce(model, frames, x0, velocity=True)
+    torch.testing.assert_close(a[0], reproduce(model, frames, x0, velocity=True, dt=1.0)[0], rtol=0, atol=0)
+    want = max(int(round(float(model.dynamics.duration_mean.clamp_min(1.0).sum()))), 4)
+    assert a[0].shape[0] == want
+    v0 = torch.tensor([0.05, -0.02])
+    b = reproduce(model, frames, x0, velocity=True, v0=v0)
+    torch.testing.assert_close(b.velocities[0], v0, rtol=0, atol=1e-12)
+    # timing="marginal" tracks the state marginals' moment-matched mixture: a different target
+    c = reproduce(model, frames, x0, velocity=True, timing="marginal")
+    assert float((c[0] - a[0]).abs().max()) > 1e-6
+
+
+# --- error messages name the field (mutation survivors: field names built by helpers) ----------
+
+
+def _field_cases():
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import ROBOT
+    from tptorch.models.hsmm import HSMMDynamics
+
+    pi, A = np.array([0.5, 0.5]), np.array([[0.0, 1.0], [1.0, 0.0]])
+    mean, std = np.array([2.0, 3.0]), np.array([1.0, 1.0])
+    g = Gaussian(ROBOT, ROBOT.identity(()), torch.eye(7))
+    return [
+        (lambda: Frame(torch.zeros(2), torch.tensor([1.0, 0, 0, 0])), ValueError, r"^position: .* for frame origins"),
+        (lambda: g.log_prob(torch.zeros(3)), ValueError, r"^x: expected shape \(\.\.\., 8\)"),
+        (lambda: HSMMDynamics.from_probabilities(pi, A, mean, "std"), TypeError, r"^duration_std: "),
+        (lambda: HSMMDynamics.from_probabilities("pi", A, mean, std), TypeError, r"^initial: "),
+        (lambda: HSMMDynamics(torch.tensor([0.1, 0.1]), torch.tensor(A).log(), mean, std), ValueError,
+         r"^log_initial: "),
+        (lambda: HSMMDynamics.left_to_right(0, 2.0, 1.0), ValueError, r"^n_states: "),
+        (lambda: HSMMDynamics.fit([torch.tensor([0, 0, 1])], 2, transition_pseudocount=-1.0), ValueError,
+         r"^transition_pseudocount: expected >= 0"),
+        (lambda: HSMMDynamics.from_probabilities(pi, np.array([[0.0, 0.5], [1.0, 0.0]]), mean, std), ValueError,
+         r"^log_transition: row 0 exp\(\) must sum to 1 \(or 0 for a terminal state\)"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_bad_input_errors_name_the_field(case):
+    fn, error, pattern = _field_cases()[case]
+    with pytest.raises(error, match=pattern):
+        fn()
