@@ -79,6 +79,9 @@ def test_nelder_mead_uses_adaptive_coefficients_and_only_searched_coordinates(mo
                              scale=torch.tensor([0.05, 0.05, 0.01, 0.3]), project=_resting)
     assert [n for n, _ in calls] == [1, 2, 3]  # x, y, yaw: z is projected away
     assert all(kw["method"] == "Nelder-Mead" and kw["options"]["adaptive"] for _, kw in calls)
+    # the evaluation budget (default 400) split over the 3 stages, both tolerances (default 1e-3)
+    assert all(kw["options"]["maxfev"] == 400 // 3 and isinstance(kw["options"]["maxfev"], int)
+               and kw["options"]["xatol"] == kw["options"]["fatol"] == 1e-3 for _, kw in calls)
     # yaw (the second stage's second coordinate) unbounded, x clipped to the bounds
     assert calls[1][1]["bounds"][1] == (None, None)
     assert calls[1][1]["bounds"][0][0] == pytest.approx((0.15 - 0.5) / 0.05)
@@ -124,3 +127,15 @@ def test_left_to_right_fit_starts_in_first_state():
     # an unconstrained fit counts the first states (2 of 3 start in state 1) plus the pseudocount
     free = HSMMDynamics.fit(sequences, 3, initial_pseudocount=0.0)
     torch.testing.assert_close(free.log_initial.exp(), torch.tensor([1 / 3, 2 / 3, 0.0], dtype=torch.float64))
+
+
+def test_baseline_is_the_nelder_mead_method(gen):
+    """method='baseline' (the paper's optimiser) is Nelder–Mead under another name: same result."""
+    skills = [Place([0.40, 0.20], 0.3)]
+    robot, objects = _scene(1, gen)
+    init = torch.tensor([0.5, 0.0, 0.01, 0.0]).expand(1, 1, 4).clone()
+    kw = dict(scale=torch.tensor([0.05, 0.05, 0.01, 0.3]), project=_resting, nm_max_evaluations=60)
+    a = optimize_free_parameters(skills, robot, objects, [FreeSlot(0, "d")], init, method="baseline", **kw)
+    b = optimize_free_parameters(skills, robot, objects, [FreeSlot(0, "d")], init, method="nelder-mead", **kw)
+    assert torch.equal(a.vectors, b.vectors) and torch.equal(a.confidence, b.confidence)
+    assert not torch.equal(a.vectors, init)

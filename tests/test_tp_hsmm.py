@@ -177,3 +177,16 @@ def test_em_on_shipped_demonstrations_is_monotone():
     assert history.shape[0] > 5
     assert bool((history.diff(dim=0) >= -1e-12).all()), float(history.diff(dim=0).min())
     assert bool((history[-1] > history[0]).all())
+
+
+def test_default_topology_is_left_to_right(fitted):
+    """fit_dynamics and from_mixture default to the left-to-right topology (the one fit uses)."""
+    model, seqs = fitted
+    a, b = model.fit_dynamics(seqs), model.fit_dynamics(seqs, topology="left_to_right")
+    assert torch.equal(a.log_transition, b.log_transition) and torch.equal(a.duration_mean, b.duration_mean)
+    lower = torch.ones_like(a.log_transition, dtype=torch.bool).tril()
+    assert bool(torch.isinf(a.log_transition[lower]).all())  # no transition back or to itself
+    x = torch.cat(seqs)
+    phase = torch.cat([torch.arange(s.shape[0], dtype=x.dtype) / s.shape[0] for s in seqs])
+    m = TPHSMM.from_mixture(model.gmm, x, phase, seqs)
+    assert torch.equal(m.dynamics.log_transition, model.fit_dynamics(seqs, topology="left_to_right").log_transition)
