@@ -1227,3 +1227,82 @@ def test_bad_input_errors_name_the_field(case):
     fn, error, pattern = _field_cases()[case]
     with pytest.raises(error, match=pattern):
         fn()
+
+
+# --- boundaries that are part of the contract (mutation survivors: < vs <=, flags passed on) -----
+
+
+def test_validate_false_is_passed_on_and_true_checks():
+    bad = torch.tensor([0.1, 0.2, 0.3, 1.1, 0.0, 0.0, 0.0])  # |q| = 1.1: not a unit quaternion
+    with pytest.raises(ValueError, match="rotation"):
+        Frame.from_pose(bad)
+    f = Frame.from_pose(bad, validate=False)  # the caller vouches for it: no check
+    assert torch.equal(f.rotation, bad[3:])
+
+
+def test_skill_unbatched_inputs_and_validate_flag():
+    """Skill.evaluate/predict on one unbatched scene (plain lists) equal the batched call's entry;
+    validate=True rejects a non-unit quaternion there, validate=False passes it on unchecked."""
+    from quick_skills import quick_library
+
+    lib = quick_library()
+    sk = lib["translate"]
+    robot = [0.45, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0, 0.03]
+    objects = {"o": [0.45, 0.0, 0.15, 1.0, 0.0, 0.0, 0.0]}
+    free = {"d": [0.5, 0.1, 0.02, 1.0, 0.0, 0.0, 0.0]}
+    terms, (r1, o1) = sk.evaluate(robot, objects, free)
+    bt, (rb, ob) = sk.evaluate(torch.tensor([robot]), {"o": torch.tensor([objects["o"]])},
+                               {"d": torch.tensor([free["d"]])})
+    assert terms.total.shape == () and r1.shape == (8,)
+    torch.testing.assert_close(terms.total, bt.total[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(r1, rb[0], rtol=0, atol=1e-12)
+    r2, o2 = sk.predict(robot, objects, free)
+    torch.testing.assert_close(r2, r1, rtol=0, atol=1e-12)
+    torch.testing.assert_close(o2["o"], o1["o"], rtol=0, atol=1e-12)
+    off = {"o": [0.45, 0.0, 0.15, 1.1, 0.0, 0.0, 0.0]}
+    for call in (sk.predict, sk.evaluate):
+        with pytest.raises(ValueError, match="rotation|quaternion"):
+            call(robot, off, free)
+        call(robot, off, free, validate=False)  # no check, no error
+
+
+def test_zero_weights_and_zero_regularisation_boundaries():
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.gmm import GMM
+    from tptorch.models.hsmm import HSMMDynamics
+    from tptorch.models.tp_gmm import TPGMM
+    from tptorch.settings import NUMERICS
+
+    x = torch.randn(20, 2, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="weights"):
+        Gaussian.fit(Euclidean(2), x, torch.zeros(20))  # no mass at all
+    GMM(1, reg_covar=0.0)  # no regularisation is allowed
+    # one state only: responsibilities (T, 1)
+    dyn = HSMMDynamics.fit_from_responsibilities([torch.ones(5, 1), torch.ones(3, 1)])
+    assert dyn.n_states == 1 and float(dyn.duration_mean[0]) == 4.0
+    # ridge 0 (no regularisation) on both EM paths
+    xs = torch.randn(200, 1, 2, generator=torch.Generator().manual_seed(1))
+    xs[100:] += 5.0
+    from unittest import mock
+
+    for compiled in (True, False):
+        with mock.patch.object(NUMERICS, "compiled_kernels", compiled):
+            m = TPGMM(Euclidean(2), 2, 1).fit(xs, ridge=torch.zeros(2), init="kmeans", max_iter=3, tol=1e30,
+                                              generator=torch.Generator().manual_seed(0))
+            assert bool(torch.isfinite(m.covs).all())
+
+
+def test_bound_tolerance_zero_is_allowed():
+    from test_nelder_mead import Place, _resting, _scene
+    from tptorch.planning import FreeSlot, optimize_free_parameters
+
+    robot, objects = _scene(1, torch.Generator().manual_seed(0))
+    init = torch.tensor([0.5, 0.0, 0.01, 0.0]).expand(1, 1, 4).clone()
+    res = optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, objects, [FreeSlot(0, "d")], init,
+                                   scale=torch.tensor([0.05, 0.05, 0.01, 0.3]), project=_resting,
+                                   bound_tolerance=0.0, generations=2, population=8, elites=2)
+    assert bool(torch.isfinite(res.confidence).all())
+    with pytest.raises(ValueError, match="bound_tolerance"):
+        optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, objects, [FreeSlot(0, "d")], init,
+                                 bound_tolerance=-1.0)
