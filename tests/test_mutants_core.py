@@ -1306,3 +1306,26 @@ def test_bound_tolerance_zero_is_allowed():
     with pytest.raises(ValueError, match="bound_tolerance"):
         optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, objects, [FreeSlot(0, "d")], init,
                                  bound_tolerance=-1.0)
+
+
+def test_unfitted_gmm_and_product_tolerance_and_base_transport():
+    from tptorch.gaussian import Gaussian, product
+    from tptorch.manifolds import ROBOT, UnitQuaternion
+    from tptorch.manifolds.base import Manifold
+    from tptorch.models.gmm import GMM
+
+    with pytest.raises(RuntimeError, match="not fitted yet"):
+        GMM(2).score_samples(np.zeros((3, 2)))
+    # product(tol=...): a loose tolerance stops the Newton iteration earlier than the default
+    g = torch.Generator().manual_seed(5)
+    mu = ROBOT.exp(ROBOT.identity((3,)), 0.8 * torch.randn(3, 7, generator=g))
+    A = torch.randn(3, 7, 7, generator=g)
+    gs = Gaussian(ROBOT, mu, A @ A.transpose(-1, -2) + 0.1 * torch.eye(7))
+    tight, loose = product(gs[0], gs[1], gs[2]), product(gs[0], gs[1], gs[2], tol=0.5)
+    assert 1e-9 < float((tight.mean - loose.mean).abs().max()) < 0.5
+    torch.testing.assert_close(product(gs[0], gs[1], gs[2], tol=1e-12).mean, tight.mean, rtol=0, atol=1e-9)
+    # the base class's transport (Γ v from transport_matrix) on S^3 equals S^3's own
+    S = UnitQuaternion()
+    x, y = S.exp(S.identity((4,)), 0.5 * torch.randn(4, 3, generator=g)), S.exp(S.identity((4,)), torch.randn(4, 3, generator=g))
+    v = torch.randn(4, 3, generator=g)
+    torch.testing.assert_close(Manifold.transport(S, x, y, v), S.transport(x, y, v), rtol=0, atol=1e-12)
