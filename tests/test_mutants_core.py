@@ -1329,3 +1329,62 @@ def test_unfitted_gmm_and_product_tolerance_and_base_transport():
     x, y = S.exp(S.identity((4,)), 0.5 * torch.randn(4, 3, generator=g)), S.exp(S.identity((4,)), torch.randn(4, 3, generator=g))
     v = torch.randn(4, 3, generator=g)
     torch.testing.assert_close(Manifold.transport(S, x, y, v), S.transport(x, y, v), rtol=0, atol=1e-12)
+
+
+def test_hsmm_and_tp_hsmm_small_contracts():
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.hsmm import HSMMDynamics, viterbi
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    dyn = HSMMDynamics.from_probabilities(np.array([0.5, 0.5]), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                                          np.array([2.0, 2.0]), np.array([1.0, 1.0]))
+    em = torch.randn(6, 2, generator=torch.Generator().manual_seed(0))
+    assert int(viterbi(dyn, em, final_state=0).states[-1]) == 0  # state 0 is a valid final state
+    # an unfitted TP-HSMM: a left-to-right chain with unit durations (documented)
+    m = TPHSMM(Euclidean(2), 3, 1)
+    assert torch.equal(m.dynamics.duration_mean, torch.ones(3))
+    # log_prob is the mixture's
+    seqs = [torch.linspace(0, 1, 9)[:, None, None].expand(9, 1, 2) * torch.tensor([1.0, 2.0]) + 0.01 * k
+            for k in range(3)]
+    seqs = [s + 1e-3 * torch.randn(s.shape, generator=torch.Generator().manual_seed(k)) for k, s in enumerate(seqs)]
+    m.fit(seqs, generator=torch.Generator().manual_seed(0))
+    x = torch.cat(seqs)
+    torch.testing.assert_close(m.log_prob(x), m.gmm.log_prob(x), rtol=0, atol=0)
+    # the chain topology with one demonstration: durations are its segments, std 1 (no spread to fit)
+    one = TPHSMM(Euclidean(2), 3, 1).fit(seqs[:1], generator=torch.Generator().manual_seed(0), topology="chain")
+    assert torch.equal(one.dynamics.duration_std, torch.ones(3))
+    assert float(one.dynamics.duration_mean.sum()) == 9.0
+    bad = [seqs[0].clone()]
+    bad[0][2, 0, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"^sequences\[0\]"):
+        TPHSMM(Euclidean(2), 3, 1).fit(bad)
+
+
+def test_search_respects_projection_objects_check_and_counts_evaluations():
+    from test_nelder_mead import Place, _resting, _scene
+    from tptorch.planning import FreeSlot, optimize_free_parameters
+
+    robot, objects = _scene(2, torch.Generator().manual_seed(0))
+    init = torch.tensor([0.5, 0.0, 0.05, 0.0]).expand(2, 1, 4).clone()
+    kw = dict(scale=torch.tensor([0.05, 0.05, 0.01, 0.3]), generations=3, population=8, elites=2)
+    res = optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, objects, [FreeSlot(0, "d")], init,
+                                   project=_resting, **kw)
+    assert bool((res.vectors[..., 2] == 0.01).all())  # z projected onto the table, every candidate
+    assert res.evaluations >= 2 * 8 * 3  # scenes × population × generations, at least
+    with pytest.raises(ValueError, match="objects"):
+        optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, {"o": objects["o"][:, :3]},
+                                 [FreeSlot(0, "d")], init, **kw)
+
+
+def test_fixed_confidences_chunk_checks_and_one_scene(library, config):
+    from tptorch.experiments.scenes import planning_scene
+    from tptorch.planning import load_task
+    from tptorch.planning.batch import fixed_confidences
+
+    task = load_task("configs/tasks/task2.yaml")
+    robot, objects = planning_scene(config, _box_scenes(config, 1, seed=9))
+    seqs, c1 = fixed_confidences(task, library, robot, objects, chunk=1)  # one scene, chunks of one
+    assert c1.shape == (1, len(seqs)) and bool(torch.isfinite(c1).all())
+    for bad in (0, "4", True):
+        with pytest.raises(ValueError, match="chunk"):
+            fixed_confidences(task, library, robot, objects, chunk=bad)

@@ -185,6 +185,11 @@ def _check(skills, robot, objects, slots, init):
         raise ValueError(f"init: expected shape ({B}, {len(slots)}, 4) = (scenes, free slots, x-y-z-yaw), got {tuple(init.shape)}")
     if not bool(torch.isfinite(init).all()):
         raise ValueError("init: contains NaN or inf")
+    for name, pose in objects.items():
+        if not isinstance(pose, Tensor) or pose.shape != (B, 7):
+            got = tuple(pose.shape) if isinstance(pose, Tensor) else type(pose).__name__
+            raise ValueError(f"objects[{name!r}]: expected a tensor of shape ({B}, 7) (one pose per scene, "
+                             f"as robot), got {got}")
 
 
 def optimize_free_parameters(
