@@ -1388,3 +1388,58 @@ def test_fixed_confidences_chunk_checks_and_one_scene(library, config):
     for bad in (0, "4", True):
         with pytest.raises(ValueError, match="chunk"):
             fixed_confidences(task, library, robot, objects, chunk=bad)
+
+
+def test_skill_loading_refuses_missing_and_retyped_tensors(tmp_path):
+    """A skill file with one tensor missing, or one tensor of another kind (integers for a float
+    buffer), is a SkillFormatError naming the tensor, not a half-loaded skill."""
+    from quick_skills import quick_library
+    from tptorch.skill import Skill, SkillFormatError
+
+    sk = quick_library()["drop"]
+    good = tmp_path / "drop.pt"
+    sk.save(good)
+    payload = torch.load(good, weights_only=True)
+    key = next(k for k, v in payload["state_dict"].items() if v.is_floating_point())
+    missing = dict(payload, state_dict={k: v for k, v in payload["state_dict"].items() if k != key})
+    torch.save(missing, tmp_path / "missing.pt")
+    with pytest.raises(SkillFormatError, match=key.replace(".", r"\.")):
+        Skill.load(tmp_path / "missing.pt")
+    retyped = dict(payload, state_dict=dict(payload["state_dict"], **{key: payload["state_dict"][key].long()}))
+    torch.save(retyped, tmp_path / "retyped.pt")
+    with pytest.raises(SkillFormatError, match=rf"tensor '{key}' has dtype torch.int64"):
+        Skill.load(tmp_path / "retyped.pt")
+
+
+def test_skill_demonstration_checks_and_initial_frame_poses():
+    from quick_skills import ROOT as QROOT
+    from tptorch import data
+    from tptorch.skill import Skill, SkillSpec, demo_frame_poses
+
+    demos = data.load(QROOT / "assets" / "demos" / "drop.npz")
+    spec = SkillSpec.from_config(QROOT / "configs" / "skills" / "drop.yaml")
+    for bad in (demos[0], {"a": demos[0]}, "demos"):
+        with pytest.raises(TypeError, match="demos: expected a list"):
+            Skill.fit(spec, bad)
+    poses = demo_frame_poses(spec, demos)
+    for n, p in poses.items():
+        want = torch.stack([d.robot[0, :7] if n == "r" else d.objects[n][0] for d in demos])
+        assert torch.equal(p, want), n
+
+
+def test_paper_robot_prediction_is_the_last_components_mean(monkeypatch):
+    """ROBOT_PREDICTION = 'last_component' (the paper's eq. 6): the robot's predicted final state is
+    the world mean of the last HSMM component, from predict and from evaluate alike."""
+    import tptorch.skill as skill_mod
+    from quick_skills import quick_library
+
+    sk = quick_library()["grasp_top"]
+    robot = torch.tensor([[0.45, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0, 0.08]])
+    objects = {"o": torch.tensor([[0.5, 0.05, 0.02, 1.0, 0.0, 0.0, 0.0]])}
+    monkeypatch.setattr(skill_mod, "ROBOT_PREDICTION", "last_component")
+    want = sk.world_components(robot, objects).mean[:, -1]
+    r_pred, _ = sk.predict(robot, objects)
+    _, (r_eval, _) = sk.evaluate(robot, objects)
+    torch.testing.assert_close(r_pred, want, rtol=0, atol=1e-12)
+    torch.testing.assert_close(r_eval, want, rtol=0, atol=1e-12)
+    assert float((want - sk.world_components(robot, objects).mean[:, -2]).abs().max()) > 1e-3
