@@ -1443,3 +1443,28 @@ def test_paper_robot_prediction_is_the_last_components_mean(monkeypatch):
     torch.testing.assert_close(r_pred, want, rtol=0, atol=1e-12)
     torch.testing.assert_close(r_eval, want, rtol=0, atol=1e-12)
     assert float((want - sk.world_components(robot, objects).mean[:, -2]).abs().max()) > 1e-3
+
+
+def test_hsmm_argument_contracts():
+    from tptorch.models.hsmm import HSMMDynamics, forward_log, log_state_probabilities
+
+    one = HSMMDynamics.left_to_right(1, 3.0, 1.0)  # a single state is a valid chain
+    assert one.n_states == 1
+    dyn = HSMMDynamics.left_to_right(3, torch.tensor([2.0, 4.0, 3.0]), torch.tensor([1.0, 2.0, 1.0]))
+    em = torch.randn(9, 3, generator=torch.Generator().manual_seed(0))
+    # emissions of another dtype are converted to the dynamics' (float64), not kept
+    a = forward_log(dyn, em.float())
+    assert a.dtype == torch.float64 and torch.equal(a, forward_log(dyn, em.float().double()))
+    # the observation-free weighting with an explicit duration support D differs from the default's
+    short = log_state_probabilities(dyn, 9, max_duration=3)
+    assert float((short.exp() - log_state_probabilities(dyn, 9).exp()).nan_to_num().abs().max()) > 1e-3
+    torch.testing.assert_close(short, forward_log(dyn, torch.zeros(9, 3), 3, normalise=True), rtol=0, atol=0)
+    # state sequences must be integers; responsibilities a list of (T, K) tensors; options passed on
+    with pytest.raises((TypeError, ValueError), match=r"state_sequences\[0\]"):
+        HSMMDynamics.fit([torch.tensor([True, False, True])], 2)
+    for bad in ({"a": torch.ones(3, 2)}, torch.ones(3, 2), [torch.ones(3)]):
+        with pytest.raises(ValueError, match="responsibilities"):
+            HSMMDynamics.fit_from_responsibilities(bad)
+    gam = [torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.9, 0.1], [0.1, 0.9]])]
+    assert HSMMDynamics.fit_from_responsibilities(gam, left_to_right=True).is_left_to_right
+    assert not HSMMDynamics.fit_from_responsibilities(gam).is_left_to_right
