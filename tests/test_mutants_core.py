@@ -1468,3 +1468,103 @@ def test_hsmm_argument_contracts():
     gam = [torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.9, 0.1], [0.1, 0.9]])]
     assert HSMMDynamics.fit_from_responsibilities(gam, left_to_right=True).is_left_to_right
     assert not HSMMDynamics.fit_from_responsibilities(gam).is_left_to_right
+
+
+# --- models.tp_gmm -------------------------------------------------------------------------------
+
+
+def _two_blobs(n=120, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, 1, 2, generator=g) * 0.3
+    x[n // 2:] += torch.tensor([3.0, -1.0])
+    return x
+
+
+def test_ridge_layout_of_products():
+    """The first R^3 factor of a product is a position, later R^n factors (a second R^3 too) gripper-like."""
+    from tptorch.manifolds import Euclidean, Product
+    from tptorch.models.tp_gmm import Regularization
+
+    reg = Regularization(position=1.0, orientation=2.0, gripper=3.0, euclidean=4.0)
+    assert reg.ridge_for(Product(Euclidean(1), Euclidean(3))).tolist() == [3.0, 1.0, 1.0, 1.0]
+    assert reg.ridge_for(Product(Euclidean(3), Euclidean(3))).tolist() == [1.0] * 3 + [3.0] * 3
+
+
+def test_tpgmm_inputs_parameters_and_criteria():
+    import warnings
+
+    from scipy.stats import multivariate_normal
+
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMM, TPGMMParameters
+
+    M = Euclidean(2)
+    assert TPGMM(M, 3, 1, active=torch.tensor([1, 1, 0])).active.dtype == torch.bool
+    x = _two_blobs()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # converges: no "not converged" warning
+        m = TPGMM(M, 2, 1).fit(x, init="kmeans", tol=1e-6, max_iter=200, generator=torch.Generator().manual_seed(0))
+    # numpy and float32 inputs give the float64 tensor's fit
+    for other in (x.numpy(), x.float()):
+        o = TPGMM(M, 2, 1).fit(other, init="kmeans", tol=1e-6, max_iter=200, generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(o.means, m.means, rtol=0, atol=1e-6 if other is not x.numpy() else 0)
+    # log-likelihood against scipy, for two different inputs of the same shape in turn (no stale cache)
+    w = m.log_weights.exp()
+    for y in (x, x.flip(0) + 0.5):
+        want = np.log(sum(float(w[k]) * multivariate_normal(m.means[k, 0].numpy(), m.covs[k, 0].numpy()).pdf(y[:, 0].numpy())
+                          for k in range(2)))
+        np.testing.assert_allclose(m.log_prob(y).numpy(), want, rtol=0, atol=1e-9)
+    # AIC / BIC with p = (K - 1) + K (D + D (D + 1) / 2) = 1 + 2 * 5 = 11 free parameters
+    ll = float(m.log_prob(x).sum())
+    assert float(m.aic(x)) == pytest.approx(-2 * ll + 22, abs=1e-9)
+    assert float(m.bic(x)) == pytest.approx(-2 * ll + 11 * math.log(120), abs=1e-9)
+    # parameters of another dtype are converted to the model's
+    p = m.parameters_ if hasattr(m, "parameters_") else TPGMMParameters(m.log_weights, m.means, m.covs)
+    m2 = TPGMM(M, 2, 1).set_parameters(TPGMMParameters(*(t.float() for t in p)))
+    assert m2.means.dtype == m2.covs.dtype == m2.log_weights.dtype == torch.float64
+    # sampling is reproducible from its generator
+    a = m.sample(5, generator=torch.Generator().manual_seed(3))
+    b = m.sample(5, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_tpgmm_fit_argument_checks():
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMM
+
+    M, x = Euclidean(2), _two_blobs()
+    for tol in (-1.0, "1e-3"):
+        with pytest.raises(ValueError, match="tol"):
+            TPGMM(M, 2, 1).fit(x, tol=tol)
+    demos = [x[:60], x[60:]]
+    TPGMM(M, 2, 1).fit(demos, lengths=[60, 60], max_iter=2, tol=1e30)  # lengths that match the demos
+    with pytest.raises(ValueError, match="lengths"):
+        TPGMM(M, 2, 1).fit(demos, lengths=[50, 70], max_iter=2)
+    with pytest.raises(ValueError, match="candidates"):
+        TPGMM.fit_select(M, x, 1, [0, 2])
+
+
+def test_gradients_flow_from_any_one_tracked_input():
+    """The compiled kernels carry no gradients: a tensor that needs one sends the computation down
+    the torch path, whichever of the inputs it is (data, means, covariances)."""
+    from tptorch.gaussian import Gaussian, product
+    from tptorch.manifolds import ROBOT, Euclidean
+    from tptorch.models.tp_gmm import TPGMM
+
+    m = TPGMM(Euclidean(2), 2, 1).fit(_two_blobs(), init="kmeans", max_iter=5, tol=1e30,
+                                      generator=torch.Generator().manual_seed(0))
+    x = _two_blobs(20, seed=1).requires_grad_(True)
+    m.log_prob(x).sum().backward()
+    assert x.grad is not None and float(x.grad.abs().sum()) > 0
+    means = m.means.clone().requires_grad_(True)
+    m.means = means
+    m.log_prob(_two_blobs(20, seed=1)).sum().backward()
+    assert means.grad is not None and float(means.grad.abs().sum()) > 0
+    # a product whose only tracked input is one factor's covariance
+    g = torch.Generator().manual_seed(2)
+    mu = ROBOT.exp(ROBOT.identity((2,)), 0.3 * torch.randn(2, 7, generator=g))
+    cov = (torch.eye(7) * 0.1).expand(2, 7, 7).clone().requires_grad_(True)
+    p = product(Gaussian(ROBOT, mu[0], cov[0]), Gaussian(ROBOT, mu[1], 0.2 * torch.eye(7)))
+    assert p.mean.requires_grad
+    p.mean[:3].sum().backward()
+    assert cov.grad is not None and float(cov.grad.abs().sum()) > 0
