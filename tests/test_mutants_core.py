@@ -1568,3 +1568,51 @@ def test_gradients_flow_from_any_one_tracked_input():
     assert p.mean.requires_grad
     p.mean[:3].sum().backward()
     assert cov.grad is not None and float(cov.grad.abs().sum()) > 0
+
+
+# --- gaussian and frames ---------------------------------------------------------------------------
+
+
+def test_product_of_a_list_and_its_statistics():
+    from tptorch.gaussian import PRODUCT_STATS, Gaussian, product
+    from tptorch.manifolds import ROBOT
+
+    g = torch.Generator().manual_seed(8)
+    mu = ROBOT.exp(ROBOT.identity((2, 3)), 0.2 * torch.randn(2, 3, 7, generator=g))
+    gs = [Gaussian(ROBOT, mu[i], 0.1 * torch.eye(7).expand(3, 7, 7)) for i in range(2)]
+    PRODUCT_STATS.reset()
+    a = product(gs)  # one list argument is the list of factors
+    assert PRODUCT_STATS.as_dict() == {**PRODUCT_STATS.as_dict(), "entries": 3, "not_converged": 0,
+                                       "beyond_cut_locus": 0, "fallback": 0}
+    b = product(*gs)
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.precision, b.precision)
+
+
+def test_linear_frames_closed_forms_and_checks():
+    from tptorch.frames import LinearFrame
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import Euclidean
+
+    g = torch.Generator().manual_seed(9)
+    A = torch.randn(3, 3, generator=g) + 3 * torch.eye(3)
+    b = torch.randn(3, generator=g)
+    f = LinearFrame(A, b)
+    C = torch.eye(3) * 0.2 + 0.05
+    mu = torch.randn(3, generator=g)
+    R3 = Euclidean(3)
+    w = f.apply_gaussian(Gaussian(R3, mu, C))
+    torch.testing.assert_close(w.mean, A @ mu + b, rtol=0, atol=1e-12)
+    torch.testing.assert_close(w.cov, A @ C @ A.T, rtol=1e-12, atol=1e-12)
+    assert w.manifold is R3
+    y = torch.randn(4, 3, generator=g)
+    torch.testing.assert_close(f.apply_inverse(f.apply_points(y)), y, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError):
+        f.apply_inverse(torch.zeros(4, 2))
+    planar = LinearFrame.rigid_2d(0.3, [0.1, 0.2])
+    torch.testing.assert_close(planar.b, torch.tensor([0.1, 0.2]), rtol=0, atol=0)
+    with pytest.raises(ValueError):  # batch shapes (2,) and (3,) do not broadcast
+        LinearFrame(torch.eye(3).expand(2, 3, 3), torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="singular"):  # condition number 1e13 with the largest value 1e6
+        LinearFrame(torch.diag(torch.tensor([1e6, 1e-7])), torch.zeros(2))
+    # a pose frame on an empty batch of points
+    assert Frame.identity().apply(torch.zeros(0, 7)).shape == (0, 7)
