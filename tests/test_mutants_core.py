@@ -1360,7 +1360,7 @@ def test_hsmm_and_tp_hsmm_small_contracts():
         TPHSMM(Euclidean(2), 3, 1).fit(bad)
 
 
-def test_search_respects_projection_objects_check_and_counts_evaluations():
+def test_search_respects_projection_and_counts_evaluations():
     from test_nelder_mead import Place, _resting, _scene
     from tptorch.planning import FreeSlot, optimize_free_parameters
 
@@ -1371,9 +1371,6 @@ def test_search_respects_projection_objects_check_and_counts_evaluations():
                                    project=_resting, **kw)
     assert bool((res.vectors[..., 2] == 0.01).all())  # z projected onto the table, every candidate
     assert res.evaluations >= 2 * 8 * 3  # scenes × population × generations, at least
-    with pytest.raises(ValueError, match="objects"):
-        optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, {"o": objects["o"][:, :3]},
-                                 [FreeSlot(0, "d")], init, **kw)
 
 
 def test_fixed_confidences_chunk_checks_and_one_scene(library, config):

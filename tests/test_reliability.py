@@ -694,3 +694,21 @@ def test_error_raised_by_an_interrupted_import_exits_130():
     assert interrupted([]) == 130
     with pytest.raises(ImportError):
         broken([])
+
+
+def test_optimiser_refuses_object_poses_of_the_wrong_shape():
+    """optimize_free_parameters checks the scene's object poses (one (B, 7) pose per scene) and
+    names the object; before, a malformed pose reached the skills unchecked."""
+    import torch
+
+    from test_nelder_mead import Place, _scene
+    from tptorch.planning import FreeSlot, optimize_free_parameters
+
+    robot, objects = _scene(2, torch.Generator().manual_seed(0))
+    init = torch.tensor([0.5, 0.0, 0.05, 0.0]).expand(2, 1, 4).clone()
+    for bad, got in ((objects["o"][:, :3], r"got \(2, 3\)"), (objects["o"][:1], r"got \(1, 7\)"),
+                     (objects["o"].tolist(), "got list")):
+        with pytest.raises(ValueError, match=rf"objects\['o'\]: expected a tensor of shape \(2, 7\).*{got}"):
+            optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, {"o": bad}, [FreeSlot(0, "d")], init)
+    with pytest.raises(ValueError, match=r"robot: expected a tensor of shape \(B, 8\).*got list"):
+        optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot.tolist(), objects, [FreeSlot(0, "d")], init)

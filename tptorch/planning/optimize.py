@@ -180,9 +180,13 @@ def _check(skills, robot, objects, slots, init):
             raise ValueError(f"slots: {s} refers to step {s.step}, the sequence has {len(skills)} skills")
         if s.name not in skills[s.step].spec.free_parameters:
             raise ValueError(f"slots: skill {skills[s.step].name!r} at step {s.step} has no free parameter {s.name!r}")
+    if not isinstance(robot, Tensor) or robot.dim() != 2 or robot.shape[-1] != 8:
+        got = tuple(robot.shape) if isinstance(robot, Tensor) else type(robot).__name__
+        raise ValueError(f"robot: expected a tensor of shape (B, 8) (one robot state per scene), got {got}")
     B = robot.shape[0]
-    if init.shape != (B, len(slots), 4):
-        raise ValueError(f"init: expected shape ({B}, {len(slots)}, 4) = (scenes, free slots, x-y-z-yaw), got {tuple(init.shape)}")
+    if not isinstance(init, Tensor) or init.shape != (B, len(slots), 4):
+        got = tuple(init.shape) if isinstance(init, Tensor) else type(init).__name__
+        raise ValueError(f"init: expected shape ({B}, {len(slots)}, 4) = (scenes, free slots, x-y-z-yaw), got {got}")
     if not bool(torch.isfinite(init).all()):
         raise ValueError("init: contains NaN or inf")
     for name, pose in objects.items():
@@ -255,9 +259,9 @@ def optimize_free_parameters(
         None (default): every scene runs the whole search.
     """
     slots = list(slots)
+    _check(skills, robot, objects, slots, init)
     robot = robot.detach()
     objects = {k: v.detach() for k, v in objects.items()}
-    _check(skills, robot, objects, slots, init)
     dtype = robot.dtype
     S = len(slots)
     scale_t = torch.as_tensor(DEFAULT_SCALE if scale is None else scale, dtype=dtype)
