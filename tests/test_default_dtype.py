@@ -231,3 +231,32 @@ def test_frames_and_products():
         p = product(fr.apply_gaussian(gs[0]), gs[1], gs[2])
         return p.mean, p.cov, p.precision, p.precision_tril, p.log_prob(mu[0])
     same_under_both_defaults(run)
+
+
+def test_recursions_criteria_decisions_and_batch_confidences(config):
+    from quick_skills import quick_library
+    from tptorch.experiments.scenes import box_pose, planning_scene
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.hsmm import HSMMDynamics, forward_log, viterbi
+    from tptorch.models.tp_gmm import TPGMM
+    from tptorch.planning import load_task
+    from tptorch.planning.batch import fixed_confidences
+    from tptorch.planning.decision import DecisionRule
+    from tptorch.settings import NUMERICS
+
+    dyn = HSMMDynamics.left_to_right(3, torch.tensor([2.0, 3.0, 2.5], dtype=F64), torch.ones(3, dtype=F64))
+    em = torch.randn(8, 3, generator=torch.Generator().manual_seed(0), dtype=F64)
+    with mock.patch.object(NUMERICS, "compiled_kernels", False):  # the torch recursions
+        same_under_both_defaults(lambda: forward_log(dyn, em))
+        same_under_both_defaults(lambda: viterbi(dyn, em).states)
+    x = torch.randn(50, 1, 2, generator=torch.Generator().manual_seed(1), dtype=F64)
+    m = TPGMM(Euclidean(2), 2, 1).fit(x, init="kmeans", max_iter=30, generator=torch.Generator().manual_seed(0))
+    same_under_both_defaults(lambda: (m.aic(x), m.bic(x)))
+    rule = DecisionRule()
+    # a' better by 10 + 1e-10 = α (1e-10 above the threshold: lost if a value is rounded to float32)
+    take = same_under_both_defaults(lambda: rule.prefer_alternative([5.0, -2.0], [-5.0000000001, -3.1234567891]))
+    assert take.tolist() == [True, False]
+    task = load_task("configs/tasks/task2.yaml")
+    robot, objects = planning_scene(config, box_pose(config, torch.tensor([0.45, 0.5], dtype=F64),
+                                                     torch.tensor([0.1, -0.1], dtype=F64), torch.tensor([0.2, -0.3], dtype=F64)))
+    same_under_both_defaults(lambda: fixed_confidences(task, quick_library(), robot, objects)[1])

@@ -1613,3 +1613,129 @@ def test_linear_frames_closed_forms_and_checks():
         LinearFrame(torch.diag(torch.tensor([1e6, 1e-7])), torch.zeros(2))
     # a pose frame on an empty batch of points
     assert Frame.identity().apply(torch.zeros(0, 7)).shape == (0, 7)
+
+
+# --- second round (survivors of the fifth session's first re-run) --------------------------------
+
+
+def test_reproduce_default_horizon_counts_short_states_as_one_step():
+    from tptorch.control.lqt import reproduce
+    from tptorch.frames import LinearFrame
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.hsmm import HSMMDynamics
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    demos = [torch.linspace(0, 1, 12)[:, None, None].expand(12, 1, 2) * torch.tensor([1.0, 0.5 + 0.1 * k])
+             + 1e-3 * torch.randn(12, 1, 2, generator=torch.Generator().manual_seed(k)) for k in range(4)]
+    model = TPHSMM(Euclidean(2), 4, 1).fit(demos, generator=torch.Generator().manual_seed(0))
+    model.dynamics = HSMMDynamics.left_to_right(4, torch.tensor([0.6, 1.4, 3.0, 3.0]), torch.ones(4))
+    out = reproduce(model, [LinearFrame.identity(2)], torch.zeros(2))
+    assert out.states.shape[0] == round(1.0 + 1.4 + 3.0 + 3.0)  # each mean at least one step: 8
+
+
+def test_reference_with_a_floor_stays_above_it():
+    from quick_skills import quick_library
+    from tptorch.control import reference_trajectory
+
+    sk = quick_library()["grasp_top"]
+    robot0 = torch.tensor([0.45, 0.0, 0.2, 0.0, 1.0, 0.0, 0.0, 0.08])
+    objects = {"o": torch.tensor([0.5, 0.05, 0.02, 1.0, 0.0, 0.0, 0.0])}
+    free_ref = reference_trajectory(sk, robot0, objects)
+    level = float(free_ref.states[:, 2].min()) + 0.03  # a floor the free reference dips below
+    ref = reference_trajectory(sk, robot0, objects, floor=lambda xs: torch.full((xs.shape[0],), level))
+    assert float(ref.states[:, 2].min()) >= level - 1e-12
+    assert float((ref.states[:, 2] - free_ref.states[:, 2]).abs().max()) > 0.01
+    # the floor changes heights only: x, y and the orientation are the free reference's
+    torch.testing.assert_close(ref.states[:, :2], free_ref.states[:, :2], rtol=0, atol=1e-12)
+
+
+def test_linear_frame_gaussians_given_by_precision_and_manifold_checks():
+    from tptorch.frames import LinearFrame
+    from tptorch.gaussian import Gaussian
+    from tptorch.manifolds import Euclidean
+
+    g = torch.Generator().manual_seed(10)
+    A = torch.randn(3, 3, generator=g) + 3 * torch.eye(3)
+    f = LinearFrame(A, torch.randn(3, generator=g))
+    R3 = Euclidean(3)
+    P = torch.eye(3) * 4.0 + 0.5
+    mu = torch.randn(3, generator=g)
+    w = f.apply_gaussian(Gaussian(R3, mu, None, precision=P, validate=False))  # (the products' form)
+    Ai = torch.linalg.inv(A)
+    assert w.manifold is R3
+    torch.testing.assert_close(w.mean, A @ mu + f.b, rtol=0, atol=1e-12)
+    torch.testing.assert_close(w.precision, Ai.T @ P @ Ai, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError):  # a 3-D frame cannot act on R^2
+        f.apply_inverse(torch.zeros(4, 3), Euclidean(2))
+
+
+def test_gmm_reg_covar_is_added_to_the_covariance():
+    """One component: the fitted covariance is the data's ML covariance + reg_covar I, on both the
+    k-means and the given-start path."""
+    from tptorch.models.gmm import GMM
+
+    X = np.random.default_rng(3).normal(size=(200, 2)) @ np.array([[1.0, 0.3], [0.0, 0.5]])
+    want = np.cov(X.T, bias=True) + 0.25 * np.eye(2)
+    a = GMM(1, reg_covar=0.25, max_iter=5).fit(X)
+    b = GMM(1, reg_covar=0.25, max_iter=5, weights_init=[1.0], means_init=[[0.0, 0.0]],
+            precisions_init=[np.eye(2).tolist()]).fit(X)
+    for m in (a, b):
+        np.testing.assert_allclose(np.asarray(m.covariances_)[0], want, rtol=0, atol=1e-10)
+
+
+def test_gmr_accepts_a_flat_input_for_one_input_dimension():
+    from tptorch.models.gmm import GMM
+    from tptorch.models.gmr import GMR
+
+    rng = np.random.default_rng(4)
+    t = rng.uniform(0, 1, 300)
+    X = np.stack([t, np.sin(3 * t) + 0.01 * rng.normal(size=300)], -1)
+    gmr = GMR(GMM(3, random_state=0).fit(X), [0])
+    q = np.linspace(0.1, 0.9, 5)
+    a, b = gmr.predict(q), gmr.predict(q[:, None])
+    assert torch.equal(a.mean, b.mean) and a.mean.shape == (5, 1)
+
+
+def test_tp_hsmm_fit_passes_its_options_on(monkeypatch):
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    seen = {}
+    real = TPHSMM.fit_select.__func__
+
+    def spy(cls, manifold, sequences, candidates, **kw):
+        seen.update(kw)
+        return real(cls, manifold, sequences, candidates, **kw)
+
+    monkeypatch.setattr(TPHSMM, "fit_select", classmethod(spy))
+    seqs = [torch.linspace(0, 1, 9)[:, None, None].expand(9, 1, 2) + 0.01 * k for k in range(3)]
+    TPHSMM(Euclidean(2), 2, 1).fit(seqs, n_init=2, init="kmeans", tol=1e-3, ridge=1e-4,
+                                   generator=torch.Generator().manual_seed(0))
+    assert seen["tol"] == 1e-3 and seen["ridge"] == 1e-4 and seen["restarts"] == 2
+    seen.clear()
+    TPHSMM(Euclidean(2), 2, 1).fit(seqs)
+    assert seen["max_iter"] == 100 and seen["tol"] == 1e-6 and seen["restarts"] == 1  # the documented defaults
+
+
+def test_em_on_new_data_of_the_same_shape_and_log_prob_without_grad():
+    """Fitting a second data set of the same shape uses its own features (no stale memo), equal to
+    the torch path's fit; log_prob under no_grad accepts a tensor that requires grad."""
+    from unittest import mock
+
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMM
+    from tptorch.settings import NUMERICS
+
+    x1, x2 = _two_blobs(seed=0), _two_blobs(seed=5) * 1.3
+    kw = dict(init="kmeans", max_iter=20, tol=0.0, generator=None)
+
+    def fit(x, compiled):
+        with mock.patch.object(NUMERICS, "compiled_kernels", compiled), pytest.warns(Warning):
+            return TPGMM(Euclidean(2), 2, 1).fit(x, **dict(kw, generator=torch.Generator().manual_seed(0)))
+    fit(x1, True)
+    a, b = fit(x2, True), fit(x2, False)
+    torch.testing.assert_close(a.means, b.means, rtol=0, atol=1e-9)
+    xg = x1.clone().requires_grad_(True)
+    with torch.no_grad():
+        lp = a.log_prob(xg)
+    torch.testing.assert_close(lp, a.log_prob(x1), rtol=0, atol=0)
