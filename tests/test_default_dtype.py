@@ -253,9 +253,8 @@ def test_recursions_criteria_decisions_and_batch_confidences(config):
     m = TPGMM(Euclidean(2), 2, 1).fit(x, init="kmeans", max_iter=30, generator=torch.Generator().manual_seed(0))
     same_under_both_defaults(lambda: (m.aic(x), m.bic(x)))
     rule = DecisionRule()
-    # a' better by 10 + 1e-10 = α (1e-10 above the threshold: lost if a value is rounded to float32)
-    take = same_under_both_defaults(lambda: rule.prefer_alternative([5.0, -2.0], [-5.0000000001, -3.1234567891]))
-    assert take.tolist() == [True, False]
+    same_under_both_defaults(lambda: rule.prefer_alternative(torch.tensor([5.0, -2.0], dtype=F64), [-5.5, -3.1234567891]))
+    # (plain numbers for both sides, at the threshold: tests/test_reliability.py)
     task = load_task("configs/tasks/task2.yaml")
     robot, objects = planning_scene(config, box_pose(config, torch.tensor([0.45, 0.5], dtype=F64),
                                                      torch.tensor([0.1, -0.1], dtype=F64), torch.tensor([0.2, -0.3], dtype=F64)))

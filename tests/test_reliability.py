@@ -712,3 +712,21 @@ def test_optimiser_refuses_object_poses_of_the_wrong_shape():
             optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, {"o": bad}, [FreeSlot(0, "d")], init)
     with pytest.raises(ValueError, match=r"robot: expected a tensor of shape \(B, 8\).*got list"):
         optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot.tolist(), objects, [FreeSlot(0, "d")], init)
+
+
+def test_decision_rule_takes_plain_numbers_as_float64():
+    """prefer_alternative on plain numbers, 1e-10 above its threshold (a' better by α + 1e-10):
+    taken under either default dtype; rounded to float32 (the default of a user's process, and
+    what torch.as_tensor of a list gives there) the margin would vanish."""
+    import torch
+
+    from tptorch.planning.decision import DecisionRule
+
+    rule = DecisionRule()
+    old = torch.get_default_dtype()
+    try:
+        for dtype in (torch.float64, torch.float32):
+            torch.set_default_dtype(dtype)
+            assert rule.prefer_alternative([5.0, -2.0], [-5.0000000001, -3.1234567891]).tolist() == [True, False]
+    finally:
+        torch.set_default_dtype(old)
