@@ -1694,6 +1694,10 @@ def test_gmr_accepts_a_flat_input_for_one_input_dimension():
     q = np.linspace(0.1, 0.9, 5)
     a, b = gmr.predict(q), gmr.predict(q[:, None])
     assert torch.equal(a.mean, b.mean) and a.mean.shape == (5, 1)
+    # a batch of query sets (*B, N, d_in): each set's result
+    c = gmr.predict(np.stack([q, q[::-1]])[..., None])
+    assert c.mean.shape == (2, 5, 1)
+    torch.testing.assert_close(c.mean[1], gmr.predict(q[::-1].copy()).mean, rtol=0, atol=1e-12)
 
 
 def test_tp_hsmm_fit_passes_its_options_on(monkeypatch):
