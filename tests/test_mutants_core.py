@@ -1743,3 +1743,26 @@ def test_em_on_new_data_of_the_same_shape_and_log_prob_without_grad():
     with torch.no_grad():
         lp = a.log_prob(xg)
     torch.testing.assert_close(lp, a.log_prob(x1), rtol=0, atol=0)
+
+
+def test_plan_scenes_progress_chunks_and_reproducible_sharing(library, config, capsys):
+    """plan_scenes shows a bar with the scene count by default, yields every scene once when the
+    last chunk is short, and the shared search draws from its own seeded generator."""
+    from tptorch.experiments.scenes import planning_scene
+    from tptorch.planning import load_task
+    from tptorch.planning.batch import plan_scenes
+
+    task = load_task("configs/tasks/task1.yaml")
+    robot, objects = planning_scene(config, _box_scenes(config, 3, seed=4))
+    out = list(plan_scenes(task, library, robot, objects, chunk=2, share=False, search=False))
+    assert [r["scene"] for r in out] == [0, 1, 2]
+    err = capsys.readouterr().err
+    assert "plan task1" in err and "3/3" in err
+    kw = dict(chunk=3, share=True, search=False, progress=False, seed=2)
+    torch.manual_seed(0)
+    def key(r):
+        return r["chosen"], r["decision"], [c.get("free_parameters") for c in r["candidates"]]
+    a = [key(r) for r in plan_scenes(task, library, robot, objects, **kw)]
+    torch.manual_seed(1)  # the global generator must not matter
+    b = [key(r) for r in plan_scenes(task, library, robot, objects, **kw)]
+    assert a == b and any(fp for r in a for fp in r[2])
