@@ -1766,3 +1766,21 @@ def test_plan_scenes_progress_chunks_and_reproducible_sharing(library, config, c
     torch.manual_seed(1)  # the global generator must not matter
     b = [key(r) for r in plan_scenes(task, library, robot, objects, **kw)]
     assert a == b and any(fp for r in a for fp in r[2])
+
+
+def test_tp_hsmm_fit_select_passes_its_options_to_the_mixture(monkeypatch):
+    from tptorch.manifolds import Euclidean
+    from tptorch.models.tp_gmm import TPGMM
+    from tptorch.models.tp_hsmm import TPHSMM
+
+    seen = {}
+    real = TPGMM.fit_select.__func__
+
+    def spy(cls, manifold, x, n_frames, candidates, **kw):
+        seen.update(kw)
+        return real(cls, manifold, x, n_frames, candidates, **kw)
+
+    monkeypatch.setattr(TPGMM, "fit_select", classmethod(spy))
+    seqs = [torch.linspace(0, 1, 9)[:, None, None].expand(9, 1, 2) + 0.01 * k for k in range(3)]
+    TPHSMM.fit_select(Euclidean(2), seqs, [2], ridge=1e-4, tol=1e-3)
+    assert seen["ridge"] == 1e-4 and seen["tol"] == 1e-3 and seen["max_iter"] == 100
