@@ -1784,3 +1784,20 @@ def test_tp_hsmm_fit_select_passes_its_options_to_the_mixture(monkeypatch):
     seqs = [torch.linspace(0, 1, 9)[:, None, None].expand(9, 1, 2) + 0.01 * k for k in range(3)]
     TPHSMM.fit_select(Euclidean(2), seqs, [2], ridge=1e-4, tol=1e-3)
     assert seen["ridge"] == 1e-4 and seen["tol"] == 1e-3 and seen["max_iter"] == 100
+
+
+def test_skill_candidates_up_to_the_shortest_demonstration_and_float32_skills():
+    from test_skill import SPEC, make_grasp_demos
+    from tptorch.models.conditions import TaskParameterizedGaussians
+    from tptorch.skill import Skill, demo_sequences
+
+    demos = make_grasp_demos(6, torch.Generator().manual_seed(0))
+    n = min(s.shape[0] for s in demo_sequences(SPEC, demos))
+    sub = n // 4  # the shortest demonstration keeps exactly 4 samples (or a few more)
+    shortest = n // sub
+    _, rep = Skill.fit(SPEC, demos, candidates=(shortest, shortest + 1), subsample=sub, max_iter=3)
+    assert rep["candidates"] == [shortest]  # a candidate equal to the shortest length is kept
+    sk = Skill(SPEC, 3, dtype=torch.float32)  # every buffer in the asked dtype (the HSMM dynamics: float64 always)
+    assert {v.dtype for k, v in sk.state_dict().items() if v.is_floating_point() and ".dynamics." not in k} == {torch.float32}
+    tp = TaskParameterizedGaussians([("o", "r")], dtype=torch.float32)
+    assert {v.dtype for v in tp.state_dict().values() if v.is_floating_point()} == {torch.float32}
