@@ -13,5 +13,5 @@ if ! .venv/bin/python -c "import torch, sys; sys.exit(torch.__version__.split('+
   .venv/bin/python -m pip install --quiet --disable-pip-version-check torch==2.13.0 2>&1 | filter
 fi
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e ".[all,test]" 2>&1 | filter
-.venv/bin/python -c "import tptorch, pytest, sklearn, pybullet, pytorch_kinematics, lightning, yaml, tqdm, h5py, matplotlib" \
+.venv/bin/python -c "import tptorch, pytest, xdist, sklearn, pybullet, pytorch_kinematics, lightning, yaml, tqdm, h5py, matplotlib" \
   || { echo "setup: the installation is incomplete (see pip's messages above)" >&2; exit 1; }

@@ -1647,6 +1647,9 @@ def test_reference_with_a_floor_stays_above_it():
     assert float((ref.states[:, 2] - free_ref.states[:, 2]).abs().max()) > 0.01
     # the floor changes heights only: x, y and the orientation are the free reference's
     torch.testing.assert_close(ref.states[:, :2], free_ref.states[:, :2], rtol=0, atol=1e-12)
+    # a floor that never binds changes nothing, velocities included (the LQT's own)
+    low = reference_trajectory(sk, robot0, objects, floor=lambda xs: torch.full((xs.shape[0],), -1.0))
+    assert torch.equal(low.states, free_ref.states) and torch.equal(low.velocities, free_ref.velocities)
 
 
 def test_linear_frame_gaussians_given_by_precision_and_manifold_checks():
