@@ -1611,6 +1611,10 @@ def test_linear_frames_closed_forms_and_checks():
         LinearFrame(torch.eye(3).expand(2, 3, 3), torch.zeros(3, 3))
     with pytest.raises(ValueError, match="singular"):  # condition number 1e13 with the largest value 1e6
         LinearFrame(torch.diag(torch.tensor([1e6, 1e-7])), torch.zeros(2))
+    # the manifold given to a pose frame's apply_inverse is honoured: R^4 data are refused, not
+    # taken for quaternions because they have four entries
+    with pytest.raises(ValueError, match=r"cannot act on data on Euclidean\(4\)"):
+        Frame.identity().apply_inverse(torch.tensor([[1.0, 0.0, 0.0, 0.0]]), Euclidean(4))
     # a pose frame on an empty batch of points
     assert Frame.identity().apply(torch.zeros(0, 7)).shape == (0, 7)
 
