@@ -1516,7 +1516,7 @@ def test_tpgmm_inputs_parameters_and_criteria():
     assert float(m.aic(x)) == pytest.approx(-2 * ll + 22, abs=1e-9)
     assert float(m.bic(x)) == pytest.approx(-2 * ll + 11 * math.log(120), abs=1e-9)
     # parameters of another dtype are converted to the model's
-    p = m.parameters_ if hasattr(m, "parameters_") else TPGMMParameters(m.log_weights, m.means, m.covs)
+    p = TPGMMParameters(m.log_weights, m.means, m.covs)
     m2 = TPGMM(M, 2, 1).set_parameters(TPGMMParameters(*(t.float() for t in p)))
     assert m2.means.dtype == m2.covs.dtype == m2.log_weights.dtype == torch.float64
     # sampling is reproducible from its generator
