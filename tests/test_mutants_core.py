@@ -1502,9 +1502,9 @@ def test_tpgmm_inputs_parameters_and_criteria():
         warnings.simplefilter("error")  # converges: no "not converged" warning
         m = TPGMM(M, 2, 1).fit(x, init="kmeans", tol=1e-6, max_iter=200, generator=torch.Generator().manual_seed(0))
     # numpy and float32 inputs give the float64 tensor's fit
-    for other in (x.numpy(), x.float()):
+    for other, atol in ((x.numpy(), 0.0), (x.float(), 1e-6)):  # (float32 rounds the data)
         o = TPGMM(M, 2, 1).fit(other, init="kmeans", tol=1e-6, max_iter=200, generator=torch.Generator().manual_seed(0))
-        torch.testing.assert_close(o.means, m.means, rtol=0, atol=1e-6 if other is not x.numpy() else 0)
+        torch.testing.assert_close(o.means, m.means, rtol=0, atol=atol)
     # log-likelihood against scipy, for two different inputs of the same shape in turn (no stale cache)
     w = m.log_weights.exp()
     for y in (x, x.flip(0) + 0.5):

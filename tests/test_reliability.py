@@ -710,7 +710,7 @@ def test_optimiser_refuses_object_poses_of_the_wrong_shape():
                      (objects["o"].tolist(), "got list")):
         with pytest.raises(ValueError, match=rf"objects\['o'\]: expected a tensor of shape \(2, 7\).*{got}"):
             optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot, {"o": bad}, [FreeSlot(0, "d")], init)
-    with pytest.raises(ValueError, match=r"robot: expected a tensor of shape \(B, 8\).*got list"):
+    with pytest.raises(ValueError, match=r"robot: expected a tensor of shape \(N, 8\).*got list"):
         optimize_free_parameters([Place([0.40, 0.20], 0.3)], robot.tolist(), objects, [FreeSlot(0, "d")], init)
 
 

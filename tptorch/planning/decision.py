@@ -76,8 +76,8 @@ class DecisionRule:
 
     def prefer_alternative(self, c_alternative: Tensor, c_requested: Tensor) -> Tensor:
         """bool, elementwise: whether the rule takes the alternative."""
-        c_alternative = torch.as_tensor(c_alternative, dtype=c_alternative.dtype if isinstance(c_alternative, Tensor)
-                                        and c_alternative.is_floating_point() else torch.float64)
+        if not (isinstance(c_alternative, Tensor) and c_alternative.is_floating_point()):
+            c_alternative = torch.as_tensor(c_alternative, dtype=torch.float64)  # not the default dtype
         c_requested = torch.as_tensor(c_requested, dtype=c_alternative.dtype)
         take = self.relative_improvement(c_alternative, c_requested) > 1
         if self.mode == "floor":

@@ -180,20 +180,14 @@ def _check(skills, robot, objects, slots, init):
             raise ValueError(f"slots: {s} refers to step {s.step}, the sequence has {len(skills)} skills")
         if s.name not in skills[s.step].spec.free_parameters:
             raise ValueError(f"slots: skill {skills[s.step].name!r} at step {s.step} has no free parameter {s.name!r}")
-    if not isinstance(robot, Tensor) or robot.dim() != 2 or robot.shape[-1] != 8:
-        got = tuple(robot.shape) if isinstance(robot, Tensor) else type(robot).__name__
-        raise ValueError(f"robot: expected a tensor of shape (B, 8) (one robot state per scene), got {got}")
-    B = robot.shape[0]
+    from .batch import _batch_size
+
+    B = _batch_size(robot, objects)  # robot (B, 8), objects {name: (B, 7)}
     if not isinstance(init, Tensor) or init.shape != (B, len(slots), 4):
         got = tuple(init.shape) if isinstance(init, Tensor) else type(init).__name__
         raise ValueError(f"init: expected shape ({B}, {len(slots)}, 4) = (scenes, free slots, x-y-z-yaw), got {got}")
     if not bool(torch.isfinite(init).all()):
         raise ValueError("init: contains NaN or inf")
-    for name, pose in objects.items():
-        if not isinstance(pose, Tensor) or pose.shape != (B, 7):
-            got = tuple(pose.shape) if isinstance(pose, Tensor) else type(pose).__name__
-            raise ValueError(f"objects[{name!r}]: expected a tensor of shape ({B}, 7) (one pose per scene, "
-                             f"as robot), got {got}")
 
 
 def optimize_free_parameters(
