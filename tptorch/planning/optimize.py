@@ -540,8 +540,11 @@ def _nelder_mead(objective, init, scale, low, high, max_evals, tol, searched):
                        for d, a, c in zip(dims, lo, hi)]
                 lo_c = np.array([-np.inf if a is None else a for a, _ in box])
                 hi_c = np.array([np.inf if c is None else c for _, c in box])
-                # Initial simplex: one demonstrated standard deviation along each coordinate.
-                simplex = np.vstack([x0] + [x0 + np.eye(k)[i] for i in range(k)])
+                # Initial simplex: one demonstrated standard deviation along each coordinate (down
+                # where the start is on its upper bound: a vertex clipped back onto the start would
+                # leave the simplex flat along that coordinate, which Nelder–Mead never leaves).
+                step = np.where(np.minimum(x0 + 1.0, hi_c) > x0, 1.0, -1.0)
+                simplex = np.vstack([x0] + [x0 + step[i] * np.eye(k)[i] for i in range(k)])
                 simplex = np.clip(simplex, lo_c, hi_c)
                 res = minimize(f, x0, method="Nelder-Mead", bounds=box,
                                options={"maxfev": max(1, max_evals // max(1, len(stages[s]))), "xatol": tol, "fatol": tol,
