@@ -39,7 +39,8 @@ TESTS=${MUTATION_TESTS:-"tests/test_manifolds.py tests/test_gaussian.py tests/te
     tests/test_rn_frames_gmr.py tests/test_lasa.py tests/test_models_sklearn.py tests/test_planning_batch.py
     tests/test_product_convergence.py tests/test_hsmm_kernels.py tests/test_decision_rule.py tests/test_api.py
     tests/test_backends.py tests/test_nelder_mead.py tests/test_mutants_core.py tests/test_em_kernels.py
-    tests/test_reference_floor.py tests/test_default_dtype.py"}
+    tests/test_reference_floor.py tests/test_default_dtype.py tests/test_mutants_numerics.py tests/test_mutants_planning.py
+    tests/test_mutants_models.py"}
 NICE=${MUTATION_NICE:-19}
 # test paths that do not exist (yet) are left out: pytest would refuse the whole selection
 EXISTING=""

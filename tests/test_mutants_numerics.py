@@ -320,3 +320,26 @@ def test_prediction_passes_product_iterations_to_the_effect_models():
         want = skill.effect.world(name, frames, product_iterations=1).mean
         torch.testing.assert_close(objects_one[name], want, rtol=0, atol=1e-14)
         assert float((objects_one[name] - objects_conv[name]).abs().max()) > 1e-9
+
+
+def test_continuation_reports_principal_fixed_points_as_principal(monkeypatch):
+    """Entries where Newton from the second factor's mean fails within ``max_iter`` (the first
+    factor is 100× more precise, the orientations 2.3–2.7 rad apart) and the continued equation,
+    from the first factor's mean, finds the fixed point: every residual angle is below π there
+    (about 0.02 and 2.5 rad), so each is a principal fixed point (status 4), not one beyond a cut
+    locus (5) — judged per entry, not over the batch."""
+    from tptorch.manifolds import rotvec_to_quat
+    from tptorch.manifolds.quaternion import quat_multiply
+
+    monkeypatch.setattr(gaussian, "CONTINUATION_DAMPING", (1.0,))
+    n = 3
+    q0 = torch.tensor([[1.0, 0, 0, 0]] * n)
+    q1 = quat_multiply(rotvec_to_quat(torch.tensor([[0.0, 0, 1]]) * torch.tensor([[2.3], [2.5], [2.7]])), q0)
+    ms = torch.stack([torch.cat([torch.zeros(n, 3), q0, torch.zeros(n, 1)], -1),
+                      torch.cat([torch.full((n, 3), 0.1), q1, torch.zeros(n, 1)], -1)])
+    Ps = torch.stack([100 * torch.eye(7).expand(n, 7, 7), torch.eye(7).expand(n, 7, 7)])
+    mu, status = gaussian._continuation(ROBOT, ms, Ps, 1e-10, 2, 60)
+    assert status.tolist() == [4, 4, 4]
+    assert float(gaussian._fixed_point_residual(ROBOT, ms, Ps, mu).max()) < 1e-12
+    angles = ROBOT.log(mu.expand_as(ms), ms)[..., 3:6].norm(dim=-1)
+    assert float(angles.max()) < math.pi
