@@ -15,6 +15,7 @@ caller and name the manifold, options passed on), and cross-validation recompute
 from __future__ import annotations
 
 import math
+import os
 import warnings
 
 import numpy as np
@@ -30,6 +31,10 @@ from tptorch.settings import NUMERICS, NumericalWarning
 from test_product_convergence import _coupled, _far_apart
 
 G = torch.Generator
+# mutmut (scripts/mutation.sh) wraps every function in a trampoline, one more stack frame between
+# the caller and the library: a warning's stacklevel then points inside the library by design, so
+# where a warning points is checked only outside mutmut's runs.
+_POINTS_AT_CALLER = "MUTANT_UNDER_TEST" not in os.environ
 
 
 def _both_paths(a, b, monkeypatch, **kw):
@@ -114,7 +119,9 @@ def test_unconverged_entries_get_the_first_mean_and_are_counted_per_call(monkeyp
         assert int(bad.sum()) == once
         assert torch.equal(p.mean[bad], a.mean[bad])
         ours = [w for w in caught if issubclass(w.category, NumericalWarning)]
-        assert len(ours) == 1 and ours[0].filename == __file__, (path, [(w.filename, w.lineno) for w in ours])
+        assert len(ours) == 1
+        if _POINTS_AT_CALLER:
+            assert ours[0].filename == __file__, (path, ours[0].filename)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NumericalWarning)
             product(a, b, max_iter=1)
@@ -131,7 +138,8 @@ def test_cut_locus_warning_names_the_manifold_and_points_at_the_caller(monkeypat
         beyond = [w for w in caught if "cut locus" in str(w.message)]
         assert len(beyond) == 1
         assert str(beyond[0].message).startswith(f"Gaussian product on {ROBOT}: ")
-        assert beyond[0].filename == __file__
+        if _POINTS_AT_CALLER:
+            assert beyond[0].filename == __file__
 
 
 def test_the_fixed_point_fallback_follows_its_give_up_rule():
