@@ -401,7 +401,9 @@ cpu=$(tail -1 times.txt | awk '{for (i = 1; i <= 2; i++) {split($i, a, /[ms]/); 
     # every survivor and every mutant no selected test reaches, with its diff.
     EQUIVALENT_FILE="$ROOT/scripts/mutation-equivalent.txt" "$PY" - <<'PYEOF'
 import collections, glob, json, os
-names = {0: "survived", 1: "killed", 3: "killed", 33: "no tests", 5: "no tests", None: "not checked",
+# a test process that crashes (SIGABRT -6, SIGSEGV -11: e.g. a compiled kernel writing past a buffer the
+# mutant made too small) fails its tests: killed
+names = {0: "survived", 1: "killed", 3: "killed", -6: "killed", -11: "killed", 33: "no tests", 5: "no tests", None: "not checked",
          36: "timeout", 24: "timeout", -24: "timeout", 152: "timeout", 255: "timeout"}
 result, per_file = {}, collections.defaultdict(collections.Counter)
 for f in sorted(glob.glob("mutants/**/*.py.meta", recursive=True)):

@@ -297,7 +297,8 @@ def test_nelder_mead_bounds_yaw_unless_its_range_is_a_full_turn(monkeypatch):
     over 1 rad (more than 2/π, less than a turn) yaw is bounded by its range."""
     skills, robot, objects, init = _place_pick(1)
     init = torch.tensor([0.5, 0.0, 0.01, 0.0]).expand(1, 1, 4).clone()
-    for yaw_low, yaw_high, bounded in ((-math.pi, math.pi, False), (-0.5, 0.5, True)):
+    for yaw_low, yaw_high, bounded in ((-math.pi, math.pi, False), (-0.5, 0.5, True),
+                                       (-math.pi + 0.25, math.pi - 0.25, True)):  # half a rad short of a turn
         calls = _record_minimize(monkeypatch)
         optimize_free_parameters(skills, robot, objects, [FreeSlot(0, "d")], init, method="nelder-mead", scale=SCALE,
                                  bounds=((0.5, 0.0, 0.01, yaw_low), (0.5, 0.0, 0.01, yaw_high)), nm_max_evaluations=30)
@@ -527,3 +528,136 @@ def test_shared_candidates_use_the_seed():
     d = plan_task(task, skills, robot, objects, generator=torch.Generator().manual_seed(5), **options)
     assert torch.equal(a[0], d.candidates[0].free_vectors[0])
     assert not torch.equal(a, b)
+
+
+# ---- sixth session: survivors of the run on the fixed Nelder–Mead -----------------------------
+
+def test_constrain_wraps_yaw_into_the_turn_centred_on_its_bounds():
+    """Yaw bounds [2, 4] (centre 3): −3 rad is the heading 2π − 3 = 3.283 inside them; 4.5 lies in
+    the turn [3 − π, 3 + π) and is clamped to 4; x, y, z are clamped."""
+    from tptorch.planning.optimize import constrain
+
+    low = torch.tensor([0.0, 0.0, 0.0, 2.0], dtype=torch.float64)
+    high = torch.tensor([1.0, 1.0, 1.0, 4.0], dtype=torch.float64)
+    v = torch.tensor([[1.5, -0.2, 0.5, -3.0], [0.5, 0.5, 0.5, 4.5]], dtype=torch.float64)
+    out = constrain(v, low, high)
+    torch.testing.assert_close(out, torch.tensor([[1.0, 0.0, 0.5, 2 * math.pi - 3.0], [0.5, 0.5, 0.5, 4.0]],
+                                                 dtype=torch.float64), rtol=0, atol=1e-12)
+
+
+def test_searched_coordinates_probe_interior_points_upwards():
+    """A projection under which x moves only inside a narrow band of its range: [70 %, 85 %] (seen
+    by the probe at 77 %) or [50 %, 52 %] (seen only by a small step up from the probe at 50 %)."""
+    span = HIGH - LOW
+
+    def band(lo_frac, hi_frac):
+        def project(v):
+            x = torch.clamp(v[..., :1], min=float(LOW[0] + lo_frac * span[0]), max=float(LOW[0] + hi_frac * span[0]))
+            return torch.cat([x, v[..., 1:]], -1)
+        return project
+
+    for lo_frac, hi_frac in ((0.7, 0.85), (0.5, 0.52)):
+        assert searched_coordinates(LOW, HIGH, 1, band(lo_frac, hi_frac)).tolist() == [[True] * 4], (lo_frac, hi_frac)
+    assert searched_coordinates(LOW, HIGH, 1, band(0.9, 0.95)).tolist() == [[False, True, True, True]]
+
+
+class _Shift:
+    """Toy skill without free parameters that moves o by dx and is always confident (c = 10)."""
+
+    def __init__(self, dx):
+        self.spec = Place([0.0, 0.0], 0.0).spec.__class__("shift", ("o",))
+        self.name, self.dx = "shift", dx
+        self.precondition = Place([0.0, 0.0], 0.0).precondition
+
+    def confidence(self, robot, objects, free, product_iterations=None, return_terms=False, validate=True):
+        from test_planning import ConfidenceTerms
+
+        c = torch.full((robot.shape[0],), 10.0, dtype=robot.dtype)
+        return ConfidenceTerms(c, c, {}) if return_terms else c
+
+    def predict(self, robot, objects, free, product_iterations=None, validate=True):
+        out = dict(objects)
+        o = objects["o"].clone()
+        o[:, 0] += self.dx
+        out["o"] = o
+        return robot, out
+
+
+class _PlaceNear(Place):
+    """Place whose optimum is 5 cm beyond o in x: its confidence depends on the state it starts in."""
+
+    def confidence(self, robot, objects, free, product_iterations=None, return_terms=False, validate=True):
+        from tptorch.planning.free_parameters import vector_from_pose
+        from test_planning import ConfidenceTerms
+
+        v = vector_from_pose(free["d"])
+        target = objects["o"][:, :2] + torch.tensor([0.05, 0.0], dtype=robot.dtype)
+        c = self.c0 - ((v[:, :2] - target) ** 2).sum(-1) / (2 * self.sigma ** 2)
+        return ConfidenceTerms(c, c, {}) if return_terms else c
+
+
+def test_the_free_skill_sees_the_state_after_the_whole_prefix():
+    """Two shifts of o (+3 cm each) before the free skill: the optimised confidence is the full
+    sequence's at the returned destination, and the destination is 5 cm beyond o's shifted x."""
+    skills = [_Shift(0.03), _Shift(0.03), _PlaceNear([0.0, 0.0], 0.0, c0=5.0)]
+    robot, objects = _scene(2, torch.Generator().manual_seed(0))
+    init = torch.cat([objects["o"][:, :3], torch.zeros(2, 1)], -1)[:, None].clone()
+    res = optimize_free_parameters(skills, robot, objects, [FreeSlot(2, "d")], init, scale=SCALE)
+    full = evaluate_sequence(skills, robot, objects, [{}, {}, {"d": res.poses[:, 0]}])
+    torch.testing.assert_close(res.confidence, full.confidence, rtol=0, atol=1e-12)
+    torch.testing.assert_close(res.vectors[:, 0, 0], objects["o"][:, 0] + 0.11, rtol=0, atol=5e-3)
+
+
+def test_gradient_defaults_are_eight_starts_of_forty_steps():
+    skills, robot, objects, init = _place_pick(2)
+    res = optimize_free_parameters(skills, robot, objects, [FreeSlot(0, "d")], init, method="gradient", scale=SCALE)
+    assert res.evaluations == 2 * 8 * 40
+
+
+def test_a_zero_scale_is_refused_with_the_field_named():
+    skills, robot, objects, init = _place_pick(1)
+    with pytest.raises(ValueError, match="scale: every coordinate's scale must be positive"):
+        optimize_free_parameters(skills, robot, objects, [FreeSlot(0, "d")], init,
+                                 scale=torch.tensor([0.05, 0.05, 0.0, 0.3], dtype=torch.float64))
+
+
+def test_bound_tolerance_stops_scenes_at_the_bound():
+    """A fixed first skill (c = 0) bounds c_a by 0. With ``bound_tolerance=0`` a start whose free
+    skill is so confident (c = 40) that c_a equals the bound to the last bit searches not at all;
+    a start far from the free skill's optimum (c ≈ −0.5) stops in the first generation that comes
+    within 1e-6 of the bound, before the six generations of 32 candidates are spent."""
+    fixed = Fixed(0.0)
+    place = Place([0.40, 0.20], 0.0, c0=40.0)
+    robot, objects = _scene(1, torch.Generator().manual_seed(0))
+    at_optimum = torch.tensor([0.40, 0.20, 0.01, 0.0], dtype=torch.float64).expand(1, 1, 4).clone()
+    res = optimize_free_parameters([fixed, place], robot, objects, [FreeSlot(1, "d")], at_optimum, scale=SCALE,
+                                   bound_tolerance=0.0)
+    assert res.evaluations == 0 and float(res.confidence[0]) == 0.0
+    far = torch.tensor([0.40, 0.20 - 0.45, 0.01, 0.0], dtype=torch.float64).expand(1, 1, 4).clone()
+    res = optimize_free_parameters([fixed, place], robot, objects, [FreeSlot(1, "d")], far, scale=SCALE,
+                                   bound_tolerance=1e-6)
+    assert float(res.initial_confidence[0]) < -0.1
+    assert float(res.confidence[0]) >= -1e-6
+    assert 0 < res.evaluations < 6 * 32
+
+
+def test_robust_refinement_starts_with_one_demonstrated_spread():
+    """The refinement's first generation samples around v* with one scale (its documented default
+    spread): the candidates' spread per coordinate is about ``scale``, not twice it."""
+    seen = []
+
+    class Recorder:
+        def select(self, index):
+            return self
+
+        def terms(self, v, product_iterations=None):
+            seen.append(v.clone())
+            c = -(v ** 2).sum((-1, -2))
+            return c, c[:, None]
+
+    v_star = torch.tensor([[[0.5, 0.0, 0.1, 0.0]]], dtype=torch.float64)
+    robust_refinement(Recorder(), v_star, torch.zeros(1, dtype=torch.float64), 1.0, SCALE.expand(1, 4), LOW, HIGH,
+                      population=200, generations=1)
+    first = seen[0].reshape(-1, 4)[1:]  # the first candidate is v* itself
+    ratio = (first - v_star.reshape(4)).std(0) / SCALE
+    assert bool(((ratio > 0.8) & (ratio < 1.25))[[0, 1, 3]].all()), ratio  # z is clamped at 0 on one side
