@@ -437,7 +437,7 @@ if eq:
           f" ({count['survived'] - len(eq)} non-equivalent survivors, {count['no tests']} without tests)")
 if stale:
     print(f"listed as equivalent but killed (remove from the list): {' '.join(stale)}")
-open("mutants-to-show.txt", "w").write("\n".join(k for k, v in result.items() if v in ("survived", "no tests") and k not in eq))
+open("mutants-to-show.txt", "w").write("".join(k + "\n" for k, v in result.items() if v in ("survived", "no tests") and k not in eq))
 PYEOF
     echo
     echo "== surviving mutants (not listed as equivalent) and mutants without tests (with diffs) =="
