@@ -237,8 +237,7 @@ class Skill(torch.nn.Module):
     """A learned skill (buffers only). Build with :meth:`fit` or :meth:`load`.
 
     ``dtype`` is that of the mixture, condition and effect models (``fit`` takes the
-    demonstrations' dtype); the HSMM dynamics (transitions, durations) stay float64 whatever it is,
-    as the recursions over hundreds of steps need."""
+    demonstrations' dtype); the HSMM dynamics (transitions, durations) are float64 whatever it is."""
 
     def __init__(self, spec: SkillSpec, n_components: int, *, dtype=torch.float64):
         super().__init__()
