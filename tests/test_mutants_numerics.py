@@ -28,25 +28,13 @@ from tptorch.gaussian import PRODUCT_STATS, Gaussian, product
 from tptorch.manifolds import ROBOT, Euclidean, UnitQuaternion
 from tptorch.manifolds.product import Product
 from tptorch.settings import NUMERICS, NumericalWarning
-from test_product_convergence import _coupled, _far_apart
+from test_product_convergence import _both_paths, _coupled, _far_apart
 
 G = torch.Generator
 # mutmut (scripts/mutation.sh) wraps every function in a trampoline, one more stack frame between
 # the caller and the library: a warning's stacklevel then points inside the library by design, so
 # where a warning points is checked only outside mutmut's runs.
 _POINTS_AT_CALLER = "MUTANT_UNDER_TEST" not in os.environ
-
-
-def _both_paths(a, b, monkeypatch, **kw):
-    """product(a, b, **kw) on the compiled and the torch path → {path: (Gaussian, stats)}."""
-    out = {}
-    for path in ("compiled", "torch"):
-        monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
-        PRODUCT_STATS.reset()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumericalWarning)
-            out[path] = (product(a, b, **kw), PRODUCT_STATS.as_dict())
-    return out
 
 
 def _assert_same_steps(out, mean_atol=2e-14, prec_rtol=1e-10):
@@ -64,7 +52,7 @@ def test_product_paths_take_the_same_steps(workload, monkeypatch):
     """near: factors 0.2-1.9 rad apart (the tangent-space start, then Newton; no fallback);
     coupled: correlated factors (fallback, continuation, entries beyond the cut locus);
     far: 1.5-3.1 rad apart (Newton stalls: the damped fixed-point fallback, and its give-up rule).
-    Unmutated, the means agree to 3.5e-15 here."""
+    Unmutated, the means agree to 3.2e-15 at most here."""
     if workload == "near":
         a, b = _far_apart(300, G().manual_seed(2), low=0.2, high=1.9)
     elif workload == "coupled":
@@ -334,15 +322,17 @@ def test_continuation_reports_principal_fixed_points_as_principal(monkeypatch):
     """Entries where Newton from the second factor's mean fails within ``max_iter`` (the first
     factor is 100× more precise, the orientations 2.3–2.7 rad apart) and the continued equation,
     from the first factor's mean, finds the fixed point: every residual angle is below π there
-    (about 0.02 and 2.5 rad), so each is a principal fixed point (status 4), not one beyond a cut
-    locus (5) — judged per entry, not over the batch."""
+    (rotations about one axis, isotropic precisions: the product's angle is the precision-weighted
+    mean, so the residuals are θ/101 and 100θ/101 of each pair's angle θ), so each is a principal
+    fixed point (status 4), not one beyond a cut locus (5) — judged per entry, not over the batch."""
     from tptorch.manifolds import rotvec_to_quat
     from tptorch.manifolds.quaternion import quat_multiply
 
     monkeypatch.setattr(gaussian, "CONTINUATION_DAMPING", (1.0,))
     n = 3
     q0 = torch.tensor([[1.0, 0, 0, 0]] * n)
-    q1 = quat_multiply(rotvec_to_quat(torch.tensor([[0.0, 0, 1]]) * torch.tensor([[2.3], [2.5], [2.7]])), q0)
+    theta = torch.tensor([2.3, 2.5, 2.7])
+    q1 = quat_multiply(rotvec_to_quat(torch.tensor([[0.0, 0, 1]]) * theta[:, None]), q0)
     ms = torch.stack([torch.cat([torch.zeros(n, 3), q0, torch.zeros(n, 1)], -1),
                       torch.cat([torch.full((n, 3), 0.1), q1, torch.zeros(n, 1)], -1)])
     Ps = torch.stack([100 * torch.eye(7).expand(n, 7, 7), torch.eye(7).expand(n, 7, 7)])
@@ -350,4 +340,4 @@ def test_continuation_reports_principal_fixed_points_as_principal(monkeypatch):
     assert status.tolist() == [4, 4, 4]
     assert float(gaussian._fixed_point_residual(ROBOT, ms, Ps, mu).max()) < 1e-12
     angles = ROBOT.log(mu.expand_as(ms), ms)[..., 3:6].norm(dim=-1)
-    assert float(angles.max()) < math.pi
+    torch.testing.assert_close(angles, torch.stack([theta / 101, 100 * theta / 101]), rtol=0, atol=1e-9)

@@ -24,7 +24,7 @@ from tptorch.planning.optimize import (
     DEFAULT_BOUNDS, nelder_mead_stages, robust_refinement, searched_coordinates, sequence_objective,
 )
 from test_decision_rule import Fixed  # noqa: E402  (toy skills)
-from test_planning import Pick, Place, _scene  # noqa: E402
+from test_planning import Pick, Place, _NoPrecondition, _Spec, _scene  # noqa: E402
 
 LOW = torch.tensor(DEFAULT_BOUNDS[0], dtype=torch.float64)
 HIGH = torch.tensor(DEFAULT_BOUNDS[1], dtype=torch.float64)
@@ -565,9 +565,9 @@ class _Shift:
     """Toy skill without free parameters that moves o by dx and is always confident (c = 10)."""
 
     def __init__(self, dx):
-        self.spec = Place([0.0, 0.0], 0.0).spec.__class__("shift", ("o",))
+        self.spec = _Spec("shift", ("o",))
         self.name, self.dx = "shift", dx
-        self.precondition = Place([0.0, 0.0], 0.0).precondition
+        self.precondition = _NoPrecondition()
 
     def confidence(self, robot, objects, free, product_iterations=None, return_terms=False, validate=True):
         from test_planning import ConfidenceTerms

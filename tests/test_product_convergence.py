@@ -77,13 +77,21 @@ def test_far_apart_factors_converge_to_the_plain_fixed_point(path, monkeypatch):
     assert float(M.dist(p.mean[stalled], reference[stalled]).max()) < 1e-9
 
 
-def test_fallback_entries_equal_on_both_paths(monkeypatch):
-    a, b = _far_apart(400, torch.Generator().manual_seed(0))
+def _both_paths(a, b, monkeypatch, **kw):
+    """product(a, b, **kw) on the compiled and the torch path → {path: (Gaussian, stats)}."""
     out = {}
     for path in ("compiled", "torch"):
         monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
         PRODUCT_STATS.reset()
-        out[path] = (product(a, b), PRODUCT_STATS.as_dict())
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            out[path] = (product(a, b, **kw), PRODUCT_STATS.as_dict())
+    return out
+
+
+def test_fallback_entries_equal_on_both_paths(monkeypatch):
+    a, b = _far_apart(400, torch.Generator().manual_seed(0))
+    out = _both_paths(a, b, monkeypatch)
     assert out["compiled"][1] == out["torch"][1]
     assert float(M.dist(out["compiled"][0].mean, out["torch"][0].mean).max()) < 1e-10
     torch.testing.assert_close(out["compiled"][0].precision, out["torch"][0].precision, rtol=1e-9, atol=1e-9)
@@ -166,13 +174,7 @@ def test_continued_entries_equal_on_both_paths(monkeypatch):
     """The continuation (and its damped retries) runs the same steps in the compiled kernel and in
     batched torch: same statuses, means and precisions entry by entry."""
     a, b = _coupled(600, torch.Generator().manual_seed(4))
-    out = {}
-    for path in ("compiled", "torch"):
-        monkeypatch.setattr(NUMERICS, "compiled_kernels", path == "compiled")
-        PRODUCT_STATS.reset()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumericalWarning)
-            out[path] = (product(a, b), PRODUCT_STATS.as_dict())
+    out = _both_paths(a, b, monkeypatch)
     assert out["compiled"][1] == out["torch"][1] and out["torch"][1]["beyond_cut_locus"] >= 1
     fast, ref = out["compiled"][0], out["torch"][0]
     # The same quaternion sign too: on the continued branch the sign carries the branch.
