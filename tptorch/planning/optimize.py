@@ -543,7 +543,7 @@ def _nelder_mead(objective, init, scale, low, high, max_evals, tol, searched):
                 # Initial simplex: one demonstrated standard deviation along each coordinate (down
                 # where the start is on its upper bound: a vertex clipped back onto the start would
                 # leave the simplex flat along that coordinate, which Nelder–Mead never leaves).
-                step = np.where(hi_c > x0, 1.0, -1.0)
+                step = np.where(np.minimum(x0 + 1.0, hi_c) > x0, 1.0, -1.0)
                 simplex = np.vstack([x0] + [x0 + step[i] * np.eye(k)[i] for i in range(k)])
                 simplex = np.clip(simplex, lo_c, hi_c)
                 res = minimize(f, x0, method="Nelder-Mead", bounds=box,
