@@ -11,7 +11,8 @@ and the platform, and optimises translate's destination d of both tasks' alterna
 and reports the mean optimum of both on the *same* scenes. Then times the Fig. 3 heatmaps for
 both tasks on a ``--grid``² mesh.
 
-Batch queries (task 2, random box poses on the table and the platform):
+Batch queries (task 2, the validation sweep's held-out box poses on the table and the platform,
+which plan.py accepts as physically possible):
 
 - ``scenes_10k_s``, ``peak_rss_mb``: ``plan.py --scenes FILE --jsonl`` on ``--stream-scenes``
   scenes (default 10,000) in a subprocess: wall time, the subprocess's peak resident memory, and
@@ -59,20 +60,14 @@ def _skills(path):
             for n in names}
 
 
-def _random_poses(config, n, seed):
-    from tptorch.experiments.scenes import box_pose
-
-    g = torch.Generator().manual_seed(seed)
-    on_platform = torch.rand(n, generator=g) < 0.3
-    x = torch.where(on_platform, 0.28 + 0.14 * torch.rand(n, generator=g), 0.35 + 0.25 * torch.rand(n, generator=g))
-    y = torch.where(on_platform, 0.21 + 0.2 * torch.rand(n, generator=g), -0.15 + 0.3 * torch.rand(n, generator=g))
-    return box_pose(config, x, y, (torch.rand(n, generator=g) - 0.5))
-
-
 def _stream(args, config, skills) -> dict:
-    """plan.py --scenes FILE --jsonl in a subprocess: wall time, first line, peak RSS."""
+    """plan.py --scenes FILE --jsonl in a subprocess: wall time, first line, peak RSS. The scenes:
+    the validation sweep's held-out box poses, which plan.py accepts as physically possible
+    (uniform draws over the sweep area put some boxes inside b2)."""
+    from tptorch.experiments.validate import random_poses
+
     n = args.stream_scenes
-    poses = _random_poses(config, n, args.seed + 2)
+    poses = random_poses(config, n, args.seed + 2)
     with tempfile.TemporaryDirectory() as tmp:
         skills_dir = args.skills
         if not skills_dir:
@@ -148,13 +143,14 @@ def _confidence_only(args, config, skills) -> dict:
     """fixed_confidences on --confidence-scenes scenes against the scene-by-scene evaluation."""
     from tptorch.experiments import paper
     from tptorch.experiments.scenes import planning_scene
+    from tptorch.experiments.validate import random_poses
     from tptorch.planning import evaluate_sequence, load_task
     from tptorch.planning.batch import fixed_confidences
     from tptorch.planning.decision import _slots, rough_estimate
     from tptorch.planning.free_parameters import pose_from_vector
 
     task = load_task(paper.TASK_FILES["task2"])
-    cposes = _random_poses(config, args.confidence_scenes, args.seed + 1)
+    cposes = random_poses(config, args.confidence_scenes, args.seed + 1)
     robot, objects = planning_scene(config, cposes)
     fixed_confidences(task, skills, robot[:64], {k: v[:64] for k, v in objects.items()})  # warm-up
     t, c = time.perf_counter(), time.process_time()

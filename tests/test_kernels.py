@@ -210,3 +210,37 @@ def test_products_constant_across_the_first_batch_dimension(gen):
     q = product(Gaussian(ROBOT, moved, None, precision=scenes[0].precision, validate=False), scenes[1])
     assert torch.equal(q.mean[:-1], p.mean[:-1]) and torch.equal(q.precision[:-1], p.precision[:-1])
     assert float(ROBOT.dist(q.mean[-1], p.mean[-1]).min()) > 1e-3
+
+
+@pytest.mark.parametrize("manifold", [ROBOT, POSE], ids=["robot", "pose"])
+def test_tuple_and_array_layouts_give_the_same_products(manifold, gen):
+    """With the layout as tuples (``newton_product``'s default: loops of compile-time length) the
+    kernel is compiled per number of flat coordinates; with arrays once for all. Both run the same
+    operations in the same order: the same means, precisions, factors and statuses to the bit,
+    also on entries that need the fallbacks (uniformly random orientations, 3 factors)."""
+    import math
+
+    import numpy as np
+
+    from tptorch.gaussian import CONTINUATION_DAMPING, TANGENT_START_ANGLE
+
+    n, F = 300, 3
+    gs = [Gaussian(manifold, _points(manifold, n, gen, 0.3), random_spd(n, manifold.dim, gen, 0.05))
+          for _ in range(F)]
+    means = torch.stack([g.mean for g in gs]).numpy()
+    precisions = torch.stack([g.precision for g in gs]).numpy()
+    qa, qt, flat_a, flat_t = manifold.kernel_layout[:4]
+    perm, fa = _kernels._product_layout(qt, flat_a, flat_t)
+    assert isinstance(perm, tuple) and isinstance(fa, tuple)
+    results = []
+    for layout in ((perm, fa), (np.asarray(perm, dtype=np.int64), np.asarray(fa, dtype=np.int64))):
+        out = (np.empty((n, manifold.ambient_dim)), np.empty((n, manifold.dim, manifold.dim)),
+               np.empty((n, manifold.dim, manifold.dim)), np.empty(n, dtype=np.int64))
+        _kernels._newton_product_serial(means, precisions, qa, *layout, 1e-10, 50, -1, 1000,
+                                        np.asarray(CONTINUATION_DAMPING), math.cos(0.5 * TANGENT_START_ANGLE), 1,
+                                        *out)
+        results.append(out)
+    assert set(results[0][3].tolist()) - {0}, "no entry took a fallback: the test covers only Newton's path"
+    for a, b in zip(*results):
+        np.testing.assert_array_equal(a, b)
+

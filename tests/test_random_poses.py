@@ -71,3 +71,13 @@ def test_hand_clear_of_b1_and_the_post(config):
     # across the box, reaches the post at heading 0 (to y = -0.309) and not at heading pi/2.
     assert not bool(hand_clear(config, 0.36, -0.20, 0.0))
     assert bool(hand_clear(config, 0.36, -0.20, 1.5708))
+
+
+def test_random_poses_pass_the_physical_check_plan_py_applies(config):
+    """benchmarks/plan.py streams these poses through plan.py, which refuses physically impossible
+    scenes (uniform draws over the sweep area put boxes inside b2: 'o' penetrates b2 in scene 7 of
+    400 with seed 2)."""
+    from tptorch.experiments.scenes import main_object, scene_violations
+
+    poses = random_poses(config, 400, seed=2)
+    assert scene_violations(config, {main_object(config): poses}) == []

@@ -292,12 +292,29 @@ def _cholesky_solve(L, b, off, nf):
         b[off + i] = s / L[i, i]
 
 
+@_jit_inline
+def _flat_inverse(F, nf, Pl, L, b, Mff):
+    """``Mff`` = (Σ_p Λ_p[f, f])⁻¹ by its Cholesky factor (in ``L``) solved for the unit vectors
+    (``b`` scratch of length ≥ nf): every step's flat solves are then products with it, without
+    the Cholesky solve's chain of divisions. Returns False unless positive definite."""
+    if not _flat_cholesky(F, nf, Pl, L):
+        return False
+    for j in range(nf):
+        for i in range(nf):
+            b[i] = 1.0 if i == j else 0.0
+        _cholesky_solve(L, b, 0, nf)
+        for i in range(nf):
+            Mff[i, j] = b[i]
+    return True
+
+
 @_jit_no_nrt
-def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3, H, G, step):
+def _step(F, flat, mq, mf, Pl, Mff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3, H, G, step):
     """One step at μ = (``muq``, ``muf``) into ``step``, in the entry's permuted tangent order
-    (S^3 rotation vector first, then the flat coordinates; ``Pl (F, D, D)`` the precisions in that
-    order, ``mq (F, 4)`` / ``mf (F, nf)`` the factors' quaternions and flat coordinates, ``Lff``
-    the Cholesky factor of the flat block Σ_p Λ_p[f, f] from :func:`_flat_cholesky`).
+    (S^3 rotation vector first, then the flat coordinates; ``flat`` the flat coordinates' indices,
+    of which only the length is read, see :func:`_product_layout`; ``Pl (F, D, D)`` the precisions
+    in that order, ``mq (F, 4)`` / ``mf (F, nf)`` the factors' quaternions and flat coordinates,
+    ``Mff`` the inverse of the flat block Σ_p Λ_p[f, f] from :func:`_flat_inverse`).
 
     ``newton``: Newton's step for G(μ) = Σ_p T_p Λ_p r_p = 0, r_p = log(m_p, μ). T_p is the
     rotation by r_p / 2 and dr_p/dδ = J_l(r_p)⁻¹ (δ a world-frame perturbation μ → Exp(δ) μ); the
@@ -306,9 +323,10 @@ def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3
     Otherwise the plain fixed-point step −H₀⁻¹ G(μ), H₀ = Σ_p T_p Λ_p T_pᵀ (no trust region: a
     first step beyond π/2 is what lets that iteration leave two far-apart factors' midpoint
     region). ``signs`` picks each factor's log (:func:`_log_transport`). The linear system is
-    solved by its Schur complement on the rotation block (the flat block's Cholesky factor is
-    fixed). Returns the step's largest entry, or inf when the system is singular or the step not
+    solved by its Schur complement on the rotation block (the flat block's inverse is fixed).
+    Returns the step's largest entry, or inf when the system is singular or the step not
     finite. ``H`` holds the S^3 rows (3, D) and, from row 3, the flat rows' S^3 columns."""
+    nf = len(flat)
     D = 3 + nf
     for i in range(D):
         G[i] = 0.0
@@ -368,15 +386,19 @@ def _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, newton, r, w, R, Jinv, Jh, M3
                     H[i, j] += M3[i, 0] * R[j, 0] + M3[i, 1] * R[j, 1] + M3[i, 2] * R[j, 2]
     # [H_oo H_of; H_fo H_ff] step = −G: with y = H_ff⁻¹ (−G_f) and X = H_ff⁻¹ H_fo,
     # (H_oo − H_of X) step_o = −G_o − H_of y and step_f = y − X step_o.
-    for k in range(3, D):
-        step[k] = -G[k]
-    _cholesky_solve(Lff, step, 3, nf)
+    for i in range(nf):
+        s = 0.0
+        for k in range(nf):
+            s -= Mff[i, k] * G[3 + k]
+        step[3 + i] = s
     for j in range(3):  # X's columns, in place of H_fo's
         for k in range(nf):
             r[3 + k] = H[3 + k, j]
-        _cholesky_solve(Lff, r, 3, nf)
-        for k in range(nf):
-            H[3 + k, j] = r[3 + k]
+        for i in range(nf):
+            s = 0.0
+            for k in range(nf):
+                s += Mff[i, k] * r[3 + k]
+            H[3 + i, j] = s
     for i in range(3):
         b = -G[i]
         for k in range(3, D):
@@ -432,18 +454,19 @@ def _exp_inplace(muq, muf, step, scale, nf):
 
 
 @_jit_no_nrt
-def _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
+def _newton_loop(F, flat, mq, mf, Pl, Mff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
                  damping, max_iter, steps, patience):
-    """Newton's iteration on μ in place. Undamped (``damping`` = 1): at most ``max_iter``
-    steps; converged (that step taken) once the step is below ``threshold``; gives up after four
-    steps that do not halve the best step. Damped: steps scaled by ``damping``, at most ``steps``;
-    converged (the full step taken) once it is below ``tol``; gives up when the step has not
-    halved within ``patience`` steps. Returns whether it converged."""
+    """Newton's iteration on μ in place (``flat`` as in :func:`_step`). Undamped (``damping`` = 1):
+    at most ``max_iter`` steps; converged (that step taken) once the step is below ``threshold``;
+    gives up after four steps that do not halve the best step. Damped: steps scaled by
+    ``damping``, at most ``steps``; converged (the full step taken) once it is below ``tol``; gives
+    up when the step has not halved within ``patience`` steps. Returns whether it converged."""
+    nf = len(flat)
     best = math.inf
     stalled = 0
     n_steps = max_iter if damping == 1.0 else steps
     for _ in range(n_steps):
-        size = _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, True, r, w, R, Jinv, Jh, M3, H, G, step)
+        size = _step(F, flat, mq, mf, Pl, Mff, muq, muf, signs, True, r, w, R, Jinv, Jh, M3, H, G, step)
         if not math.isfinite(size):
             return False
         if size < (threshold if damping == 1.0 else tol):
@@ -500,21 +523,22 @@ def _start(mq, mf, start, sign, muq, muf, nf):
 
 
 @_jit_no_nrt
-def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations, damping_levels,
+def _product_entry(F, flat, mq, mf, Pl, Mff, tol, max_iter, fixed_iterations, fallback_iterations, damping_levels,
                    r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf, trial_step, signs, start_cos):
-    """One batch entry of :func:`newton_product` (its data loaded in the permuted order); leaves
-    the mean in ``muq``, ``muf`` and the logs to use for the precision in ``signs``; returns its
-    status."""
+    """One batch entry of :func:`newton_product` (its data loaded in the permuted order; ``flat`` as
+    in :func:`_step`); leaves the mean in ``muq``, ``muf`` and the logs to use for the precision in
+    ``signs``; returns its status."""
+    nf = len(flat)
     D = 3 + nf
     threshold = 0.1 * math.sqrt(tol)
     for p in range(F):
         signs[p] = 0.0
     _start(mq, mf, 0, 1.0, muq, muf, nf)
-    if not _flat_cholesky(F, nf, Pl, Lff):
+    if not _flat_inverse(F, nf, Pl, H, r, Mff):
         return 3 if fixed_iterations >= 0 else 2
     if fixed_iterations >= 0:
         for _ in range(fixed_iterations):
-            if not math.isfinite(_step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, True, r, w, R, Jinv, Jh, M3, H, G,
+            if not math.isfinite(_step(F, flat, mq, mf, Pl, Mff, muq, muf, signs, True, r, w, R, Jinv, Jh, M3, H, G,
                                        step)):
                 return 3
             _exp_inplace(muq, muf, step, 1.0, nf)
@@ -523,19 +547,19 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
         # Factors' orientations close: Newton from the tangent-space product at the first mean
         # (one plain fixed-point step: from the first mean itself, Newton's first step
         # overshoots; this saves about two steps). Where it fails, Newton from the first mean.
-        if math.isfinite(_step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)):
+        if math.isfinite(_step(F, flat, mq, mf, Pl, Mff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)):
             _exp_inplace(muq, muf, step, 1.0, nf)
-            if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold,
+            if _newton_loop(F, flat, mq, mf, Pl, Mff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold,
                             tol, 1.0, max_iter, 0, 4):
                 return 0
         _start(mq, mf, 0, 1.0, muq, muf, nf)
-    if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
+    if _newton_loop(F, flat, mq, mf, Pl, Mff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
                     1.0, max_iter, 0, 4):
         return 0
     # Damped fixed-point iteration from the first factor's mean: linear, but it converges where
     # Newton's steps stop shrinking (factors far apart).
     _start(mq, mf, 0, 1.0, muq, muf, nf)
-    size = _step(F, nf, mq, mf, Pl, Lff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)
+    size = _step(F, flat, mq, mf, Pl, Mff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)
     damping = 1.0
     best = size
     since = 0
@@ -550,7 +574,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
         for k in range(nf):
             tf[k] = muf[k]
         _exp_inplace(tq, tf, step, damping, nf)
-        new_size = _step(F, nf, mq, mf, Pl, Lff, tq, tf, signs, False, r, w, R, Jinv, Jh, M3, H, G, trial_step)
+        new_size = _step(F, flat, mq, mf, Pl, Mff, tq, tf, signs, False, r, w, R, Jinv, Jh, M3, H, G, trial_step)
         since += 1
         if new_size < 0.5 * best:
             best = new_size
@@ -586,7 +610,7 @@ def _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fall
                 if mode == 0 and k == 0 and start == 0:
                     continue  # the first attempt above
                 _start(mq, mf, start, 1.0 if mode == 0 else signs[start], muq, muf, nf)
-                if _newton_loop(F, nf, mq, mf, Pl, Lff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step,
+                if _newton_loop(F, flat, mq, mf, Pl, Mff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step,
                                 threshold, tol, damping_levels[k], max_iter, fallback_iterations,
                                 max_iter if mode == 0 else 4 * max_iter):
                     if mode == 0:
@@ -608,8 +632,8 @@ def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_i
                      damping_levels, start_cos, lo, hi, mu_out, lam_out, tril_out, status_out):
     """Entries ``lo:hi`` of :func:`newton_product` (one thread's block; scratch arrays of its own)."""
     F = means.shape[0]
-    D = precisions.shape[-1]
-    nf = D - 3
+    nf = len(flat_a)
+    D = 3 + nf
     r = np.empty(D)
     w = np.empty(D)
     G = np.empty(D)
@@ -629,20 +653,20 @@ def _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_i
     mf = np.empty((F, max(nf, 1)))
     Pl = np.empty((F, D, D))
     Lp = np.empty((D, D))
-    Lff = np.empty((max(nf, 1), max(nf, 1)))
+    Mff = np.empty((max(nf, 1), max(nf, 1)))
     _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
                    damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
-                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff, start_cos)
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Mff, start_cos)
 
 
 @_jit_no_nrt
 def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
                    damping_levels, lo, hi, mu_out, lam_out, tril_out, status_out, r, w, G, step, trial_step, H, R,
-                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Lff, start_cos):
+                   Jinv, Jh, M3, muq, tq, muf, tf, signs, mq, mf, Pl, Lp, Mff, start_cos):
     """The loop of :func:`_product_entries` over its entries (allocates nothing)."""
     F = means.shape[0]
-    D = precisions.shape[-1]
-    nf = D - 3
+    nf = len(flat_a)
+    D = 3 + nf
     for e in range(lo, hi):
         for p in range(F):
             for i in range(4):
@@ -652,7 +676,7 @@ def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_ite
             for i in range(D):
                 for j in range(D):
                     Pl[p, i, j] = precisions[p, e, perm[i], perm[j]]
-        status_out[e] = _product_entry(F, nf, mq, mf, Pl, Lff, tol, max_iter, fixed_iterations, fallback_iterations,
+        status_out[e] = _product_entry(F, flat_a, mq, mf, Pl, Mff, tol, max_iter, fixed_iterations, fallback_iterations,
                                        damping_levels, r, w, R, Jinv, Jh, M3, H, G, step, muq, muf, tq, tf,
                                        trial_step, signs, start_cos)
         for i in range(4):
@@ -699,12 +723,53 @@ def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_ite
 
 
 @_jit_parallel
+def _newton_product_threads(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations,
+                            fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out,
+                            status_out):
+    """:func:`newton_product`'s compiled kernel, with ``perm`` and ``flat_a`` from
+    :func:`_product_layout`: entries in ``chunks`` contiguous blocks on numba threads."""
+    n = means.shape[1]
+    chunks = min(n, max(chunks, 1))
+    for c in numba.prange(chunks):
+        _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
+                         damping_levels, start_cos, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out,
+                         tril_out, status_out)
+    return _count_failed(status_out)
+
+
+@_jit
+def _newton_product_serial(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations,
+                           fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out,
+                           status_out):
+    """:func:`_newton_product_threads` on the calling thread."""
+    _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations,
+                     fallback_iterations, damping_levels, start_cos, 0, means.shape[1], mu_out, lam_out, tril_out,
+                     status_out)
+    return _count_failed(status_out)
+
+
+def _product_layout(qt, flat_a, flat_t):
+    """(perm, flat_a) for the compiled product kernels: the tangent permutation (the S^3 factor's
+    ``qt, qt + 1, qt + 2``, then ``flat_t``) and the flat coordinates' ambient indices, as tuples
+    of ints (their lengths are then part of the kernel's type: every loop over the tangent
+    coordinates has a bound known at compile time, which LLVM unrolls, and the permuted loads'
+    indices are constants: 3.7 against 7.9 µs a product with arrays on benchmarks/gaussians.py's
+    disagreeing frames; one compilation per number of flat coordinates); as int64 arrays without
+    flat coordinates (an empty tuple cannot be indexed in compiled code)."""
+    flat_a = [int(i) for i in flat_a]
+    perm = [int(qt), int(qt) + 1, int(qt) + 2] + [int(i) for i in flat_t]
+    if flat_a:
+        return tuple(perm), tuple(flat_a)
+    return np.asarray(perm, dtype=np.int64), np.asarray(flat_a, dtype=np.int64)
+
+
 def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
                    fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out, status_out):
     """Product of F Gaussians for n batch entries.
 
     means (F, n, A), precisions (F, n, D, D) (float64); qa / qt: ambient / tangent offset of the
-    S^3 factor; flat_a / flat_t (int64): ambient / tangent index of every flat coordinate.
+    S^3 factor; flat_a / flat_t (int64): ambient / tangent index of every flat coordinate
+    (:func:`_product_layout` passes them on to the compiled kernel).
     ``fixed_iterations`` ≥ 0 runs exactly that many Newton steps on every entry; −1 iterates to
     ``tol`` (at most ``max_iter`` steps); an entry where Newton stalls restarts from the first
     factor's mean with the damped fixed-point iteration (at most ``fallback_iterations`` steps; a
@@ -729,36 +794,20 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     (rotation first) so that the inner loops have fixed shapes. Entries run in ``chunks``
     contiguous blocks in parallel (numba threads). Returns the number of entries with status 2.
     """
-    F, n, A = means.shape
-    D = precisions.shape[-1]
-    perm = _permutation(qt, flat_t, D)
-    chunks = min(n, max(chunks, 1))
-    for c in numba.prange(chunks):
-        _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
-                         damping_levels, start_cos, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out,
-                         tril_out, status_out)
-    return _count_failed(status_out)
+    perm, flat = _product_layout(qt, flat_a, flat_t)
+    return _newton_product_threads(means, precisions, qa, perm, flat, tol, max_iter, fixed_iterations,
+                                   fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out,
+                                   tril_out, status_out)
 
 
-@_jit
 def newton_product_serial(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
-                          fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out, status_out):
+                          fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out,
+                          status_out):
     """:func:`newton_product` on the calling thread (small batches: no thread start-up)."""
-    D = precisions.shape[-1]
-    _product_entries(means, precisions, qa, _permutation(qt, flat_t, D), flat_a, tol, max_iter, fixed_iterations,
-                     fallback_iterations, damping_levels, start_cos, 0, means.shape[1], mu_out, lam_out, tril_out,
-                     status_out)
-    return _count_failed(status_out)
-
-
-@_jit
-def _permutation(qt, flat_t, D):
-    perm = np.empty(D, dtype=np.int64)
-    for i in range(3):
-        perm[i] = qt + i
-    for k in range(D - 3):
-        perm[3 + k] = flat_t[k]
-    return perm
+    perm, flat = _product_layout(qt, flat_a, flat_t)
+    return _newton_product_serial(means, precisions, qa, perm, flat, tol, max_iter, fixed_iterations,
+                                  fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out,
+                                  tril_out, status_out)
 
 
 @_jit
@@ -770,22 +819,41 @@ def _count_failed(status_out):
     return failed
 
 
-@_jit
 def rotate_matrices(P, p_index, R, r_index, starts, out):
     """out[e] = A P[p_index[e]] Aᵀ for every e, with A block-diagonal: R[r_index[e]] (3 × 3) on the
     3 × 3 blocks that begin at ``starts``, the identity elsewhere (a frame acting on a covariance
     or precision of positions and orientations; see :meth:`tptorch.frames.Frame.apply_gaussian`).
 
     P (m, D, D), p_index (n,), R (k, 3, 3), r_index (n,), starts (b,) (int64), out (n, D, D).
+    The compiled kernel gets the blocks and, per coordinate, whether a block holds it as tuples
+    (:func:`_rotation_layout`), so that every loop bound is known at compile time (one
+    compilation per layout; 0.21 → 0.11 µs per 6 × 6 pose matrix).
     """
+    block_starts, rotated = _rotation_layout(tuple(int(b) for b in starts), out.shape[-1])
+    _rotate_matrices(P, p_index, R, r_index, block_starts, rotated, out)
+
+
+def _rotation_layout(starts: tuple, D: int):
+    """(starts, rotated) for :func:`_rotate_matrices`: the blocks' offsets and, per tangent
+    coordinate, whether a block holds it, as tuples (no blocks: an empty int64 array, as an empty
+    tuple cannot be indexed in compiled code)."""
+    key = (starts, D)
+    if key not in _ROTATION_LAYOUTS:
+        rotated = tuple(any(b <= i < b + 3 for b in starts) for i in range(D))
+        _ROTATION_LAYOUTS[key] = (starts if starts else np.zeros(0, dtype=np.int64)), rotated
+    return _ROTATION_LAYOUTS[key]
+
+
+_ROTATION_LAYOUTS: dict = {}
+
+
+@_jit
+def _rotate_matrices(P, p_index, R, r_index, starts, rotated, out):
+    """:func:`rotate_matrices`' compiled kernel."""
     n = out.shape[0]
-    D = out.shape[1]
-    nb = starts.shape[0]
+    D = len(rotated)
+    nb = len(starts)
     Y = np.empty((D, D))
-    rotated = np.zeros(D, dtype=np.bool_)
-    for b in range(nb):
-        for k in range(3):
-            rotated[starts[b] + k] = True
     for e in range(n):
         X = P[p_index[e]]
         Q = R[r_index[e]]
