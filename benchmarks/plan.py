@@ -81,20 +81,23 @@ def _stream(args, config, skills) -> dict:
                "--skills", skills_dir, "--seed", str(args.seed)]
         root = Path(__file__).resolve().parents[1]
         t = time.perf_counter()
-        proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                                env=dict(os.environ, PYTHONPATH=str(root)))
-        first, lines, not_converged = None, 0, 0
-        chunks = set()
-        for line in proc.stdout:
-            if first is None:
-                first = time.perf_counter() - t
-            js = json.loads(line)
-            lines += 1
-            if js["chunk"] not in chunks:  # the count is per chunk
-                chunks.add(js["chunk"])
-                not_converged += js["products_not_converged"]
-        if proc.wait() != 0:
-            raise SystemExit(f"benchmark: {' '.join(cmd)} failed with status {proc.returncode}")
+        with open(Path(tmp) / "stderr.txt", "w+") as err:  # plan.py's progress bar; on failure, its error
+            proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=err, text=True,
+                                    env=dict(os.environ, PYTHONPATH=str(root)))
+            first, lines, not_converged = None, 0, 0
+            chunks = set()
+            for line in proc.stdout:
+                if first is None:
+                    first = time.perf_counter() - t
+                js = json.loads(line)
+                lines += 1
+                if js["chunk"] not in chunks:  # the count is per chunk
+                    chunks.add(js["chunk"])
+                    not_converged += js["products_not_converged"]
+            if proc.wait() != 0:
+                err.seek(0)
+                tail = "".join(err.readlines()[-20:])
+                raise SystemExit(f"benchmark: {' '.join(cmd)} failed with status {proc.returncode}:\n{tail}")
         total = time.perf_counter() - t
     out = {"stream_scenes": n, "stream_lines": lines, "stream_s": round(total, 2),
            "stream_s_per_scene": round(total / n, 4), "stream_first_line_s": round(first, 2),
