@@ -88,24 +88,35 @@ _SMALL_ANGLE_SQ = 1e-4
 _SMALL_SINE_SQ = 1e-6
 
 
+@_jit_inline
+def _relative_quat(aw, ax, ay, az, bw, bx, by, bz):
+    """The quaternion a ⊗ b⁻¹ of unit quaternions a = (aw, ax, ay, az), b = (bw, bx, by, bz)."""
+    bx, by, bz = -bx, -by, -bz
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+@_jit_inline
+def _log_factor(w, sq):
+    """f with Log(q) = f · (x, y, z) for the quaternion q = (w, x, y, z), sq = x² + y² + z²
+    (angle 2·atan2(|v|, w): up to π for w ≥ 0, up to 2π otherwise); a Taylor series where the
+    vector part is tiny and w > 0."""
+    if sq < _SMALL_SINE_SQ and w > 0.0:
+        t = sq / (w * w)
+        return 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
+    n = math.sqrt(sq)
+    return 2.0 * math.atan2(n, w) / n
+
+
 @_jit
 def _relative_rotvec(m, a0, mu, b0, out):
     """out[0:3] = Log(mu ⊗ m⁻¹), world-frame rotation vector on the hemisphere w ≥ 0."""
-    aw, ax, ay, az = mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3]
-    bw, bx, by, bz = m[a0], -m[a0 + 1], -m[a0 + 2], -m[a0 + 3]
-    w = aw * bw - ax * bx - ay * by - az * bz
-    x = aw * bx + ax * bw + ay * bz - az * by
-    y = aw * by - ax * bz + ay * bw + az * bx
-    z = aw * bz + ax * by - ay * bx + az * bw
+    w, x, y, z = _relative_quat(mu[b0], mu[b0 + 1], mu[b0 + 2], mu[b0 + 3], m[a0], m[a0 + 1], m[a0 + 2], m[a0 + 3])
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
-    sq = x * x + y * y + z * z
-    if sq < _SMALL_SINE_SQ:
-        t = sq / (w * w)
-        f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
-    else:
-        n = math.sqrt(sq)
-        f = 2.0 * math.atan2(n, w) / n
+    f = _log_factor(w, x * x + y * y + z * z)
     out[0] = f * x
     out[1] = f * y
     out[2] = f * z
@@ -134,24 +145,14 @@ def _log_transport(mq, p, muq, sign, out, R):
     quaternion (θ = |out|), for :func:`_jacobians_from_half_angle`. ``sign`` 0: the hemisphere
     w ≥ 0 (θ ≤ π, the principal log); ±1: the relative quaternion times ``sign``, no hemisphere
     picked (the log continued across the cut locus, θ < 2π; see :func:`newton_product`)."""
-    aw, ax, ay, az = muq[0], muq[1], muq[2], muq[3]
-    bw, bx, by, bz = mq[p, 0], -mq[p, 1], -mq[p, 2], -mq[p, 3]
-    w = aw * bw - ax * bx - ay * by - az * bz
-    x = aw * bx + ax * bw + ay * bz - az * by
-    y = aw * by - ax * bz + ay * bw + az * bx
-    z = aw * bz + ax * by - ay * bx + az * bw
+    w, x, y, z = _relative_quat(muq[0], muq[1], muq[2], muq[3], mq[p, 0], mq[p, 1], mq[p, 2], mq[p, 3])
     if sign == 0.0:
         if w < 0.0:
             w, x, y, z = -w, -x, -y, -z
     elif sign < 0.0:
         w, x, y, z = -w, -x, -y, -z
     sq = x * x + y * y + z * z
-    if sq < _SMALL_SINE_SQ and w > 0.0:
-        t = sq / (w * w)
-        f = 2.0 / w * (1.0 - t / 3.0 + t * t / 5.0)
-    else:
-        n = math.sqrt(sq)
-        f = 2.0 * math.atan2(n, w) / n
+    f = _log_factor(w, sq)
     out[0] = f * x
     out[1] = f * y
     out[2] = f * z
@@ -252,6 +253,29 @@ def _solve(H, g, out, D):
 
 
 @_jit_inline
+def _cholesky(A, T, n):
+    """Lower Cholesky factor of the symmetric ``A[:n, :n]`` (its lower triangle is read) into
+    ``T[:n, :n]``, zeros above the diagonal (``T`` may be ``A``); returns whether it is positive
+    definite. A non-positive pivot gives NaN from there on (no exception)."""
+    ok = True
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= T[j, k] * T[j, k]
+        if not s > 0.0:
+            ok = False
+        d = math.sqrt(s) if s > 0.0 else math.nan
+        T[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= T[i, k] * T[j, k]
+            T[i, j] = s / d
+            T[j, i] = 0.0
+    return ok
+
+
+@_jit_inline
 def _flat_cholesky(F, nf, Pl, Lff):
     """Lower Cholesky factor of Σ_p Λ_p[f, f] (the flat block of every step's matrix: it does not
     depend on μ) into ``Lff``; returns False unless positive definite."""
@@ -261,20 +285,7 @@ def _flat_cholesky(F, nf, Pl, Lff):
             for p in range(F):
                 v += Pl[p, 3 + i, 3 + j]
             Lff[i, j] = v
-    for j in range(nf):
-        s = Lff[j, j]
-        for k in range(j):
-            s -= Lff[j, k] * Lff[j, k]
-        if not s > 0.0:
-            return False
-        d = math.sqrt(s)
-        Lff[j, j] = d
-        for i in range(j + 1, nf):
-            s = Lff[i, j]
-            for k in range(j):
-                s -= Lff[i, k] * Lff[j, k]
-            Lff[i, j] = s / d
-    return True
+    return _cholesky(Lff, Lff, nf)
 
 
 @_jit_inline
@@ -707,19 +718,7 @@ def _product_range(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_ite
             for j in range(D):
                 L[perm[i], perm[j]] = Lp[i, j]
         # Its Cholesky factor, in the original order.
-        T = tril_out[e]
-        for j in range(D):
-            s = L[j, j]
-            for k in range(j):
-                s -= T[j, k] * T[j, k]
-            d = math.sqrt(s) if s > 0.0 else math.nan
-            T[j, j] = d
-            for i in range(j + 1, D):
-                s = L[i, j]
-                for k in range(j):
-                    s -= T[i, k] * T[j, k]
-                T[i, j] = s / d
-                T[j, i] = 0.0
+        _cholesky(L, tril_out[e], D)
 
 
 @_jit_parallel
