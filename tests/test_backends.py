@@ -27,12 +27,12 @@ def test_pool_and_ray_give_the_same_outcomes(library, tmp_path):
         skill.save(skills_dir / f"{name}.skill")
     out = {}
     for backend in ("pool", "ray"):
-        summary = run_sweep(skills_dir, nx=1, ny=1, workers=2, out_dir=tmp_path / backend, progress=False,
+        summary = run_sweep(skills_dir, poses="random", n=1, workers=2, out_dir=tmp_path / backend, progress=False,
                             backend=backend)
         episodes = json.loads((tmp_path / backend / "validation.json").read_text())["episodes"]
         out[backend] = (summary, episodes)
-    # the 1 x 1 grid point and the post's centre (every grid has the supports' centres), 2 tasks, a and a'
-    assert out["pool"][0]["episodes"] == out["ray"][0]["episodes"] == 8
+    # one held-out pose, 2 tasks, a and a' (the episodes of one pose run on both workers)
+    assert out["pool"][0]["episodes"] == out["ray"][0]["episodes"] == 4
     for a, b in zip(out["pool"][1], out["ray"][1]):
         assert (a["task"], a["pose_index"], a["candidate"]) == (b["task"], b["pose_index"], b["candidate"])
         assert a["success"] == b["success"] and a.get("failed_skill") == b.get("failed_skill")

@@ -66,10 +66,12 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", type=int, default=50, help="heatmap cells per axis (default: the paper's %(default)s)")
     ap.add_argument("--sweep", default="5x4", help="validation grid NXxNY (default: %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--quick", action="store_true", help="a smoke run: tiny heatmap and sweep")
+    ap.add_argument("--quick", action="store_true",
+                    help="a smoke run: an 8 x 8 heatmap and a 1 x 1 sweep (two poses: the grid point and the "
+                         "post's centre; 8 episodes)")
     args = ap.parse_args(argv)
     if args.quick:
-        args.grid, args.sweep = 8, "2x2"
+        args.grid, args.sweep = 8, "1x1"
     py = sys.executable
     out = Path(args.out)
     skills = out / "skills"
