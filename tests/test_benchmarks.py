@@ -39,8 +39,10 @@ def test_gaussians_benchmark_agrees_with_its_numpy_loop():
     out = _run("gaussians.py", "--n", "400", "--baseline-n", "40", "--repeats", "1")
     for key in ("", "random_frames_"):
         assert out[f"{key}not_converged"] == 0
-        # The numpy loop is an independent implementation of the same Newton iteration.
-        assert out[f"{key}agree_with_baseline_fraction"] == 1.0
+        # The numpy loop is an independent implementation of the same Newton iteration, without
+        # the fallbacks: where Newton stalls (about 1 % of the entries; 0.6 % and 1.8 % of the
+        # default 500) the two differ.
+        assert out[f"{key}agree_with_baseline_fraction"] >= 0.95
         assert out[f"{key}median_mean_difference_vs_baseline"] < 1e-9
         assert out[f"{key}products_per_cpu_s"] > 0 and out[f"{key}baseline_products_per_s"] > 0
 
