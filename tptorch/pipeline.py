@@ -67,8 +67,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", default="5x4", help="validation grid NXxNY (default: %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true",
-                    help="a smoke run: an 8 x 8 heatmap and a 1 x 1 sweep (two poses: the grid point and the "
-                         "post's centre; 8 episodes)")
+                    help="a smoke run: an 8 x 8 heatmap, the execution without its GIF (25 s of rendering) and a "
+                         "1 x 1 sweep (two poses: the grid point and the post's centre; 8 episodes)")
     args = ap.parse_args(argv)
     if args.quick:
         args.grid, args.sweep = 8, "1x1"
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
                                             str(skills), "--out", str(out)], log))
     ex = _last_json(_run("plan and execute task 2, box on the table", [
         py, "plan.py", "--task", "configs/tasks/task2.yaml", "--object-pose", "0.5,0.0,0.01", "--skills", str(skills),
-        "--execute", "--gif", str(out / "figures" / "execution_task2.gif")], log))
+        "--execute", *([] if args.quick else ["--gif", str(out / "figures" / "execution_task2.gif")])], log))
     va = _last_json(_run("validation sweep", [py, "-m", "tptorch.experiments.validate", "--skills", str(skills),
                                               "--grid", args.sweep, "--workers", str(args.workers), "--out", str(out)], log))
     summary = {
