@@ -61,8 +61,9 @@ def test_hsmm_benchmark_agrees_with_numpy_and_times_hmmlearn():
 
 def test_train_benchmark_em_and_tphsmm_rows():
     out = _run("train.py", "--parts", "em,tphsmm", "--repeats", "3")
+    # Both libraries iterate EM from the same start: the same mean log-likelihood afterwards.
+    assert out["em_loglik_abs_diff_after_iterations"] < 1e-8
     assert out["tphsmm_fit_samples"] == 15 * 200
-    assert out["em_speedup_vs_sklearn"] > 0 and out["tphsmm_fit_s"] > 0
 
 
 def test_plan_benchmark_all_parts_on_tiny_sizes():

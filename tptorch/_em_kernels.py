@@ -32,7 +32,7 @@ import math
 import numpy as np
 import torch
 
-from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _jit, numba  # noqa: F401
+from ._kernels import _SMALL_SINE_SQ, AVAILABLE, _cholesky, _jit, numba  # noqa: F401
 from .settings import NUMERICS
 
 # Sums over samples in any order (vectorised; changes rounding only), as tptorch._kernels._dot.
@@ -64,27 +64,6 @@ def usable(*tensors) -> bool:
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _EPS10 = 10.0 * np.finfo(np.float64).eps
-
-
-@_jit
-def _cholesky(A, L, D):
-    """Lower Cholesky factor of A (D, D) into L; False when A is not positive definite."""
-    for j in range(D):
-        s = A[j, j]
-        for m in range(j):
-            s -= L[j, m] * L[j, m]
-        if not s > 0.0:
-            return False
-        d = math.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, D):
-            t = A[i, j]
-            for m in range(j):
-                t -= L[i, m] * L[j, m]
-            L[i, j] = t / d
-        for i in range(j):
-            L[i, j] = 0.0
-    return True
 
 
 @_jit
