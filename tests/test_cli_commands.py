@@ -3,12 +3,13 @@ content, not only the PNG signature):
 
 - ``plan.py`` --scenes, --method, --no-search, --heatmap (tiny grid), --table1 and
   --execute/--gif (slow: PyBullet, Nelder–Mead);
-- ``python -m tptorch.experiments.validate`` (its ``roc_auc`` against scikit-learn; the sweep on a
-  1 × 1 grid is slow);
-- ``python -m tptorch.pipeline`` (an error stops the job at its step; the quick run is slow).
+- ``python -m tptorch.experiments.validate`` (its ``roc_auc`` against scikit-learn);
+- ``python -m tptorch.pipeline`` (an error stops the job at its step; the quick run is slow). The
+  quick run's Table 1 (ours against Nelder–Mead) and 1 × 1 validation sweep are checked there,
+  not run a second time on their own.
 
 Fast tests call each command's ``main(argv)`` in this process (a subprocess costs seconds of
-imports); tests/test_plan_cli.py runs plan.py as a subprocess, the validate and pipeline tests
+imports); tests/test_plan_cli.py runs plan.py as a subprocess, the pipeline tests
 here run theirs so.
 """
 
@@ -161,28 +162,6 @@ def test_plan_heatmap_and_table1_without_skills_say_how_to_train(tmp_path, capsy
 
 
 @pytest.mark.slow
-def test_plan_table1_ours_reaches_the_nelder_mead_optimum(library, tmp_path, capsys):
-    """README: our batched search and the paper's Nelder–Mead reach the same optima (to ~1e-6) —
-    here on the shipped skills (conftest's library, trained as train.py does)."""
-    skills = tmp_path / "skills"
-    skills.mkdir()
-    for s in library.values():
-        s.save(skills / f"{s.name}.skill")
-    rc, lines, err = _plan(capsys, "--table1", "--skills", skills, "--out", tmp_path)
-    assert rc == 0, err
-    rows = lines[0]["table1"]["rows"]
-    assert len(rows) == 5
-    assert json.loads((tmp_path / "table1.json").read_text()) == rows
-    md = (tmp_path / "table1.md").read_text().splitlines()
-    assert len([line for line in md if line.startswith("| (")]) == 5
-    # Measured on this build: ours is at most 1.1e-6 below Nelder–Mead (task 1, box at (0.4, 0.3)),
-    # elsewhere equal or above; both stop on a tolerance, so agreement is to ~1e-6, asserted 1e-5.
-    shortfall = {(r["p_box"][0], r["p_box"][1], key): r[f"{key}_c_alt_nm"] - r[f"{key}_c_alt_ours"]
-                 for r in rows for key in ("task1", "task2")}
-    assert max(shortfall.values()) < 1e-5, shortfall
-
-
-@pytest.mark.slow
 def test_plan_execute_with_gif(skills_dir, tmp_path, capsys):
     gif = tmp_path / "run.png"
     rc, lines, err = _plan(capsys, "--task", "configs/tasks/task1.yaml", "--object-pose", "0.45,0.0,0.01",
@@ -230,30 +209,6 @@ def test_validate_errors_name_the_option(tmp_path, capsys):
     assert not (tmp_path / "validation.json").exists()
 
 
-@pytest.mark.slow
-def test_validate_sweep_on_a_one_point_grid(skills_dir, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "tptorch.experiments.validate", "--skills", str(skills_dir),
-                        "--grid", "1x1", "--workers", "1", "--out", str(tmp_path)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
-    summary = json.loads(r.stdout.strip().splitlines()[-1])
-    # the grid point and the post's centre (a grid always has the supports' centres) × 2 tasks × (a, a')
-    assert summary["poses"] == 2 and summary["episodes"] == 8
-    report = json.loads((tmp_path / "validation.json").read_text())
-    episodes = report["episodes"]
-    assert len(episodes) == 8
-    for key in ("task1", "task2"):
-        rows = [e for e in episodes if e["task"] == key]
-        assert sorted(e["candidate"] for e in rows) == [0, 0, 1, 1]
-        a = [e["success"] for e in rows if e["candidate"] == 0]
-        assert summary[f"{key}_success_a"] == pytest.approx(sum(a) / len(a))
-    from tptorch.experiments.validate import roc_auc
-
-    assert summary["roc_auc_all"] == roc_auc([e["confidence"] for e in episodes], [e["success"] for e in episodes])
-    h, w, std = _image_stats(tmp_path / "figures" / "validation_success_map.png")
-    assert h > 500 and w > 1000 and std > 0.02
-
-
 # ---------------------------------------------------------------------------------------------
 # tptorch.pipeline
 # ---------------------------------------------------------------------------------------------
@@ -286,3 +241,39 @@ def test_pipeline_quick_run_end_to_end(tmp_path):
     for png in ("figures/fig3_heatmaps.png", "figures/validation_success_map.png"):
         h, w, std = _image_stats(out / png)
         assert h > 300 and w > 300 and std > 0.02, png
+    _check_table1(out, summary["table1"])
+    _check_one_point_sweep(out, summary["validation"])
+
+
+def _check_table1(out, table_summary):
+    """README: our batched search and the paper's Nelder–Mead reach the same optima (to ~1e-6),
+    here on the skills train.py fitted from the shipped demonstrations (the pipeline's Table 1
+    step: ``plan.py --table1``)."""
+    rows = json.loads((out / "table1.json").read_text())
+    assert len(rows) == 5 and table_summary
+    md = (out / "table1.md").read_text().splitlines()
+    assert len([line for line in md if line.startswith("| (")]) == 5
+    # Measured on this build: ours is at most 1.1e-6 below Nelder–Mead (task 1, box at (0.4, 0.3)),
+    # elsewhere equal or above; both stop on a tolerance, so agreement is to ~1e-6, asserted 1e-5.
+    shortfall = {(r["p_box"][0], r["p_box"][1], key): r[f"{key}_c_alt_nm"] - r[f"{key}_c_alt_ours"]
+                 for r in rows for key in ("task1", "task2")}
+    assert max(shortfall.values()) < 1e-5, shortfall
+
+
+def _check_one_point_sweep(out, summary):
+    """The pipeline's validation step (``python -m tptorch.experiments.validate --grid 1x1``): its
+    report agrees with its printed summary."""
+    from tptorch.experiments.validate import roc_auc
+
+    # the grid point and the post's centre (a grid always has the supports' centres) × 2 tasks × (a, a')
+    assert summary["poses"] == 2 and summary["episodes"] == 8
+    episodes = json.loads((out / "validation.json").read_text())["episodes"]
+    assert len(episodes) == 8
+    for key in ("task1", "task2"):
+        rows = [e for e in episodes if e["task"] == key]
+        assert sorted(e["candidate"] for e in rows) == [0, 0, 1, 1]
+        a = [e["success"] for e in rows if e["candidate"] == 0]
+        assert summary[f"{key}_success_a"] == pytest.approx(sum(a) / len(a))
+    assert summary["roc_auc_all"] == roc_auc([e["confidence"] for e in episodes], [e["success"] for e in episodes])
+    h, w, std = _image_stats(out / "figures" / "validation_success_map.png")
+    assert h > 500 and w > 1000 and std > 0.02

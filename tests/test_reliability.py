@@ -17,6 +17,7 @@ import json
 import math
 import os
 import signal
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -639,15 +640,26 @@ def test_fit_without_logger_writes_nothing_in_the_working_directory(tmp_path):
     assert (tmp_path / "out" / "drop.skill").stat().st_mode & 0o777 == FILE_MODE
 
 
+_SIGINT_LIBRARY = ("library", "--skills", "drop", "insert", "translate", "--no-figures", "--no-progress")
+
+
+@pytest.fixture(scope="module")
+def first_library(tmp_path_factory):
+    """The library of a completed ``train.py library`` run (the same for every delay below)."""
+    out = tmp_path_factory.mktemp("first") / "skills"
+    first = subprocess.run([sys.executable, str(ROOT / "train.py"), *_SIGINT_LIBRARY, "--out", str(out)], cwd=ROOT,
+                           capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert first.returncode == 0, first.stderr[-2000:]
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("delay", [0.5, 3.0, 6.0, 9.0, 14.0])
-def test_sigint_during_library_training_keeps_the_previous_library(tmp_path, delay):
+def test_sigint_during_library_training_keeps_the_previous_library(first_library, tmp_path, delay):
     out = tmp_path / "skills"
-    cmd = [sys.executable, str(ROOT / "train.py"), "library", "--skills", "drop", "insert", "translate",
-           "--out", str(out), "--no-figures", "--no-progress"]
+    shutil.copytree(first_library, out)
+    cmd = [sys.executable, str(ROOT / "train.py"), *_SIGINT_LIBRARY, "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    first = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
-    assert first.returncode == 0, first.stderr[-2000:]
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     # Interrupted, the second run must leave the first run's files byte for byte.
     proc = subprocess.Popen([*cmd, "--seed", "1"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
