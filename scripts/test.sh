@@ -4,10 +4,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 # Two worker processes (pytest-xdist), whole files per worker (module fixtures are computed once):
-# on the 2-core machine the suite takes about half the wall time of one process. TPTORCH_TEST_WORKERS=0
+# on the 2-core machine the suite takes about half the wall time of one process. Files run in the order
+# tests/conftest.py collects them (the longest first). TPTORCH_TEST_WORKERS=0
 # runs it in this process instead.
 WORKERS=${TPTORCH_TEST_WORKERS:-2}
 if [ "$WORKERS" = 0 ]; then
     exec .venv/bin/python -m pytest -q "$@"
 fi
-exec .venv/bin/python -m pytest -q -n "$WORKERS" --dist loadfile "$@"
+exec .venv/bin/python -m pytest -q -n "$WORKERS" --dist loadfile --no-loadscope-reorder "$@"

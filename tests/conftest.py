@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -5,6 +7,22 @@ torch.set_default_dtype(torch.float64)
 # Small batched ops: one intra-op thread is faster than two on a loaded 2-core machine.
 torch.set_num_threads(1)
 
+
+# Seconds of the longest test files in a CI rehearsal (`CI=true bash .ci/run`, 2 workers), slow tests
+# included. scripts/test.sh runs pytest-xdist with --no-loadscope-reorder, which hands out whole files
+# in collection order (its default orders files by their number of tests, which put the few-test,
+# minute-long files such as test_reproduce.py and test_backends.py last, while the other worker
+# idled); this hook collects the longest files first. Stale numbers only change the order.
+_FILE_SECONDS = {
+    "test_cli_commands.py": 320, "test_sim_physics.py": 151, "test_backends.py": 122, "test_mutants_core.py": 88,
+    "test_reliability.py": 85, "test_reproduce.py": 81, "test_benchmarks.py": 62, "test_kernels.py": 57,
+    "test_plan_scene_cli.py": 56, "test_safety.py": 41, "test_execute.py": 39, "test_mutants.py": 34,
+    "test_training.py": 31, "test_examples.py": 29, "test_plan_cli.py": 27,
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    items.sort(key=lambda item: -_FILE_SECONDS.get(Path(str(item.fspath)).name, 0))  # stable: files stay whole
 
 @pytest.fixture
 def gen():
