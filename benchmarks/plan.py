@@ -1,7 +1,9 @@
 """Free-parameter optimisation: ours (batched direct search) against the paper's Nelder–Mead.
 
 Trains the five skills from ``assets/demos`` (or loads ``--skills``), draws box poses on the table
-and the platform, and optimises translate's destination d of both tasks' alternatives a'_1, a'_2:
+and the platform (the validation sweep's held-out poses,
+:func:`tptorch.experiments.validate.random_poses`: boxes that rest on one surface, clear of the
+other objects), and optimises translate's destination d of both tasks' alternatives a'_1, a'_2:
 
 - ours: every scene of a task in one batched call (:func:`optimize_free_parameters`,
   ``method="search"``), time divided by the number of scenes;
@@ -188,17 +190,14 @@ def _confidence_only(args, config, skills) -> dict:
 def _optimisers(args, config, skills) -> dict:
     """Ours (batched search) against scipy Nelder-Mead on the same scenes, both tasks."""
     from tptorch.experiments import paper
-    from tptorch.experiments.scenes import box_pose, planning_scene, resting_projection
+    from tptorch.experiments.scenes import planning_scene, resting_projection
+    from tptorch.experiments.validate import random_poses
     from tptorch.planning import load_task
     from tptorch.planning.decision import _slots, rough_estimate
     from tptorch.planning.optimize import optimize_free_parameters
 
-    g = torch.Generator().manual_seed(args.seed)
     n = args.scenes
-    on_platform = torch.rand(n, generator=g) < 0.3
-    x = torch.where(on_platform, 0.28 + 0.14 * torch.rand(n, generator=g), 0.35 + 0.25 * torch.rand(n, generator=g))
-    y = torch.where(on_platform, 0.21 + 0.2 * torch.rand(n, generator=g), -0.15 + 0.3 * torch.rand(n, generator=g))
-    poses = box_pose(config, x, y, (torch.rand(n, generator=g) - 0.5))
+    poses = random_poses(config, n, args.seed)  # physically possible scenes, as the other parts use
     project = resting_projection(config)
     result = {}
     ours_t = base_t = 0.0

@@ -8,6 +8,9 @@ bash scripts/setup.sh
 # tests/conftest.py collects them (the longest first). TPTORCH_TEST_WORKERS=0
 # runs it in this process instead.
 WORKERS=${TPTORCH_TEST_WORKERS:-2}
+# numba's kernels compiled once, on both cores, before any test process starts: otherwise the two
+# workers and the commands the tests start (plan.py, train.py, process pools) each compile them.
+.venv/bin/python -m tptorch.warmup --jobs "$(( WORKERS > 0 ? WORKERS : 1 ))"
 if [ "$WORKERS" = 0 ]; then
     exec .venv/bin/python -m pytest -q "$@"
 fi

@@ -1,0 +1,177 @@
+"""Compile the numba kernels ahead of first use: ``python -m tptorch.warmup [--jobs 2]``.
+
+numba compiles each kernel the first time a process calls it and caches the machine code on
+disk (``tptorch/__pycache__``); every later process loads it from there. In a fresh checkout the
+first calls therefore take seconds to minutes (the Gaussian product's kernel alone about half a
+minute per manifold layout), and processes started at the same moment, such as a process pool's
+workers or a test suite's, each compile the same kernels. This command compiles them once, the
+groups below spread over ``--jobs`` processes, on tiny synthetic inputs of the types the library
+passes (kernels met later with other array types still compile on demand). It prints one line
+per group to stderr and exits 0; with numba missing or the kernels disabled it says so and
+does nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+
+def _quaternions(n: int, gen):
+    import torch
+
+    q = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def _products(manifold, n: int = 4) -> None:
+    """Products of two Gaussians mapped by frames (the frame rotation kernels too), converged and
+    with a fixed number of iterations."""
+    import torch
+
+    from .frames import Frame
+    from .gaussian import Gaussian, product
+
+    gen = torch.Generator().manual_seed(0)
+    dim = manifold.dim
+    A = torch.randn(2, dim, dim, generator=gen, dtype=torch.float64)
+    cov = 0.01 * (A @ A.transpose(-1, -2) / dim + torch.eye(dim, dtype=torch.float64))
+    parts = []
+    for p in range(2):
+        mean = _point(manifold, 2, gen)
+        frame = Frame(0.1 * torch.randn(n, 1, 3, generator=gen, dtype=torch.float64), _quaternions(n, gen)[:, None])
+        parts.append(frame.apply_gaussian(Gaussian(manifold, mean, cov, validate=False)))
+    g = product(*parts)
+    g.log_prob(g.mean)
+    product(*parts, iterations=3)
+    # frames of the batch's own shape, and one frame for a batch of Gaussians
+    frame = Frame(0.1 * torch.randn(2, 3, generator=gen, dtype=torch.float64), _quaternions(2, gen))
+    local = Gaussian(manifold, _point(manifold, 2, gen), cov, validate=False)
+    frame.apply_gaussian(local).log_prob(local.mean)
+    frame[0].apply_gaussian(local)
+    frame.apply_inverse_gaussian(local)
+
+
+def _point(manifold, n: int, gen):
+    """``n`` points of a product of R^k and S^3 factors (the manifolds the kernels serve)."""
+    import torch
+
+    from .manifolds import UnitQuaternion
+
+    factors = getattr(manifold, "factors", (manifold,))
+    cols = []
+    for f in factors:
+        if isinstance(f, UnitQuaternion):
+            cols.append(_quaternions(n, gen))
+        else:
+            cols.append(0.1 * torch.randn(n, f.dim, generator=gen, dtype=torch.float64))
+    return torch.cat(cols, -1)
+
+
+def _robot_products() -> None:
+    from .manifolds import ROBOT
+
+    _products(ROBOT)
+
+
+def _pose_products() -> None:
+    from .manifolds import POSE
+
+    _products(POSE)
+
+
+def _quaternion_products() -> None:
+    from .manifolds import UnitQuaternion
+
+    _products(UnitQuaternion())
+
+
+def _models() -> None:
+    """EM of a TP-HSMM on robot states and of a TP-GMM on poses (log maps, E- and M-step kernels),
+    the HSMM recursions, and EM on R^n."""
+    import torch
+
+    from .manifolds import POSE, ROBOT
+    from .models.gmm import GMM
+    from .models.hsmm import forward_log, log_state_probabilities, viterbi
+    from .models.tp_gmm import TPGMM
+    from .models.tp_hsmm import TPHSMM
+
+    gen = torch.Generator().manual_seed(0)
+    sequences = []
+    for _ in range(3):
+        t = torch.linspace(0, 1, 40, dtype=torch.float64)[:, None]
+        frames = [torch.cat([t * torch.randn(1, 3, generator=gen, dtype=torch.float64),
+                             ROBOT.factors[1].exp(_quaternions(1, gen).expand(40, 4),
+                                                  0.05 * torch.randn(40, 3, generator=gen, dtype=torch.float64)),
+                             0.08 - 0.05 * t], -1) for _ in range(2)]
+        sequences.append(torch.stack(frames, 1))  # (40, 2, 8)
+    model = TPHSMM(ROBOT, 3, 2).fit(sequences, max_iter=3, generator=torch.Generator().manual_seed(0))
+    TPHSMM.fit_select(ROBOT, sequences, [2, 3], max_iter=3, generator=torch.Generator().manual_seed(0))
+    log_emission = torch.randn(40, 3, generator=gen, dtype=torch.float64)
+    forward_log(model.dynamics, log_emission)
+    viterbi(model.dynamics, log_emission)
+    log_state_probabilities(model.dynamics, 40)
+    poses = _point(POSE, 12, gen)
+    x = torch.stack([poses, poses.flip(0)], 1)
+    TPGMM(POSE, 2, 2).fit(x, init="kmeans", max_iter=3, generator=torch.Generator().manual_seed(0))
+    TPGMM.fit_select(POSE, x, 2, [1, 2], max_iter=3, generator=torch.Generator().manual_seed(0))
+    GMM(3, max_iter=3).fit(torch.randn(30, 4, generator=gen, dtype=torch.float64))
+
+
+#: (description, function): the groups, longest first (seconds on the 2-core machine).
+GROUPS = (
+    ("Gaussian products on robot states", _robot_products),
+    ("Gaussian products on poses", _pose_products),
+    ("EM, log maps and HSMM recursions", _models),
+    ("Gaussian products on S^3", _quaternion_products),
+)
+
+
+def _run(index: int) -> tuple[str, float]:
+    import warnings
+
+    import torch
+
+    torch.set_num_threads(1)
+    name, fn = GROUPS[index]
+    t = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # EM stopped after 3 iterations, and the like
+        with torch.no_grad():
+            fn()
+    return name, time.perf_counter() - t
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tptorch.warmup", description=__doc__.splitlines()[0])
+    ap.add_argument("--jobs", type=int, default=2, help="processes compiling at once (default: %(default)s)")
+    args = ap.parse_args(argv)
+    if args.jobs < 1:
+        ap.error(f"--jobs: expected a positive number of processes, got {args.jobs}")
+    from . import _kernels
+    from .settings import NUMERICS
+
+    if not (_kernels.AVAILABLE and NUMERICS.compiled_kernels):
+        print("warmup: the compiled kernels are not in use (numba missing or disabled); nothing to do", file=sys.stderr)
+        return 0
+    t = time.perf_counter()
+    jobs = min(args.jobs, len(GROUPS))
+    if jobs == 1:
+        results = map(_run, range(len(GROUPS)))
+    else:
+        pool = ProcessPoolExecutor(jobs, mp_context=get_context("spawn"))
+        results = pool.map(_run, range(len(GROUPS)))
+    for name, seconds in results:
+        print(f"warmup: {name}: {seconds:.1f} s", file=sys.stderr, flush=True)
+    if jobs > 1:
+        pool.shutdown()
+    print(f"warmup: kernels compiled and cached in {time.perf_counter() - t:.1f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
