@@ -122,7 +122,7 @@ def _models() -> None:
     GMM(3, max_iter=3).fit(torch.randn(30, 4, generator=gen, dtype=torch.float64))
 
 
-#: (description, function): the groups, longest first (seconds on the 2-core machine).
+#: (description, function): the groups, the longest to compile first (pool.map hands them out in order).
 GROUPS = (
     ("Gaussian products on robot states", _robot_products),
     ("Gaussian products on poses", _pose_products),
