@@ -8,14 +8,16 @@ from tptorch.settings import NUMERICS
 
 
 def test_jobs_must_be_positive(capsys):
-    with pytest.raises(SystemExit) as e:
-        warmup.main(["--jobs", "0"])
-    assert e.value.code == 2 and "--jobs" in capsys.readouterr().err
+    assert warmup.main(["--jobs", "0"]) == 2
+    assert "--jobs" in capsys.readouterr().err.splitlines()[-1]
 
 
 def test_disabled_kernels_are_reported_and_nothing_runs(monkeypatch, capsys):
     monkeypatch.setattr(NUMERICS, "compiled_kernels", False)
-    monkeypatch.setattr(warmup, "GROUPS", ())  # would fail if anything ran
+    def compile_something():
+        raise AssertionError("a group ran with the kernels disabled")
+
+    monkeypatch.setattr(warmup, "GROUPS", (("a group", compile_something),))
     assert warmup.main(["--jobs", "1"]) == 0
     assert "not in use" in capsys.readouterr().err
 

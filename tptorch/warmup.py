@@ -8,16 +8,17 @@ workers or a test suite's, each compile the same kernels. This command compiles 
 groups below spread over ``--jobs`` processes, on tiny synthetic inputs of the types the library
 passes (kernels met later with other array types still compile on demand). It prints one line
 per group to stderr and exits 0; with numba missing or the kernels disabled it says so and
-does nothing.
+does nothing (errors and Ctrl-C as every command line here, :mod:`tptorch.cli`).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
+
+from .cli import ArgumentParser, command
 
 
 def _quaternions(n: int, gen):
@@ -40,7 +41,7 @@ def _products(manifold, n: int = 4) -> None:
     A = torch.randn(2, dim, dim, generator=gen, dtype=torch.float64)
     cov = 0.01 * (A @ A.transpose(-1, -2) / dim + torch.eye(dim, dtype=torch.float64))
     parts = []
-    for p in range(2):
+    for _ in range(2):
         mean = _point(manifold, 2, gen)
         frame = Frame(0.1 * torch.randn(n, 1, 3, generator=gen, dtype=torch.float64), _quaternions(n, gen)[:, None])
         parts.append(frame.apply_gaussian(Gaussian(manifold, mean, cov, validate=False)))
@@ -146,8 +147,9 @@ def _run(index: int) -> tuple[str, float]:
     return name, time.perf_counter() - t
 
 
+@command("python -m tptorch.warmup")
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tptorch.warmup", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m tptorch.warmup", description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=2, help="processes compiling at once (default: %(default)s)")
     args = ap.parse_args(argv)
     if args.jobs < 1:
@@ -161,16 +163,17 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     jobs = min(args.jobs, len(GROUPS))
     if jobs == 1:
-        results = map(_run, range(len(GROUPS)))
+        _report(map(_run, range(len(GROUPS))))
     else:
-        pool = ProcessPoolExecutor(jobs, mp_context=get_context("spawn"))
-        results = pool.map(_run, range(len(GROUPS)))
-    for name, seconds in results:
-        print(f"warmup: {name}: {seconds:.1f} s", file=sys.stderr, flush=True)
-    if jobs > 1:
-        pool.shutdown()
+        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+            _report(pool.map(_run, range(len(GROUPS))))
     print(f"warmup: kernels compiled and cached in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     return 0
+
+
+def _report(results) -> None:
+    for name, seconds in results:  # as each group finishes, in GROUPS' order
+        print(f"warmup: {name}: {seconds:.1f} s", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":
