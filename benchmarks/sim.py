@@ -3,9 +3,14 @@
     .venv/bin/python benchmarks/sim.py [--seconds 4] [--envs 16]
 
 - realtime_factor_single: simulated seconds per wall-clock second, one environment, 1 kHz
-  physics with the full impedance controller in the loop (kinematics by the numpy evaluation of
-  the pytorch-kinematics chain, the default of SimEnv).
-- realtime_factor_single_torch: the same with pytorch-kinematics called every step (baseline).
+  physics with the full impedance controller in the loop (the default of SimEnv: the
+  pytorch-kinematics chain and the control law in one compiled call a step).
+- realtime_factor_single_numpy (baseline): the same with the numpy evaluation of the chain and
+  the numpy law; single_speedup_vs_numpy the ratio; realtime_factor_single_torch with
+  pytorch-kinematics called every step. *_vs_compiled_max_state_diff: the largest difference of
+  the recorded TCP states from the default's.
+- posture_ik_ms_compiled / _numpy: one inverse kinematics of the null-space posture a track
+  solves (13 seeds), compiled and in numpy; posture_ik_max_diff their joints' largest difference.
 - realtime_factor_batch_one_process: aggregate over --envs environments stepped together in
   this process with one batched pytorch-kinematics call per control step
   (tptorch.sim.track_batch); realtime_factor_batch_one_process_numpy: the same with the batched
@@ -118,15 +123,27 @@ def main() -> None:
     out["tracking_rms_position_m"] = round(res.rms_position_error, 5)
     out["tracking_max_position_m"] = round(float(res.position_error.max()), 5)
     out["tracking_rms_orientation_rad"] = round(res.rms_orientation_error, 5)
-    env.close()
 
-    env_t = SimEnv(kinematics="torch")
-    env_t.reset(robot_state=ref[0])
-    t = time.perf_counter()
-    res_t = env_t.track(ref, posture=posture)
-    out["realtime_factor_single_torch"] = round(args.seconds / (time.perf_counter() - t), 2)
-    out["single_torch_vs_numpy_max_state_diff"] = float(np.abs(res_t.achieved - res.achieved).max())
-    env_t.close()
+    for backend in ("numpy", "torch"):
+        env_b = SimEnv(kinematics=backend)
+        env_b.reset(robot_state=ref[0])
+        t = time.perf_counter()
+        res_b = env_b.track(ref, posture=posture)
+        out[f"realtime_factor_single_{backend}"] = round(args.seconds / (time.perf_counter() - t), 2)
+        out[f"single_{backend}_vs_compiled_max_state_diff"] = float(np.abs(res_b.achieved - res.achieved).max())
+        if backend == "numpy":
+            out["single_speedup_vs_numpy"] = round(out["realtime_factor_single"] / out["realtime_factor_single_numpy"], 2)
+            # The null-space posture of a track (posture="auto"): inverse kinematics from 13 seeds
+            # near the current joints, compiled (the default) and in numpy.
+            goal, near = ref[-1], env_b.joint_positions()[:7]
+            for name, e in (("compiled", env), ("numpy", env_b)):
+                t = time.perf_counter()
+                q_ik = e.inverse_kinematics(goal[:3], goal[3:7], seed=near, near=near)
+                out[f"posture_ik_ms_{name}"] = round(1000 * (time.perf_counter() - t), 1)
+                out.setdefault("posture_ik", []).append(q_ik)
+            out["posture_ik_max_diff"] = float(np.abs(out["posture_ik"][0] - out.pop("posture_ik")[1]).max())
+        env_b.close()
+    env.close()
 
     # Floor set by PyBullet alone: stepSimulation + joint-state read + inverse dynamics + torque
     # write, no kinematics and no control law (arm held by PyBullet's velocity motors).

@@ -79,12 +79,15 @@ def test_plan_benchmark_all_parts_on_tiny_sizes():
 
 
 def test_sim_benchmark_tracks_its_reference():
-    """One second of the 1 kHz impedance loop on one robot (numpy and torch kinematics) and on a
-    batch of two: the README's tracking error (about 2 mm RMS) and the same motion from both
-    kinematics back-ends."""
+    """One second of the 1 kHz impedance loop on one robot (compiled, numpy and torch kinematics)
+    and on a batch of two: the README's tracking error (about 2 mm RMS), the same motion from all
+    three back-ends and the same posture from compiled and numpy inverse kinematics."""
     out = _run("sim.py", "--seconds", "1", "--envs", "2", "--processes", "1")
     assert out["tracking_rms_position_m"] < 0.005
     assert out["tracking_rms_orientation_rad"] < 0.05
-    assert out["single_torch_vs_numpy_max_state_diff"] < 1e-6
+    assert out["single_torch_vs_compiled_max_state_diff"] < 1e-6
+    assert out["single_numpy_vs_compiled_max_state_diff"] < 1e-9
+    assert out["posture_ik_max_diff"] < 1e-9
+    assert out["single_speedup_vs_numpy"] > 0 and out["posture_ik_ms_compiled"] > 0
     assert out["tracking_rms_position_m_batch_one_process"] < 0.005
     assert out["tracking_rms_position_m_batch_one_process_numpy"] < 0.005

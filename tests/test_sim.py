@@ -372,3 +372,84 @@ def test_auto_posture_widens_only_for_a_sideways_hand(env):
     assert abs(rot.rotate(qs, [0.0, 0.0, 1.0])[2]) < 0.5  # the hand is sideways
     q_side = env._posture_gains(side, "auto").rest_joints
     assert margin(q_side).min() > band
+
+
+# ----------------------------------------------------------------------------- compiled controller
+def test_compiled_kinematics_matches_numpy_and_pytorch_kinematics(env):
+    from tptorch.sim import _control_kernel as ck
+
+    chain = env.kin.compiled_chain()
+    assert chain is not None  # the Panda's joints all turn about their own z axis
+    q = np.random.default_rng(3).uniform(env.kin.lower, env.kin.upper, (8, 7))
+    pt, qt, Jt = env.kin.tcp(q, backend="torch")
+    pose, J = np.empty(7), np.empty((6, 7))
+    for i in range(8):
+        ck.tcp_pose(chain[0], chain[1], np.concatenate([q[i], [0.02, 0.02]]), pose, J)  # finger joints ignored
+        pn, qn, Jn = env.kin.tcp(q[i])
+        assert np.allclose(pose[:3], pn, atol=1e-13) and np.allclose(J, Jn, atol=1e-13)
+        assert np.allclose(pose[3:], qn, atol=1e-13) and pose[3] >= 0.0
+        assert np.allclose(pose[:3], pt[i], atol=1e-10) and np.allclose(J, Jt[i], atol=1e-10)
+        assert rot.angle_between(pose[3:], qt[i]) < 1e-6
+
+
+def test_compiled_impedance_step_equals_the_numpy_law(env):
+    from tptorch.sim import _control_kernel as ck
+    from tptorch.sim.controller import impedance_torques_single
+
+    g = _gains()
+    g.joint_lower, g.joint_upper = env.kin.lower, env.kin.upper
+    chain = env.kin.compiled_chain()
+    rng = np.random.default_rng(11)
+    clipped = in_band = 0
+    for i in range(12):
+        # near the limits (inside the avoidance band) for some, large errors (torque limits) for others
+        q = np.clip(g.rest_joints + rng.normal(0, 1.0, 7), env.kin.lower + 0.01, env.kin.upper - 0.01)
+        qd = rng.normal(0, 0.5, 7)
+        p, quat, J = env.kin.tcp(q)
+        scale = 0.5 if i % 3 == 0 else 0.02
+        ref_p = (p + rng.normal(0, scale, 3))[None]
+        ref_q = (random_quats(1, 40 + i) * (-1) ** i)
+        tw, bias = rng.normal(0, 0.1, (1, 6)), rng.normal(0, 1, 7)
+        want = impedance_torques_single(g, q, qd, p, quat, J, ref_p[0], ref_q[0], tw[0], bias)
+        scalars, joints = ck.pack_gains(g)
+        pose, Jc, tau = np.empty(7), np.empty((6, 7)), np.empty(7)
+        ck.impedance_step(chain[0], chain[1], scalars, joints, q, qd, bias, ref_p, ref_q, tw, 0, pose, Jc, tau)
+        assert np.allclose(tau, want, rtol=0, atol=1e-9), (i, tau - want)
+        clipped += bool(np.any(np.abs(want) >= g.torque_limits - 1e-12))
+        in_band += bool(np.any(np.minimum(q - g.joint_lower, g.joint_upper - q) < g.limit_margin))
+    assert clipped and in_band  # both branches were exercised
+    # without joint limits the avoidance spring is absent, as in the numpy law
+    g.joint_lower = g.joint_upper = None
+    scalars, joints = ck.pack_gains(g)
+    ck.impedance_step(chain[0], chain[1], scalars, joints, q, qd, bias, ref_p, ref_q, tw, 0, pose, Jc, tau)
+    assert np.allclose(tau, impedance_torques_single(g, q, qd, p, quat, J, ref_p[0], ref_q[0], tw[0], bias), atol=1e-9)
+
+
+def test_compiled_ik_and_tracking_equal_the_numpy_path(env):
+    from tptorch.sim import SimEnv, side_hand_orientation, top_hand_orientation
+
+    slow = SimEnv(kinematics="numpy")
+    try:
+        for p, q in ((np.array([0.5, 0.1, 0.1]), top_hand_orientation(0.3)),
+                     (np.array([0.55, 0.2, 0.05]), side_hand_orientation(0.4, 0.2))):
+            for near in (None, env.gains.rest_joints):
+                a = env.inverse_kinematics(p, q, near=near)
+                b = slow.inverse_kinematics(p, q, near=near)
+                assert np.allclose(a, b, atol=1e-9)
+                pa, qa, _ = env.kin.tcp(a)
+                assert np.linalg.norm(pa - p) < 5e-4 and rot.angle_between(qa, q) < 5e-3
+        start = home_state(env.config).numpy()
+        goal = start.copy()
+        goal[:3] += [0.05, -0.05, -0.08]
+        goal[3:7] = rot.multiply(rot.from_yaw(0.4), start[3:7])
+        ref = np.concatenate([start + (goal - start) * s for s in np.linspace(0, 1, 26)[:, None]]).reshape(26, 8)
+        ref[:, 3:7] = rot.normalize(ref[:, 3:7])
+        results = []
+        for e in (env, slow):
+            e.reset(robot_state=start)
+            results.append(e.track(ref))
+        assert np.allclose(results[0].achieved, results[1].achieved, atol=1e-9)
+        assert np.allclose(results[0].joints, results[1].joints, atol=1e-9)
+        assert results[0].position_error[-1] < 0.01  # it tracked
+    finally:
+        slow.close()

@@ -116,10 +116,26 @@ def test_in_hand_skills_end_with_the_box_in_place(env, skill):
 
 @pytest.mark.parametrize("skill", ["grasp_top", "grasp_side", "translate", "insert", "drop"])
 def test_replaying_recorded_reference_reproduces_outcome(env, skill):
+    # The shipped demonstrations were recorded with the numpy controller; the default compiled
+    # one does the same arithmetic with other rounding (1e-16 a step, see test_sim.py), which the
+    # fingers' contact with the box amplifies: up to 2e-5 of finger opening and 1e-6 m of TCP
+    # position on these recordings (insert), against millimetres for a real change.
     demo = data.load(DEMOS / f"{skill}.npz")[0]
     result, outcome = replay(env, demo)
     assert outcome.success, outcome.reason
-    assert np.allclose(result.achieved, demo.robot.numpy(), atol=1e-6)
+    assert np.allclose(result.achieved[:, :7], demo.robot.numpy()[:, :7], rtol=0, atol=1e-5)
+    assert np.allclose(result.achieved[:, 7], demo.robot.numpy()[:, 7], rtol=0, atol=1e-4)
+    assert np.allclose(result.objects["o"][-1, :3], demo.objects["o"][-1, :3].numpy(), atol=1e-4)
+
+
+def test_replaying_with_the_recording_controller_reproduces_the_recording():
+    # The controller the demonstrations were recorded with: equal to 1e-6 through the insertion's
+    # contacts (the physics is deterministic).
+    demo = data.load(DEMOS / "insert.npz")[0]
+    with SimEnv(kinematics="numpy") as e:
+        result, outcome = replay(e, demo)
+    assert outcome.success, outcome.reason
+    assert np.allclose(result.achieved, demo.robot.numpy(), rtol=0, atol=1e-6)
     assert np.allclose(result.objects["o"][-1, :3], demo.objects["o"][-1, :3].numpy(), atol=1e-4)
 
 

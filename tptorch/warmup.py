@@ -123,12 +123,34 @@ def _models() -> None:
     GMM(3, max_iter=3).fit(torch.randn(30, 4, generator=gen, dtype=torch.float64))
 
 
+def _controller() -> None:
+    """The simulation's compiled control period and inverse kinematics
+    (:mod:`tptorch.sim._control_kernel`; neither PyBullet nor pytorch-kinematics is imported)."""
+    import numpy as np
+
+    from .sim import _control_kernel as ck
+
+    pre = np.broadcast_to(np.eye(4), (7, 4, 4)).copy()
+    pre[:, 2, 3] = 0.1
+    post = np.eye(4)
+    scalars = np.array([600.0, 49.0, 60.0, 5.0, 1.0, 0.5, 0.05, 30.0, 0.15, 1.0])
+    joints = np.zeros((4, 7))
+    joints[1], joints[2], joints[3] = -2.0, 2.0, 80.0
+    q = np.full(9, 0.1)
+    ref = np.array([[0.0, 0.0, 0.7]]), np.array([[1.0, 0.0, 0.0, 0.0]]), np.zeros((1, 6))
+    pose, J, tau = np.empty(7), np.empty((6, 7)), np.empty(7)
+    ck.tcp_pose(pre, post, q, pose, J)
+    ck.impedance_step(pre, post, scalars, joints, q, np.zeros(9), np.zeros(9), *ref, 0, pose, J, tau)
+    ck.inverse_kinematics(pre, post, ref[0][0], ref[1][0], q[:7].copy(), q[:7], joints[1], joints[2], 3)
+
+
 #: (description, function): the groups, the longest to compile first (pool.map hands them out in order).
 GROUPS = (
     ("Gaussian products on robot states", _robot_products),
     ("Gaussian products on poses", _pose_products),
     ("EM, log maps and HSMM recursions", _models),
     ("Gaussian products on S^3", _quaternion_products),
+    ("simulation controller and inverse kinematics", _controller),
 )
 
 

@@ -50,6 +50,7 @@ def _import_pybullet():
 
 pb, pybullet_data, bullet_client = _import_pybullet()
 
+from . import _control_kernel
 from . import rotations as rot
 from .assets import FINGER_HALF_THICKNESS, FINGER_WIDTH, write_scene_urdfs
 from .config import DEFAULTS, load_scene_config, main_object, movable_names, object_names, static_names
@@ -193,14 +194,17 @@ class SimEnv:
     gui : open the PyBullet window (references are then played in real time).
     seed : stored for callers that draw random numbers for this environment (the physics
         itself is deterministic and uses no randomness).
-    kinematics : ``"numpy"`` (fast single-configuration evaluation of the pytorch-kinematics
-        chain) or ``"torch"`` (pytorch-kinematics' own batched call).
+    kinematics : how :meth:`track` evaluates the pytorch-kinematics chain and the impedance law
+        every control period: ``"compiled"`` (default; one numba call a step for both,
+        :mod:`tptorch.sim._control_kernel`, about 10 µs; the numpy path where numba is missing),
+        ``"numpy"`` (fast single-configuration numpy evaluation of the chain and the numpy
+        law, about 0.4 ms a step) or ``"torch"`` (pytorch-kinematics' own batched call).
     """
 
-    def __init__(self, scene_config=None, gui: bool = False, seed: int = 0, kinematics: str = "numpy") -> None:
+    def __init__(self, scene_config=None, gui: bool = False, seed: int = 0, kinematics: str = "compiled") -> None:
         self.config = load_scene_config(scene_config)
-        if kinematics not in ("numpy", "torch"):
-            raise ValueError(f"kinematics: expected 'numpy' or 'torch', got {kinematics!r}")
+        if kinematics not in ("compiled", "numpy", "torch"):
+            raise ValueError(f"kinematics: expected 'compiled', 'numpy' or 'torch', got {kinematics!r}")
         self.kinematics_backend = kinematics
         self.gui = bool(gui)
         self.seed = int(seed)
@@ -433,9 +437,12 @@ class SimEnv:
         best = (np.inf, None)
         fallback, fallback_rank = None, None
         near_origins = None if near is None else self.kin.joint_origins(rest)[2:]
+        chain = self.kin.compiled_chain() if self.kinematics_backend == "compiled" else None
         for q in seeds:
             q = q.copy()
-            for it in range(iterations):
+            if chain is not None:  # the loop below, compiled
+                _control_kernel.inverse_kinematics(chain[0], chain[1], target_p, target_q, q, rest, lo, hi, iterations)
+            for it in range(0 if chain is not None else iterations):
                 p, quat, J = self.kin.tcp(q)
                 e = np.concatenate([target_p - p, rot.relative_rotation_vector(quat, target_q)])
                 if np.linalg.norm(e[:3]) < 2e-5 and np.linalg.norm(e[3:]) < 2e-4:
@@ -729,15 +736,31 @@ class SimEnv:
         t0 = self.time
         wall0 = time.perf_counter()
         torch_backend = self.kinematics_backend == "torch"
+        chain = kin.compiled_chain() if self.kinematics_backend == "compiled" else None
+        if chain is not None:  # one compiled call a step: kinematics and the impedance law
+            scalars, joint_gains = _control_kernel.pack_gains(gains)
+            pose, J, tau = np.empty(7), np.empty((6, 7)), np.empty(7)
         for k in range(n_steps + 1):
             states = c.getJointStates(rid, ALL_JOINTS)
             q = [st[0] for st in states]
-            qa = np.array(q[:7])
-            if torch_backend:
-                p, quat, J = kin.tcp(qa[None], backend="torch")
-                p, quat, J = p[0], quat[0], J[0]
+            if chain is not None:
+                qv = np.array(q)
+                if k == n_steps:
+                    _control_kernel.tcp_pose(chain[0], chain[1], qv, pose, J)
+                else:
+                    qd = [st[1] for st in states]
+                    bias = c.calculateInverseDynamics(rid, q, qd, zeros9)
+                    _control_kernel.impedance_step(chain[0], chain[1], scalars, joint_gains, qv, np.array(qd),
+                                                   np.array(bias), dense.position, dense.quaternion, dense.twist,
+                                                   k, pose, J, tau)
+                p, quat = pose[:3], pose[3:]
             else:
-                p, quat, J = kin.tcp(qa)
+                qa = np.array(q[:7])
+                if torch_backend:
+                    p, quat, J = kin.tcp(qa[None], backend="torch")
+                    p, quat, J = p[0], quat[0], J[0]
+                else:
+                    p, quat, J = kin.tcp(qa)
             if k % s == 0:
                 i = k // s
                 achieved[i, :3] = p
@@ -754,12 +777,13 @@ class SimEnv:
                         time.sleep(lag)
             if k == n_steps:
                 break
-            qd = [st[1] for st in states]
-            bias = c.calculateInverseDynamics(rid, q, qd, zeros9)
-            tau = impedance_torques_single(
-                gains, qa, np.array(qd[:7]), p, quat, J,
-                dense.position[k], dense.quaternion[k], dense.twist[k], np.array(bias[:7]),
-            )
+            if chain is None:
+                qd = [st[1] for st in states]
+                bias = c.calculateInverseDynamics(rid, q, qd, zeros9)
+                tau = impedance_torques_single(
+                    gains, qa, np.array(qd[:7]), p, quat, J,
+                    dense.position[k], dense.quaternion[k], dense.twist[k], np.array(bias[:7]),
+                )
             c.setJointMotorControlArray(rid, ARM_JOINTS, pb.TORQUE_CONTROL, forces=tau.tolist())
             self._set_gripper(dense.gripper[k])
             c.stepSimulation()

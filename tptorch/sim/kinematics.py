@@ -12,6 +12,9 @@ Two backends evaluate the same kinematic chain, both parsed by pytorch-kinematic
   numpy. pytorch-kinematics costs ~0.3 ms per call for a single configuration, a third of the
   1 ms control period; this path costs ~30 µs, which is what makes one environment run faster
   than real time. ``tests/test_sim.py`` checks that both backends agree to 1e-10.
+
+:meth:`PandaKinematics.compiled_chain` hands the same chain to the compiled controller of
+:mod:`tptorch.sim._control_kernel` (``SimEnv``'s default), which evaluates it on scalars.
 """
 
 from __future__ import annotations
@@ -102,6 +105,22 @@ class PandaKinematics:
                 acc = acc @ link
         self._pre = pre
         self._post = acc
+
+    def compiled_chain(self):
+        """(pre (7, 4, 4), post (4, 4)) for :func:`tptorch.sim._control_kernel.tcp_pose`: the
+        static transform before each joint and the one after the last; None when numba is
+        missing or a joint does not turn about its own z axis (then only the numpy and torch
+        evaluations apply)."""
+        from . import _control_kernel
+
+        if not hasattr(self, "_pre"):
+            self._compile()
+        if not (self._z_axes and _control_kernel.AVAILABLE):
+            return None
+        if not hasattr(self, "_chain_arrays"):
+            self._chain_arrays = (np.ascontiguousarray(np.stack([pre for pre, _ in self._pre])),
+                                  np.ascontiguousarray(self._post))
+        return self._chain_arrays
 
     def _numpy(self, q: np.ndarray):
         if not hasattr(self, "_pre"):
