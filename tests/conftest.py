@@ -8,17 +8,17 @@ torch.set_default_dtype(torch.float64)
 torch.set_num_threads(1)
 
 
-# Seconds of the longest test files: the sum of each file's tests among the 70 slowest of one run of
-# the whole suite (`pytest -n 2 --dist loadfile --no-loadscope-reorder --durations=70`, warm caches).
+# Seconds of the longest test files: the sum of each file's tests among the 40 slowest of one run of
+# the whole suite (`bash scripts/test.sh --durations=40`, warm caches, compiled simulation controller).
 # scripts/test.sh runs pytest-xdist with --no-loadscope-reorder, which hands out whole files in
 # collection order (its default orders files by their number of tests, which put the few-test,
 # minute-long files such as test_reproduce.py and test_backends.py last, while the other worker
 # idled); this hook collects the longest files first. Stale numbers only change the order.
 _FILE_SECONDS = {
-    "test_cli_commands.py": 528, "test_sim_physics.py": 261, "test_backends.py": 216, "test_benchmarks.py": 142,
-    "test_reproduce.py": 137, "test_safety.py": 89, "test_plan_scene_cli.py": 75, "test_reliability.py": 66,
-    "test_execute.py": 65, "test_examples.py": 50, "test_training.py": 49, "test_plan_cli.py": 41,
-    "test_plan_jsonl.py": 34, "test_planning.py": 29,
+    "test_cli_commands.py": 227, "test_benchmarks.py": 66, "test_backends.py": 56, "test_reliability.py": 52,
+    "test_plan_scene_cli.py": 38, "test_training.py": 29, "test_examples.py": 27, "test_reproduce.py": 26,
+    "test_sim_physics.py": 25, "test_plan_jsonl.py": 19, "test_planning.py": 16, "test_sim.py": 13,
+    "test_execute.py": 10, "test_safety.py": 7,
 }
 
 
