@@ -741,9 +741,11 @@ def _newton_product_serial(means, precisions, qa, perm, flat_a, tol, max_iter, f
                            fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out,
                            status_out):
     """:func:`_newton_product_threads` on the calling thread."""
+    # lo as an int64 variable, not the literal 0: the threaded kernel then reuses this compilation
+    # of _product_entries (a literal is a type of its own, and the compilation takes half a minute)
     _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations,
-                     fallback_iterations, damping_levels, start_cos, 0, means.shape[1], mu_out, lam_out, tril_out,
-                     status_out)
+                     fallback_iterations, damping_levels, start_cos, np.int64(0), means.shape[1], mu_out, lam_out,
+                     tril_out, status_out)
     return _count_failed(status_out)
 
 
@@ -829,7 +831,8 @@ def rotate_matrices(P, p_index, R, r_index, starts, out):
     compilation per layout; 0.21 → 0.11 µs per 6 × 6 pose matrix).
     """
     block_starts, rotated = _rotation_layout(tuple(int(b) for b in starts), out.shape[-1])
-    _rotate_matrices(P, p_index, R, r_index, block_starts, rotated, out)
+    # contiguous indices (a broadcast one has stride 0): one compilation per layout, not per stride
+    _rotate_matrices(P, np.ascontiguousarray(p_index), R, np.ascontiguousarray(r_index), block_starts, rotated, out)
 
 
 def _rotation_layout(starts: tuple, D: int):
@@ -913,8 +916,9 @@ def log(layout, x, y):
     xs = x.reshape(-1, A).contiguous()
     ys = y.reshape(-1, A).contiguous()
     empty = _EMPTY_INDEX
-    xi = empty if bx == batch else torch.arange(xs.shape[0]).reshape(bx).expand(batch).reshape(-1).numpy()
-    yi = empty if by == batch else torch.arange(ys.shape[0]).reshape(by).expand(batch).reshape(-1).numpy()
+    # contiguous (a broadcast index has stride 0): one compilation, not one per stride
+    xi = empty if bx == batch else np.ascontiguousarray(torch.arange(xs.shape[0]).reshape(bx).expand(batch).reshape(-1).numpy())
+    yi = empty if by == batch else np.ascontiguousarray(torch.arange(ys.shape[0]).reshape(by).expand(batch).reshape(-1).numpy())
     out = torch.empty(*batch, D, dtype=x.dtype)
     manifold_log(xs.numpy(), xi, ys.numpy(), yi, qa, qt, flat_a, flat_t, out.view(-1, D).numpy())
     return out

@@ -742,14 +742,16 @@ _feature_t_cache: dict = {}
 
 def _flat_numpy(model: TPGMM):
     """(R, K, P, D, log_w (R·K,), mu (R·K, P, D), cov (R·K, P, D, D), active (R·K,)) of a model on
-    a flat manifold as numpy arrays (views where the buffers are contiguous), for the kernels."""
+    a flat manifold as C-contiguous numpy arrays (views where the buffers are contiguous), for the kernels."""
     b = model._buffers  # the buffers directly: this runs twice per EM iteration
     lw, mu, cov, act = b["log_weights"], b["means"], b["covs"], b["active"]
     K, P, D = lw.shape[-1], mu.shape[-2], cov.shape[-1]
     C = lw.numel()
     lw, mu, cov = (t.detach() if t.requires_grad else t for t in (lw, mu, cov))
-    return (C // K, K, P, D, lw.numpy().reshape(C), mu.numpy().reshape(C, P, D), cov.numpy().reshape(C, P, D, D),
-            act.numpy().reshape(C))
+    # C-contiguous copies where a buffer is not (a transposed or broadcast covariance): the kernels
+    # are then compiled for one memory layout, not for each (every one takes seconds)
+    return (C // K, K, P, D, lw.numpy().reshape(C), np.ascontiguousarray(mu.numpy().reshape(C, P, D)),
+            np.ascontiguousarray(cov.numpy().reshape(C, P, D, D)), act.numpy().reshape(C))
 
 
 def _flat_weights(model: TPGMM, x: Tensor, *, with_weights: bool):
