@@ -453,3 +453,23 @@ def test_compiled_ik_and_tracking_equal_the_numpy_path(env):
         assert results[0].position_error[-1] < 0.01  # it tracked
     finally:
         slow.close()
+
+
+def test_compiled_controller_switched_off_runs_the_numpy_path(env, monkeypatch):
+    from tptorch.settings import NUMERICS
+    from tptorch.sim import SimEnv, controller
+
+    with pytest.raises(ValueError, match="kinematics: expected 'compiled', 'numpy' or 'torch', got 'jax'"):
+        SimEnv(kinematics="jax")
+    calls = []
+    law = controller.impedance_torques_single
+    monkeypatch.setattr("tptorch.sim.env.impedance_torques_single", lambda *a: calls.append(1) or law(*a))
+    env.reset()
+    env.hold(0.04)
+    assert not calls  # the compiled law
+    monkeypatch.setattr(NUMERICS, "compiled_kernels", False)
+    assert env.kin.compiled_chain() is None
+    env.reset()
+    before = len(calls)
+    env.hold(0.04)
+    assert len(calls) - before == 40  # the numpy law, every control period

@@ -109,13 +109,14 @@ class PandaKinematics:
     def compiled_chain(self):
         """(pre (7, 4, 4), post (4, 4)) for :func:`tptorch.sim._control_kernel.tcp_pose`: the
         static transform before each joint and the one after the last; None when numba is
-        missing or a joint does not turn about its own z axis (then only the numpy and torch
-        evaluations apply)."""
+        missing, the compiled kernels are switched off (``tptorch.settings.NUMERICS.compiled_kernels``)
+        or a joint does not turn about its own z axis (then the numpy evaluation applies)."""
+        from ..settings import NUMERICS
         from . import _control_kernel
 
         if not hasattr(self, "_pre"):
             self._compile()
-        if not (self._z_axes and _control_kernel.AVAILABLE):
+        if not (self._z_axes and _control_kernel.AVAILABLE and NUMERICS.compiled_kernels):
             return None
         if not hasattr(self, "_chain_arrays"):
             self._chain_arrays = (np.ascontiguousarray(np.stack([pre for pre, _ in self._pre])),
