@@ -438,6 +438,17 @@ def test_compiled_ik_and_tracking_equal_the_numpy_path(env):
                 assert np.allclose(a, b, atol=1e-9)
                 pa, qa, _ = env.kin.tcp(a)
                 assert np.linalg.norm(pa - p) < 5e-4 and rot.angle_between(qa, q) < 5e-3
+        # the sideways posture for b1's slot, moved off the joint limits by the self-motion
+        from tptorch.sim.env import SIDE_POSTURE
+
+        p, q = np.array([0.55, 0.25, 0.12]), side_hand_orientation(0.5, 0.0)
+        near = np.array(SIDE_POSTURE)
+        near[0] += np.arctan2(p[1], p[0])
+        q_end = env.inverse_kinematics(p, q, seed=near, near=near)
+        wide = env.widen_limit_margins(q_end, p, q)
+        assert np.allclose(wide, slow.widen_limit_margins(q_end, p, q), atol=1e-9)
+        margin = lambda x: np.minimum(x - env.kin.lower, env.kin.upper - x).min()  # noqa: E731
+        assert margin(wide) > margin(q_end) + 0.1
         start = home_state(env.config).numpy()
         goal = start.copy()
         goal[:3] += [0.05, -0.05, -0.08]

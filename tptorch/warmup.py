@@ -142,6 +142,7 @@ def _controller() -> None:
     ck.tcp_pose(pre, post, q, pose, J)
     ck.impedance_step(pre, post, scalars, joints, q, np.zeros(9), np.zeros(9), *ref, 0, pose, J, tau)
     ck.inverse_kinematics(pre, post, ref[0][0], ref[1][0], q[:7].copy(), q[:7], joints[1], joints[2], 3)
+    ck.widen_margins(pre, post, ref[0][0], ref[1][0], q[:7], joints[1], joints[2], 0.3, 3, np.empty(7))
 
 
 #: (description, function): the groups, the longest to compile first (pool.map hands them out in order).

@@ -1,4 +1,5 @@
-"""One control period of :meth:`tptorch.sim.SimEnv.track` in compiled code (numba).
+"""One control period of :meth:`tptorch.sim.SimEnv.track`, and its posture's inverse kinematics, in
+compiled code (numba).
 
 At 1 kHz with one environment the controller's own arithmetic is tiny (a 7-joint chain, a 6 × 6
 solve), and numpy's per-call overhead on (3,)…(6, 7) arrays is what costs: forward kinematics,
@@ -8,7 +9,11 @@ matters, on scalars: :func:`tcp_pose` is :meth:`PandaKinematics._numpy_single` f
 :func:`tptorch.sim.rotations.from_matrix_single` (for chains whose joints all turn about their
 own z axis, like the Panda's); :func:`impedance_step` adds
 :func:`tptorch.sim.controller.impedance_torques_single`. ``tests/test_sim.py`` checks both
-against the numpy functions. The chain's constants (one static transform before each joint and
+against the numpy functions. :func:`inverse_kinematics` and :func:`widen_margins` are the
+iterations of :meth:`~tptorch.sim.SimEnv.inverse_kinematics` and
+:meth:`~tptorch.sim.SimEnv.widen_limit_margins` (the null-space posture of every track: 13 seeds of
+up to 300 steps, then up to 400 steps of self-motion; 0.2–1.6 s in numpy, about 10 ms here).
+The chain's constants (one static transform before each joint and
 one after the last) come from pytorch-kinematics through :class:`PandaKinematics`; this module
 imports neither it nor PyBullet.
 
@@ -288,3 +293,79 @@ def inverse_kinematics(pre, post, target_p, target_q, q, rest, lower, upper, ite
         for j in range(7):
             step = min(max(dq[j], -0.3), 0.3)
             q[j] = min(max(q[j] + step, lower[j] + 1e-3), upper[j] - 1e-3)
+
+
+@_jit
+def _min_margin(x, lower, upper):
+    m = math.inf
+    for j in range(7):
+        m = min(m, min(x[j] - lower[j], upper[j] - x[j]))
+    return m
+
+
+@_jit
+def widen_margins(pre, post, target_p, target_q, q, lower, upper, goal, iterations, best):
+    """The self-motion iteration of :meth:`tptorch.sim.SimEnv.widen_limit_margins` from ``q (7,)``:
+    each step holds the TCP on the target pose (a damped least-squares step) and climbs the soft
+    minimum of the joints' distances to their limits in the Jacobian's null space (0.005 rad);
+    ``best (7,)`` receives the on-pose joints (within 2e-4 m, 2e-3 rad) with the largest smallest
+    margin, and the loop stops once that reaches ``goal``. Returns whether any step improved on ``q``
+    (by more than 1e-4 rad)."""
+    pose = np.empty(7)
+    J = np.empty((6, 7))
+    e = np.empty(6)
+    y = np.empty(6)
+    b = np.empty(6)
+    dq = np.empty(7)
+    w = np.empty(7)
+    m = np.empty(7)
+    x = q.copy()
+    best_min = _min_margin(q, lower, upper)
+    improved = False
+    for _ in range(iterations):
+        tcp_pose(pre, post, x, pose, J)
+        _pose_error(pose, target_p, target_q, e)
+        _damped_solve(J, e, 1e-6, y)
+        for j in range(7):
+            t = 0.0
+            for r in range(6):
+                t += J[r, j] * y[r]
+            dq[j] = t  # stay on the pose
+        lowest = math.inf
+        for j in range(7):
+            m[j] = min(x[j] - lower[j], upper[j] - x[j])
+            lowest = min(lowest, m[j])
+        # ascend the soft minimum of the margins (the joints nearest a limit weigh most)
+        for j in range(7):
+            w[j] = math.exp(-(m[j] - lowest) / 0.05) * (1.0 if x[j] - lower[j] < upper[j] - x[j] else -1.0)
+        for r in range(6):
+            t = 0.0
+            for j in range(7):
+                t += J[r, j] * w[j]
+            b[r] = t
+        _damped_solve(J, b, 1e-6, y)
+        n = 0.0
+        for j in range(7):
+            t = 0.0
+            for r in range(6):
+                t += J[r, j] * y[r]
+            w[j] -= t
+            n += w[j] * w[j]
+        n = math.sqrt(n)
+        for j in range(7):
+            step = dq[j] + (0.005 * w[j] / n if n > 1e-9 else 0.0)
+            x[j] = min(max(x[j] + step, lower[j] + 1e-3), upper[j] - 1e-3)
+        tcp_pose(pre, post, x, pose, J)
+        d = abs(pose[3] * target_q[0] + pose[4] * target_q[1] + pose[5] * target_q[2] + pose[6] * target_q[3])
+        angle = 2.0 * math.acos(min(max(d, 0.0), 1.0))
+        dist = math.sqrt((target_p[0] - pose[0]) ** 2 + (target_p[1] - pose[1]) ** 2 + (target_p[2] - pose[2]) ** 2)
+        if dist < 2e-4 and angle < 2e-3:
+            lowest = _min_margin(x, lower, upper)
+            if lowest > best_min + 1e-4:
+                for j in range(7):
+                    best[j] = x[j]
+                best_min = lowest
+                improved = True
+                if best_min >= goal:
+                    break
+    return improved

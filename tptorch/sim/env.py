@@ -514,7 +514,12 @@ class SimEnv:
             return q
         x = q.copy()
         best, best_min = q, float(margins(q).min())
-        for _ in range(iterations):
+        chain = self.kin.compiled_chain() if self.kinematics_backend == "compiled" else None
+        if chain is not None:  # the loop below, compiled
+            out = np.empty(7)
+            if _control_kernel.widen_margins(chain[0], chain[1], target_p, target_q, q, lo, hi, goal, iterations, out):
+                best = out
+        for _ in range(0 if chain is not None else iterations):
             p, quat, J = self.kin.tcp(x)
             e = np.concatenate([target_p - p, rot.relative_rotation_vector(quat, target_q)])
             JJt = J @ J.T + 1e-6 * np.eye(6)
