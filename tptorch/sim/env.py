@@ -234,6 +234,8 @@ class SimEnv:
         size = self.config["objects"][self.main_object].get("size") if self.main_object else None
         self.box_size = None if size is None else np.asarray(size, dtype=np.float64)
         self._client = bullet_client.BulletClient(connection_mode=pb.GUI if self.gui else pb.DIRECT)
+        # bound once (BulletClient wraps each attribute access anew): read every control period
+        self._contact_points = functools.partial(pb.getContactPoints, physicsClientId=self._client._client)
         self.time = 0.0
         self._build()
         self._reset_objects = self.object_poses()
@@ -839,8 +841,11 @@ class SimEnv:
         """Add this step's robot contacts to ``contacts`` {(link, body): Contact}: the normal
         forces of all touching points of a (link, body) pair are summed, and the pair's peak
         of that sum over the run is kept."""
+        points = self._contact_points(bodyA=self.robot_id)
+        if not points:
+            return
         step: dict[tuple[str, str], float] = {}
-        for pt in self._client.getContactPoints(bodyA=self.robot_id):
+        for pt in points:
             other = env_ids.get(pt[2])
             # PyBullet also lists points within its contact margin; only touching ones count.
             if other is None or pt[8] > 0.0:
