@@ -9,7 +9,8 @@ matters, on scalars: :func:`tcp_pose` is :meth:`PandaKinematics._numpy_single` f
 :func:`tptorch.sim.rotations.from_matrix_single` (for chains whose joints all turn about their
 own z axis, like the Panda's); :func:`impedance_step` adds
 :func:`tptorch.sim.controller.impedance_torques_single`. ``tests/test_sim.py`` checks both
-against the numpy functions. :func:`inverse_kinematics` and :func:`widen_margins` are the
+against the numpy functions (the Cholesky factor and solve are :mod:`tptorch._kernels`' own).
+:func:`inverse_kinematics` and :func:`widen_margins` are the
 iterations of :meth:`~tptorch.sim.SimEnv.inverse_kinematics` and
 :meth:`~tptorch.sim.SimEnv.widen_limit_margins` (the null-space posture of every track: 13 seeds of
 up to 300 steps, then up to 400 steps of self-motion; 0.2–1.6 s in numpy, about 10 ms here).
@@ -27,7 +28,7 @@ import math
 import numpy as np
 
 # numba's settings and its fallback (plain Python functions, AVAILABLE False) as for the library's kernels
-from .._kernels import AVAILABLE, _jit
+from .._kernels import AVAILABLE, _cholesky, _cholesky_solve, _jit
 
 #: Floor of a quaternion-from-matrix branch's radicand (equal to tptorch.sim.rotations._EPS).
 _EPS = 1e-12
@@ -134,85 +135,30 @@ def impedance_step(pre, post, scalars, joints, q, qd, bias, ref_position, ref_qu
     Coriolis torques); ``scalars``, ``joints`` from :func:`pack_gains`."""
     tcp_pose(pre, post, q, pose, J)
     kp, dp, ko, do, kn, dn, lam = scalars[0], scalars[1], scalars[2], scalars[3], scalars[4], scalars[5], scalars[6]
-    # e = q_ref ⊗ q⁻¹ and its log on the hemisphere w ≥ 0.
-    w1, x1, y1, z1 = ref_quaternion[k, 0], ref_quaternion[k, 1], ref_quaternion[k, 2], ref_quaternion[k, 3]
-    w2, x2, y2, z2 = pose[3], pose[4], pose[5], pose[6]
-    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
-    x = -w1 * x2 + x1 * w2 - y1 * z2 + z1 * y2
-    y = -w1 * y2 + x1 * z2 + y1 * w2 - z1 * x2
-    zz = -w1 * z2 - x1 * y2 + y1 * x2 + z1 * w2
-    if w < 0.0:
-        w, x, y, zz = -w, -x, -y, -zz
-    s = math.sqrt(x * x + y * y + zz * zz)
-    kk = 2.0 * math.atan2(s, w) / s if s > 1e-10 else 2.0 / max(w, 1e-12)
-    e = (x, y, zz)
+    e = np.empty(6)
+    _pose_error(pose, ref_position[k], ref_quaternion[k], e)
     F = np.empty(6)
     for r in range(6):
         t = 0.0
         for j in range(7):
             t += J[r, j] * qd[j]
-        if r < 3:
-            F[r] = kp * (ref_position[k, r] - pose[r]) + dp * (ref_twist[k, r] - t)
-        else:
-            F[r] = ko * (kk * e[r - 3]) + do * (ref_twist[k, r] - t)
+        F[r] = (kp * e[r] + dp * (ref_twist[k, r] - t)) if r < 3 else (ko * e[r] + do * (ref_twist[k, r] - t))
     # Null-space posture torque, projected: tau0 − Jᵀ (J Jᵀ + λ² I)⁻¹ J tau0.
     tau0 = np.empty(7)
     for j in range(7):
         tau0[j] = kn * (joints[0, j] - q[j]) - dn * qd[j]
-    M = np.empty((6, 6))
-    b = np.empty(6)
-    for r in range(6):
-        t = 0.0
-        for j in range(7):
-            t += J[r, j] * tau0[j]
-        b[r] = t
-        for c in range(6):
-            t = 0.0
-            for j in range(7):
-                t += J[r, j] * J[c, j]
-            M[r, c] = t + (lam * lam if r == c else 0.0)
-    _cholesky_solve_inplace(M, b)
+    posture = np.empty(7)
+    _null_space_part(J, tau0, lam * lam, posture)
+    _transpose_times(J, F, tau)
     lo_on = scalars[9] != 0.0
     ks, margin = scalars[7], scalars[8]
     for j in range(7):
-        t = 0.0
-        u = 0.0
-        for r in range(6):
-            t += J[r, j] * F[r]
-            u += J[r, j] * b[r]
-        v = t + (tau0[j] - u)
+        v = tau[j] + posture[j]
         if lo_on:
             v += ks * (max(joints[1, j] + margin - q[j], 0.0) - max(q[j] - (joints[2, j] - margin), 0.0))
         v += bias[j]
         lim = joints[3, j]
         tau[j] = min(max(v, -lim), lim)
-
-
-@_jit
-def _cholesky_solve_inplace(M, b):
-    """b ← M⁻¹ b for a symmetric positive definite ``M (n, n)`` (overwritten by its factor)."""
-    n = b.shape[0]
-    for j in range(n):
-        d = M[j, j]
-        for k in range(j):
-            d -= M[j, k] * M[j, k]
-        d = math.sqrt(d)
-        M[j, j] = d
-        for i in range(j + 1, n):
-            t = M[i, j]
-            for k in range(j):
-                t -= M[i, k] * M[j, k]
-            M[i, j] = t / d
-    for i in range(n):
-        t = b[i]
-        for k in range(i):
-            t -= M[i, k] * b[k]
-        b[i] = t / M[i, i]
-    for i in range(n - 1, -1, -1):
-        t = b[i]
-        for k in range(i + 1, n):
-            t -= M[k, i] * b[k]
-        b[i] = t / M[i, i]
 
 
 @_jit
@@ -239,7 +185,7 @@ def _pose_error(pose, target_p, target_q, e):
 
 @_jit
 def _damped_solve(J, b, damping, out):
-    """out ← (J Jᵀ + damping · I)⁻¹ b for ``J (6, 7)``, ``b (6,)``."""
+    """out ← (J Jᵀ + damping · I)⁻¹ b for ``J (6, 7)``, ``b (6,)`` (by Cholesky)."""
     M = np.empty((6, 6))
     for r in range(6):
         out[r] = b[r]
@@ -248,7 +194,36 @@ def _damped_solve(J, b, damping, out):
             for j in range(7):
                 t += J[r, j] * J[c, j]
             M[r, c] = t + (damping if r == c else 0.0)
-    _cholesky_solve_inplace(M, out)
+    _cholesky(M, M, 6)
+    _cholesky_solve(M, out, 0, 6)
+
+
+@_jit
+def _transpose_times(J, y, out):
+    """out ← Jᵀ y for ``J (6, 7)``, ``y (6,)``."""
+    for j in range(7):
+        t = 0.0
+        for r in range(6):
+            t += J[r, j] * y[r]
+        out[j] = t
+
+
+@_jit
+def _null_space_part(J, v, damping, out):
+    """out ← v − Jᵀ (J Jᵀ + damping · I)⁻¹ J v: the part of the joint vector ``v (7,)`` that
+    leaves the TCP still (damped)."""
+    b = np.empty(6)
+    for r in range(6):
+        t = 0.0
+        for j in range(7):
+            t += J[r, j] * v[j]
+        b[r] = t
+    y = np.empty(6)
+    _damped_solve(J, b, damping, y)
+    u = np.empty(7)
+    _transpose_times(J, y, u)
+    for j in range(7):  # out may be v
+        out[j] = v[j] - u[j]
 
 
 @_jit
@@ -262,7 +237,6 @@ def inverse_kinematics(pre, post, target_p, target_q, q, rest, lower, upper, ite
     J = np.empty((6, 7))
     e = np.empty(6)
     y = np.empty(6)
-    b = np.empty(6)
     dq = np.empty(7)
     v = np.empty(7)
     for it in range(iterations):
@@ -271,25 +245,13 @@ def inverse_kinematics(pre, post, target_p, target_q, q, rest, lower, upper, ite
         if math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2) < 2e-5 and math.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2) < 2e-4:
             break
         _damped_solve(J, e, 1e-4, y)
-        for j in range(7):
-            t = 0.0
-            for r in range(6):
-                t += J[r, j] * y[r]
-            dq[j] = t
+        _transpose_times(J, y, dq)
         if it < iterations // 3:  # pull towards the rest posture, then converge exactly
             for j in range(7):
                 v[j] = 0.1 * (rest[j] - q[j])
-            for r in range(6):
-                t = 0.0
-                for j in range(7):
-                    t += J[r, j] * v[j]
-                b[r] = t
-            _damped_solve(J, b, 1e-4, y)
+            _null_space_part(J, v, 1e-4, v)
             for j in range(7):
-                t = 0.0
-                for r in range(6):
-                    t += J[r, j] * y[r]
-                dq[j] += v[j] - t
+                dq[j] += v[j]
         for j in range(7):
             step = min(max(dq[j], -0.3), 0.3)
             q[j] = min(max(q[j] + step, lower[j] + 1e-3), upper[j] - 1e-3)
@@ -315,7 +277,6 @@ def widen_margins(pre, post, target_p, target_q, q, lower, upper, goal, iteratio
     J = np.empty((6, 7))
     e = np.empty(6)
     y = np.empty(6)
-    b = np.empty(6)
     dq = np.empty(7)
     w = np.empty(7)
     m = np.empty(7)
@@ -326,11 +287,7 @@ def widen_margins(pre, post, target_p, target_q, q, lower, upper, goal, iteratio
         tcp_pose(pre, post, x, pose, J)
         _pose_error(pose, target_p, target_q, e)
         _damped_solve(J, e, 1e-6, y)
-        for j in range(7):
-            t = 0.0
-            for r in range(6):
-                t += J[r, j] * y[r]
-            dq[j] = t  # stay on the pose
+        _transpose_times(J, y, dq)  # stay on the pose
         lowest = math.inf
         for j in range(7):
             m[j] = min(x[j] - lower[j], upper[j] - x[j])
@@ -338,20 +295,8 @@ def widen_margins(pre, post, target_p, target_q, q, lower, upper, goal, iteratio
         # ascend the soft minimum of the margins (the joints nearest a limit weigh most)
         for j in range(7):
             w[j] = math.exp(-(m[j] - lowest) / 0.05) * (1.0 if x[j] - lower[j] < upper[j] - x[j] else -1.0)
-        for r in range(6):
-            t = 0.0
-            for j in range(7):
-                t += J[r, j] * w[j]
-            b[r] = t
-        _damped_solve(J, b, 1e-6, y)
-        n = 0.0
-        for j in range(7):
-            t = 0.0
-            for r in range(6):
-                t += J[r, j] * y[r]
-            w[j] -= t
-            n += w[j] * w[j]
-        n = math.sqrt(n)
+        _null_space_part(J, w, 1e-6, w)
+        n = math.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2 + w[3] ** 2 + w[4] ** 2 + w[5] ** 2 + w[6] ** 2)
         for j in range(7):
             step = dq[j] + (0.005 * w[j] / n if n > 1e-9 else 0.0)
             x[j] = min(max(x[j] + step, lower[j] + 1e-3), upper[j] - 1e-3)

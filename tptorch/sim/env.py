@@ -196,7 +196,7 @@ class SimEnv:
         itself is deterministic and uses no randomness).
     kinematics : how :meth:`track` evaluates the pytorch-kinematics chain and the impedance law
         every control period: ``"compiled"`` (default; one numba call a step for both,
-        :mod:`tptorch.sim._control_kernel`, about 10 µs; the numpy path where numba is missing
+        :mod:`tptorch.sim._control_kernel`, about 6 µs a step under cProfile; the numpy path where numba is missing
         or ``tptorch.settings.NUMERICS.compiled_kernels`` is off),
         ``"numpy"`` (fast single-configuration numpy evaluation of the chain and the numpy
         law, about 0.4 ms a step) or ``"torch"`` (pytorch-kinematics' own batched call).
