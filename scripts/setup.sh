@@ -2,8 +2,7 @@
 # Creates .venv (if missing) and installs tptorch with all extras and the test extra into it (a
 # quick no-op when everything is already there). torch comes first, pinned to 2.13.0 (the CPU
 # build the project is measured with): left to pip, the `torch` range in pyproject.toml could pull
-# the newest multi-GB CUDA build. --no-compile: pip compiles no bytecode (one file after another);
-# it is compiled below on both cores instead.
+# the newest multi-GB CUDA build. --no-compile: pip compiles no bytecode (see below).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [[ ! -x .venv/bin/python ]]; then
@@ -14,17 +13,15 @@ if ! .venv/bin/python -c "import torch, sys; sys.exit(torch.__version__.split('+
   .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-compile torch==2.13.0 2>&1 | filter
 fi
 .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-compile -e ".[all,test]" 2>&1 | filter
-# Bytecode, compiled on both cores: pip --no-compile skips it, and where PYTHONDONTWRITEBYTECODE is
-# set (it is in this project's development sessions) Python never writes it on import either, so
-# every process would compile each module it imports again (torch, lightning and tptorch: 17-19 s
-# instead of 8-10 s, in each of the test suite's hundred-odd subprocesses). The installed packages
-# once per pyproject.toml (47 s; a stamp file in .venv), tptorch's own modules every time (a no-op
-# when current).
-stamp=".venv/.bytecode-$(sha1sum pyproject.toml | cut -c1-12)"
-if [[ ! -e "$stamp" ]]; then
-  .venv/bin/python -m compileall -q -j 0 .venv/lib/python3*/site-packages > /dev/null 2>&1 || true
-  rm -f .venv/.bytecode-* && touch "$stamp"
-fi
+# Bytecode: pip --no-compile skips it (pip compiles every file of every package one after another,
+# torch's thousands included), and where PYTHONDONTWRITEBYTECODE is set (it is in this project's
+# development sessions) Python would never write it on import either, so every process would
+# compile each module it imports again (torch, lightning and tptorch: 17-19 s instead of 8-10 s, in
+# each of the test suite's hundred-odd subprocesses). scripts/test.sh and scripts/main.sh unset it:
+# the first process to import a module writes its bytecode, the others read it. tptorch's own
+# modules are compiled here on both cores (a no-op when current).
+rm -f .venv/.bytecode-*
+unset PYTHONDONTWRITEBYTECODE  # the import check below writes the big packages' bytecode
 .venv/bin/python -m compileall -q -j 0 tptorch > /dev/null 2>&1 || true
 .venv/bin/python -c "import tptorch, pytest, xdist, sklearn, pybullet, pytorch_kinematics, lightning, yaml, tqdm, h5py, matplotlib" \
   || { echo "setup: the installation is incomplete (see pip's messages above)" >&2; exit 1; }

@@ -3,6 +3,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+# Bytecode written on first import and reused by every later process (see scripts/setup.sh).
+unset PYTHONDONTWRITEBYTECODE
 # Two worker processes (pytest-xdist), whole files per worker (module fixtures are computed once):
 # on the 2-core machine the suite takes about half the wall time of one process. Files run in the order
 # tests/conftest.py collects them (the longest first). TPTORCH_TEST_WORKERS=0
