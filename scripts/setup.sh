@@ -9,10 +9,20 @@ if [[ ! -x .venv/bin/python ]]; then
   python3 -m venv .venv
 fi
 filter() { grep -v "is ignored: it is neither a file nor a directory" || true; }
-if ! .venv/bin/python -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '2.13.0')" 2>/dev/null; then
+if ! .venv/bin/python -c "import importlib.metadata as m, sys; sys.exit(m.version('torch').split('+')[0] != '2.13.0')" 2>/dev/null; then
   .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-compile torch==2.13.0 2>&1 | filter
 fi
-.venv/bin/python -m pip install --quiet --disable-pip-version-check --no-compile -e ".[all,test]" 2>&1 | filter
+# The rest with uv (an installer from PyPI that downloads and unpacks in parallel): in a fresh venv
+# here 12 s against pip's 90 s, the same 80 packages at the same versions; with everything present
+# 4 s against pip's 35 s (pip rebuilds the editable install each time). Like --no-compile, uv writes
+# no bytecode. pip does it where uv cannot be installed or fails.
+if [[ ! -x .venv/bin/uv ]]; then
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-compile "uv==0.13.15" 2>&1 | filter
+fi
+if ! { [[ -x .venv/bin/uv ]] && .venv/bin/uv pip install --python .venv/bin/python --quiet -e ".[all,test]"; }; then
+  echo "setup: installing with pip instead of uv" >&2
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-compile -e ".[all,test]" 2>&1 | filter
+fi
 # Bytecode: pip --no-compile skips it (pip compiles every file of every package one after another,
 # torch's thousands included), and where PYTHONDONTWRITEBYTECODE is set (it is in this project's
 # development sessions) Python would never write it on import either, so every process would
