@@ -236,9 +236,8 @@ def test_tuple_and_array_layouts_give_the_same_products(manifold, gen):
     for layout in ((perm, fa), (np.asarray(perm, dtype=np.int64), np.asarray(fa, dtype=np.int64))):
         out = (np.empty((n, manifold.ambient_dim)), np.empty((n, manifold.dim, manifold.dim)),
                np.empty((n, manifold.dim, manifold.dim)), np.empty(n, dtype=np.int64))
-        _kernels._newton_product_serial(means, precisions, qa, *layout, 1e-10, 50, -1, 1000,
-                                        np.asarray(CONTINUATION_DAMPING), math.cos(0.5 * TANGENT_START_ANGLE), 1,
-                                        *out)
+        _kernels._product_entries(means, precisions, qa, *layout, 1e-10, 50, -1, 1000,
+                                  np.asarray(CONTINUATION_DAMPING), math.cos(0.5 * TANGENT_START_ANGLE), 0, n, *out)
         results.append(out)
     assert set(results[0][3].tolist()) - {0}, "no entry took a fallback: the test covers only Newton's path"
     for a, b in zip(*results):

@@ -733,20 +733,6 @@ def _newton_product_threads(means, precisions, qa, perm, flat_a, tol, max_iter, 
         _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations, fallback_iterations,
                          damping_levels, start_cos, c * n // chunks, (c + 1) * n // chunks, mu_out, lam_out,
                          tril_out, status_out)
-    return _count_failed(status_out)
-
-
-@_jit
-def _newton_product_serial(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations,
-                           fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out,
-                           status_out):
-    """:func:`_newton_product_threads` on the calling thread."""
-    # lo as an int64 variable, not the literal 0: the threaded kernel then reuses this compilation
-    # of _product_entries (a literal is a type of its own, and the compilation takes half a minute)
-    _product_entries(means, precisions, qa, perm, flat_a, tol, max_iter, fixed_iterations,
-                     fallback_iterations, damping_levels, start_cos, np.int64(0), means.shape[1], mu_out, lam_out,
-                     tril_out, status_out)
-    return _count_failed(status_out)
 
 
 def _product_layout(qt, flat_a, flat_t):
@@ -796,28 +782,23 @@ def newton_product(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fix
     contiguous blocks in parallel (numba threads). Returns the number of entries with status 2.
     """
     perm, flat = _product_layout(qt, flat_a, flat_t)
-    return _newton_product_threads(means, precisions, qa, perm, flat, tol, max_iter, fixed_iterations,
-                                   fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out,
-                                   tril_out, status_out)
+    _newton_product_threads(means, precisions, qa, perm, flat, tol, max_iter, fixed_iterations,
+                            fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out,
+                            tril_out, status_out)
+    return int(np.count_nonzero(status_out == 2))
 
 
 def newton_product_serial(means, precisions, qa, qt, flat_a, flat_t, tol, max_iter, fixed_iterations,
                           fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out, tril_out,
                           status_out):
-    """:func:`newton_product` on the calling thread (small batches: no thread start-up)."""
+    """:func:`newton_product` on the calling thread (small batches: no thread start-up). The
+    compiled entry point is the threads' own block function (``lo``, ``hi`` int64 in both: one
+    compilation; a wrapper around it would cost a further few seconds of compilation per layout,
+    as numba optimises every function again with the code it calls linked in)."""
     perm, flat = _product_layout(qt, flat_a, flat_t)
-    return _newton_product_serial(means, precisions, qa, perm, flat, tol, max_iter, fixed_iterations,
-                                  fallback_iterations, damping_levels, start_cos, chunks, mu_out, lam_out,
-                                  tril_out, status_out)
-
-
-@_jit
-def _count_failed(status_out):
-    failed = 0
-    for e in range(status_out.shape[0]):
-        if status_out[e] == 2:
-            failed += 1
-    return failed
+    _product_entries(means, precisions, qa, perm, flat, tol, max_iter, fixed_iterations, fallback_iterations,
+                     damping_levels, start_cos, 0, means.shape[1], mu_out, lam_out, tril_out, status_out)
+    return int(np.count_nonzero(status_out == 2))
 
 
 def rotate_matrices(P, p_index, R, r_index, starts, out):
