@@ -1,5 +1,6 @@
 """The compiled kernels (tptorch._kernels) against the torch implementations they replace."""
 
+import math
 import warnings
 
 import pytest
@@ -110,6 +111,47 @@ def test_rotate_kernel_equals_tangent_map(gen, monkeypatch):
         (fast, _), (ref, _) = _both(lambda: f.apply_gaussian(big), monkeypatch)
         assert fast._cov is not None
         assert torch.allclose(fast.cov, A @ big.cov @ A.transpose(-1, -2), atol=1e-12)
+
+
+@pytest.mark.parametrize("frame_shape, position_shape, mean_shape, matrix_shape", [
+    ((5, 1), (5, 1), (3,), (3,)),  # scenes × components, as a skill's frames see its model
+    ((4,), (4,), (4,), (4,)),  # one frame per Gaussian
+    ((), (), (3,), (3,)),  # one frame for every Gaussian
+    ((2, 1), (1, 1), (2, 3), (3,)),  # a frame's position and rotation, a mean and its matrix, batched apart
+    ((1,), (1,), (6, 1, 2), (6, 1, 2)),  # a Gaussian batch larger than the frame's: the covariance kept
+])
+def test_frame_gaussians_kernel_equals_torch(frame_shape, position_shape, mean_shape, matrix_shape, gen, monkeypatch):
+    """Frame.apply_gaussian in one compiled call (tptorch._kernels.frame_gaussians) gives the
+    torch path's mean and matrix on poses and robot states, for every way the frame's and the
+    Gaussian's batch shapes broadcast: the quaternion product bit for bit (the same operations),
+    positions and matrices to rounding."""
+    calls = []
+    kernel = _kernels.frame_gaussians
+    monkeypatch.setattr(_kernels, "frame_gaussians", lambda *a: calls.append(1) or kernel(*a))
+    for manifold in (ROBOT, POSE):
+        D, A = manifold.dim, manifold.ambient_dim
+        n_m, n_x = math.prod(mean_shape), math.prod(matrix_shape)
+        mean = _points(manifold, n_m, gen, 0.2).view(*mean_shape, A)
+        cov = random_spd(n_x, D, gen, 0.05).view(*matrix_shape, D, D)
+        f = Frame(torch.randn(*position_shape, 3, generator=gen),
+                  random_quaternions(math.prod(frame_shape), gen).view(*frame_shape, 4))
+        (fast, _), (ref, _) = _both(lambda: f.apply_gaussian(Gaussian(manifold, mean, cov, validate=False)), monkeypatch)
+        batch = torch.broadcast_shapes(mean_shape, matrix_shape, frame_shape, position_shape)
+        assert fast.mean.shape == ref.mean.shape == (*batch, A)
+        assert (fast._cov is None) == (ref._cov is None)
+        assert torch.equal(fast.mean[..., 3:], ref.mean[..., 3:])
+        torch.testing.assert_close(fast.mean[..., :3], ref.mean[..., :3], rtol=0, atol=1e-15)
+        X, Y = (fast._cov, ref._cov) if ref._cov is not None else (fast._precision, ref._precision)
+        torch.testing.assert_close(X, Y, rtol=0, atol=1e-13)
+        # and what the frame means: R p + t, a ⊗ q, the gripper untouched, A Σ Aᵀ
+        R = f.rotation_matrix
+        m = mean.expand(*batch, A)
+        expect = (R @ m[..., :3].unsqueeze(-1)).squeeze(-1) + f.position
+        torch.testing.assert_close(fast.mean[..., :3], expect.expand(*batch, 3), rtol=0, atol=1e-12)
+        torch.testing.assert_close(fast.mean[..., 7:], m[..., 7:])
+        T = f.tangent_map(manifold)
+        torch.testing.assert_close(fast.cov, T @ cov @ T.transpose(-1, -2), rtol=1e-10, atol=1e-12)
+    assert len(calls) == 2  # the compiled call, once per manifold (the torch path's run does not call it)
 
 
 def test_autograd_takes_the_torch_path(gen):

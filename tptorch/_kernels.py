@@ -830,37 +830,95 @@ def _rotation_layout(starts: tuple, D: int):
 _ROTATION_LAYOUTS: dict = {}
 
 
+@_jit_inline
+def _rotate_one(X, Q, starts, rotated, Y, O):
+    """O = A X Aᵀ for one matrix ``X (D, D)``, A block-diagonal with ``Q (3, 3)`` on the blocks at
+    ``starts`` (``Y (D, D)`` scratch; see :func:`rotate_matrices`)."""
+    D = len(rotated)
+    for i in range(D):
+        if not rotated[i]:
+            for j in range(D):
+                Y[i, j] = X[i, j]
+    for b in range(len(starts)):  # rows: Y = A X
+        s = starts[b]
+        for j in range(D):
+            x0, x1, x2 = X[s, j], X[s + 1, j], X[s + 2, j]
+            for i in range(3):
+                Y[s + i, j] = Q[i, 0] * x0 + Q[i, 1] * x1 + Q[i, 2] * x2
+    for j in range(D):
+        if not rotated[j]:
+            for i in range(D):
+                O[i, j] = Y[i, j]
+    for b in range(len(starts)):  # columns: O = Y Aᵀ
+        s = starts[b]
+        for i in range(D):
+            y0, y1, y2 = Y[i, s], Y[i, s + 1], Y[i, s + 2]
+            for j in range(3):
+                O[i, s + j] = y0 * Q[j, 0] + y1 * Q[j, 1] + y2 * Q[j, 2]
+
+
 @_jit
 def _rotate_matrices(P, p_index, R, r_index, starts, rotated, out):
     """:func:`rotate_matrices`' compiled kernel."""
-    n = out.shape[0]
     D = len(rotated)
-    nb = len(starts)
     Y = np.empty((D, D))
-    for e in range(n):
-        X = P[p_index[e]]
-        Q = R[r_index[e]]
-        O = out[e]
-        for i in range(D):
-            if not rotated[i]:
-                for j in range(D):
-                    Y[i, j] = X[i, j]
-        for b in range(nb):  # rows: Y = A X
-            s = starts[b]
-            for j in range(D):
-                x0, x1, x2 = X[s, j], X[s + 1, j], X[s + 2, j]
-                for i in range(3):
-                    Y[s + i, j] = Q[i, 0] * x0 + Q[i, 1] * x1 + Q[i, 2] * x2
-        for j in range(D):
-            if not rotated[j]:
-                for i in range(D):
-                    O[i, j] = Y[i, j]
-        for b in range(nb):  # columns: O = Y Aᵀ
-            s = starts[b]
-            for i in range(D):
-                y0, y1, y2 = Y[i, s], Y[i, s + 1], Y[i, s + 2]
-                for j in range(3):
-                    O[i, s + j] = y0 * Q[j, 0] + y1 * Q[j, 1] + y2 * Q[j, 2]
+    for e in range(out.shape[0]):
+        _rotate_one(P[p_index[e]], R[r_index[e]], starts, rotated, Y, out[e])
+
+
+#: An empty index array: "entry e is row e" (no broadcasting on that side).
+IDENTITY_INDEX = np.zeros(0, dtype=np.int64)
+
+
+def frame_gaussians(position, t_index, rotation, q_index, x, x_index, P, p_index, starts, out_x, out_P):
+    """Gaussians on poses or robot states (R^3 × S^3 × R^m, ambient ``(p, q, rest)``) mapped to
+    the world by rigid frames, in one pass: for every entry e, with the frame's position
+    ``t = position[t_index[e]]`` and quaternion ``a = rotation[q_index[e]]`` (R its matrix):
+    ``out_x[e] = (R p + t, a ⊗ q, rest)`` of ``x[x_index[e]]`` and ``out_P[e] = A P[p_index[e]] Aᵀ``
+    as :func:`rotate_matrices` (A = blockdiag(R, R, I) on the blocks at ``starts``). R and the
+    quaternion product as :func:`tptorch.manifolds.quaternion.quat_to_matrix` and
+    :func:`~tptorch.manifolds.quaternion.quat_multiply` compute them (the same operations in the
+    same order). position (k, 3), rotation (l, 4), x (m, A), P (r, D, D), indices (n,) int64
+    contiguous or empty (:data:`IDENTITY_INDEX`: entry e is row e), out_x (n, A), out_P (n, D, D)."""
+    block_starts, rotated = _rotation_layout(tuple(starts.tolist()), out_P.shape[-1])
+    _frame_gaussians(position, t_index, rotation, q_index, x, x_index, P, p_index, block_starts, rotated,
+                     out_x, out_P)
+
+
+@_jit
+def _frame_gaussians(position, t_index, rotation, q_index, x, x_index, P, p_index, starts, rotated, out_x, out_P):
+    """:func:`frame_gaussians`' compiled kernel."""
+    D = len(rotated)
+    A = out_x.shape[1]
+    Y = np.empty((D, D))
+    Q = np.empty((3, 3))
+    it, iq, ix, ip = len(t_index) > 0, len(q_index) > 0, len(x_index) > 0, len(p_index) > 0  # indexed?
+    for e in range(out_x.shape[0]):
+        t = position[t_index[e] if it else e]
+        a = rotation[q_index[e] if iq else e]
+        r, i, j, k = a[0], a[1], a[2], a[3]
+        two_s = 2.0 / (r * r + i * i + j * j + k * k)
+        Q[0, 0] = 1 - two_s * (j * j + k * k)
+        Q[0, 1] = two_s * (i * j - k * r)
+        Q[0, 2] = two_s * (i * k + j * r)
+        Q[1, 0] = two_s * (i * j + k * r)
+        Q[1, 1] = 1 - two_s * (i * i + k * k)
+        Q[1, 2] = two_s * (j * k - i * r)
+        Q[2, 0] = two_s * (i * k - j * r)
+        Q[2, 1] = two_s * (j * k + i * r)
+        Q[2, 2] = 1 - two_s * (i * i + j * j)
+        xe = x[x_index[e] if ix else e]
+        o = out_x[e]
+        for d in range(3):
+            o[d] = Q[d, 0] * xe[0] + Q[d, 1] * xe[1] + Q[d, 2] * xe[2] + t[d]
+        bw, bx, by, bz = xe[3], xe[4], xe[5], xe[6]
+        o[3] = r * bw - i * bx - j * by - k * bz
+        o[4] = r * bx + i * bw + j * bz - k * by
+        o[5] = r * by - i * bz + j * bw + k * bx
+        o[6] = r * bz + i * by - j * bx + k * bw
+        for d in range(7, A):
+            o[d] = xe[d]
+        _rotate_one(P[p_index[e] if ip else e], Q, starts, rotated, Y, out_P[e])
 
 
 @_jit

@@ -181,15 +181,60 @@ class Frame:
 
     def apply_gaussian(self, g: Gaussian) -> Gaussian:
         """A Gaussian in local coordinates → the same Gaussian in the world."""
-        mean = self.apply(g.mean, g.manifold)  # raises unless a pose frame can act on g.manifold
         # Rotate the precision when it is known or cheap to get (a local model seen from more
         # frames than it has entries): products and densities need only the precision, and the
         # covariance stays lazy. Otherwise rotate the covariance.
         frame_batch = self.batch_shape
-        if g._precision is None and g._cov is not None and g.batch_shape.numel() >= frame_batch.numel():
+        use_cov = g._precision is None and g._cov is not None and g.batch_shape.numel() >= frame_batch.numel()
+        fast = self._apply_gaussian_compiled(g, g._cov if use_cov else g.precision, use_cov)
+        if fast is not None:
+            return fast
+        mean = self.apply(g.mean, g.manifold)  # raises unless a pose frame can act on g.manifold
+        if use_cov:
             return Gaussian(g.manifold, mean, self._rotate(g.manifold, g._cov, g.batch_shape), validate=False)
         precision = self._rotate(g.manifold, g.precision, g.batch_shape)
         return Gaussian(g.manifold, mean, None, precision=precision, validate=False)
+
+    def _apply_gaussian_compiled(self, g: Gaussian, X: Tensor, is_cov: bool) -> Optional[Gaussian]:
+        """:meth:`apply_gaussian` on poses and robot states by one compiled call
+        (:func:`tptorch._kernels.frame_gaussians`: the mean and the matrix ``X``, covariance or
+        precision, together), or None where the kernels do not apply (another manifold, autograd,
+        not float64 on the CPU). On a single scene the torch path's three dozen small tensor
+        operations, not arithmetic, were its cost."""
+        from . import _kernels
+
+        if not _is_pose_layout(g.manifold) or not _kernels.usable(g.mean, X, self.position, self.rotation):
+            return None
+        import numpy as np
+
+        A, D = g.manifold.ambient_dim, g.manifold.dim
+        out_batch = broadcast_shapes(g.batch_shape, self.batch_shape)
+        n = out_batch.numel()
+
+        shape = tuple(out_batch)
+
+        def flat(t: Tensor, trailing: int):
+            """(rows of ``t`` as a numpy array, each output entry's row: empty where the rows are
+            the output's own)."""
+            k = t.dim() - trailing
+            rows = t.detach().contiguous().numpy().reshape(-1, *t.shape[k:])
+            if t.shape[:k] == out_batch:
+                return rows, _kernels.IDENTITY_INDEX
+            index = np.arange(rows.shape[0]).reshape(t.shape[:k]) + np.zeros(shape, dtype=np.int64)
+            return rows, index.reshape(n)
+
+        position, t_index = flat(self.position, 1)
+        rotation, q_index = flat(self.rotation, 1)
+        x, x_index = flat(g.mean, 1)
+        P, p_index = flat(X, 2)
+        mean = torch.empty(*out_batch, A, dtype=torch.float64)
+        matrix = torch.empty(*out_batch, D, D, dtype=torch.float64)
+        _kernels.frame_gaussians(position, t_index, rotation, q_index, x, x_index, P, p_index,
+                                 _rotated_starts(g.manifold), mean.reshape(n, A).numpy(),
+                                 matrix.reshape(n, D, D).numpy())
+        if is_cov:
+            return Gaussian(g.manifold, mean, matrix, validate=False)
+        return Gaussian(g.manifold, mean, None, precision=matrix, validate=False)
 
     def _rotate(self, manifold: Manifold, X: Tensor, batch) -> Tensor:
         """``A X Aᵀ`` for matrices ``X (..., D, D)`` of a Gaussian of batch shape ``batch``."""
@@ -225,6 +270,18 @@ def _check_pose_manifold(frame: "Frame", manifold: Manifold) -> None:
             f"manifold: a pose {frame!r} (rigid frame of 3-D space) cannot act on data on {manifold}; it acts on "
             f"Euclidean(3), S^3, poses and robot states. For R^n data use Frame.from_matrix(A, b)"
         ) from None
+
+
+def _is_pose_layout(manifold: Manifold) -> bool:
+    """Whether ``manifold`` is R^3 × S^3 [× R^m] (poses, robot states): the layout of
+    :func:`tptorch._kernels.frame_gaussians` (remembered on the manifold object)."""
+    ok = manifold.__dict__.get("_frame_pose_layout")
+    if ok is None:
+        f = getattr(manifold, "factors", ())
+        ok = (isinstance(manifold, Product) and len(f) >= 2 and isinstance(f[0], Euclidean) and f[0].dim == 3
+              and isinstance(f[1], UnitQuaternion) and all(isinstance(e, Euclidean) for e in f[2:]))
+        manifold.__dict__["_frame_pose_layout"] = ok
+    return ok
 
 
 def _rotated_starts(manifold: Manifold):

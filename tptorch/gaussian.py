@@ -315,7 +315,7 @@ def product(
     for i, g in enumerate(gaussians):
         if not isinstance(g, Gaussian):
             raise TypeError(f"gaussians[{i}]: expected a Gaussian, got {type(g).__name__}")
-        if repr(g.manifold) != repr(M):
+        if g.manifold is not M and repr(g.manifold) != repr(M):
             raise ValueError(f"gaussians[{i}]: manifold {g.manifold} differs from {M} of gaussians[0]")
     if len(gaussians) == 1:
         return gaussians[0]  # the product of one factor is itself
@@ -499,10 +499,10 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
     status = np.empty(n, dtype=np.int64)
     chunks = _kernels.chunk_count(n)
     kernel = _kernels.newton_product if chunks > 1 else _kernels.newton_product_serial
+    tril_np = tril.numpy()
     failed = kernel(ms.numpy(), Ps.numpy(), qa, qt, flat_a, flat_t, tol, max_iter, fixed,
-                                     FALLBACK_ITERATIONS_PER_ITERATION * max_iter,
-                                     np.asarray(CONTINUATION_DAMPING, dtype=np.float64),
-                                     math.cos(0.5 * TANGENT_START_ANGLE), chunks, mu.numpy(), lam.numpy(), tril.numpy(), status)
+                    FALLBACK_ITERATIONS_PER_ITERATION * max_iter, _DAMPING_LEVELS,
+                    math.cos(0.5 * TANGENT_START_ANGLE), chunks, mu.numpy(), lam.numpy(), tril_np, status)
     if iterations is None:
         fallback = int((status >= 1).sum())
         n_beyond = int((status == 5).sum())
@@ -516,7 +516,7 @@ def _compiled_product(M, layout, means, precisions, batch, iterations, max_iter,
         if n_beyond:
             _warn_beyond_cut_locus(M, repeat * n_beyond, repeat * n, stacklevel=level)
     g = Gaussian(M, mu.reshape(*batch, A), None, precision=lam.reshape(*batch, D, D), validate=False)
-    if bool(torch.isnan(tril).any()):  # not positive definite: torch's error names it
+    if np.isnan(tril_np).any():  # not positive definite: torch's error names it
         tril = torch.linalg.cholesky(lam)
     g._precision_tril = tril.reshape(*batch, D, D)
     return g
@@ -692,6 +692,7 @@ def _aligned(M: Manifold, means: Tensor) -> Tensor:
 #: Damping factors of the continued Newton iteration of :func:`product` (tried in turn, each
 #: from every factor's mean; the compiled kernel's are :data:`tptorch._kernels.CONTINUATION_DAMPING`).
 CONTINUATION_DAMPING = (1.0, 0.5, 0.25)
+_DAMPING_LEVELS = np.asarray(CONTINUATION_DAMPING, dtype=np.float64)  # the compiled kernel's argument
 
 
 def _newton_loop(M: Manifold, mu: Tensor, ms, Ps, tol: float, damping: float, max_iter: int, steps: int,
