@@ -77,3 +77,36 @@ def test_bad_input_raises(gen):
     with pytest.raises(ValueError, match="shrinkage"):
         PreconditionModel(["o"], ["r"]).fit({"o": _poses(5, gen)}, frames,
                                             regularization=ConditionRegularization(shrinkage=2.0))
+
+
+def test_local_gaussians_are_remembered_until_the_buffers_change(gen):
+    """local() keeps its Gaussians (with their precisions) between calls, and follows every
+    change of ``means`` and ``covs``: written in place (as load_state_dict does), replaced, or
+    refitted; the world Gaussian of one scene then equals a fresh model's."""
+    M = 8
+    frames = {"b": _poses(M, gen), "r": _poses(M, gen)}
+    model = PreconditionModel(["o"], ["b", "r"]).fit({"o": _poses(M, gen)}, frames)
+    first = model.local("o")
+    assert [p for p, _ in first] == ["b", "r"]
+    assert all(a is b for (_, a), (_, b) in zip(first, model.local("o")))
+    for i, (_, g) in enumerate(first):
+        torch.testing.assert_close(g.precision, torch.linalg.inv(model.covs[i]), rtol=1e-9, atol=1e-9)
+
+    def check_current():
+        for i, (_, g) in enumerate(model.local("o")):
+            torch.testing.assert_close(g.mean, model.means[i], rtol=0, atol=0)
+            torch.testing.assert_close(g.precision, torch.linalg.inv(model.covs[i]), rtol=1e-9, atol=1e-9)
+
+    other = PreconditionModel(["o"], ["b", "r"]).fit({"o": _poses(M, gen)}, frames)
+    model.load_state_dict(other.state_dict())  # in place
+    check_current()
+    model.covs = model.covs * 2.0  # replaced
+    check_current()
+    model.fit({"o": _poses(M, gen)}, frames)  # refitted
+    check_current()
+    scene = {p: Frame.from_pose(f[:1]) for p, f in frames.items()}
+    fresh = PreconditionModel(["o"], ["b", "r"])
+    fresh.load_state_dict(model.state_dict())
+    a, b = model.world("o", scene), fresh.world("o", scene)
+    torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=0)
+    torch.testing.assert_close(a.precision, b.precision, rtol=0, atol=0)

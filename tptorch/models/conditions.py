@@ -133,9 +133,23 @@ class TaskParameterizedGaussians(torch.nn.Module):
         return self
 
     def local(self, target: str) -> list[tuple[str, Gaussian]]:
-        """[(frame name, local Gaussian ())] of one target."""
-        return [(p, Gaussian(POSE, self.means[i], self.covs[i], validate=False))
-                for i, (o, p) in enumerate(self.pairs) if o == target]
+        """[(frame name, local Gaussian ())] of one target. Remembered until ``means`` or ``covs``
+        change (replaced, or written in place: their version counters), so that each keeps its
+        precision once computed: planning evaluates the same model in scene after scene, and
+        the frames then rotate the precision instead of a covariance that every product would
+        factorise again."""
+        m, c = self.means, self.covs
+        if m.requires_grad or c.requires_grad:  # no cache where a graph could be kept
+            return [(p, Gaussian(POSE, m[i], c[i], validate=False)) for i, (o, p) in enumerate(self.pairs) if o == target]
+        key = (target, m.data_ptr(), c.data_ptr(), m._version, c._version, m.dtype, c.dtype, tuple(self.pairs))
+        cache = self.__dict__.setdefault("_local_gaussians", {})
+        hit = cache.get(target)
+        if hit is None or hit[0] != key:
+            parts = [(p, Gaussian(POSE, m[i], c[i], validate=False)) for i, (o, p) in enumerate(self.pairs) if o == target]
+            for _, g in parts:
+                g.precision  # computed once here, not per scene
+            hit = cache[target] = (key, parts)
+        return list(hit[1])
 
     def world(self, target: str, frames: Mapping[str, Frame], *,
               product_iterations: Optional[int] = None) -> Gaussian:
