@@ -554,6 +554,9 @@ def _product_entry(F, flat, mq, mf, Pl, Mff, tol, max_iter, fixed_iterations, fa
                 return 3
             _exp_inplace(muq, muf, step, 1.0, nf)
         return 0
+    # int64 variables, not the literals 0 and 4: numba types a literal argument as a type of its
+    # own, which compiled _newton_loop a second time (as the calls below pass int64)
+    no_steps, patience = np.int64(0), np.int64(4)
     if start_cos > -1.0 and _near_first(F, mq, start_cos):
         # Factors' orientations close: Newton from the tangent-space product at the first mean
         # (one plain fixed-point step: from the first mean itself, Newton's first step
@@ -561,11 +564,11 @@ def _product_entry(F, flat, mq, mf, Pl, Mff, tol, max_iter, fixed_iterations, fa
         if math.isfinite(_step(F, flat, mq, mf, Pl, Mff, muq, muf, signs, False, r, w, R, Jinv, Jh, M3, H, G, step)):
             _exp_inplace(muq, muf, step, 1.0, nf)
             if _newton_loop(F, flat, mq, mf, Pl, Mff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold,
-                            tol, 1.0, max_iter, 0, 4):
+                            tol, 1.0, max_iter, no_steps, patience):
                 return 0
         _start(mq, mf, 0, 1.0, muq, muf, nf)
     if _newton_loop(F, flat, mq, mf, Pl, Mff, muq, muf, signs, r, w, R, Jinv, Jh, M3, H, G, step, threshold, tol,
-                    1.0, max_iter, 0, 4):
+                    1.0, max_iter, no_steps, patience):
         return 0
     # Damped fixed-point iteration from the first factor's mean: linear, but it converges where
     # Newton's steps stop shrinking (factors far apart).
