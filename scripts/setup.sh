@@ -34,4 +34,4 @@ rm -f .venv/.bytecode-*
 unset PYTHONDONTWRITEBYTECODE  # the import check below writes the big packages' bytecode
 .venv/bin/python -m compileall -q -j 0 tptorch > /dev/null 2>&1 || true
 .venv/bin/python -c "import tptorch, pytest, xdist, sklearn, pybullet, pytorch_kinematics, lightning, yaml, tqdm, h5py, matplotlib" \
-  || { echo "setup: the installation is incomplete (see pip's messages above)" >&2; exit 1; }
+  || { echo "setup: the installation is incomplete (see the installer's messages above)" >&2; exit 1; }

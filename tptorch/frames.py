@@ -209,9 +209,7 @@ class Frame:
 
         A, D = g.manifold.ambient_dim, g.manifold.dim
         out_batch = broadcast_shapes(g.batch_shape, self.batch_shape)
-        n = out_batch.numel()
-
-        shape = tuple(out_batch)
+        n, shape = out_batch.numel(), tuple(out_batch)
 
         def flat(t: Tensor, trailing: int):
             """(rows of ``t`` as a numpy array, each output entry's row: empty where the rows are
