@@ -30,7 +30,6 @@ fi
 # each of the test suite's hundred-odd subprocesses). scripts/test.sh and scripts/main.sh unset it:
 # the first process to import a module writes its bytecode, the others read it. tptorch's own
 # modules are compiled here on both cores (a no-op when current).
-rm -f .venv/.bytecode-*
 unset PYTHONDONTWRITEBYTECODE  # the import check below writes the big packages' bytecode
 .venv/bin/python -m compileall -q -j 0 tptorch > /dev/null 2>&1 || true
 .venv/bin/python -c "import tptorch, pytest, xdist, sklearn, pybullet, pytorch_kinematics, lightning, yaml, tqdm, h5py, matplotlib" \

@@ -9,7 +9,7 @@ import torch
 from tptorch import _kernels
 from tptorch.frames import Frame
 from tptorch.gaussian import Gaussian, product
-from tptorch.manifolds import POSE, ROBOT, UnitQuaternion
+from tptorch.manifolds import POSE, ROBOT, Euclidean, Product, UnitQuaternion
 from tptorch.settings import NUMERICS, NumericalWarning
 from conftest import random_quaternions, random_spd
 
@@ -152,6 +152,9 @@ def test_frame_gaussians_kernel_equals_torch(frame_shape, position_shape, mean_s
         T = f.tangent_map(manifold)
         torch.testing.assert_close(fast.cov, T @ cov @ T.transpose(-1, -2), rtol=1e-10, atol=1e-12)
     assert len(calls) == 2  # the compiled call, once per manifold (the torch path's run does not call it)
+    assert ROBOT.pose_layout and POSE.pose_layout
+    assert not any(M.pose_layout for M in (UnitQuaternion(), Euclidean(3), Product(Euclidean(2), UnitQuaternion()),
+                                           Product(UnitQuaternion(), Euclidean(3))))
 
 
 def test_autograd_takes_the_torch_path(gen):

@@ -89,13 +89,18 @@ _SMALL_SINE_SQ = 1e-6
 
 
 @_jit_inline
-def _relative_quat(aw, ax, ay, az, bw, bx, by, bz):
-    """The quaternion a ⊗ b⁻¹ of unit quaternions a = (aw, ax, ay, az), b = (bw, bx, by, bz)."""
-    bx, by, bz = -bx, -by, -bz
+def _quat_mul(aw, ax, ay, az, bw, bx, by, bz):
+    """The Hamilton product a ⊗ b, as :func:`tptorch.manifolds.quaternion.quat_multiply` computes it."""
     return (aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
             aw * by - ax * bz + ay * bw + az * bx,
             aw * bz + ax * by - ay * bx + az * bw)
+
+
+@_jit_inline
+def _relative_quat(aw, ax, ay, az, bw, bx, by, bz):
+    """The quaternion a ⊗ b⁻¹ of unit quaternions a = (aw, ax, ay, az), b = (bw, bx, by, bz)."""
+    return _quat_mul(aw, ax, ay, az, bw, -bx, -by, -bz)
 
 
 @_jit_inline
@@ -457,11 +462,7 @@ def _exp_inplace(muq, muf, step, scale, nf):
     for k in range(nf):
         muf[k] += scale * step[3 + k]
     aw, ax, ay, az = _rotvec_quat(scale * step[0], scale * step[1], scale * step[2])
-    bw, bx, by, bz = muq[0], muq[1], muq[2], muq[3]
-    muq[0] = aw * bw - ax * bx - ay * by - az * bz
-    muq[1] = aw * bx + ax * bw + ay * bz - az * by
-    muq[2] = aw * by - ax * bz + ay * bw + az * bx
-    muq[3] = aw * bz + ax * by - ay * bx + az * bw
+    muq[0], muq[1], muq[2], muq[3] = _quat_mul(aw, ax, ay, az, muq[0], muq[1], muq[2], muq[3])
 
 
 @_jit_no_nrt
@@ -914,11 +915,7 @@ def _frame_gaussians(position, t_index, rotation, q_index, x, x_index, P, p_inde
         o = out_x[e]
         for d in range(3):
             o[d] = Q[d, 0] * xe[0] + Q[d, 1] * xe[1] + Q[d, 2] * xe[2] + t[d]
-        bw, bx, by, bz = xe[3], xe[4], xe[5], xe[6]
-        o[3] = r * bw - i * bx - j * by - k * bz
-        o[4] = r * bx + i * bw + j * bz - k * by
-        o[5] = r * by - i * bz + j * bw + k * bx
-        o[6] = r * bz + i * by - j * bx + k * bw
+        o[3], o[4], o[5], o[6] = _quat_mul(r, i, j, k, xe[3], xe[4], xe[5], xe[6])
         for d in range(7, A):
             o[d] = xe[d]
         _rotate_one(P[p_index[e] if ip else e], Q, starts, rotated, Y, out_P[e])

@@ -203,7 +203,7 @@ class Frame:
         operations, not arithmetic, were its cost."""
         from . import _kernels
 
-        if not _is_pose_layout(g.manifold) or not _kernels.usable(g.mean, X, self.position, self.rotation):
+        if not g.manifold.pose_layout or not _kernels.usable(g.mean, X, self.position, self.rotation):
             return None
         import numpy as np
 
@@ -268,18 +268,6 @@ def _check_pose_manifold(frame: "Frame", manifold: Manifold) -> None:
             f"manifold: a pose {frame!r} (rigid frame of 3-D space) cannot act on data on {manifold}; it acts on "
             f"Euclidean(3), S^3, poses and robot states. For R^n data use Frame.from_matrix(A, b)"
         ) from None
-
-
-def _is_pose_layout(manifold: Manifold) -> bool:
-    """Whether ``manifold`` is R^3 × S^3 [× R^m] (poses, robot states): the layout of
-    :func:`tptorch._kernels.frame_gaussians` (remembered on the manifold object)."""
-    ok = manifold.__dict__.get("_frame_pose_layout")
-    if ok is None:
-        f = getattr(manifold, "factors", ())
-        ok = (isinstance(manifold, Product) and len(f) >= 2 and isinstance(f[0], Euclidean) and f[0].dim == 3
-              and isinstance(f[1], UnitQuaternion) and all(isinstance(e, Euclidean) for e in f[2:]))
-        manifold.__dict__["_frame_pose_layout"] = ok
-    return ok
 
 
 def _rotated_starts(manifold: Manifold):

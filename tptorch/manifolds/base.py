@@ -21,6 +21,9 @@ class Manifold:
     #: coordinates: (S^3 ambient offset, S^3 tangent offset, flat ambient indices, flat tangent
     #: indices, tangent size); None when they do not apply (no S^3 factor, or several).
     kernel_layout = None
+    #: Whether points are (position in R^3, unit quaternion, R^m): poses and robot states, which
+    #: :func:`tptorch._kernels.frame_gaussians` maps by frames.
+    pose_layout: bool = False
 
     def exp(self, x: Tensor, v: Tensor) -> Tensor:
         """Point reached from ``x`` along tangent vector ``v``: ``(..., A), (..., D) -> (..., A)``."""

@@ -35,6 +35,9 @@ class Product(Manifold):
             a += f.ambient_dim
             t += f.dim
         self.kernel_layout = _compiled_layout(self.factors, self.dim)
+        f = self.factors
+        self.pose_layout = (len(f) >= 2 and isinstance(f[0], Euclidean) and f[0].dim == 3
+                            and isinstance(f[1], UnitQuaternion) and all(isinstance(e, Euclidean) for e in f[2:]))
 
     def split_point(self, x: Tensor) -> list[Tensor]:
         return list(torch.split(x, self.ambient_sizes, dim=-1))

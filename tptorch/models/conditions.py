@@ -134,22 +134,22 @@ class TaskParameterizedGaussians(torch.nn.Module):
 
     def local(self, target: str) -> list[tuple[str, Gaussian]]:
         """[(frame name, local Gaussian ())] of one target. Remembered until ``means`` or ``covs``
-        change (replaced, or written in place: their version counters), so that each keeps its
+        change (replaced by other tensors, or written in place: their version counters), so that each keeps its
         precision once computed: planning evaluates the same model in scene after scene, and
         the frames then rotate the precision instead of a covariance that every product would
         factorise again."""
         m, c = self.means, self.covs
         if m.requires_grad or c.requires_grad:  # no cache where a graph could be kept
             return [(p, Gaussian(POSE, m[i], c[i], validate=False)) for i, (o, p) in enumerate(self.pairs) if o == target]
-        key = (target, m.data_ptr(), c.data_ptr(), m._version, c._version, m.dtype, c.dtype, tuple(self.pairs))
+        state = (m._version, c._version, tuple(self.pairs))
         cache = self.__dict__.setdefault("_local_gaussians", {})
         hit = cache.get(target)
-        if hit is None or hit[0] != key:
+        if hit is None or hit[0] is not m or hit[1] is not c or hit[2] != state:  # the very tensors, unchanged
             parts = [(p, Gaussian(POSE, m[i], c[i], validate=False)) for i, (o, p) in enumerate(self.pairs) if o == target]
             for _, g in parts:
                 g.precision  # computed once here, not per scene
-            hit = cache[target] = (key, parts)
-        return list(hit[1])
+            hit = cache[target] = (m, c, state, parts)
+        return list(hit[3])
 
     def world(self, target: str, frames: Mapping[str, Frame], *,
               product_iterations: Optional[int] = None) -> Gaussian:
