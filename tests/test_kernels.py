@@ -194,6 +194,39 @@ def test_product_log_kernel_equals_torch(manifold, gen, monkeypatch):
         assert torch.allclose(fast, ref, atol=1e-13, rtol=0)
 
 
+
+@pytest.mark.parametrize("manifold", [ROBOT, POSE], ids=["robot", "pose"])
+def test_log_prob_kernel_equals_torch_and_scipy(manifold, gen, monkeypatch):
+    """Gaussian.log_prob of a Gaussian given by its precision (as products return them): one
+    compiled pass against the torch path and against scipy's normal density of the log map,
+    with the points, the means and the factors broadcast as the skills' confidence uses them,
+    and with a diagonal whose product overflows (the kernel then sums logarithms)."""
+    import numpy as np
+    from scipy.stats import multivariate_normal
+
+    B, K, D = 5, 3, manifold.dim
+    mean = _points(manifold, B * K, gen, 0.3).view(B, K, -1)
+    P = random_spd(B * K, D, gen, 0.05).inverse().view(B, K, D, D)
+    x = _points(manifold, B, gen, 0.3).view(B, 1, -1)
+    huge = torch.diag_embed(torch.full((D,), 1e90, dtype=torch.float64))  # Π L_ii = 1e(45·D): overflows
+    cases = ((mean, P, x, True), (mean[0], P[0], x[0], True), (mean, P[0], x[0, 0], True),
+             (mean[:1], huge.expand(1, K, D, D), x, False))
+    calls = []
+    real = _kernels._gaussian_log_prob
+    monkeypatch.setattr(_kernels, "_gaussian_log_prob", lambda *a: calls.append(1) or real(*a))
+    for m, prec, pt, with_scipy in cases:
+        calls.clear()
+        (fast, _), (ref, _) = _both(lambda: Gaussian(manifold, m, None, precision=prec, validate=False).log_prob(pt),
+                                    monkeypatch)
+        assert calls == [1], "the compiled log-density was not used"
+        assert fast.shape == ref.shape == torch.broadcast_shapes(m.shape[:-1], prec.shape[:-2], pt.shape[:-1])
+        torch.testing.assert_close(fast, ref, rtol=1e-13, atol=1e-10)
+        v = manifold.log(m, pt).expand(*fast.shape, D).reshape(-1, D)
+        covs = torch.linalg.inv(prec).expand(*fast.shape, D, D).reshape(-1, D, D)
+        if with_scipy:  # (a covariance of 1e-180 is below what scipy factorises)
+            expected = [multivariate_normal(np.zeros(D), c.numpy()).logpdf(u.numpy()) for u, c in zip(v, covs)]
+            np.testing.assert_allclose(fast.reshape(-1).numpy(), expected, rtol=1e-9, atol=1e-9)
+
 _PARALLEL_CHECK = """
 import torch
 from tptorch import _kernels

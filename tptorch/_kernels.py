@@ -966,6 +966,81 @@ def log(layout, x, y):
 _EMPTY_INDEX = np.zeros(0, dtype=np.int64)
 
 
+@_jit
+def _gaussian_log_prob(mean, m_index, tril, t_index, x, x_index, qa, qt, flat_a, flat_t, const, out):
+    """out[e] = log N(x_e; μ_e, Λ_e⁻¹) with Λ_e = L_e L_eᵀ (``tril`` the lower factors L):
+    −½ |L_eᵀ log(μ_e, x_e)|² + log Π_i L_e[i, i] − ``const``, the log map as :func:`manifold_log`.
+    Index arrays as there (empty: the identity). Rows are indexed, never sliced: a view per
+    entry costs reference counts that took as long as the arithmetic."""
+    n = out.shape[0]
+    D = tril.shape[1]
+    nf = flat_t.shape[0]
+    bm = m_index.shape[0] > 0
+    bt = t_index.shape[0] > 0
+    bx = x_index.shape[0] > 0
+    v = np.empty(D)
+    for e in range(n):
+        a = m_index[e] if bm else e
+        b = t_index[e] if bt else e
+        c = x_index[e] if bx else e
+        for k in range(nf):
+            v[flat_t[k]] = x[c, flat_a[k]] - mean[a, flat_a[k]]
+        w, qx, qy, qz = _relative_quat(x[c, qa], x[c, qa + 1], x[c, qa + 2], x[c, qa + 3],
+                                       mean[a, qa], mean[a, qa + 1], mean[a, qa + 2], mean[a, qa + 3])
+        if w < 0.0:
+            w, qx, qy, qz = -w, -qx, -qy, -qz
+        f = _log_factor(w, qx * qx + qy * qy + qz * qz)
+        v[qt] = f * qx
+        v[qt + 1] = f * qy
+        v[qt + 2] = f * qz
+        quad = 0.0
+        diag = 1.0
+        for j in range(D):
+            s = 0.0
+            for i in range(j, D):  # (Lᵀ v)_j; L is lower triangular
+                s += tril[b, i, j] * v[i]
+            quad += s * s
+            diag *= tril[b, j, j]
+        if 1e-300 < diag < 1e300:  # one logarithm of the product of the diagonal
+            logdet = math.log(diag)
+        else:  # it would under- or overflow (or a pivot is not positive): the sum of logarithms
+            logdet = 0.0
+            for j in range(D):
+                logdet += math.log(tril[b, j, j])
+        out[e] = -0.5 * quad + logdet - const
+
+
+def _broadcast_index(batch_of, batch, rows):
+    """Row indices that broadcast a flattened ``batch_of`` batch to ``batch`` (empty: the same)."""
+    import torch
+
+    if batch_of == batch:
+        return _EMPTY_INDEX
+    # contiguous (a broadcast index has stride 0): one compilation, not one per stride
+    return np.ascontiguousarray(torch.arange(rows).reshape(batch_of).expand(batch).reshape(-1).numpy())
+
+
+def gaussian_log_prob(layout, mean, tril, x):
+    """:func:`_gaussian_log_prob` on torch tensors ``mean (..., A)``, ``tril (..., D, D)``,
+    ``x (..., A)`` whose batch shapes broadcast → ``(...)``. ``layout`` = (qa, qt, flat_a, flat_t, D)."""
+    import torch
+
+    from .manifolds.base import broadcast_shapes
+
+    qa, qt, flat_a, flat_t, D = layout
+    bm, bt, bx = mean.shape[:-1], tril.shape[:-2], x.shape[:-1]
+    batch = broadcast_shapes(bm, bt, bx)
+    A = x.shape[-1]
+    ms = mean.reshape(-1, A).contiguous()
+    ts = tril.reshape(-1, D, D).contiguous()
+    xs = x.reshape(-1, A).contiguous()
+    out = torch.empty(batch, dtype=x.dtype)
+    _gaussian_log_prob(ms.numpy(), _broadcast_index(bm, batch, ms.shape[0]), ts.numpy(),
+                       _broadcast_index(bt, batch, ts.shape[0]), xs.numpy(), _broadcast_index(bx, batch, xs.shape[0]),
+                       qa, qt, flat_a, flat_t, 0.5 * D * math.log(2 * math.pi), out.view(-1).numpy())
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # HSMM recursions (tptorch.models.hsmm)
 # --------------------------------------------------------------------------------------------

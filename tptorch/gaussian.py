@@ -138,6 +138,13 @@ class Gaussian:
     def log_prob(self, x: Tensor) -> Tensor:
         """Log-density at points ``x (..., A)`` (broadcast against the batch) → ``(...)``."""
         check_trailing(x, self.manifold.ambient_dim, "x", f"points of {self.manifold}")
+        if self._cov is None and self._scale_tril is None:
+            from . import _kernels
+
+            layout = self.manifold.kernel_layout
+            if layout is not None and _kernels.usable(self.mean, x, self.precision_tril):
+                # the log map, Lᵀ v and the log determinant in one compiled pass (the same density)
+                return _kernels.gaussian_log_prob(layout, self.mean, self.precision_tril, x)
         v = self.manifold.log(self.mean, x)
         D = self.manifold.dim
         if self._cov is None and self._scale_tril is None:
