@@ -65,3 +65,39 @@ def test_bad_input_raises():
     f = Frame.identity()
     with pytest.raises(ValueError, match="trailing size"):
         f.apply(torch.zeros(5))
+
+
+@pytest.mark.parametrize("manifold", [ROBOT, POSE], ids=["robot", "pose"])
+@pytest.mark.parametrize("iterations", [None, 2])
+@pytest.mark.filterwarnings("ignore:Gaussian product")  # random frames: some means beyond a cut locus
+def test_mapped_product_equals_the_product_of_mapped_gaussians(manifold, iterations, gen, monkeypatch):
+    """mapped_product writes the mapped factors straight into the product's input where the
+    kernels serve them: the same means and precisions, to the bit, as product() of
+    apply_gaussian's results; also where a factor's covariance is mapped (one scene: then it
+    takes that path itself) and with three factors, one of them precision-given."""
+    from tptorch import frames as frames_module
+    from tptorch.gaussian import product
+    from tptorch.settings import NUMERICS
+
+    K, D = 4, manifold.dim
+    pts = lambda n: torch.cat([_pose(n, gen)] + ([torch.rand(n, 1, generator=gen) * 0.08] if D == 7 else []), -1)
+    locals_ = [Gaussian(manifold, pts(K), random_spd(K, D, gen, 0.05)) for _ in range(3)]
+    locals_[2] = Gaussian(manifold, locals_[2].mean, None, precision=locals_[2].precision, validate=False)
+    from tptorch import gaussian as gaussian_module
+
+    calls = []  # product() calls inside mapped_product: none where it fused
+    real = gaussian_module.product
+    monkeypatch.setattr(gaussian_module, "product", lambda *a, **k: calls.append(1) or real(*a, **k))
+    for B, F in ((6, 2), (6, 3), (1, 2)):
+        fs = [Frame.from_pose(_pose(B, gen)).unsqueeze(-1) for _ in range(F)]
+        pairs = list(zip(fs, [Gaussian(manifold, g.mean, g._cov, precision=g._precision, validate=False)
+                              for g in locals_[:F]]))
+        calls.clear()
+        got = frames_module.mapped_product(pairs, iterations=iterations)
+        fused = not calls
+        want = product(*[f.apply_gaussian(g) for f, g in pairs], iterations=iterations)
+        assert got.mean.shape == (B, K, manifold.ambient_dim) and got.precision.shape == (B, K, D, D)
+        assert torch.equal(got.mean, want.mean) and torch.equal(got.precision, want.precision)
+        assert torch.equal(got.precision_tril, want.precision_tril)
+        # fused on the compiled path for batches of scenes; one scene maps covariances (K ≥ 1)
+        assert fused == (NUMERICS.compiled_kernels and B > K)

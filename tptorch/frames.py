@@ -184,8 +184,7 @@ class Frame:
         # Rotate the precision when it is known or cheap to get (a local model seen from more
         # frames than it has entries): products and densities need only the precision, and the
         # covariance stays lazy. Otherwise rotate the covariance.
-        frame_batch = self.batch_shape
-        use_cov = g._precision is None and g._cov is not None and g.batch_shape.numel() >= frame_batch.numel()
+        use_cov = _maps_covariance(self, g)
         fast = self._apply_gaussian_compiled(g, g._cov if use_cov else g.precision, use_cov)
         if fast is not None:
             return fast
@@ -205,10 +204,23 @@ class Frame:
 
         if not g.manifold.pose_layout or not _kernels.usable(g.mean, X, self.position, self.rotation):
             return None
+        out_batch = broadcast_shapes(g.batch_shape, self.batch_shape)
+        mean = torch.empty(*out_batch, g.manifold.ambient_dim, dtype=torch.float64)
+        matrix = torch.empty(*out_batch, g.manifold.dim, g.manifold.dim, dtype=torch.float64)
+        self._map_into(g, X, mean, matrix)
+        if is_cov:
+            return Gaussian(g.manifold, mean, matrix, validate=False)
+        return Gaussian(g.manifold, mean, None, precision=matrix, validate=False)
+
+    def _map_into(self, g: Gaussian, X: Tensor, mean: Tensor, matrix: Tensor) -> None:
+        """The compiled map of :meth:`_apply_gaussian_compiled`, written into the contiguous
+        ``mean (*batch, A)`` and ``matrix (*batch, D, D)``, whose batch the frame's and the
+        Gaussian's broadcast to."""
+        from . import _kernels
         import numpy as np
 
         A, D = g.manifold.ambient_dim, g.manifold.dim
-        out_batch = broadcast_shapes(g.batch_shape, self.batch_shape)
+        out_batch = mean.shape[:-1]
         n, shape = out_batch.numel(), tuple(out_batch)
 
         def flat(t: Tensor, trailing: int):
@@ -225,14 +237,9 @@ class Frame:
         rotation, q_index = flat(self.rotation, 1)
         x, x_index = flat(g.mean, 1)
         P, p_index = flat(X, 2)
-        mean = torch.empty(*out_batch, A, dtype=torch.float64)
-        matrix = torch.empty(*out_batch, D, D, dtype=torch.float64)
         _kernels.frame_gaussians(position, t_index, rotation, q_index, x, x_index, P, p_index,
-                                 _rotated_starts(g.manifold), mean.reshape(n, A).numpy(),
-                                 matrix.reshape(n, D, D).numpy())
-        if is_cov:
-            return Gaussian(g.manifold, mean, matrix, validate=False)
-        return Gaussian(g.manifold, mean, None, precision=matrix, validate=False)
+                                 _rotated_starts(g.manifold), mean.view(n, A).numpy(),
+                                 matrix.view(n, D, D).numpy())
 
     def _rotate(self, manifold: Manifold, X: Tensor, batch) -> Tensor:
         """``A X Aᵀ`` for matrices ``X (..., D, D)`` of a Gaussian of batch shape ``batch``."""
@@ -257,6 +264,39 @@ class Frame:
     def apply_inverse_gaussian(self, g: Gaussian) -> Gaussian:
         """A Gaussian in world coordinates → the same Gaussian in this frame's coordinates."""
         return self.inverse().apply_gaussian(g)
+
+
+def mapped_product(pairs, *, iterations: Optional[int] = None) -> Gaussian:
+    """The product of local Gaussians, each mapped to the world by its frame:
+    ``product(*(frame.apply_gaussian(g) for frame, g in pairs), iterations=iterations)``, as a
+    TP-GMM component or a precondition's target is placed in a scene (``pairs``: a sequence of
+    (:class:`Frame`, :class:`~tptorch.gaussian.Gaussian`)).
+
+    Where the compiled kernels serve every factor (poses or robot states, float64 on the CPU, no
+    autograd) and :meth:`Frame.apply_gaussian` would map each precision (not a covariance), the
+    frames write the mapped means and precisions straight into the product's stacked input; no
+    factor tensors are built and stacked, and the result is the same to the bit."""
+    from . import _kernels
+    from .gaussian import _compiled_product, product
+
+    pairs = list(pairs)
+    if len(pairs) >= 2:
+        M = pairs[0][1].manifold
+        fused = M.pose_layout and M.kernel_layout is not None and all(
+            type(f) is Frame and g.manifold is M and not _maps_covariance(f, g) for f, g in pairs)
+        if fused and _kernels.usable(*[t for f, g in pairs for t in (g.mean, g.precision, f.position, f.rotation)]):
+            batch = broadcast_shapes(*[b for f, g in pairs for b in (g.batch_shape, f.batch_shape)])
+            means = torch.empty(len(pairs), *batch, M.ambient_dim, dtype=torch.float64)
+            precisions = torch.empty(len(pairs), *batch, M.dim, M.dim, dtype=torch.float64)
+            for p, (f, g) in enumerate(pairs):
+                f._map_into(g, g.precision, means[p], precisions[p])
+            return _compiled_product(M, M.kernel_layout[:4], means, precisions, batch, iterations, None, None)
+    return product(*[f.apply_gaussian(g) for f, g in pairs], iterations=iterations)
+
+
+def _maps_covariance(frame: "Frame", g: Gaussian) -> bool:
+    """Whether :meth:`Frame.apply_gaussian` maps ``g``'s covariance rather than its precision."""
+    return g._precision is None and g._cov is not None and g.batch_shape.numel() >= frame.batch_shape.numel()
 
 
 def _check_pose_manifold(frame: "Frame", manifold: Manifold) -> None:

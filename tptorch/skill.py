@@ -43,8 +43,8 @@ from torch import Tensor
 from ._boundary import restore, scene_inputs
 from .data import Demonstration, DemonstrationFormatError, validate_set
 from .validation import atomic_write, check_skill_state
-from .frames import Frame
-from .gaussian import Gaussian, product
+from .frames import Frame, mapped_product
+from .gaussian import Gaussian
 from .manifolds import POSE, ROBOT
 from .models.conditions import (
     CONDITION_REGULARIZATION,
@@ -327,13 +327,12 @@ class Skill(torch.nn.Module):
         if frames is None:
             frames = self.frames(robot, objects, free, validate=validate)
         gmm = self.trajectory.gmm
-        parts = []
+        pairs = []
         for p, name in enumerate(self.spec.frames):
             f = frames[name]
             f = Frame(f.position.unsqueeze(-2), f.rotation.unsqueeze(-2), validate=False)  # (B, 1)
-            local = Gaussian(ROBOT, gmm.means[components, p], gmm.covs[components, p], validate=False)
-            parts.append(f.apply_gaussian(local))
-        return product(*parts, iterations=product_iterations)
+            pairs.append((f, Gaussian(ROBOT, gmm.means[components, p], gmm.covs[components, p], validate=False)))
+        return mapped_product(pairs, iterations=product_iterations)
 
     def confidence(self, robot: Tensor, objects: Mapping[str, Tensor], free: Optional[Mapping[str, Tensor]] = None,
                    *, product_iterations: Optional[int] = None, return_terms: bool = False,

@@ -31,8 +31,8 @@ from typing import Mapping, Optional, Sequence
 import torch
 from torch import Tensor
 
-from ..frames import Frame
-from ..gaussian import Gaussian, product
+from ..frames import Frame, mapped_product
+from ..gaussian import Gaussian
 from ..manifolds import POSE
 
 __all__ = [
@@ -155,10 +155,10 @@ class TaskParameterizedGaussians(torch.nn.Module):
               product_iterations: Optional[int] = None) -> Gaussian:
         """The world Gaussian of ``target``: product over its frames (each a :class:`Frame` of
         batch (B,)) of the local Gaussians mapped to the world → Gaussian of batch (B,)."""
-        parts = [frames[p].apply_gaussian(g) for p, g in self.local(target)]
-        if not parts:
+        pairs = [(frames[p], g) for p, g in self.local(target)]
+        if not pairs:
             raise ValueError(f"target: {target!r} has no frames in this model (pairs {self.pairs})")
-        return product(*parts, iterations=product_iterations)
+        return mapped_product(pairs, iterations=product_iterations)
 
 
 class PreconditionModel(TaskParameterizedGaussians):

@@ -511,7 +511,7 @@ class TPGMM(torch.nn.Module):
         :class:`~tptorch.frames.LinearFrame`), each of batch shape ``()`` or a common ``(*B)``;
         each component's frame-local Gaussians are mapped to the world and multiplied over frames
         (:func:`tptorch.gaussian.product`). ``None`` with P = 1: the model itself (a plain GMM)."""
-        from ..gaussian import product
+        from ..frames import mapped_product
 
         if len(self.batch_shape):
             raise ValueError("world: only for unbatched models (use select(...) first)")
@@ -524,8 +524,7 @@ class TPGMM(torch.nn.Module):
         frames = list(frames)
         if len(frames) != self.n_frames:
             raise ValueError(f"frames: expected {self.n_frames} frames (one per task parameter), got {len(frames)}")
-        parts = [f.unsqueeze(-1).apply_gaussian(local[:, p]) for p, f in enumerate(frames)]
-        return self.log_weights, product(*parts)
+        return self.log_weights, mapped_product([(f.unsqueeze(-1), local[:, p]) for p, f in enumerate(frames)])
 
     def sample(self, n: int, frames=None, generator: Optional[torch.Generator] = None):
         """``n`` samples of the world mixture for ``frames`` (see :meth:`world`): ``(samples
