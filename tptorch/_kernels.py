@@ -954,24 +954,17 @@ def log(layout, x, y):
     A = x.shape[-1]
     xs = x.reshape(-1, A).contiguous()
     ys = y.reshape(-1, A).contiguous()
-    empty = _EMPTY_INDEX
-    # contiguous (a broadcast index has stride 0): one compilation, not one per stride
-    xi = empty if bx == batch else np.ascontiguousarray(torch.arange(xs.shape[0]).reshape(bx).expand(batch).reshape(-1).numpy())
-    yi = empty if by == batch else np.ascontiguousarray(torch.arange(ys.shape[0]).reshape(by).expand(batch).reshape(-1).numpy())
     out = torch.empty(*batch, D, dtype=x.dtype)
-    manifold_log(xs.numpy(), xi, ys.numpy(), yi, qa, qt, flat_a, flat_t, out.view(-1, D).numpy())
+    manifold_log(xs.numpy(), _broadcast_index(bx, batch, xs.shape[0]), ys.numpy(), _broadcast_index(by, batch, ys.shape[0]),
+                 qa, qt, flat_a, flat_t, out.view(-1, D).numpy())
     return out
-
-
-_EMPTY_INDEX = np.zeros(0, dtype=np.int64)
 
 
 @_jit
 def _gaussian_log_prob(mean, m_index, tril, t_index, x, x_index, qa, qt, flat_a, flat_t, const, out):
     """out[e] = log N(x_e; μ_e, Λ_e⁻¹) with Λ_e = L_e L_eᵀ (``tril`` the lower factors L):
     −½ |L_eᵀ log(μ_e, x_e)|² + log Π_i L_e[i, i] − ``const``, the log map as :func:`manifold_log`.
-    Index arrays as there (empty: the identity). Rows are indexed, never sliced: a view per
-    entry costs reference counts that took as long as the arithmetic."""
+    Index arrays as there (empty: the identity)."""
     n = out.shape[0]
     D = tril.shape[1]
     nf = flat_t.shape[0]
@@ -1011,11 +1004,12 @@ def _gaussian_log_prob(mean, m_index, tril, t_index, x, x_index, qa, qt, flat_a,
 
 
 def _broadcast_index(batch_of, batch, rows):
-    """Row indices that broadcast a flattened ``batch_of`` batch to ``batch`` (empty: the same)."""
+    """Row indices that broadcast a flattened ``batch_of`` batch to ``batch``
+    (:data:`IDENTITY_INDEX` where they are the same)."""
     import torch
 
     if batch_of == batch:
-        return _EMPTY_INDEX
+        return IDENTITY_INDEX
     # contiguous (a broadcast index has stride 0): one compilation, not one per stride
     return np.ascontiguousarray(torch.arange(rows).reshape(batch_of).expand(batch).reshape(-1).numpy())
 
