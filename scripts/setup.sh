@@ -14,7 +14,8 @@ if ! .venv/bin/python -c "import importlib.metadata as m, sys; sys.exit(m.versio
 fi
 # The rest with uv (an installer from PyPI that downloads and unpacks in parallel): in a fresh venv
 # here 12 s against pip's 90 s, the same 80 packages at the same versions; with everything present
-# 4 s against pip's 35 s (pip rebuilds the editable install each time). Like --no-compile, uv writes
+# 6 s (a slow hour) against pip's 35 s (measured on another day; pip rebuilds the editable install
+# each time). Like --no-compile, uv writes
 # no bytecode. pip does it where uv cannot be installed or fails.
 if [[ ! -x .venv/bin/uv ]]; then
   .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-compile "uv==0.13.15" 2>&1 | filter

@@ -76,6 +76,7 @@ def test_mapped_product_equals_the_product_of_mapped_gaussians(manifold, iterati
     apply_gaussian's results; also where a factor's covariance is mapped (one scene: then it
     takes that path itself) and with three factors, one of them precision-given."""
     from tptorch import frames as frames_module
+    from tptorch import gaussian as gaussian_module
     from tptorch.gaussian import product
     from tptorch.settings import NUMERICS
 
@@ -83,8 +84,6 @@ def test_mapped_product_equals_the_product_of_mapped_gaussians(manifold, iterati
     pts = lambda n: torch.cat([_pose(n, gen)] + ([torch.rand(n, 1, generator=gen) * 0.08] if D == 7 else []), -1)
     locals_ = [Gaussian(manifold, pts(K), random_spd(K, D, gen, 0.05)) for _ in range(3)]
     locals_[2] = Gaussian(manifold, locals_[2].mean, None, precision=locals_[2].precision, validate=False)
-    from tptorch import gaussian as gaussian_module
-
     calls = []  # product() calls inside mapped_product: none where it fused
     real = gaussian_module.product
     monkeypatch.setattr(gaussian_module, "product", lambda *a, **k: calls.append(1) or real(*a, **k))

@@ -194,7 +194,6 @@ def test_product_log_kernel_equals_torch(manifold, gen, monkeypatch):
         assert torch.allclose(fast, ref, atol=1e-13, rtol=0)
 
 
-
 @pytest.mark.parametrize("manifold", [ROBOT, POSE], ids=["robot", "pose"])
 def test_log_prob_kernel_equals_torch_and_scipy(manifold, gen, monkeypatch):
     """Gaussian.log_prob of a Gaussian given by its precision (as products return them): one
@@ -208,7 +207,7 @@ def test_log_prob_kernel_equals_torch_and_scipy(manifold, gen, monkeypatch):
     mean = _points(manifold, B * K, gen, 0.3).view(B, K, -1)
     P = random_spd(B * K, D, gen, 0.05).inverse().view(B, K, D, D)
     x = _points(manifold, B, gen, 0.3).view(B, 1, -1)
-    huge = torch.diag_embed(torch.full((D,), 1e90, dtype=torch.float64))  # Π L_ii = 1e(45·D): overflows
+    huge = torch.diag_embed(torch.full((D,), 1e120, dtype=torch.float64))  # Π L_ii = 1e(60·D) > 1e300
     cases = ((mean, P, x, True), (mean[0], P[0], x[0], True), (mean, P[0], x[0, 0], True),
              (mean[:1], huge.expand(1, K, D, D), x, False))
     calls = []

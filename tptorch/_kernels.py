@@ -955,7 +955,7 @@ def log(layout, x, y):
     xs = x.reshape(-1, A).contiguous()
     ys = y.reshape(-1, A).contiguous()
     out = torch.empty(*batch, D, dtype=x.dtype)
-    manifold_log(xs.numpy(), _broadcast_index(bx, batch, xs.shape[0]), ys.numpy(), _broadcast_index(by, batch, ys.shape[0]),
+    manifold_log(xs.numpy(), broadcast_index(bx, batch, xs.shape[0]), ys.numpy(), broadcast_index(by, batch, ys.shape[0]),
                  qa, qt, flat_a, flat_t, out.view(-1, D).numpy())
     return out
 
@@ -973,19 +973,12 @@ def _gaussian_log_prob(mean, m_index, tril, t_index, x, x_index, qa, qt, flat_a,
     bx = x_index.shape[0] > 0
     v = np.empty(D)
     for e in range(n):
-        a = m_index[e] if bm else e
+        me = mean[m_index[e] if bm else e]
+        xe = x[x_index[e] if bx else e]
         b = t_index[e] if bt else e
-        c = x_index[e] if bx else e
         for k in range(nf):
-            v[flat_t[k]] = x[c, flat_a[k]] - mean[a, flat_a[k]]
-        w, qx, qy, qz = _relative_quat(x[c, qa], x[c, qa + 1], x[c, qa + 2], x[c, qa + 3],
-                                       mean[a, qa], mean[a, qa + 1], mean[a, qa + 2], mean[a, qa + 3])
-        if w < 0.0:
-            w, qx, qy, qz = -w, -qx, -qy, -qz
-        f = _log_factor(w, qx * qx + qy * qy + qz * qz)
-        v[qt] = f * qx
-        v[qt + 1] = f * qy
-        v[qt + 2] = f * qz
+            v[flat_t[k]] = xe[flat_a[k]] - me[flat_a[k]]
+        _relative_rotvec(me, qa, xe, qa, v[qt:qt + 3])
         quad = 0.0
         diag = 1.0
         for j in range(D):
@@ -1003,15 +996,14 @@ def _gaussian_log_prob(mean, m_index, tril, t_index, x, x_index, qa, qt, flat_a,
         out[e] = -0.5 * quad + logdet - const
 
 
-def _broadcast_index(batch_of, batch, rows):
-    """Row indices that broadcast a flattened ``batch_of`` batch to ``batch``
-    (:data:`IDENTITY_INDEX` where they are the same)."""
-    import torch
-
-    if batch_of == batch:
+def broadcast_index(batch_of, batch, rows: int):
+    """For the kernels' index arguments: the row (of ``rows`` rows, a flattened batch of shape
+    ``batch_of``) that each entry of the flattened broadcast ``batch`` reads;
+    :data:`IDENTITY_INDEX` where the shapes are the same."""
+    if tuple(batch_of) == tuple(batch):
         return IDENTITY_INDEX
     # contiguous (a broadcast index has stride 0): one compilation, not one per stride
-    return np.ascontiguousarray(torch.arange(rows).reshape(batch_of).expand(batch).reshape(-1).numpy())
+    return np.ascontiguousarray(np.broadcast_to(np.arange(rows).reshape(tuple(batch_of)), tuple(batch)).reshape(-1))
 
 
 def gaussian_log_prob(layout, mean, tril, x):
@@ -1029,8 +1021,8 @@ def gaussian_log_prob(layout, mean, tril, x):
     ts = tril.reshape(-1, D, D).contiguous()
     xs = x.reshape(-1, A).contiguous()
     out = torch.empty(batch, dtype=x.dtype)
-    _gaussian_log_prob(ms.numpy(), _broadcast_index(bm, batch, ms.shape[0]), ts.numpy(),
-                       _broadcast_index(bt, batch, ts.shape[0]), xs.numpy(), _broadcast_index(bx, batch, xs.shape[0]),
+    _gaussian_log_prob(ms.numpy(), broadcast_index(bm, batch, ms.shape[0]), ts.numpy(),
+                       broadcast_index(bt, batch, ts.shape[0]), xs.numpy(), broadcast_index(bx, batch, xs.shape[0]),
                        qa, qt, flat_a, flat_t, 0.5 * D * math.log(2 * math.pi), out.view(-1).numpy())
     return out
 

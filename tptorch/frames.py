@@ -217,21 +217,16 @@ class Frame:
         ``mean (*batch, A)`` and ``matrix (*batch, D, D)``, whose batch the frame's and the
         Gaussian's broadcast to."""
         from . import _kernels
-        import numpy as np
 
         A, D = g.manifold.ambient_dim, g.manifold.dim
         out_batch = mean.shape[:-1]
-        n, shape = out_batch.numel(), tuple(out_batch)
+        n = out_batch.numel()
 
         def flat(t: Tensor, trailing: int):
-            """(rows of ``t`` as a numpy array, each output entry's row: empty where the rows are
-            the output's own)."""
+            """(rows of ``t`` as a numpy array, each output entry's row)."""
             k = t.dim() - trailing
             rows = t.detach().contiguous().numpy().reshape(-1, *t.shape[k:])
-            if t.shape[:k] == out_batch:
-                return rows, _kernels.IDENTITY_INDEX
-            index = np.arange(rows.shape[0]).reshape(t.shape[:k]) + np.zeros(shape, dtype=np.int64)
-            return rows, index.reshape(n)
+            return rows, _kernels.broadcast_index(t.shape[:k], out_batch, rows.shape[0])
 
         position, t_index = flat(self.position, 1)
         rotation, q_index = flat(self.rotation, 1)
@@ -282,7 +277,7 @@ def mapped_product(pairs, *, iterations: Optional[int] = None) -> Gaussian:
     pairs = list(pairs)
     if len(pairs) >= 2:
         M = pairs[0][1].manifold
-        fused = M.pose_layout and M.kernel_layout is not None and all(
+        fused = M.pose_layout and all(
             type(f) is Frame and g.manifold is M and not _maps_covariance(f, g) for f, g in pairs)
         if fused and _kernels.usable(*[t for f, g in pairs for t in (g.mean, g.precision, f.position, f.rotation)]):
             batch = broadcast_shapes(*[b for f, g in pairs for b in (g.batch_shape, f.batch_shape)])

@@ -138,21 +138,21 @@ class Gaussian:
     def log_prob(self, x: Tensor) -> Tensor:
         """Log-density at points ``x (..., A)`` (broadcast against the batch) → ``(...)``."""
         check_trailing(x, self.manifold.ambient_dim, "x", f"points of {self.manifold}")
-        if self._cov is None and self._scale_tril is None:
-            from . import _kernels
-
-            layout = self.manifold.kernel_layout
-            if layout is not None and _kernels.usable(self.mean, x, self.precision_tril):
-                # the log map, Lᵀ v and the log determinant in one compiled pass (the same density)
-                return _kernels.gaussian_log_prob(layout, self.mean, self.precision_tril, x)
-        v = self.manifold.log(self.mean, x)
         D = self.manifold.dim
         if self._cov is None and self._scale_tril is None:
             # Built from a precision Λ = L Lᵀ: vᵀΛv = |Lᵀ v|², log det Σ = −2 Σ log diag L.
+            from . import _kernels
+
             L = self.precision_tril
+            layout = self.manifold.kernel_layout
+            if layout is not None and _kernels.usable(self.mean, x, L):
+                # the log map, Lᵀ v and the log determinant in one compiled pass (the same density)
+                return _kernels.gaussian_log_prob(layout, self.mean, L, x)
+            v = self.manifold.log(self.mean, x)
             z = (L.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1)
             half_logdet = -torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
         else:
+            v = self.manifold.log(self.mean, x)
             L = self.scale_tril
             L = L.expand(*broadcast_shapes(L.shape[:-2], v.shape[:-1]), *L.shape[-2:])
             z = torch.linalg.solve_triangular(L, v.unsqueeze(-1), upper=False).squeeze(-1)

@@ -139,13 +139,17 @@ class TaskParameterizedGaussians(torch.nn.Module):
         the frames then rotate the precision instead of a covariance that every product would
         factorise again."""
         m, c = self.means, self.covs
-        if m.requires_grad or c.requires_grad:  # no cache where a graph could be kept
+
+        def fresh():
             return [(p, Gaussian(POSE, m[i], c[i], validate=False)) for i, (o, p) in enumerate(self.pairs) if o == target]
+
+        if m.requires_grad or c.requires_grad:  # no cache where a graph could be kept
+            return fresh()
         state = (m._version, c._version, tuple(self.pairs))
         cache = self.__dict__.setdefault("_local_gaussians", {})
         hit = cache.get(target)
         if hit is None or hit[0] is not m or hit[1] is not c or hit[2] != state:  # the very tensors, unchanged
-            parts = [(p, Gaussian(POSE, m[i], c[i], validate=False)) for i, (o, p) in enumerate(self.pairs) if o == target]
+            parts = fresh()
             for _, g in parts:
                 g.precision  # computed once here, not per scene
             hit = cache[target] = (m, c, state, parts)
